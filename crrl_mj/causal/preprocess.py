@@ -1,0 +1,382 @@
+"""Telemetry table -> one discretised row per (episode, step) (SPEC 5, "Preprocessing").
+
+Input: the long format of ``crrl_mj.telemetry.reader.episode_table`` (one row per telemetry
+message, column ``vehicle`` in {"v1", "v2"}). Output: a wide table with one row per
+(episode, step), the V1 and V2 streams outer-joined so a step logged by only one car is
+kept (the other car's columns are missing there; pgmpy skips missing cells per CPD).
+
+Bin thresholds
+--------------
+The paper names the bins but gives no numbers; the thresholds below are ours, chosen from
+the quantities the rest of the system pivots on (each constant says why). A value ``x``
+falls in bin ``i`` when ``edges[i-1] <= x < edges[i]``.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from crrl_mj.causal import features
+
+VEHICLES = ("v1", "v2")
+BINARY_STATES = (0, 1)
+
+
+@dataclass(frozen=True)
+class Bins:
+    """Right-open bins: ``labels[i]`` covers ``[edges[i-1], edges[i])``."""
+
+    edges: tuple[float, ...]
+    labels: tuple[str, ...]
+    unit: str = ""
+
+    def __post_init__(self) -> None:
+        if len(self.labels) != len(self.edges) + 1:
+            raise ValueError("Bins need exactly one more label than edges")
+        if list(self.edges) != sorted(self.edges):
+            raise ValueError("Bin edges must be increasing")
+
+    def codes(self, values: np.ndarray) -> np.ndarray:
+        """Bin index per value (int64); -1 for NaN."""
+        x = np.asarray(values, dtype=float)
+        idx = np.searchsorted(np.asarray(self.edges, dtype=float), x, side="right")
+        return np.where(np.isnan(x), -1, idx)
+
+    def code(self, value: float) -> int:
+        """Scalar fast path (the risk hot path); -1 for NaN."""
+        if value != value:  # NaN
+            return -1
+        return bisect.bisect_right(self.edges, value)
+
+    def discretise(self, values: np.ndarray) -> np.ndarray:
+        """Labels (object array); ``None`` for NaN."""
+        lut = np.array([*self.labels, None], dtype=object)
+        return lut[self.codes(values)]  # -1 picks the trailing None
+
+
+#: Speed in km/h. 1 km/h is the stall threshold of the telemetry, 5 km/h the arbiter's
+#: recovery-success speed and pool boundary, 15 km/h the lower edge of the cruise band
+#: (pretraining reward is flat between 15 and 22 km/h).
+SPEED_KMH_BINS = Bins((1.0, 5.0, 15.0), ("stopped", "slow", "medium", "fast"), "km/h")
+#: Steering command in [-1, 1]; negative = left (CARLA's convention, which the recovery
+#: pools follow). The paper files the pool's -0.3 "left-turn reverse" under hard_left, and
+#: the 0.9/0.1 blending means an applied steer only approaches a -0.3 command, so hard turns
+#: start at |0.2|; |steer| < 0.05 is straight.
+STEER_BINS = Bins(
+    (-0.2, -0.05, 0.05, 0.2), ("hard_left", "left", "straight", "right", "hard_right")
+)
+#: |throttle| in [0, 1] (reverse counts by magnitude: the paper files the -0.3 reverse
+#: command under "medium"). Forward commands above 0.5 are "high".
+THROTTLE_BINS = Bins((0.05, 0.5), ("no_throttle", "medium", "high"))
+#: Longitudinal acceleration of |v| between consecutive steps, m/s^2. +-0.5 absorbs jitter;
+#: 3 m/s^2 is a firm brake / strong launch for a 1.5 t car.
+ACCEL_MPS2_BINS = Bins(
+    (-3.0, -0.5, 0.5, 3.0), ("hard_brake", "decel", "constant", "accel", "hard_accel"), "m/s^2"
+)
+#: Per-step reward. Pretraining reward is in [0, 1] with -10 terminals; |r| < 0.01 is zero.
+REWARD_BINS = Bins((-0.01, 0.01, 0.5), ("negative", "zero", "positive", "high"))
+#: Critic-value proxy: (1 - gamma) * discounted return-to-go, i.e. the average future reward
+#: per step in reward units (see ``state_value_proxy``), unless the log has a ``value``.
+STATE_VALUE_BINS = Bins((0.25, 0.75), ("low", "medium", "high"))
+#: Centre distance between the cars, m. A car is 4.5 m long: < 5 m is touching range;
+#: straight-road spawns are 41 m apart (far).
+DISTANCE_M_BINS = Bins((5.0, 10.0, 20.0, 40.0), ("critical", "close", "near", "moderate", "far"), "m")
+#: Time to collision, s; inf (not closing) is no_risk.
+TTC_S_BINS = Bins(
+    (1.5, 3.0, 6.0, np.inf), ("imminent", "urgent", "warning", "safe", "no_risk"), "s"
+)
+#: Closing speed, m/s (positive = getting closer); 5 m/s = 18 km/h, about one car at cruise.
+RELATIVE_VELOCITY_BINS = Bins(
+    (-features.APPROACH_SPEED_MPS, features.APPROACH_SPEED_MPS, 5.0),
+    ("separating", "steady", "closing", "closing_fast"),
+    "m/s",
+)
+#: Absolute heading difference, rad: same direction, crossing (T-junction ~90 deg),
+#: opposite (straight road 180 deg, roundabout 165 deg).
+HEADING_DIFF_BINS = Bins(
+    (np.radians(30.0), np.radians(150.0)), ("aligned", "crossing", "opposite"), "rad"
+)
+#: is_turn / is_brake / is_forward indicator thresholds.
+TURN_STEER_ABS = 0.05
+BRAKE_ON = 0.1
+FORWARD_THROTTLE = 0.05
+#: Discount for the state-value proxy (PPO gamma, SPEC 6).
+VALUE_GAMMA = 0.99
+
+#: Bins of every per-vehicle ``_cat``-like node, by node suffix.
+VEHICLE_BINS: dict[str, Bins] = {
+    "throttle_cat": THROTTLE_BINS,
+    "steer_cat": STEER_BINS,
+    "speed_cat": SPEED_KMH_BINS,
+    "accel_cat": ACCEL_MPS2_BINS,
+    "reward_cat": REWARD_BINS,
+    "reward_prev": REWARD_BINS,
+    "state_value": STATE_VALUE_BINS,
+    "throttle_next": THROTTLE_BINS,
+    "steer_next": STEER_BINS,
+    "throttle_prev": THROTTLE_BINS,
+    "steer_prev": STEER_BINS,
+}
+VEHICLE_BINARY = ("collision", "off_road", "respawned", "recovering", "failure")
+#: Bins of the shared (inter-vehicle) nodes.
+SHARED_BINS: dict[str, Bins] = {
+    "distance_cat": DISTANCE_M_BINS,
+    "ttc_cat": TTC_S_BINS,
+    "relative_velocity_cat": RELATIVE_VELOCITY_BINS,
+    "heading_diff_cat": HEADING_DIFF_BINS,
+}
+SHARED_CATEGORICAL: dict[str, tuple[str, ...]] = {"v2_relative_to_v1": features.RELATIVE_POSITIONS}
+SHARED_BINARY = ("is_approaching",)
+
+REQUIRED_COLUMNS = (
+    "episode", "step", "vehicle", "speed_kmh", "position_x", "position_y", "yaw",
+    "steer", "throttle", "collision", "off_road",
+)  # fmt: skip
+#: Optional columns and the value assumed when a log lacks them.
+OPTIONAL_DEFAULTS: dict[str, object] = {
+    "brake": 0.0,
+    "reverse": False,
+    "reward": 0.0,
+    "respawned": False,
+    "recovering": False,
+}
+
+
+def node_states() -> dict[str, list]:
+    """Declared states of every node (so no bin is impossible, even if never seen)."""
+    states: dict[str, list] = {}
+    for v in VEHICLES:
+        for suffix, bins in VEHICLE_BINS.items():
+            states[f"{v}_{suffix}"] = list(bins.labels)
+        for suffix in VEHICLE_BINARY:
+            states[f"{v}_{suffix}"] = list(BINARY_STATES)
+    for name, bins in SHARED_BINS.items():
+        states[name] = list(bins.labels)
+    for name, labels in SHARED_CATEGORICAL.items():
+        states[name] = list(labels)
+    for name in SHARED_BINARY:
+        states[name] = list(BINARY_STATES)
+    return states
+
+
+def _binary(series: pd.Series) -> np.ndarray:
+    """0/1 ints from bools, numbers or "true"/"false" strings (CSV round trips)."""
+    if series.dtype == object:
+        s = series.map(lambda x: str(x).strip().lower() in ("1", "true", "yes", "1.0"))
+        return s.to_numpy(dtype=np.int64)
+    return (pd.to_numeric(series, errors="coerce").fillna(0).to_numpy() != 0).astype(np.int64)
+
+
+def _shifted(codes: pd.Series, groups: pd.Series, periods: int, fill: object) -> pd.Series:
+    out = codes.groupby(groups, sort=False).shift(periods)
+    return out.where(out.notna(), fill).astype(object)
+
+
+def state_value_proxy(reward: np.ndarray, episode: np.ndarray, gamma: float = VALUE_GAMMA) -> np.ndarray:
+    """(1 - gamma) * sum_k gamma^k r_{t+k} within each episode (rows sorted by step).
+
+    A Monte-Carlo stand-in for the critic's V(s) when the log has no value column, scaled
+    to per-step reward units so the bins do not depend on the episode length.
+    """
+    out = np.empty(len(reward))
+    acc = 0.0
+    for i in range(len(reward) - 1, -1, -1):
+        if i == len(reward) - 1 or episode[i] != episode[i + 1]:
+            acc = 0.0
+        acc = reward[i] + gamma * acc
+        out[i] = (1.0 - gamma) * acc
+    return out
+
+
+def vehicle_stream(df: pd.DataFrame, vehicle: str) -> pd.DataFrame:
+    """Per-vehicle derived columns (unprefixed), sorted by (episode, step)."""
+    d = df[df["vehicle"] == vehicle].copy()
+    d = d.sort_values(["episode", "step"], kind="stable")
+    # A re-sent message must not count twice.
+    d = d.drop_duplicates(["episode", "step"], keep="last").reset_index(drop=True)
+    for col, default in OPTIONAL_DEFAULTS.items():
+        if col not in d.columns:
+            d[col] = default
+    for col in ("speed_kmh", "steer", "throttle", "brake", "reward", "yaw"):
+        d[col] = pd.to_numeric(d[col], errors="coerce").astype(float)
+    ep = d["episode"]
+    steer = d["steer"].to_numpy()
+    throttle = d["throttle"].to_numpy()
+    reverse = _binary(d["reverse"]).astype(bool) | (throttle < 0)
+
+    out = pd.DataFrame({"episode": ep, "step": d["step"]})
+    for col in ("speed_kmh", "position_x", "position_y", "yaw", "steer", "throttle"):
+        out[col] = pd.to_numeric(d[col], errors="coerce").astype(float)
+    for col in ("velocity_x", "velocity_y"):
+        if col in d.columns:
+            out[col] = pd.to_numeric(d[col], errors="coerce").astype(float)
+    out["reward"] = d["reward"].fillna(0.0)
+    out["is_forward"] = ((throttle > FORWARD_THROTTLE) & ~reverse).astype(np.int64)
+    out["is_turn"] = (np.abs(steer) > TURN_STEER_ABS).astype(np.int64)
+    out["is_brake"] = (d["brake"].fillna(0.0).to_numpy() > BRAKE_ON).astype(np.int64)
+
+    collision = _binary(d["collision"])
+    off_road = _binary(d["off_road"])
+    out["collision"] = collision
+    out["off_road"] = off_road
+    out["failure"] = collision | off_road
+    out["recovering"] = _binary(d["recovering"])
+    respawned_flag = _binary(d["respawned"])
+    # The telemetry flags the *first step after* a reset; the node means "this step ends in
+    # a reset", so collision -> respawned points forward in time.
+    nxt = pd.Series(respawned_flag).shift(-1).fillna(0).astype(np.int64).to_numpy()
+    out["respawned"] = nxt
+    out["respawned_flag"] = respawned_flag
+
+    # Acceleration of |v| from consecutive steps; undefined at an episode start, a respawn
+    # or a gap, where it is taken as constant (the jump is a teleport, not a manoeuvre).
+    speed_mps = out["speed_kmh"].to_numpy() / 3.6
+    prev_speed = pd.Series(speed_mps).groupby(ep.to_numpy()).shift(1).to_numpy()
+    dstep = d["step"].diff().to_numpy()
+    with np.errstate(invalid="ignore"):
+        accel = (speed_mps - prev_speed) / (features.DT_S * np.where(dstep > 0, dstep, np.nan))
+    accel[respawned_flag.astype(bool) | np.isnan(accel)] = 0.0
+    accel[np.isnan(speed_mps)] = np.nan
+    out["accel_mps2"] = accel
+
+    if "value" in d.columns:
+        out["state_value_raw"] = pd.to_numeric(d["value"], errors="coerce").astype(float)
+    else:
+        out["state_value_raw"] = state_value_proxy(out["reward"].to_numpy(), ep.to_numpy())
+
+    out["throttle_cat"] = THROTTLE_BINS.discretise(np.abs(throttle))
+    out["steer_cat"] = STEER_BINS.discretise(steer)
+    out["speed_cat"] = SPEED_KMH_BINS.discretise(out["speed_kmh"].to_numpy())
+    out["accel_cat"] = ACCEL_MPS2_BINS.discretise(accel)
+    out["reward_cat"] = REWARD_BINS.discretise(out["reward"].to_numpy())
+    out["state_value"] = STATE_VALUE_BINS.discretise(out["state_value_raw"].to_numpy())
+    # Before the first step the previous command is zero (blending starts from 0) and the
+    # previous reward is zero; after the last step the next command is assumed held.
+    out["throttle_prev"] = _shifted(out["throttle_cat"], ep, 1, "no_throttle")
+    out["steer_prev"] = _shifted(out["steer_cat"], ep, 1, "straight")
+    out["reward_prev"] = _shifted(out["reward_cat"], ep, 1, "zero")
+    out["throttle_next"] = _shifted(out["throttle_cat"], ep, -1, None)
+    out["steer_next"] = _shifted(out["steer_cat"], ep, -1, None)
+    out["throttle_next"] = out["throttle_next"].where(out["throttle_next"].notna(), out["throttle_cat"])
+    out["steer_next"] = out["steer_next"].where(out["steer_next"].notna(), out["steer_cat"])
+    return out
+
+
+def table_from_telemetry(df: pd.DataFrame, *, kalman: bool = True) -> pd.DataFrame:
+    """Long telemetry table -> one row per (episode, step) with every node column.
+
+    Node columns are named as in ``node_states()`` (``v1_speed_cat`` ..., shared
+    ``distance_cat`` ...); raw helper columns (``v1_speed_kmh``, ``distance_m``,
+    ``ttc_s`` ...) are kept for inspection and for matching states in interventional
+    validation. ``kalman=False`` uses finite-difference velocities instead of the filter.
+
+    Raises ``ValueError`` naming missing columns or unknown vehicle ids.
+    """
+    missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(f"telemetry table lacks columns {missing}")
+    unknown = sorted(set(map(str, df["vehicle"].unique())) - set(VEHICLES))
+    if unknown:
+        raise ValueError(f"unknown vehicle ids {unknown}; expected {list(VEHICLES)}")
+
+    streams = []
+    for v in VEHICLES:
+        s = vehicle_stream(df, v)
+        streams.append(s.rename(columns={c: f"{v}_{c}" for c in s.columns if c not in ("episode", "step")}))
+    # Outer join: a step seen by one car only is still data about that car.
+    wide = pd.merge(streams[0], streams[1], on=["episode", "step"], how="outer", sort=True)
+    wide = wide.reset_index(drop=True)
+
+    dx = (wide["v2_position_x"] - wide["v1_position_x"]).to_numpy(dtype=float)
+    dy = (wide["v2_position_y"] - wide["v1_position_y"]).to_numpy(dtype=float)
+    wide["distance_m"] = np.hypot(dx, dy)
+    wide["heading_diff_rad"] = features.heading_difference(
+        wide["v1_yaw"].to_numpy(float), wide["v2_yaw"].to_numpy(float)
+    )
+    wide["v2_relative_to_v1"] = features.relative_position_label(dx, dy, wide["v1_yaw"].to_numpy(float))
+    reset = (wide["v1_respawned_flag"].fillna(0) + wide["v2_respawned_flag"].fillna(0)).to_numpy() > 0
+    if kalman:
+        closing, ttc = features.kalman_ttc(
+            wide["episode"].to_numpy(), wide["step"].to_numpy(), dx, dy, reset
+        )
+    else:
+        ddx = pd.Series(dx).groupby(wide["episode"]).diff().to_numpy() / features.DT_S
+        ddy = pd.Series(dy).groupby(wide["episode"]).diff().to_numpy() / features.DT_S
+        closing = features.closing_speed(np.stack([dx, dy], -1), np.stack([ddx, ddy], -1))
+        closing[np.isnan(ddx) | np.isnan(ddy)] = np.nan
+        ttc = features.time_to_collision(wide["distance_m"].to_numpy(), closing)
+    wide["closing_speed_mps"] = closing
+    wide["ttc_s"] = ttc
+    with np.errstate(invalid="ignore"):
+        approaching = np.where(np.isnan(closing), np.nan, closing > features.APPROACH_SPEED_MPS)
+    wide["distance_cat"] = DISTANCE_M_BINS.discretise(wide["distance_m"].to_numpy())
+    wide["ttc_cat"] = TTC_S_BINS.discretise(ttc)
+    wide["relative_velocity_cat"] = RELATIVE_VELOCITY_BINS.discretise(closing)
+    wide["heading_diff_cat"] = HEADING_DIFF_BINS.discretise(wide["heading_diff_rad"].to_numpy())
+    wide["is_approaching"] = pd.Series(approaching).map({0.0: 0, 1.0: 1}).astype(object)
+
+    # Binary node columns as objects of Python ints (NaN where the car is missing), so
+    # they match the declared states [0, 1] exactly.
+    for v in VEHICLES:
+        for suffix in VEHICLE_BINARY:
+            col = wide[f"{v}_{suffix}"]
+            wide[f"{v}_{suffix}"] = col.map(lambda x: np.nan if pd.isna(x) else int(x)).astype(object)
+    return wide
+
+
+def node_frame(table: pd.DataFrame, nodes: list[str] | None = None) -> pd.DataFrame:
+    """Just the node columns (the data the network is fitted on), as object dtype."""
+    nodes = list(node_states()) if nodes is None else nodes
+    missing = [n for n in nodes if n not in table.columns]
+    if missing:
+        raise ValueError(f"table lacks node columns {missing}; build it with table_from_telemetry")
+    return table[nodes].astype(object)
+
+
+def read_log(path: str | Path) -> pd.DataFrame:
+    """One log file as a long telemetry table: .mcap (via ``crrl_mj.telemetry.reader``),
+    .csv or .parquet (tables already in the reader's long format)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such log file: {path}")
+    suffix = path.suffix.lower()
+    if suffix == ".mcap":
+        # Imported here: the reader is another subpackage and may pull in MCAP deps.
+        from crrl_mj.telemetry import reader
+
+        return reader.episode_table(path)
+    if suffix == ".csv":
+        return pd.read_csv(path)
+    if suffix == ".parquet":
+        return pd.read_parquet(path)
+    raise ValueError(f"unsupported log type {path.suffix!r} for {path} (use .mcap, .csv or .parquet)")
+
+
+def load_logs(paths: Iterable[str | Path]) -> pd.DataFrame:
+    """Concatenate log files into one long table with episodes unique across files.
+
+    Episode ids restart in every file, so each (file, episode) pair gets a new id; the
+    originals are kept in ``source`` and ``source_episode``.
+    """
+    frames = []
+    next_id = 0
+    for path in paths:
+        df = read_log(path).copy()
+        if "episode" not in df.columns:
+            raise ValueError(f"{path}: telemetry table has no 'episode' column")
+        originals = pd.unique(df["episode"])
+        mapping = {e: next_id + i for i, e in enumerate(originals)}
+        next_id += len(originals)
+        df["source"] = str(path)
+        df["source_episode"] = df["episode"]
+        df["episode"] = df["episode"].map(mapping)
+        frames.append(df)
+    if not frames:
+        raise ValueError("no log files given")
+    return pd.concat(frames, ignore_index=True)

@@ -1,0 +1,69 @@
+"""Scenario factories (dm_control suite style) and the environment class."""
+
+from __future__ import annotations
+
+import dm_env
+import numpy as np
+from dm_control.mujoco import wrapper
+from dm_control.rl import control
+
+from crrl_mj.assets.roads import build_road
+from crrl_mj.assets.scene import EGO_PREFIXES, compose
+from crrl_mj.envs.physics import DrivingPhysics
+from crrl_mj.envs.sensors import CollisionSensor
+from crrl_mj.envs.task import CONTROL_TIMESTEP_S, DrivingTask, TaskOptions
+from crrl_mj.envs.vehicle import CarFleet
+
+DEFAULT_MAX_STEPS = 500  # the paper's episode length (25 s at 20 Hz)
+
+
+class DrivingEnvironment(control.Environment):
+    """``control.Environment`` that turns a physics divergence into a flagged truncation.
+
+    MuJoCo warnings (dm_control raises ``PhysicsError``) or a non-finite state end the episode
+    with ``StepType.LAST``, discount 1 (a truncation, not a terminal state), zero reward and the
+    last good observation with ``physics_diverged=True``. The next ``reset()`` starts cleanly.
+    """
+
+    def step(self, action) -> dm_env.TimeStep:
+        if self._reset_next_step:
+            return self.reset()
+        task: DrivingTask = self._task
+        try:
+            return super().step(action)
+        except control.PhysicsError:
+            task.diverged = True
+            self._reset_next_step = True
+            obs = task.last_observation()
+            obs = type(obs)((k, np.copy(v)) for k, v in obs.items())
+            obs["physics_diverged"] = np.bool_(True)
+            return dm_env.TimeStep(dm_env.StepType.LAST, np.zeros(2), 1.0, obs)
+
+    def reward_spec(self):
+        """Per-ego reward: shape (2,) = (V1, V2)."""
+        return self._task.reward_spec()
+
+    def close(self) -> None:
+        cam = getattr(self._task, "camera", None)
+        if cam is not None:
+            cam.close()
+            self._task.camera = None
+        super().close()
+
+
+def make(name: str, *, seed: int = 0, max_steps: int = DEFAULT_MAX_STEPS, **options) -> DrivingEnvironment:
+    """Build the environment for scenario ``name``; see ``crrl_mj.envs.load``."""
+    if int(max_steps) <= 0:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
+    opts = TaskOptions(**options)
+    world = build_road(name, seed)
+    model, layout = compose(world, num_npcs=opts.num_npcs, num_pedestrians=opts.num_pedestrians)
+    physics = DrivingPhysics.from_model(wrapper.MjModel(model))
+    fleet = CarFleet(model, EGO_PREFIXES)
+    wheels = [np.array([model.geom(f"{p}vehicle-{c}_tyre").id for c in ("fl", "fr", "rl", "rr")])
+              for p in EGO_PREFIXES]
+    physics.bind(fleet, world.lanes, CollisionSensor(model, [c.geom_ids for c in fleet.cars], wheels))
+    task = DrivingTask(world, layout, opts, random=np.random.RandomState(seed))
+    n_sub = int(round(CONTROL_TIMESTEP_S / model.opt.timestep))
+    return DrivingEnvironment(physics, task, time_limit=max_steps * CONTROL_TIMESTEP_S,
+                              n_sub_steps=n_sub, legacy_step=False)

@@ -1,0 +1,119 @@
+"""Ego sensors: off-screen segmentation camera and the collision sensor."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from crrl_mj.assets import vehicle as car
+from crrl_mj.semantics import PALETTE, SemanticClass, class_of_name
+
+# collision_with codes (observation `{v}/collision_with`)
+NONE, VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2, 3
+PARTY_NAMES = ("none", "vehicle", "pedestrian", "static")
+
+
+def geom_classes(model: mujoco.MjModel) -> np.ndarray:
+    """Semantic class id per geom, from the class tag in each geom's name."""
+    return np.array([class_of_name(model.geom(i).name) for i in range(model.ngeom)], dtype=np.int64)
+
+
+class SegmentationCamera:
+    """Renders each ego's front camera as CityScapes-coloured semantic segmentation.
+
+    One ``mujoco.Renderer`` (EGL) is shared by all cameras. The per-geom class lookup is built
+    once; the background (no geom) is sky. Only the visual groups are drawn (0-2), so the
+    collision-only geoms of the cars never show.
+    """
+
+    def __init__(self, model: mujoco.MjModel, camera_ids: tuple[int, ...]):
+        self.renderer = mujoco.Renderer(model, height=car.CAMERA_HEIGHT, width=car.CAMERA_WIDTH)
+        self.renderer.enable_segmentation_rendering()
+        self.camera_ids = camera_ids
+        classes = geom_classes(model)
+        # index 0 = background (segid -1), then one entry per geom
+        self._colour_lut = np.vstack([PALETTE[SemanticClass.SKY][None], PALETTE[classes]])
+        self._class_lut = np.concatenate([[SemanticClass.SKY], classes])
+        self._option = mujoco.MjvOption()
+        self._option.geomgroup[:] = [1, 1, 1, 0, 0, 0]
+
+    def _segids(self, data: mujoco.MjData, camera_id: int) -> np.ndarray:
+        self.renderer.update_scene(data, camera=camera_id, scene_option=self._option)
+        seg = self.renderer.render()
+        ids = seg[..., 0]
+        # only geoms (type 5) are drawn with our groups; anything else counts as background
+        return np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, ids, -1) + 1
+
+    def render(self, data: mujoco.MjData) -> list[np.ndarray]:
+        """One (80, 160, 3) uint8 image per ego camera."""
+        return [self._colour_lut[self._segids(data, cam)] for cam in self.camera_ids]
+
+    def render_classes(self, data: mujoco.MjData) -> list[np.ndarray]:
+        """One (80, 160) class-id image per ego camera."""
+        return [self._class_lut[self._segids(data, cam)] for cam in self.camera_ids]
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+class CollisionSensor:
+    """Accumulates collision impulses of each ego over the substeps of a control step.
+
+    A collision is any contact of an ego's body geoms with anything but the ground, or of its
+    wheels with vehicles, pedestrians, poles, buildings, vegetation or props (wheels rolling
+    onto kerbs and sidewalks are not collisions; that is what ``off_road`` reports). A
+    (ngeom, ngeom) lookup table makes the per-substep test one vectorised index.
+    """
+
+    def __init__(self, model: mujoco.MjModel, ego_geoms: list[np.ndarray], wheel_geoms: list[np.ndarray]):
+        n = model.ngeom
+        classes = geom_classes(model)
+        party = np.full(n, STATIC)
+        party[classes == SemanticClass.VEHICLE] = VEHICLE
+        party[classes == SemanticClass.PEDESTRIAN] = PEDESTRIAN
+        ground_like = np.isin(classes, [SemanticClass.TERRAIN, SemanticClass.ROAD,
+                                        SemanticClass.ROAD_LINE])
+        curb_like = np.isin(classes, [SemanticClass.KERB, SemanticClass.SIDEWALK])
+        self.num_egos = len(ego_geoms)
+        # lut[a, b] = bitmask: bit e set when the pair is a collision for ego e
+        lut = np.zeros((n, n), dtype=np.uint8)
+        self._party_of = np.zeros((self.num_egos, n, n), dtype=np.uint8)
+        for e, (geoms, wheels) in enumerate(zip(ego_geoms, wheel_geoms, strict=True)):
+            body = np.setdiff1d(geoms, wheels)
+            other = np.ones(n, dtype=bool)
+            other[geoms] = False
+            hit_body = other & ~ground_like
+            hit_wheel = other & ~ground_like & ~curb_like
+            for own, mask in ((body, hit_body), (wheels, hit_wheel)):
+                lut[np.ix_(own, mask)] |= 1 << e
+                lut[np.ix_(mask, own)] |= 1 << e
+                self._party_of[e][np.ix_(own, mask)] = party[mask]
+                self._party_of[e][np.ix_(mask, own)] = party[mask][:, None]
+        self._lut = lut
+        self._force = np.zeros(6)
+        self.impulse = np.zeros(self.num_egos)
+        self.party = np.zeros(self.num_egos, dtype=np.int32)
+        self._peak = np.zeros(self.num_egos)
+
+    def clear(self) -> None:
+        self.impulse[:] = 0.0
+        self.party[:] = NONE
+        self._peak[:] = 0.0
+
+    def accumulate(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        ncon = data.ncon
+        if ncon == 0:
+            return
+        g = data.contact.geom[:ncon]
+        bits = self._lut[g[:, 0], g[:, 1]]
+        if not bits.any():
+            return
+        for i in np.flatnonzero(bits):
+            mujoco.mj_contactForce(model, data, int(i), self._force)
+            fn = abs(self._force[0])
+            for e in range(self.num_egos):
+                if bits[i] & (1 << e):
+                    self.impulse[e] += fn * model.opt.timestep
+                    if fn >= self._peak[e]:  # the hardest contact names the other party
+                        self._peak[e] = fn
+                        self.party[e] = self._party_of[e][g[i, 0], g[i, 1]]

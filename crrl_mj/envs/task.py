@@ -1,0 +1,291 @@
+"""``DrivingTask``: two ego cars (V1, V2) in traffic, the pretraining reward and terminations."""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+from dm_control.suite import base
+from dm_env import specs
+
+from crrl_mj.assets import vehicle as car
+from crrl_mj.assets.roads.common import RoadWorld
+from crrl_mj.assets.scene import SceneLayout, yaw_quat
+from crrl_mj.envs.physics import DrivingPhysics
+from crrl_mj.envs.sensors import SegmentationCamera
+from crrl_mj.envs.traffic import Traffic
+
+EGO_NAMES = ("v1", "v2")
+CONTROL_TIMESTEP_S = 0.05  # 20 Hz
+TERMINATIONS = ("collision", "lane", "stall", "overspeed")
+
+# Pretraining reward (SPEC 3, following razak2023's code base).
+MAX_LANE_DISTANCE_M = 3.0
+MAX_HEADING_DEG = 20.0
+MIN_SPEED_KMH, TARGET_SPEED_KMH, MAX_SPEED_KMH = 15.0, 22.0, 25.0
+STALL_SPEED_KMH = 1.0
+STALL_GRACE_STEPS = 200  # the first 10 s may be slow
+TERMINAL_REWARD = -10.0
+OFF_ROAD_DISTANCE_M = 2.0
+
+
+def speed_factor(v_kmh: np.ndarray) -> np.ndarray:
+    v = np.asarray(v_kmh, dtype=float)
+    return np.where(v < MIN_SPEED_KMH, v / MIN_SPEED_KMH,
+                    np.where(v <= TARGET_SPEED_KMH, 1.0,
+                             np.clip(1.0 - (v - TARGET_SPEED_KMH) / (MAX_SPEED_KMH - TARGET_SPEED_KMH), 0.0, 1.0)))
+
+
+def pretraining_reward(speed_kmh, lane_distance_m, heading_error_rad) -> np.ndarray:
+    """speed factor x centring x alignment (SPEC 3), without the terminal penalty."""
+    centring = np.maximum(1.0 - np.abs(lane_distance_m) / MAX_LANE_DISTANCE_M, 0.0)
+    alignment = np.maximum(1.0 - np.abs(np.rad2deg(heading_error_rad)) / MAX_HEADING_DEG, 0.0)
+    return speed_factor(speed_kmh) * centring * alignment
+
+
+@dataclass
+class TaskOptions:
+    """Options of :class:`DrivingTask` (also the ``**options`` of ``crrl_mj.envs.load``)."""
+
+    camera: bool = True
+    num_npcs: int = 30
+    num_pedestrians: int = 10
+    terminate_on: tuple[str, ...] = TERMINATIONS
+    respawn: bool = False  # failed egos respawn and the episode goes on (log collection)
+    spawn_jitter: bool = True
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        bad = [t for t in self.terminate_on if t not in TERMINATIONS]
+        if bad:
+            raise ValueError(f"unknown termination(s) {bad}; allowed: {', '.join(TERMINATIONS)}")
+        for name in ("num_npcs", "num_pedestrians"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+
+class DrivingTask(base.Task):
+    """dm_control Task for the two-ego driving scenarios."""
+
+    def __init__(self, world: RoadWorld, layout: SceneLayout, options: TaskOptions, random=None):
+        super().__init__(random=random)
+        self.world = world
+        self.layout = layout
+        self.options = options
+        n = len(EGO_NAMES)
+        self.traffic = Traffic(world, len(layout.npc_bodies), len(layout.pedestrian_bodies))
+        self.camera: SegmentationCamera | None = None
+        self._npc_mocap: np.ndarray | None = None
+        self._ped_mocap: np.ndarray | None = None
+        self.stalled_steps = np.zeros(n, dtype=np.int32)
+        self.steps = 0
+        self.failed = np.zeros(n, dtype=bool)
+        self.respawned = np.zeros(n, dtype=bool)
+        self.diverged = False
+        self._last_obs: OrderedDict | None = None
+        self._spawn = {}
+        self._lane = None
+        self._lane_fresh = False
+
+    # ---- dm_control Task API ------------------------------------------------------------
+    def action_spec(self, physics):
+        return specs.BoundedArray((2, 2), np.float64, -1.0, 1.0, name="steer_throttle")
+
+    def reward_spec(self):
+        return specs.Array((2,), np.float64, name="reward")
+
+    def observation_spec(self, physics):
+        spec = OrderedDict()
+        for v in EGO_NAMES:
+            if self.options.camera:
+                spec[f"{v}/segmentation"] = specs.Array((car.CAMERA_HEIGHT, car.CAMERA_WIDTH, 3), np.uint8, f"{v}/segmentation")
+            for key, shape, dtype in (("nav", (5,), np.float64), ("speed_kmh", (), np.float64),
+                                      ("position", (3,), np.float64), ("yaw", (), np.float64),
+                                      ("velocity", (3,), np.float64), ("controls", (4,), np.float64),
+                                      ("lane_offset_m", (), np.float64),
+                                      ("heading_error_rad", (), np.float64),
+                                      ("collision_impulse", (), np.float64),
+                                      ("collision_with", (), np.int32), ("off_road", (), bool),
+                                      ("stalled_steps", (), np.int32), ("respawned", (), bool)):
+                spec[f"{v}/{key}"] = specs.Array(shape, dtype, f"{v}/{key}")
+        spec["physics_diverged"] = specs.Array((), bool, "physics_diverged")
+        return spec
+
+    def _bind(self, physics: DrivingPhysics) -> None:
+        if self._npc_mocap is None:
+            m = physics.model
+            self._npc_mocap = np.array([m.body_mocapid[m.name2id(b, "body")] for b in self.layout.npc_bodies], dtype=int)
+            self._ped_mocap = np.array([m.body_mocapid[m.name2id(b, "body")] for b in self.layout.pedestrian_bodies], dtype=int)
+            if self.options.camera:
+                self.camera = SegmentationCamera(m.ptr, tuple(c.camera_id for c in physics.fleet.cars))
+
+    def initialize_episode(self, physics: DrivingPhysics) -> None:
+        self._bind(physics)
+        rng = self.random
+        for k, v in enumerate(EGO_NAMES):
+            pose = self.world.ego_spawns[v]
+            x, y, yaw = pose.x, pose.y, pose.yaw
+            if self.options.spawn_jitter:
+                c, s = np.cos(yaw), np.sin(yaw)
+                along, lat = rng.uniform(-1.0, 1.0), rng.uniform(-0.3, 0.3)
+                x, y = x + c * along - s * lat, y + s * along + c * lat
+                yaw += np.deg2rad(rng.uniform(-2.0, 2.0))
+            self._spawn[k] = (x, y, yaw)
+            self._place_ego(physics, k)
+        self.traffic.reset(np.random.default_rng(rng.randint(0, 2**31 - 1)), self.world.keep_clear)
+        self._write_traffic(physics)
+        physics.fleet.reset()
+        physics.collisions.clear()
+        self.stalled_steps[:] = 0
+        self.steps = 0
+        self.failed[:] = False
+        self.respawned[:] = True
+        self.diverged = False
+        self._lane = None
+        self._lane_fresh = False
+
+    def _place_ego(self, physics: DrivingPhysics, k: int) -> None:
+        x, y, yaw = self._spawn[k]
+        c = physics.fleet.cars[k]
+        d = physics.data
+        d.qpos[c.qpos_adr:c.qpos_adr + 7] = [x, y, car.REST_HEIGHT_M, *yaw_quat(yaw)]
+        d.qvel[c.qvel_adr:c.qvel_adr + 6] = 0.0
+        # wheels and suspension of this car back to rest
+        jnt = np.flatnonzero(np.isin(physics.model.jnt_bodyid, _subtree(physics.model, c.body_id)))
+        for j in jnt:
+            if j != physics.model.body_jntadr[c.body_id]:
+                d.qpos[physics.model.jnt_qposadr[j]] = 0.0
+                d.qvel[physics.model.jnt_dofadr[j]] = 0.0
+        physics.fleet.applied[k] = 0.0
+
+    def _write_traffic(self, physics: DrivingPhysics) -> None:
+        d = physics.data
+        t = self.traffic
+        if len(self._npc_mocap):
+            d.mocap_pos[self._npc_mocap, :2] = t.xy
+            d.mocap_pos[self._npc_mocap, 2] = 0.0
+            d.mocap_pos[self._npc_mocap[~t.active], 2] = -50.0
+            half = t.yaw / 2
+            d.mocap_quat[self._npc_mocap] = np.column_stack([np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)])
+        if len(self._ped_mocap):
+            d.mocap_pos[self._ped_mocap, :2] = t.ped_xy
+            d.mocap_pos[self._ped_mocap, 2] = 0.0
+            half = t.ped_yaw / 2
+            d.mocap_quat[self._ped_mocap] = np.column_stack([np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)])
+
+    def before_step(self, action, physics: DrivingPhysics) -> None:
+        action = validate_action(action)
+        physics.fleet.command(action)
+        physics.fleet.actuate(physics.data)
+        self.traffic.step(CONTROL_TIMESTEP_S, physics.ego_positions()[:, :2])
+        self._write_traffic(physics)
+        physics.collisions.clear()
+        self.respawned[:] = False
+
+    def after_step(self, physics: DrivingPhysics) -> None:
+        self.steps += 1
+        speed = physics.speed_kmh()
+        self.stalled_steps = np.where(speed < STALL_SPEED_KMH, self.stalled_steps + 1, 0).astype(np.int32)
+        lane = physics.lane_state()
+        failed = np.zeros(len(EGO_NAMES), dtype=bool)
+        t = self.options.terminate_on
+        if "collision" in t:
+            failed |= physics.collisions.impulse > 0.0
+        if "lane" in t:
+            failed |= np.abs(lane.lateral_offset_m) > MAX_LANE_DISTANCE_M
+        if "stall" in t:
+            failed |= (speed < STALL_SPEED_KMH) & (self.steps > STALL_GRACE_STEPS)
+        if "overspeed" in t:
+            failed |= speed > MAX_SPEED_KMH
+        self.failed = failed
+        self._lane = lane
+        self._lane_fresh = True
+        self._speed = speed
+        if self.options.respawn and failed.any():
+            for k in np.flatnonzero(failed):  # the episode goes on for the other ego
+                self._place_ego(physics, int(k))
+                self.stalled_steps[k] = 0
+                self.respawned[k] = True
+            physics.forward()
+            self._lane_fresh = False
+
+    def get_reward(self, physics: DrivingPhysics) -> np.ndarray:
+        lane = self._lane
+        if lane is None:
+            return np.zeros(len(EGO_NAMES))
+        r = pretraining_reward(self._speed, lane.lateral_offset_m, lane.heading_error_rad)
+        return np.where(self.failed, TERMINAL_REWARD, r).astype(np.float64)
+
+    def get_termination(self, physics: DrivingPhysics):
+        if self.diverged:
+            return 1.0  # truncation: the state is not terminal, the simulation broke
+        if self.failed.any() and not self.options.respawn:
+            return 0.0
+        return None
+
+    def get_observation(self, physics: DrivingPhysics) -> OrderedDict:
+        d = physics.data
+        fleet = physics.fleet
+        pos = fleet.position(d)
+        yaw = fleet.yaw(d)
+        vel = fleet.velocity(d)
+        speed = fleet.speed_kmh(d)
+        # after_step already measured the lane state of this step; a reset has not
+        lane = self._lane if self._lane_fresh else physics.lanes.query(pos[:, :2], yaw)
+        self._lane_fresh = False
+        controls = fleet.controls()
+        off_road = lane.distance_m > OFF_ROAD_DISTANCE_M
+        obs = OrderedDict()
+        images = self.camera.render(d.ptr) if self.camera is not None else None
+        for k, v in enumerate(EGO_NAMES):
+            if images is not None:
+                obs[f"{v}/segmentation"] = images[k]
+            obs[f"{v}/nav"] = np.array([
+                controls[k, 1], speed[k], speed[k] / TARGET_SPEED_KMH,
+                abs(lane.lateral_offset_m[k]) / MAX_LANE_DISTANCE_M,
+                abs(np.rad2deg(lane.heading_error_rad[k])) / MAX_HEADING_DEG,
+            ])
+            obs[f"{v}/speed_kmh"] = np.float64(speed[k])
+            obs[f"{v}/position"] = pos[k].copy()
+            obs[f"{v}/yaw"] = np.float64(yaw[k])
+            obs[f"{v}/velocity"] = vel[k].copy()
+            obs[f"{v}/controls"] = controls[k].copy()
+            obs[f"{v}/lane_offset_m"] = np.float64(lane.lateral_offset_m[k])
+            obs[f"{v}/heading_error_rad"] = np.float64(lane.heading_error_rad[k])
+            obs[f"{v}/collision_impulse"] = np.float64(physics.collisions.impulse[k])
+            obs[f"{v}/collision_with"] = np.int32(physics.collisions.party[k])
+            obs[f"{v}/off_road"] = np.bool_(off_road[k])
+            obs[f"{v}/stalled_steps"] = np.int32(self.stalled_steps[k])
+            obs[f"{v}/respawned"] = np.bool_(self.respawned[k])
+        obs["physics_diverged"] = np.bool_(self.diverged)
+        self._last_obs = obs
+        return obs
+
+    def last_observation(self) -> OrderedDict | None:
+        return self._last_obs
+
+
+def validate_action(action) -> np.ndarray:
+    """Check an action against the (2, 2) spec: shape and finiteness raise, range clips."""
+    a = np.asarray(action)
+    if a.shape != (2, 2):
+        raise ValueError(f"action must have shape (2, 2) (rows V1, V2; columns steer, throttle), got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+        raise ValueError(f"action must be real numbers, got dtype {a.dtype}")
+    a = a.astype(np.float64)
+    if not np.isfinite(a).all():
+        raise ValueError(f"action must be finite, got {a.tolist()}")
+    return np.clip(a, -1.0, 1.0)
+
+
+def _subtree(model, root: int) -> list[int]:
+    out = []
+    for b in range(model.nbody):
+        p = b
+        while p > 0:
+            if p == root:
+                out.append(b)
+                break
+            p = int(model.body_parentid[p])
+    return out

@@ -1,0 +1,165 @@
+"""Kinematic NPC traffic and pedestrians, vectorised with numpy.
+
+NPC cars are mocap bodies that follow lane centre lines exactly (a kinematic lane follower:
+position = lane(s), s advancing at the car's speed), pick a random successor at the end of a
+lane and respawn on a source lane when a lane has none. Speed control is simple car following:
+each car slows for the nearest vehicle or pedestrian in a corridor ahead of it (egos included)
+with a braking-distance rule, and otherwise tracks its own target speed (20-30 km/h). The
+physically simulated egos collide with them; they never react to being hit (like CARLA's
+autopilot at the moment of impact).
+
+Pedestrians walk back and forth along sidewalk and crossing polylines at 1.0-1.6 m/s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from crrl_mj.assets.roads.common import RoadWorld
+from crrl_mj.assets.roads.lanes import LaneGraph
+
+NPC_LENGTH_M = 4.5
+CORRIDOR_HALF_WIDTH_M = 1.6
+LOOKAHEAD_M = 30.0
+MIN_GAP_M = 2.5
+COMFORT_DECEL = 3.0  # m/s^2, braking-distance rule
+MAX_ACCEL = 1.5
+MAX_DECEL = 7.0
+SPAWN_CLEARANCE_M = 12.0
+
+
+class LaneTable:
+    """Flat arrays over a lane graph for vectorised pose look-ups along lanes."""
+
+    def __init__(self, graph: LaneGraph):
+        self.graph = graph
+        self.offset = np.cumsum([0] + [len(ln.points) for ln in graph.lanes])[:-1]
+        self.count = np.array([len(ln.points) for ln in graph.lanes])
+        self.length = np.array([ln.length for ln in graph.lanes])
+        self.spacing = self.length / np.maximum(self.count - 1, 1)
+
+    def pose(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 2) positions and (N,) headings at arc length ``s`` on ``lane``."""
+        u = np.clip(s / self.spacing[lane], 0.0, self.count[lane] - 1.000001)
+        i = np.floor(u).astype(int)
+        f = (u - i)[:, None]
+        g = self.offset[lane] + i
+        xy = self.graph.xy[g] * (1.0 - f) + self.graph.xy[g + 1] * f
+        return xy, self.graph.heading[g]
+
+
+class Traffic:
+    """NPC cars + pedestrians of one scene. ``step`` advances them by one control step."""
+
+    def __init__(self, world: RoadWorld, num_npcs: int, num_pedestrians: int):
+        self.world = world
+        self.table = LaneTable(world.lanes)
+        self.num_npcs = num_npcs
+        self.num_peds = num_pedestrians
+        self.lane = np.zeros(num_npcs, dtype=int)
+        self.s = np.zeros(num_npcs)
+        self.speed = np.zeros(num_npcs)
+        self.target = np.zeros(num_npcs)
+        self.active = np.zeros(num_npcs, dtype=bool)
+        self.xy = np.zeros((num_npcs, 2))
+        self.yaw = np.zeros(num_npcs)
+        paths = world.pedestrian_paths
+        self._paths = paths
+        self.ped_path = np.zeros(num_pedestrians, dtype=int)
+        self.ped_u = np.zeros(num_pedestrians)  # arc length along the path
+        self.ped_dir = np.ones(num_pedestrians)
+        self.ped_speed = np.zeros(num_pedestrians)
+        self.ped_xy = np.zeros((num_pedestrians, 2))
+        self.ped_yaw = np.zeros(num_pedestrians)
+        self._path_start = np.array([p[0] for p in paths]) if paths else np.zeros((0, 2))
+        self._path_dir = np.array([p[-1] - p[0] for p in paths]) if paths else np.zeros((0, 2))
+        self._path_len = np.linalg.norm(self._path_dir, axis=1)
+        self._rng = np.random.default_rng(0)
+
+    # ---- episode setup -------------------------------------------------------------------
+    def reset(self, rng: np.random.Generator, keep_clear: list[tuple[float, float, float]]) -> None:
+        """Place NPCs on random lanes (no overlaps, clear of the ego spawns) and pedestrians."""
+        self._rng = rng
+        t = self.table
+        weights = t.length / t.length.sum()
+        placed: list[np.ndarray] = []
+        self.active[:] = False
+        for i in range(self.num_npcs):
+            for _ in range(50):
+                lane = int(rng.choice(len(t.length), p=weights))
+                s = float(rng.uniform(0, t.length[lane]))
+                xy, h = t.pose(np.array([lane]), np.array([s]))
+                p = xy[0]
+                if any(np.hypot(*(p - q)) < SPAWN_CLEARANCE_M for q in placed):
+                    continue
+                if any(np.hypot(p[0] - x, p[1] - y) < r + 10.0 for x, y, r in keep_clear):
+                    continue
+                placed.append(p)
+                self.lane[i], self.s[i], self.active[i] = lane, s, True
+                break
+        self.target = rng.uniform(20.0, 30.0, self.num_npcs) / 3.6
+        self.speed = self.target * rng.uniform(0.5, 1.0, self.num_npcs)
+        self.xy, self.yaw = t.pose(self.lane, self.s)
+        if self.num_peds and len(self._paths):
+            self.ped_path = rng.integers(0, len(self._paths), self.num_peds)
+            self.ped_u = rng.uniform(0, 1, self.num_peds) * self._path_len[self.ped_path]
+            self.ped_dir = rng.choice([-1.0, 1.0], self.num_peds)
+            self.ped_speed = rng.uniform(1.0, 1.6, self.num_peds)
+            self._update_ped_pose()
+
+    # ---- stepping ------------------------------------------------------------------------
+    def step(self, dt: float, ego_xy: np.ndarray) -> None:
+        if self.num_npcs:
+            self._step_npcs(dt, ego_xy)
+        if self.num_peds and len(self._paths):
+            self.ped_u += self.ped_dir * self.ped_speed * dt
+            length = self._path_len[self.ped_path]
+            over, under = self.ped_u > length, self.ped_u < 0.0
+            self.ped_u = np.clip(self.ped_u, 0.0, length)
+            self.ped_dir[over | under] *= -1.0
+            self._update_ped_pose()
+
+    def _step_npcs(self, dt: float, ego_xy: np.ndarray) -> None:
+        others = np.vstack([self.xy[self.active], ego_xy, self.ped_xy])
+        c, s_ = np.cos(self.yaw), np.sin(self.yaw)
+        rel = others[None, :, :] - self.xy[:, None, :]  # (npc, other, 2)
+        ahead = rel[..., 0] * c[:, None] + rel[..., 1] * s_[:, None]
+        lateral = -rel[..., 0] * s_[:, None] + rel[..., 1] * c[:, None]
+        blocking = (ahead > 0.5) & (ahead < LOOKAHEAD_M) & (np.abs(lateral) < CORRIDOR_HALF_WIDTH_M)
+        gap = np.where(blocking, ahead - NPC_LENGTH_M, np.inf).min(axis=1)
+        safe = np.sqrt(2.0 * COMFORT_DECEL * np.clip(gap - MIN_GAP_M, 0.0, None))
+        desired = np.minimum(self.target, safe)
+        self.speed += np.clip(desired - self.speed, -MAX_DECEL * dt, MAX_ACCEL * dt)
+        self.speed = np.clip(self.speed, 0.0, None)
+        self.s += self.speed * dt
+        self._advance_lanes()
+        self.xy, self.yaw = self.table.pose(self.lane, self.s)
+
+    def _advance_lanes(self) -> None:
+        t = self.table
+        for i in np.flatnonzero(self.active & (self.s >= t.length[self.lane])):
+            nxt = self.world.lanes.lanes[self.lane[i]].successors
+            if nxt:
+                self.s[i] -= t.length[self.lane[i]]
+                self.lane[i] = int(self._rng.choice(nxt))
+            else:
+                self._respawn(i)
+
+    def _respawn(self, i: int) -> None:
+        t = self.table
+        lane = int(self._rng.choice(self.world.npc_source_lanes))
+        start, _ = t.pose(np.array([lane]), np.array([0.0]))
+        occupied = np.hypot(*(self.xy[self.active] - start[0]).T) if self.active.any() else []
+        if np.any(np.asarray(occupied) < SPAWN_CLEARANCE_M):
+            self.s[i] = t.length[self.lane[i]]  # wait at the lane end, try again next step
+            self.speed[i] = 0.0
+            return
+        self.lane[i], self.s[i] = lane, 0.0
+
+    def _update_ped_pose(self) -> None:
+        # paths are straight two-point segments (sidewalk runs and crossings)
+        a = self._path_start[self.ped_path]
+        d = self._path_dir[self.ped_path]
+        f = self.ped_u / np.maximum(self._path_len[self.ped_path], 1e-9)
+        self.ped_xy = a + f[:, None] * d
+        self.ped_yaw = np.arctan2(d[:, 1], d[:, 0]) + np.where(self.ped_dir > 0, 0.0, np.pi)

@@ -1,0 +1,169 @@
+"""The frozen encoder file and its runtime wrapper (segmentation frames -> 95-d latents).
+
+File format (``torch.save`` of a plain dict, loadable with ``weights_only=True``):
+
+    {
+      "format": "crrl_mj.frozen_encoder",
+      "version": 1,
+      "config": VAEConfig.to_dict(),           # rebuilds the architecture
+      "state_dict": {name: tensor},            # Encoder weights; floating point as float16
+      "metadata": {...},                       # seed, epochs, class_accuracy, command, ...
+    }
+
+Only the encoder is stored (the decoder is a training aid). float16 halves the file
+(~19 MB instead of ~38 MB, nearly all of it the 9,216 x 1,024 layer); weights are cast back to
+float32 on load, so inference itself is float32.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from crrl_mj.perception.vae import Encoder, VAEConfig, check_frames, frames_to_tensor
+
+FORMAT = "crrl_mj.frozen_encoder"
+FORMAT_VERSION = 1
+#: File name ``train_vae`` writes into its output folder.
+ENCODER_FILENAME = "encoder.pt"
+
+
+class EncoderFileError(RuntimeError):
+    """An encoder file exists but cannot be used (corrupt, truncated, wrong format)."""
+
+
+def save_frozen_encoder(
+    encoder: Encoder, path: str | os.PathLike[str], metadata: Mapping[str, Any] | None = None
+) -> Path:
+    """Write ``encoder`` to ``path`` atomically; return the path.
+
+    The file is written to a temporary file in the same folder and moved into place with
+    ``os.replace``, so a crash mid-write leaves any previous file intact and no partial file
+    under ``path``. ``metadata`` must be JSON-serialisable (``TypeError`` otherwise), which
+    keeps the file loadable with ``weights_only=True``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {
+        k: (v.detach().to("cpu", torch.float16) if v.is_floating_point() else v.detach().cpu())
+        for k, v in encoder.state_dict().items()
+    }
+    payload = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "config": encoder.config.to_dict(),
+        "state_dict": state,
+        # a JSON round trip turns str subclasses, tuples and numpy scalars into the plain
+        # types that ``weights_only`` loading accepts, and rejects anything else early
+        "metadata": json.loads(json.dumps(dict(metadata or {}))),
+    }
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+class FrozenEncoder:
+    """A trained VAE encoder in eval mode: frames in, posterior means out.
+
+    ``encode`` is deterministic (the posterior mean, no sampling; BatchNorm uses its running
+    statistics) and runs under ``torch.inference_mode``. It uses however many threads torch
+    is set to (``torch.set_num_threads``); it never changes that setting itself.
+    """
+
+    def __init__(
+        self,
+        encoder: Encoder,
+        *,
+        device: str | torch.device = "cpu",
+        metadata: Mapping[str, Any] | None = None,
+        path: Path | None = None,
+    ) -> None:
+        self.device = torch.device(device)
+        self.module = encoder.float().to(self.device).eval()
+        for p in self.module.parameters():
+            p.requires_grad_(False)
+        self.config: VAEConfig = encoder.config
+        self.metadata: dict[str, Any] = dict(metadata or {})
+        self.path = path
+
+    @property
+    def latent_dim(self) -> int:
+        return self.config.latent_dim
+
+    @classmethod
+    def load(
+        cls, path: str | os.PathLike[str], device: str | torch.device = "cpu"
+    ) -> FrozenEncoder:
+        """Load an encoder file written by ``save_frozen_encoder`` / ``train_vae``.
+
+        Raises ``FileNotFoundError`` if ``path`` does not exist and ``EncoderFileError``
+        (naming the path) if it is not a usable encoder file.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(
+                errno.ENOENT,
+                "frozen encoder file not found (train one with "
+                "`python -m crrl_mj.perception.train_vae frames=... out=...`)",
+                str(path),
+            )
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # pickle, zip and torch errors alike mean "unusable file"
+            raise EncoderFileError(
+                f"{path}: not a readable frozen encoder file (corrupt or truncated?): {exc}"
+            ) from exc
+        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+            raise EncoderFileError(f"{path}: not a crrl_mj frozen encoder file (no {FORMAT!r} tag)")
+        if payload.get("version") != FORMAT_VERSION:
+            raise EncoderFileError(
+                f"{path}: encoder file version {payload.get('version')!r}, "
+                f"this code reads version {FORMAT_VERSION}"
+            )
+        try:
+            encoder = Encoder(VAEConfig.from_dict(payload["config"]))
+            state = {
+                k: v.float() if v.is_floating_point() else v
+                for k, v in payload["state_dict"].items()
+            }
+            encoder.load_state_dict(state, strict=True)
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            raise EncoderFileError(
+                f"{path}: encoder file does not match the architecture: {exc}"
+            ) from exc
+        return cls(encoder, device=device, metadata=payload.get("metadata"), path=path)
+
+    def encode(self, frames: np.ndarray, batch_size: int = 256) -> np.ndarray:
+        """(N, 80, 160, 3) uint8 CityScapes frames -> (N, latent_dim) float32 posterior means.
+
+        Frames are processed ``batch_size`` at a time to bound memory; pass all environments
+        and both vehicles in one call, batching is much faster than frame-by-frame.
+        """
+        check_frames(frames)
+        out = np.empty((len(frames), self.latent_dim), np.float32)
+        with torch.inference_mode():
+            for start in range(0, len(frames), batch_size):
+                x = frames_to_tensor(frames[start : start + batch_size], self.device)
+                out[start : start + len(x)] = self.module(x).mu.cpu().numpy()
+        return out
+
+    def __repr__(self) -> str:
+        return (
+            f"FrozenEncoder(path={self.path}, latent_dim={self.latent_dim}, device={self.device})"
+        )

@@ -1,0 +1,515 @@
+"""Train the VAE on segmentation frames and save the frozen encoder (SPEC 4).
+
+    python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=30
+
+Writes into ``out``: ``encoder.pt`` (the frozen encoder, see ``encoder.py``),
+``reconstruction.png`` (held-out frames, input | reconstruction per row) and
+``train_vae.json`` (config, per-epoch history, metrics, command, git revision).
+Run ``--help`` for every key.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from crrl_mj.perception.encoder import ENCODER_FILENAME, save_frozen_encoder
+from crrl_mj.perception.vae import (
+    VAE,
+    VAEConfig,
+    check_frames,
+    frames_to_class_ids,
+    frames_to_tensor,
+    predicted_class_ids,
+    vae_loss,
+)
+from crrl_mj.semantics import NUM_CLASSES, SemanticClass
+
+PREVIEW_FILENAME = "reconstruction.png"
+LOG_FILENAME = "train_vae.json"
+
+
+@dataclass
+class TrainResult:
+    """What one ``train_vae`` call produced."""
+
+    encoder_path: Path
+    preview_path: Path
+    log_path: Path
+    #: fraction of held-out pixels whose decoded class (from z = mu) equals the input's
+    class_accuracy: float
+    #: mean over classes present in the held-out frames of that class's pixel recall
+    mean_class_recall: float
+    per_class_recall: dict[str, float]
+    #: one dict per epoch: train_loss, train_recon, train_kl, val_loss, val_class_accuracy
+    history: list[dict[str, float]]
+    n_train: int
+    n_val: int
+    seconds: float
+    model: VAE = field(repr=False)
+
+
+def _git_revision() -> str:
+    """Git revision of the source tree (``unknown`` outside a checkout); ``+dirty`` if modified."""
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10
+        )
+        if rev.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        return rev.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def split_indices(
+    n: int, val_fraction: float, seed: int, groups: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded train / held-out split of ``n`` frames.
+
+    With ``groups`` (e.g. the episode of each frame) whole groups are held out: consecutive
+    simulator frames are near-duplicates, so a per-frame split would measure memorisation.
+    At least one frame is held out and one kept for training.
+    """
+    if n < 2:
+        raise ValueError(f"need at least 2 frames for a train / held-out split, got {n}")
+    rng = np.random.default_rng(seed)
+    if groups is None:
+        order = rng.permutation(n)
+        n_val = min(max(1, round(n * val_fraction)), n - 1)
+        return np.sort(order[n_val:]), np.sort(order[:n_val])
+    groups = np.asarray(groups)
+    if groups.shape != (n,):
+        raise ValueError(f"groups must have shape ({n},), got {groups.shape}")
+    unique = rng.permutation(np.unique(groups))
+    if len(unique) < 2:
+        raise ValueError("need at least 2 groups (episodes) to hold some out")
+    n_val_groups = min(max(1, round(len(unique) * val_fraction)), len(unique) - 1)
+    is_val = np.isin(groups, unique[:n_val_groups])
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+@torch.inference_mode()
+def evaluate(
+    model: VAE,
+    frames: torch.Tensor,
+    class_ids: torch.Tensor,
+    *,
+    beta: float,
+    batch_size: int,
+    device: torch.device,
+) -> tuple[float, np.ndarray]:
+    """Held-out loss (decoding z = mu) and a (NUM_CLASSES, NUM_CLASSES) confusion matrix."""
+    was_training = model.training
+    model.eval()
+    confusion = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    loss_sum = 0.0
+    try:
+        for start in range(0, len(frames), batch_size):
+            x = frames_to_tensor(frames[start : start + batch_size], device)
+            target = class_ids[start : start + batch_size].to(device).long()
+            out = model(x, sample=False)
+            loss_sum += float(vae_loss(out, x, target, beta=beta).total) * len(x)
+            pred = predicted_class_ids(out.logits, model.config.recon).astype(np.int64)
+            true = target.cpu().numpy()
+            confusion += np.bincount(
+                true.ravel() * NUM_CLASSES + pred.ravel(), minlength=NUM_CLASSES**2
+            ).reshape(NUM_CLASSES, NUM_CLASSES)
+    finally:
+        model.train(was_training)
+    return loss_sum / max(len(frames), 1), confusion
+
+
+def save_preview(
+    model: VAE, frames: np.ndarray, path: Path, *, max_rows: int = 8, scale: int = 2
+) -> Path:
+    """Write a PNG with one held-out frame per row: input | reconstruction (atomically)."""
+    import imageio.v3 as iio  # only needed here; keeps `import crrl_mj.perception` light
+
+    sample = frames[:max_rows]
+    recon = model.reconstruct(sample)
+    gap = np.full((sample.shape[1], 4, 3), 255, np.uint8)
+    rows = [np.concatenate([a, gap, b], axis=1) for a, b in zip(sample, recon, strict=True)]
+    hgap = np.full((4, rows[0].shape[1], 3), 255, np.uint8)
+    image = np.concatenate([r for row in rows for r in (row, hgap)][:-1], axis=0)
+    image = image.repeat(scale, axis=0).repeat(scale, axis=1)  # 80x160 is tiny on screen
+    tmp = path.with_name(f".{path.name}.tmp")
+    iio.imwrite(tmp, image, extension=".png")
+    os.replace(tmp, path)
+    return path
+
+
+def train_vae(
+    frames: np.ndarray,
+    *,
+    epochs: int = 30,
+    batch_size: int = 64,
+    lr: float = 1e-3,
+    beta: float = 1.0,
+    seed: int = 0,
+    out_dir: str | os.PathLike[str],
+    progress: bool = True,
+    val_fraction: float = 0.1,
+    groups: np.ndarray | None = None,
+    config: VAEConfig | None = None,
+    device: str | torch.device = "cpu",
+    command: str | None = None,
+) -> TrainResult:
+    """Train a VAE on ``frames`` (N, 80, 160, 3) uint8 and save its frozen encoder.
+
+    Deterministic from ``seed`` on CPU with a fixed torch thread count: the seed drives
+    weight init (under a forked RNG, torch's global RNG is left as it was), the shuffling
+    (a seeded DataLoader generator), the reparameterisation noise and the held-out split.
+    ``groups`` (per-frame episode ids) makes the held-out split by whole episodes.
+    Refuses to start (``FileExistsError``) if ``out_dir`` already holds an encoder file.
+    Metrics: see ``TrainResult``; they are computed on held-out frames, decoding z = mu.
+    """
+    check_frames(frames)
+    if epochs < 1 or batch_size < 1:
+        raise ValueError(f"epochs and batch_size must be >= 1, got {epochs}, {batch_size}")
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    if lr <= 0 or beta < 0:
+        raise ValueError(f"need lr > 0 and beta >= 0, got lr={lr}, beta={beta}")
+    out_dir = Path(out_dir)
+    encoder_path = out_dir / ENCODER_FILENAME
+    if encoder_path.exists():
+        raise FileExistsError(
+            f"{encoder_path} already exists; choose another out dir or delete it first"
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config = config or VAEConfig()
+    device = torch.device(device)
+    started = time.perf_counter()
+
+    train_idx, val_idx = split_indices(len(frames), val_fraction, seed, groups)
+    # Targets once up front as uint8 class ids (1/3 of the frames' memory).
+    all_ids = torch.from_numpy(frames_to_class_ids(frames))
+    all_frames = torch.from_numpy(frames)  # shares memory; batches are gathered by index
+    val_frames, val_ids = all_frames[val_idx], all_ids[val_idx]
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = VAE(config).to(device)
+    optimiser = torch.optim.Adam(model.parameters(), lr=lr)
+    noise = torch.Generator(device=device).manual_seed(seed + 1)
+    shuffle = torch.Generator().manual_seed(seed + 2)
+    # The loader yields index batches only: indexing the uint8 tensor with a whole batch is
+    # far cheaper than collating per-sample tensors. BatchNorm needs > 1 frame per batch.
+    loader = DataLoader(
+        torch.from_numpy(train_idx),
+        batch_size=batch_size,
+        shuffle=True,
+        generator=shuffle,
+        drop_last=len(train_idx) > batch_size,
+    )
+
+    history: list[dict[str, float]] = []
+    epoch_bar = tqdm(range(epochs), desc="vae epochs", unit="epoch", disable=not progress)
+    for epoch in epoch_bar:
+        model.train()
+        sums = np.zeros(3)
+        seen = 0
+        batch_bar = tqdm(
+            loader,
+            desc=f"epoch {epoch + 1}/{epochs}",
+            unit="batch",
+            leave=False,
+            disable=not progress,
+        )
+        for idx in batch_bar:
+            x = frames_to_tensor(all_frames[idx], device)
+            target = all_ids[idx].to(device).long()
+            terms = vae_loss(model(x, generator=noise), x, target, beta=beta)
+            optimiser.zero_grad(set_to_none=True)
+            terms.total.backward()
+            optimiser.step()
+            batch_terms = [float(t.detach()) for t in terms]
+            sums += np.multiply(batch_terms, len(idx))
+            seen += len(idx)
+            batch_bar.set_postfix(loss=f"{batch_terms[0]:.1f}", kl=f"{batch_terms[2]:.1f}")
+        val_loss, confusion = evaluate(
+            model, val_frames, val_ids, beta=beta, batch_size=max(batch_size, 64), device=device
+        )
+        accuracy = float(np.trace(confusion) / max(confusion.sum(), 1))
+        train_loss, train_recon, train_kl = (sums / max(seen, 1)).tolist()
+        history.append(
+            {
+                "epoch": epoch + 1,
+                "train_loss": train_loss,
+                "train_recon": train_recon,
+                "train_kl": train_kl,
+                "val_loss": val_loss,
+                "val_class_accuracy": accuracy,
+            }
+        )
+        epoch_bar.set_postfix(
+            loss=f"{train_loss:.1f}", val=f"{val_loss:.1f}", acc=f"{accuracy:.3f}"
+        )
+
+    totals = confusion.sum(axis=1)
+    per_class = {
+        SemanticClass(c).name.lower(): float(confusion[c, c] / totals[c])
+        for c in range(NUM_CLASSES)
+        if totals[c] > 0
+    }
+    mean_recall = float(np.mean(list(per_class.values())))
+    model.eval()  # the returned model is for inspection / reconstruction, not more training
+    seconds = time.perf_counter() - started
+    train_config = {
+        "epochs": epochs,
+        "batch_size": batch_size,
+        "lr": lr,
+        "beta": beta,
+        "seed": seed,
+        "val_fraction": val_fraction,
+        "split": "by group" if groups is not None else "by frame",
+        "device": str(device),
+        "torch_threads": torch.get_num_threads(),
+    }
+    metadata: dict[str, Any] = {
+        "vae_config": config.to_dict(),
+        "train_config": train_config,
+        "seed": seed,
+        "epochs": epochs,
+        "class_accuracy": accuracy,
+        "mean_class_recall": mean_recall,
+        "n_train": len(train_idx),
+        "n_val": len(val_idx),
+        "input": "(N, 80, 160, 3) uint8 CityScapes colours, scaled to [0, 1], NCHW",
+        "output": "posterior mean mu",
+        "command": command or f"train_vae({_describe_call(frames, train_config)})",
+        "git_rev": _git_revision(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "train_seconds": round(seconds, 1),
+        "torch_version": str(torch.__version__),
+    }
+    preview_path = save_preview(model, frames[val_idx], out_dir / PREVIEW_FILENAME)
+    log_path = out_dir / LOG_FILENAME
+    log = {**metadata, "per_class_recall": per_class, "history": history}
+    tmp = log_path.with_name(f".{log_path.name}.tmp")
+    tmp.write_text(json.dumps(log, indent=2) + "\n")
+    os.replace(tmp, log_path)
+    # Last, so an encoder file on disk always comes with its preview and log.
+    save_frozen_encoder(model.encoder, encoder_path, metadata)
+    return TrainResult(
+        encoder_path=encoder_path,
+        preview_path=preview_path,
+        log_path=log_path,
+        class_accuracy=accuracy,
+        mean_class_recall=mean_recall,
+        per_class_recall=per_class,
+        history=history,
+        n_train=len(train_idx),
+        n_val=len(val_idx),
+        seconds=seconds,
+        model=model,
+    )
+
+
+def _describe_call(frames: np.ndarray, train_config: dict[str, Any]) -> str:
+    args = ", ".join(f"{k}={v!r}" for k, v in train_config.items())
+    return f"frames=<{frames.shape} uint8>, {args}"
+
+
+# ----------------------------------------------------------------------------------- CLI
+
+
+@dataclass
+class CliArgs:
+    """Keys of the command line (``key=value``); defaults are the training defaults."""
+
+    frames: str = ""  # .npz (array "frames", optional "episode") or .npy, (N, 80, 160, 3) uint8
+    out: str = ""  # output folder; must not already hold encoder.pt
+    epochs: int = 30
+    batch_size: int = 64
+    lr: float = 1e-3
+    beta: float = 1.0
+    seed: int = 0
+    val_fraction: float = 0.1
+    latent_dim: int = 95
+    recon: str = "class"  # "class" (cross-entropy over classes) or "rgb" (BCE on pixels)
+    threads: int = 2  # torch.set_num_threads
+    device: str = "cpu"
+    progress: bool = True
+
+
+_HELP = {
+    "frames": "path to .npz (key 'frames', optional 'episode' for a by-episode split) or .npy",
+    "out": "output folder (created); refuses to overwrite an existing encoder.pt",
+    "epochs": "passes over the training frames",
+    "batch_size": "frames per gradient step",
+    "lr": "Adam learning rate",
+    "beta": "KL weight (1 = plain VAE)",
+    "seed": "seed for init, shuffling, noise and the held-out split",
+    "val_fraction": "held-out fraction of frames (or of episodes), in (0, 1)",
+    "latent_dim": "latent size (the paper: 95)",
+    "recon": "reconstruction loss: class | rgb",
+    "threads": "torch CPU threads",
+    "device": "torch device, e.g. cpu or cuda",
+    "progress": "show tqdm progress bars (true/false)",
+}
+
+
+class CliError(ValueError):
+    """Bad command-line input; the message is printed and the exit status is 1."""
+
+
+def _usage() -> str:
+    lines = [
+        "usage: python -m crrl_mj.perception.train_vae frames=PATH out=DIR [key=value ...]",
+        "",
+        "Train the CRRL VAE on segmentation frames and save the frozen encoder.",
+        "",
+        "keys (default):",
+    ]
+    for f in fields(CliArgs):
+        default = "required" if f.name in ("frames", "out") else repr(f.default)
+        lines.append(f"  {f.name:<13} {_HELP[f.name]} ({default})")
+    return "\n".join(lines)
+
+
+def _parse_bool(text: str) -> bool:
+    lowered = text.lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(text)
+
+
+def parse_args(argv: Sequence[str]) -> CliArgs:
+    """``key=value`` arguments -> ``CliArgs``; ``CliError`` naming the key on any problem."""
+    known = {f.name: f for f in fields(CliArgs)}
+    values: dict[str, Any] = {}
+    for arg in argv:
+        key, sep, text = arg.partition("=")
+        if not sep:
+            raise CliError(f"expected key=value, got {arg!r} (see --help)")
+        if key not in known:
+            raise CliError(f"unknown key {key!r}; valid keys: {', '.join(known)}")
+        kind = type(known[key].default)
+        try:
+            values[key] = _parse_bool(text) if kind is bool else kind(text)
+        except ValueError:
+            raise CliError(f"{key}={text!r} is not a valid {kind.__name__}") from None
+    args = CliArgs(**values)
+    for name in ("frames", "out"):
+        if not getattr(args, name):
+            raise CliError(f"missing required key {name}=... (see --help)")
+    checks = [
+        ("epochs", args.epochs >= 1, ">= 1"),
+        ("batch_size", args.batch_size >= 2, ">= 2"),
+        ("lr", args.lr > 0, "> 0"),
+        ("beta", args.beta >= 0, ">= 0"),
+        ("val_fraction", 0 < args.val_fraction < 1, "in (0, 1)"),
+        ("latent_dim", args.latent_dim >= 1, ">= 1"),
+        ("recon", args.recon in ("class", "rgb"), "one of class, rgb"),
+        ("threads", args.threads >= 1, ">= 1"),
+    ]
+    for name, ok, allowed in checks:
+        if not ok:
+            raise CliError(f"{name}={getattr(args, name)!r} must be {allowed}")
+    try:
+        device = torch.device(args.device)
+    except RuntimeError:
+        raise CliError(f"device={args.device!r} is not a torch device (e.g. cpu, cuda)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise CliError(f"device={args.device!r} but CUDA is not available here")
+    return args
+
+
+def load_frames(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read frames (and per-frame episode ids, if stored) from a .npz or .npy file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CliError(f"frames file not found: {path}")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as exc:  # numpy raises several types for a bad file
+        raise CliError(f"{path}: cannot read frames ({exc})") from exc
+    episodes = None
+    if isinstance(data, np.lib.npyio.NpzFile):
+        with data:
+            if "frames" not in data.files:
+                raise CliError(f"{path}: no array 'frames' (has {', '.join(data.files) or 'none'})")
+            frames = data["frames"]
+            if "episode" in data.files:
+                episodes = data["episode"]
+    else:
+        frames = data
+    try:
+        check_frames(frames, name=f"{path}: frames")
+    except (TypeError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    return frames, episodes
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("-h", "--help", "help") for a in argv):
+        print(_usage())
+        return 0
+    try:
+        args = parse_args(argv)
+        encoder_path = Path(args.out) / ENCODER_FILENAME
+        if encoder_path.exists():  # check before the (slow) load and training
+            raise CliError(f"{encoder_path} already exists; choose another out= or delete it")
+        frames, episodes = load_frames(args.frames)
+        torch.set_num_threads(args.threads)
+        result = train_vae(
+            frames,
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            beta=args.beta,
+            seed=args.seed,
+            out_dir=args.out,
+            progress=args.progress,
+            val_fraction=args.val_fraction,
+            groups=episodes,
+            config=VAEConfig(latent_dim=args.latent_dim, recon=args.recon),  # type: ignore[arg-type]
+            device=args.device,
+            command=shlex.join(["python", "-m", "crrl_mj.perception.train_vae", *argv]),
+        )
+    except (CliError, FileExistsError, ValueError) as exc:
+        print(f"train_vae: error: {exc}", file=sys.stderr)
+        return 1
+    summary = {
+        "encoder": str(result.encoder_path),
+        "preview": str(result.preview_path),
+        "log": str(result.log_path),
+        "class_accuracy": round(result.class_accuracy, 4),
+        "mean_class_recall": round(result.mean_class_recall, 4),
+        "n_train": result.n_train,
+        "n_val": result.n_val,
+        "seconds": round(result.seconds, 1),
+    }
+    print(json.dumps(summary, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,697 @@
+"""Rule-based recovery arbiter (paper: "Rule-Based Recovery Module", SPEC section 6).
+
+The arbiter sits between the PPO policy and the environment, one instance per ego vehicle.
+Each control step it receives the vehicle's state and the PPO action, decides whether a
+recovery is running (triggers: collision, off-road, stall), and returns the command to send
+to the environment together with JSON-ready events for the ``/{v}/recovery`` MCAP channel.
+
+Pure numpy on purpose: it is used inside training, evaluation and plain rollouts, and must not
+pull in the simulator or torch. The causal risk model is any object with a ``risk`` method
+(see :class:`RiskModelLike`); the real one lives in ``crrl_mj.causal``.
+
+Action convention: ``(steer, throttle)`` in ``[-1, 1]``; negative throttle is reverse. The
+arbiter outputs the *pre-smoothing* command. The environment applies the same 0.9/0.1
+exponential smoothing to whatever it receives (paper: "the action is applied with the same
+smoothing as normal driving"), so the arbiter must not smooth again.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+__all__ = [
+    "ArbiterOutput",
+    "CausalRiskRanked",
+    "EpisodeRecoveryStats",
+    "HeuristicCycling",
+    "RecoveryArbiter",
+    "RecoveryConfig",
+    "RecoverySelector",
+    "RiskModelLike",
+    "RiskResultLike",
+    "Selection",
+    "Trigger",
+    "VehicleState",
+    "candidate_pool",
+    "make_selector",
+]
+
+Action = tuple[float, float]
+
+_EMPTY_MAPPING: Mapping[str, object] = MappingProxyType({})
+
+
+# --------------------------------------------------------------------------------------------
+# Risk model protocol (contract: docs/CONTRACTS.md, "Risk model")
+# --------------------------------------------------------------------------------------------
+@runtime_checkable
+class RiskResultLike(Protocol):
+    """What ``RiskModel.risk`` returns: per-candidate arrays of shape ``(K,)``."""
+
+    collision: np.ndarray
+    failure: np.ndarray
+    valid: np.ndarray
+
+
+@runtime_checkable
+class RiskModelLike(Protocol):
+    """Anything that scores candidate actions, e.g. ``crrl_mj.causal.RiskModel``.
+
+    ``risk(state, candidates)`` takes the raw runtime state mapping and a ``(K, 2)`` array of
+    ``(steer, throttle)`` candidates and returns P(collision | a, s), P(failure | a, s) and a
+    validity mask; invalid entries carry ``valid=False`` (and risk 1.0, never NaN).
+    """
+
+    def risk(self, state: Mapping[str, object], candidates: np.ndarray) -> RiskResultLike:
+        """Score ``candidates`` in ``state``."""
+        ...
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RecoveryConfig:
+    """Every number of the recovery module, defaults from the paper / SPEC section 6.
+
+    Speeds are km/h, durations are control steps (20 Hz).
+    """
+
+    # Triggers
+    stall_speed_kmh: float = 0.5
+    """Below this speed a step counts towards the stall counter (paper: 0.5 km/h)."""
+    stall_steps: int = 50
+    """Stall triggers when the counter exceeds this, i.e. on the 51st slow step (paper: 50)."""
+    stall_reset_speed_kmh: float = 2.0
+    """Above this speed the stall counter resets to 0 (paper: 2.0 km/h). Between
+    ``stall_speed_kmh`` and this value the counter *holds*: creeping at 1 km/h neither adds
+    to nor clears it, so a car rocking back and forth at low speed still ends up stalled."""
+    trigger_on_collision: bool = True
+    trigger_on_off_road: bool = True
+    trigger_on_stall: bool = True
+
+    # Candidate pools by speed: v < pool_slow_kmh -> very slow pool, v < pool_moving_kmh -> slow
+    # pool, else moving pool (paper: 1.0 and 5.0 km/h).
+    pool_slow_kmh: float = 1.0
+    pool_moving_kmh: float = 5.0
+    very_slow_pool: tuple[Action, ...] = (
+        (0.0, -0.3),
+        (-0.3, -0.3),
+        (0.3, -0.3),
+        (0.0, 0.4),
+        (-0.4, 0.35),
+        (0.4, 0.35),
+    )
+    """v < 1 km/h: three reverse + three forward candidates, values from the paper."""
+    slow_pool: tuple[Action, ...] = (
+        (0.0, 0.4),
+        (-0.3, 0.35),
+        (0.3, 0.35),
+        (0.0, -0.2),
+    )
+    """1 <= v < 5 km/h: three forward with varying steer plus the paper's light reverse
+    (0, -0.2). The paper gives no values for the forward three; we reuse the very-slow
+    forward throttles with slightly smaller steer (our choice)."""
+    moving_pool: tuple[Action, ...] = (
+        (0.0, 0.3),
+        (-0.15, 0.3),
+        (0.15, 0.3),
+    )
+    """v >= 5 km/h: three forward candidates with gentle steering corrections. The paper gives
+    no values; these are our choice (gentle = |steer| <= 0.15)."""
+
+    # Selection
+    candidates_per_query: int = 3
+    """Causal risk-ranked selection scores at most this many candidates per step (paper: 3),
+    cycling through subsets of the pool across steps."""
+
+    # Execution
+    forward_blend: float = 0.8
+    """Forward recovery actions: executed = blend * recovery + (1 - blend) * PPO (paper: 0.8)."""
+
+    # Termination and caps
+    success_speed_kmh: float = 5.0
+    """A recovery succeeds once speed exceeds this (paper: 5.0 km/h)."""
+    timeout_steps: int = 30
+    """A recovery ends as a timeout after this many recovery actions (paper: 30)."""
+    max_successful_recoveries: int = 5
+    """After this many successes in an episode no new recovery starts (paper: 5)."""
+    max_recoveries: int = 10
+    """Cap on recoveries started per episode, successful or not, against endless
+    trigger/timeout loops (paper: "a limit", no number; V2 in training ranged 0-10 recoveries
+    per episode, so 10 is our choice)."""
+
+    query_failure_risk: bool = True
+    """With a risk model, also query P(failure | s, a_executed) for every recovery action and
+    hand it out in :class:`ArbiterOutput` for the causal reward shaping term."""
+
+    def __post_init__(self) -> None:
+        """Reject values that would make the state machine meaningless."""
+        if not 0.0 <= self.forward_blend <= 1.0:
+            raise ValueError(f"forward_blend must be in [0, 1], got {self.forward_blend}")
+        if self.stall_reset_speed_kmh < self.stall_speed_kmh:
+            raise ValueError("stall_reset_speed_kmh must be >= stall_speed_kmh")
+        if not self.pool_slow_kmh <= self.pool_moving_kmh:
+            raise ValueError("pool_slow_kmh must be <= pool_moving_kmh")
+        for name in ("stall_steps", "timeout_steps", "candidates_per_query"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("max_successful_recoveries", "max_recoveries"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("very_slow_pool", "slow_pool", "moving_pool"):
+            pool = np.asarray(getattr(self, name), dtype=np.float64)
+            if pool.ndim != 2 or pool.shape[1] != 2 or len(pool) == 0:
+                raise ValueError(f"{name} must be a non-empty sequence of (steer, throttle)")
+            if not np.all(np.isfinite(pool)) or np.any(np.abs(pool) > 1.0):
+                raise ValueError(f"{name} entries must be finite and within [-1, 1]")
+
+
+def _frozen_pool(pool: Sequence[Action]) -> np.ndarray:
+    array = np.asarray(pool, dtype=np.float64).reshape(-1, 2)
+    array.setflags(write=False)  # shared between steps and events: nobody may edit it
+    return array
+
+
+def candidate_pool(speed_kmh: float, config: RecoveryConfig | None = None) -> np.ndarray:
+    """Velocity-dependent candidate pool, shape ``(K, 2)`` of ``(steer, throttle)``, read-only."""
+    config = config or RecoveryConfig()
+    return _PoolTable(config).pool(speed_kmh)
+
+
+class _PoolTable:
+    """The three pools as read-only arrays, built once per config (no per-step allocation)."""
+
+    __slots__ = ("_slow_kmh", "_moving_kmh", "very_slow", "slow", "moving")
+
+    def __init__(self, config: RecoveryConfig) -> None:
+        self._slow_kmh = config.pool_slow_kmh
+        self._moving_kmh = config.pool_moving_kmh
+        self.very_slow = _frozen_pool(config.very_slow_pool)
+        self.slow = _frozen_pool(config.slow_pool)
+        self.moving = _frozen_pool(config.moving_pool)
+
+    def pool(self, speed_kmh: float) -> np.ndarray:
+        if speed_kmh < self._slow_kmh:
+            return self.very_slow
+        if speed_kmh < self._moving_kmh:
+            return self.slow
+        return self.moving
+
+
+# --------------------------------------------------------------------------------------------
+# Vehicle state
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class VehicleState:
+    """What the arbiter needs from one vehicle at one control step.
+
+    ``collision`` is this step's collision *event* (impulse > 0 during the step), ``off_road``
+    the current off-road flag. ``risk_state`` is handed unchanged to the risk model
+    (``RiskModel.STATE_KEYS``: raw runtime values such as speed, distance, TTC).
+    """
+
+    speed_kmh: float
+    collision: bool = False
+    off_road: bool = False
+    risk_state: Mapping[str, object] = field(default_factory=lambda: _EMPTY_MAPPING)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> VehicleState:
+        """Build from a plain mapping with ``speed_kmh`` and optional ``collision``,
+        ``off_road`` and ``risk_state`` (defaults: no event, empty risk state)."""
+        return cls(
+            speed_kmh=float(values["speed_kmh"]),
+            collision=bool(values.get("collision", False)),
+            off_road=bool(values.get("off_road", False)),
+            risk_state=values.get("risk_state", _EMPTY_MAPPING),
+        )
+
+    @classmethod
+    def from_observation(
+        cls,
+        observation: Mapping[str, Any],
+        vehicle: str,
+        risk_state: Mapping[str, object] | None = None,
+    ) -> VehicleState:
+        """Build from a ``crrl_mj.envs`` observation dict (keys ``{vehicle}/...``, CONTRACTS.md)."""
+        impulse = float(observation.get(f"{vehicle}/collision_impulse", 0.0))
+        other = int(observation.get(f"{vehicle}/collision_with", 0))
+        return cls(
+            speed_kmh=float(observation[f"{vehicle}/speed_kmh"]),
+            collision=impulse > 0.0 or other != 0,
+            off_road=bool(observation.get(f"{vehicle}/off_road", False)),
+            risk_state=risk_state if risk_state is not None else _EMPTY_MAPPING,
+        )
+
+
+class Trigger:
+    """Trigger names as written into recovery events."""
+
+    COLLISION = "collision"
+    OFF_ROAD = "off_road"
+    STALLED = "stalled"
+    ALL = (COLLISION, OFF_ROAD, STALLED)
+
+
+# --------------------------------------------------------------------------------------------
+# Selection strategies
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Selection:
+    """One selector decision: ``index`` into the pool, plus what was scored (for the log).
+
+    ``scored`` are pool indices whose risk was asked for; ``risks`` the matching
+    P(collision | a, s), ``None`` where the query failed or was invalid.
+    """
+
+    index: int
+    scored: tuple[int, ...] = ()
+    risks: tuple[float | None, ...] = ()
+    fallback: bool = False
+
+
+class RecoverySelector(Protocol):
+    """Chooses a candidate from a pool each recovery step."""
+
+    name: str
+    needs_risk_model: bool
+
+    def reset(self) -> None:
+        """Start of an episode."""
+        ...
+
+    def select(
+        self, pool: np.ndarray, state: VehicleState, risk_model: RiskModelLike | None
+    ) -> Selection:
+        """Pick a pool index for this recovery step."""
+        ...
+
+
+class HeuristicCycling:
+    """Round-robin over the pool: ``a_t = pool[k mod |pool|]``, ``k += 1`` each recovery step.
+
+    ``k`` persists across recoveries within an episode (paper: "persistent counter
+    incremented at each recovery step") and is reset with the episode, so a seeded episode
+    is reproducible whatever ran before it. Not risk-aware (conditions B and C).
+    """
+
+    name = "heuristic_cycling"
+    needs_risk_model = False
+
+    def __init__(self) -> None:
+        self.counter = 0
+
+    def reset(self) -> None:
+        """Restart the cycle at the first candidate."""
+        self.counter = 0
+
+    def select(
+        self, pool: np.ndarray, state: VehicleState, risk_model: RiskModelLike | None
+    ) -> Selection:
+        """Next candidate in round-robin order."""
+        index = self.counter % len(pool)
+        self.counter += 1
+        return Selection(index=index)
+
+
+class CausalRiskRanked:
+    """Argmin of P(collision | a, s) over a cycling subset of the pool (condition D).
+
+    Each step scores up to ``candidates_per_query`` consecutive pool entries starting at a
+    persistent cursor (wrapping), so successive steps cover the whole pool. Candidates whose
+    query failed (exception, ``valid=False``, non-finite value) are skipped; if none is left,
+    the first candidate of the pool is used (paper: "defaults to the first candidate in the
+    pool"). Ties go to the earlier-scored candidate, keeping the choice deterministic.
+    """
+
+    name = "causal_risk_ranked"
+    needs_risk_model = True
+
+    def __init__(self, candidates_per_query: int = 3) -> None:
+        if candidates_per_query < 1:
+            raise ValueError("candidates_per_query must be >= 1")
+        self.candidates_per_query = candidates_per_query
+        self.cursor = 0
+
+    def reset(self) -> None:
+        """Restart subset cycling at the start of the pool."""
+        self.cursor = 0
+
+    def _subset(self, pool_size: int) -> tuple[int, ...]:
+        count = min(self.candidates_per_query, pool_size)
+        start = self.cursor % pool_size
+        self.cursor = (start + count) % pool_size
+        return tuple((start + offset) % pool_size for offset in range(count))
+
+    def select(
+        self, pool: np.ndarray, state: VehicleState, risk_model: RiskModelLike | None
+    ) -> Selection:
+        """Score a subset with the risk model and return the lowest-risk valid candidate."""
+        scored = self._subset(len(pool))
+        risks = _query_collision(risk_model, state.risk_state, pool[list(scored)])
+        best_index, best_risk = -1, math.inf
+        for index, risk in zip(scored, risks, strict=True):
+            if risk is not None and risk < best_risk:
+                best_index, best_risk = index, risk
+        if best_index < 0:
+            return Selection(index=0, scored=scored, risks=risks, fallback=True)
+        return Selection(index=best_index, scored=scored, risks=risks)
+
+
+def _valid_values(result: RiskResultLike, attribute: str, count: int) -> list[float | None]:
+    """Per-candidate values of ``result.<attribute>``, ``None`` where unusable."""
+    values = np.asarray(getattr(result, attribute), dtype=np.float64).reshape(-1)
+    valid = np.asarray(result.valid, dtype=bool).reshape(-1)
+    if values.shape[0] != count or valid.shape[0] != count:
+        return [None] * count  # malformed answer: treat the whole query as failed
+    return [
+        float(value) if ok and math.isfinite(value) else None
+        for value, ok in zip(values.tolist(), valid.tolist(), strict=True)
+    ]
+
+
+def _query(
+    risk_model: RiskModelLike | None,
+    risk_state: Mapping[str, object],
+    candidates: np.ndarray,
+    attribute: str,
+) -> list[float | None]:
+    if risk_model is None:
+        return [None] * len(candidates)
+    try:
+        result = risk_model.risk(risk_state, candidates)
+        return _valid_values(result, attribute, len(candidates))
+    except Exception:  # any failed query only skips its candidates (paper), never the step
+        return [None] * len(candidates)
+
+
+def _query_collision(
+    risk_model: RiskModelLike | None, risk_state: Mapping[str, object], candidates: np.ndarray
+) -> tuple[float | None, ...]:
+    return tuple(_query(risk_model, risk_state, candidates, "collision"))
+
+
+def make_selector(name: str, config: RecoveryConfig | None = None) -> RecoverySelector:
+    """Selector by name: ``"heuristic_cycling"`` or ``"causal_risk_ranked"``."""
+    config = config or RecoveryConfig()
+    if name == HeuristicCycling.name:
+        return HeuristicCycling()
+    if name == CausalRiskRanked.name:
+        return CausalRiskRanked(config.candidates_per_query)
+    raise ValueError(
+        f"unknown selector {name!r}; choose {HeuristicCycling.name!r} or {CausalRiskRanked.name!r}"
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Arbiter
+# --------------------------------------------------------------------------------------------
+@dataclass
+class EpisodeRecoveryStats:
+    """Per-episode recovery counters (SPEC 7 metrics)."""
+
+    recoveries: int = 0
+    """Recoveries started."""
+    successes: int = 0
+    timeouts: int = 0
+    interrupted: int = 0
+    """Recoveries still running when the episode was reset."""
+    recovery_actions: int = 0
+    """Control steps executed under recovery."""
+    durations: list[int] = field(default_factory=list)
+    """Recovery actions per finished (success / timeout / interrupted) recovery."""
+    triggers: dict[str, int] = field(default_factory=lambda: dict.fromkeys(Trigger.ALL, 0))
+    fallbacks: int = 0
+    """Risk-ranked steps where every query failed and the first candidate was used."""
+
+    @property
+    def success_rate(self) -> float:
+        """Successes / recoveries started, 0.0 when none started."""
+        return self.successes / self.recoveries if self.recoveries else 0.0
+
+    @property
+    def mean_duration(self) -> float:
+        """Mean recovery duration in steps, 0.0 when none finished."""
+        return float(np.mean(self.durations)) if self.durations else 0.0
+
+    def as_dict(self) -> dict[str, float | int]:
+        """Flat scalars for metric logging."""
+        return {
+            "recoveries": self.recoveries,
+            "successes": self.successes,
+            "timeouts": self.timeouts,
+            "interrupted": self.interrupted,
+            "recovery_actions": self.recovery_actions,
+            "success_rate": self.success_rate,
+            "mean_duration": self.mean_duration,
+            "fallbacks": self.fallbacks,
+            **{f"trigger_{name}": count for name, count in self.triggers.items()},
+        }
+
+
+@dataclass(frozen=True)
+class ArbiterOutput:
+    """Result of one arbiter step.
+
+    ``action`` is the pre-smoothing ``(steer, throttle)`` command for the environment and the
+    action PPO should store. ``recovering`` says whether it came from the recovery module.
+    ``events`` are zero or more ``/{v}/recovery`` JSON events, in order ("end" of a finished
+    recovery, "start" of a new one, "action" for the executed recovery step). ``failure_risk``
+    is P(failure | s, a_executed) for recovery steps when a risk model answered, else None.
+    """
+
+    action: np.ndarray
+    recovering: bool
+    events: tuple[dict[str, Any], ...] = ()
+    failure_risk: float | None = None
+    trigger: str | None = None
+
+
+def _as_list(action: np.ndarray | Sequence[float]) -> list[float]:
+    return [float(value) for value in action]
+
+
+class RecoveryArbiter:
+    """Per-vehicle recovery state machine.
+
+    Per step (``step``): update the stall counter; if a recovery is running, end it on
+    success (speed > 5 km/h) or timeout (30 actions); if none is running and the caps allow,
+    start one on collision / off-road / stall; while recovering, pick a candidate from the
+    speed-dependent pool (re-built each step from the current speed, so a car that starts to
+    move leaves the reverse-heavy pool) and blend it with PPO (forward) or apply it directly
+    (reverse). Otherwise the PPO action is returned unchanged.
+
+    The stall counter keeps counting during a recovery but is cleared when a recovery starts:
+    a stall re-triggers only after another ``stall_steps`` slow steps, which gives PPO a
+    window to act between attempts (collision and off-road may re-trigger at once).
+    """
+
+    def __init__(
+        self,
+        config: RecoveryConfig | None = None,
+        selector: RecoverySelector | None = None,
+        risk_model: RiskModelLike | None = None,
+    ) -> None:
+        self.config = config or RecoveryConfig()
+        self.selector = selector if selector is not None else HeuristicCycling()
+        if self.selector.needs_risk_model and risk_model is None:
+            raise ValueError(f"selector {self.selector.name!r} needs a risk_model")
+        self.risk_model = risk_model
+        self._pools = _PoolTable(self.config)
+        self.episode = -1
+        self.recovering = False
+        self.reset()
+
+    # -- episode bookkeeping -----------------------------------------------------------------
+    def reset(self, episode: int | None = None) -> dict[str, Any] | None:
+        """Start a new episode; returns the "end" event of an interrupted recovery, if any.
+
+        Args:
+            episode: index written into events; default: previous index + 1.
+        """
+        interrupted = None
+        if self.recovering:
+            self.stats.interrupted += 1
+            self.stats.durations.append(self.recovery_steps)
+            interrupted = self._event("end", outcome=None)
+        self.episode = self.episode + 1 if episode is None else int(episode)
+        self.step_index = 0
+        self.stall_counter = 0
+        self.recovering = False
+        self.recovery_trigger: str | None = None
+        self.recovery_steps = 0
+        self.stats = EpisodeRecoveryStats()
+        self.selector.reset()
+        return interrupted
+
+    @property
+    def can_start_recovery(self) -> bool:
+        """False once either per-episode cap is reached."""
+        return (
+            self.stats.successes < self.config.max_successful_recoveries
+            and self.stats.recoveries < self.config.max_recoveries
+        )
+
+    # -- the per-step decision ---------------------------------------------------------------
+    def detect_trigger(self, state: VehicleState) -> str | None:
+        """The first firing trigger (collision, off-road, stalled) for ``state``, else None.
+
+        Reads the stall counter as already updated for this step.
+        """
+        config = self.config
+        if config.trigger_on_collision and state.collision:
+            return Trigger.COLLISION
+        if config.trigger_on_off_road and state.off_road:
+            return Trigger.OFF_ROAD
+        if config.trigger_on_stall and self.stall_counter > config.stall_steps:
+            return Trigger.STALLED
+        return None
+
+    def _update_stall_counter(self, speed_kmh: float) -> None:
+        if speed_kmh < self.config.stall_speed_kmh:
+            self.stall_counter += 1
+        elif speed_kmh > self.config.stall_reset_speed_kmh:
+            self.stall_counter = 0
+        # in between: hold (documented in RecoveryConfig.stall_reset_speed_kmh)
+
+    def step(
+        self,
+        state: VehicleState | Mapping[str, Any],
+        ppo_action: np.ndarray | Sequence[float],
+    ) -> ArbiterOutput:
+        """Decide this control step's command.
+
+        Args:
+            state: the vehicle's state *before* the action is applied.
+            ppo_action: the policy's ``(steer, throttle)``; returned unchanged outside recovery.
+
+        Returns:
+            The command and its events; see :class:`ArbiterOutput`.
+        """
+        if not isinstance(state, VehicleState):
+            state = VehicleState.from_mapping(state)
+        speed = state.speed_kmh
+        events: list[dict[str, Any]] = []
+        self._update_stall_counter(speed)
+
+        if self.recovering:
+            outcome = None
+            if speed > self.config.success_speed_kmh:
+                outcome = "success"
+            elif self.recovery_steps >= self.config.timeout_steps:
+                outcome = "timeout"
+            if outcome is not None:
+                events.append(self._finish(outcome))
+
+        if not self.recovering and self.can_start_recovery:
+            trigger = self.detect_trigger(state)
+            if trigger is not None:
+                events.append(self._start(trigger, self._pools.pool(speed)))
+
+        if not self.recovering:
+            self.step_index += 1
+            action = ppo_action if isinstance(ppo_action, np.ndarray) else np.asarray(ppo_action)
+            return ArbiterOutput(action=action, recovering=False, events=tuple(events))
+
+        pool = self._pools.pool(speed)
+        selection = self.selector.select(pool, state, self.risk_model)
+        chosen = pool[selection.index]
+        executed = self._execute(chosen, ppo_action)
+        self.recovery_steps += 1
+        self.stats.recovery_actions += 1
+        self.stats.fallbacks += int(selection.fallback)
+
+        failure_risk = None
+        if self.config.query_failure_risk and self.risk_model is not None:
+            failure_risk = _query(
+                self.risk_model, state.risk_state, executed.reshape(1, 2), "failure"
+            )[0]
+
+        events.append(
+            self._event(
+                "action",
+                pool=pool,
+                candidates=list(selection.scored),
+                risks=list(selection.risks),
+                chosen=chosen,
+                executed=executed,
+                fallback=selection.fallback,
+            )
+        )
+        self.step_index += 1
+        return ArbiterOutput(
+            action=executed,
+            recovering=True,
+            events=tuple(events),
+            failure_risk=failure_risk,
+            trigger=self.recovery_trigger,
+        )
+
+    def _execute(self, chosen: np.ndarray, ppo_action: np.ndarray | Sequence[float]) -> np.ndarray:
+        """Forward: blend with PPO (clipped to the action box first); reverse: apply directly."""
+        if chosen[1] < 0.0:
+            # Reverse is rule-based and bounded (paper: PPO never learned reverse control).
+            return chosen.copy()
+        blend = self.config.forward_blend
+        ppo = np.clip(np.asarray(ppo_action, dtype=np.float64).reshape(2), -1.0, 1.0)
+        # Gaussian PPO samples can leave [-1, 1]; clip so the blend stays a valid command.
+        return np.clip(blend * chosen + (1.0 - blend) * ppo, -1.0, 1.0)
+
+    def _start(self, trigger: str, pool: np.ndarray) -> dict[str, Any]:
+        self.recovering = True
+        self.recovery_trigger = trigger
+        self.recovery_steps = 0
+        self.stall_counter = 0
+        self.stats.recoveries += 1
+        self.stats.triggers[trigger] += 1
+        return self._event("start", pool=pool)
+
+    def _finish(self, outcome: str) -> dict[str, Any]:
+        if outcome == "success":
+            self.stats.successes += 1
+        else:
+            self.stats.timeouts += 1
+        self.stats.durations.append(self.recovery_steps)
+        event = self._event("end", outcome=outcome)
+        self.recovering = False
+        self.recovery_trigger = None
+        return event
+
+    def _event(
+        self,
+        kind: str,
+        *,
+        pool: np.ndarray | None = None,
+        candidates: list[int] | None = None,
+        risks: list[float | None] | None = None,
+        chosen: np.ndarray | None = None,
+        executed: np.ndarray | None = None,
+        outcome: str | None = None,
+        fallback: bool = False,
+    ) -> dict[str, Any]:
+        """A ``/{v}/recovery`` event (CONTRACTS.md); plain Python types, JSON-serialisable.
+
+        Beyond the contract's fields: ``executed`` (the command after blending) and
+        ``fallback`` (every causal query failed). Failed risks are ``None`` (JSON null).
+        """
+        return {
+            "episode": self.episode,
+            "step": self.step_index,
+            "event": kind,
+            "trigger": self.recovery_trigger,
+            "pool": [_as_list(row) for row in pool] if pool is not None else [],
+            "candidates": candidates or [],
+            "risks": risks or [],
+            "chosen": _as_list(chosen) if chosen is not None else None,
+            "executed": _as_list(executed) if executed is not None else None,
+            "fallback": fallback,
+            "outcome": outcome,
+            "duration_steps": self.recovery_steps,
+        }

@@ -1,0 +1,120 @@
+"""Causal training reward (paper: "Multi-Modal Reward Architecture", SPEC section 6).
+
+``R = R_velocity + R_collision + R_recovery (+ R_causal while recovering)``:
+
+- velocity tiers on speed (km/h): > 15: 1.5, > 10: 1.0, > 5: 0.5, > 2: 0.2, < 0.5: -0.3
+  (stalled), otherwise (0.5 <= v <= 2) 0 - the paper's table has no tier there;
+- collision: -20 on a step with a collision event;
+- recovery progress: +1.0 on a recovery step with v > 3 km/h;
+- causal shaping: (1 - P(failure | s, a)) * 0.5 on a recovery step with v > 1 km/h, when the
+  risk model answered. No shaping outside recovery (the model is not even queried there).
+
+Timing, as the training loop must wire it: ``recovering`` and ``failure_risk`` belong to the
+action of step t (from :class:`crrl_mj.train.recovery.ArbiterOutput`, P(failure | s_t, a_t)),
+``speed_kmh`` and ``collision`` to the state the environment returned after that action.
+
+Pure Python/numpy; the total is finite for any input (a NaN risk or speed adds no term).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+__all__ = ["CausalRewardConfig", "RewardBreakdown", "causal_reward", "velocity_reward"]
+
+
+@dataclass(frozen=True)
+class CausalRewardConfig:
+    """Every number of the causal training reward, defaults from the paper / SPEC 6."""
+
+    speed_tiers: tuple[tuple[float, float], ...] = (
+        (15.0, 1.5),
+        (10.0, 1.0),
+        (5.0, 0.5),
+        (2.0, 0.2),
+    )
+    """(threshold km/h, reward), highest first: the first tier with v > threshold applies."""
+    stalled_speed_kmh: float = 0.5
+    stalled_reward: float = -0.3
+    """Reward for v < ``stalled_speed_kmh``."""
+    collision_penalty: float = -20.0
+    recovery_progress_speed_kmh: float = 3.0
+    recovery_progress_bonus: float = 1.0
+    causal_speed_kmh: float = 1.0
+    """Causal shaping applies only above this speed (the car has regained some motion)."""
+    causal_coefficient: float = 0.5
+
+    def __post_init__(self) -> None:
+        """Tiers must be sorted highest first, or lower tiers would shadow higher ones."""
+        thresholds = [threshold for threshold, _ in self.speed_tiers]
+        if thresholds != sorted(thresholds, reverse=True):
+            raise ValueError("speed_tiers must be sorted by threshold, highest first")
+
+
+@dataclass(frozen=True)
+class RewardBreakdown:
+    """Total reward and its named terms (for the ``/{v}/reward`` channel)."""
+
+    total: float
+    terms: Mapping[str, float]
+
+
+_DEFAULT_CONFIG = CausalRewardConfig()
+
+
+def velocity_reward(speed_kmh: float, config: CausalRewardConfig = _DEFAULT_CONFIG) -> float:
+    """Tiered speed reward; 0 between the stalled speed and the lowest tier, and for NaN."""
+    for threshold, reward in config.speed_tiers:
+        if speed_kmh > threshold:
+            return reward
+    if speed_kmh < config.stalled_speed_kmh:
+        return config.stalled_reward
+    return 0.0
+
+
+def causal_reward(
+    speed_kmh: float,
+    collision: bool,
+    recovering: bool,
+    failure_risk: float | None = None,
+    config: CausalRewardConfig = _DEFAULT_CONFIG,
+) -> RewardBreakdown:
+    """Causal-training reward of one vehicle for one control step.
+
+    Args:
+        speed_kmh: speed after the action, km/h.
+        collision: a collision event happened during the step.
+        recovering: the action was issued by the recovery module.
+        failure_risk: P(failure | s_t, a_t) of the executed action, or None when the risk
+            model was not asked or failed; a non-finite value counts as failed.
+        config: reward constants.
+
+    Returns:
+        The total and the terms ``velocity``, ``collision``, ``recovery``, ``causal``.
+    """
+    velocity = velocity_reward(speed_kmh, config)
+    collision_term = config.collision_penalty if collision else 0.0
+    recovery = (
+        config.recovery_progress_bonus
+        if recovering and speed_kmh > config.recovery_progress_speed_kmh
+        else 0.0
+    )
+    causal = 0.0
+    if (
+        recovering
+        and speed_kmh > config.causal_speed_kmh
+        and failure_risk is not None
+        and math.isfinite(failure_risk)
+    ):
+        # Clamp: a slightly out-of-range probability must not flip the sign of the bonus.
+        probability = min(max(float(failure_risk), 0.0), 1.0)
+        causal = (1.0 - probability) * config.causal_coefficient
+    terms = {
+        "velocity": velocity,
+        "collision": collision_term,
+        "recovery": recovery,
+        "causal": causal,
+    }
+    return RewardBreakdown(total=velocity + collision_term + recovery + causal, terms=terms)

@@ -1,0 +1,103 @@
+import numpy as np
+import pandas as pd
+import pytest
+
+from crrl_mj.causal import preprocess as pp
+
+
+@pytest.mark.parametrize(
+    ("bins", "values", "labels"),
+    [
+        (pp.SPEED_KMH_BINS, [0.0, 0.99, 1.0, 4.9, 5.0, 14.9, 15.0, 80.0],
+         ["stopped", "stopped", "slow", "slow", "medium", "medium", "fast", "fast"]),
+        (pp.STEER_BINS, [-1.0, -0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.4],
+         ["hard_left", "hard_left", "left", "left", "straight", "right", "hard_right", "hard_right"]),
+        (pp.THROTTLE_BINS, [0.0, 0.04, 0.3, 0.5, 1.0], ["no_throttle", "no_throttle", "medium", "high", "high"]),
+        (pp.DISTANCE_M_BINS, [0.0, 4.9, 5.0, 12.0, 25.0, 41.0],
+         ["critical", "critical", "close", "near", "moderate", "far"]),
+        (pp.TTC_S_BINS, [0.5, 2.0, 4.0, 100.0, np.inf], ["imminent", "urgent", "warning", "safe", "no_risk"]),
+        (pp.ACCEL_MPS2_BINS, [-5.0, -1.0, 0.0, 1.0, 5.0],
+         ["hard_brake", "decel", "constant", "accel", "hard_accel"]),
+        (pp.REWARD_BINS, [-10.0, 0.0, 0.3, 0.9], ["negative", "zero", "positive", "high"]),
+        (pp.HEADING_DIFF_BINS, [0.1, 1.57, 3.0], ["aligned", "crossing", "opposite"]),
+        (pp.RELATIVE_VELOCITY_BINS, [-2.0, 0.0, 2.0, 8.0], ["separating", "steady", "closing", "closing_fast"]),
+    ],
+)  # fmt: skip
+def test_bins_on_hand_made_values(bins, values, labels):
+    assert list(bins.discretise(np.array(values))) == labels
+    assert [bins.labels[bins.code(v)] for v in values] == labels
+
+
+def test_nan_is_missing_not_a_bin():
+    assert pp.SPEED_KMH_BINS.discretise(np.array([np.nan]))[0] is None
+    assert pp.SPEED_KMH_BINS.code(float("nan")) == -1
+
+
+def test_every_cat_node_has_declared_states():
+    states = pp.node_states()
+    assert len(states) == 38
+    assert states["v1_speed_cat"] == ["stopped", "slow", "medium", "fast"]
+    assert states["ttc_cat"] == ["imminent", "urgent", "warning", "safe", "no_risk"]
+    assert states["v2_collision"] == [0, 1]
+
+
+def _long(rows):
+    base = {"speed_kmh": 10.0, "position_x": 0.0, "position_y": 0.0, "yaw": 0.0, "steer": 0.0,
+            "throttle": 0.3, "collision": False, "off_road": False}  # fmt: skip
+    return pd.DataFrame([{**base, **r} for r in rows])
+
+
+def test_outer_join_keeps_steps_seen_by_one_car():
+    df = _long(
+        [{"episode": 0, "step": s, "vehicle": "v1", "position_x": float(s)} for s in range(4)]
+        + [{"episode": 0, "step": s, "vehicle": "v2", "position_x": 30.0} for s in (0, 1, 3, 4)]
+    )
+    t = pp.table_from_telemetry(df)
+    assert list(t["step"]) == [0, 1, 2, 3, 4]
+    assert pd.isna(t.loc[2, "v2_speed_cat"]) and t.loc[2, "v1_speed_cat"] == "medium"
+    assert pd.isna(t.loc[4, "v1_speed_cat"]) and t.loc[4, "v2_speed_cat"] == "medium"
+    assert pd.isna(t.loc[2, "distance_cat"]) and t.loc[0, "distance_cat"] == "moderate"
+
+
+def test_indicators_failure_prev_next_and_accel():
+    rows = []
+    for s, (steer, thr, spd, col, off) in enumerate(
+        [(0.0, 0.3, 10.0, 0, 0), (-0.5, -0.3, 10.0, 1, 0), (0.0, 0.0, 0.0, 0, 1), (0.3, 0.8, 0.5, 0, 0)]
+    ):
+        for v in ("v1", "v2"):
+            rows.append({"episode": 0, "step": s, "vehicle": v, "steer": steer, "throttle": thr,
+                         "speed_kmh": spd, "collision": col, "off_road": off, "brake": 0.5 * (s == 2)})  # fmt: skip
+    t = pp.table_from_telemetry(_long(rows))
+    assert list(t["v1_is_forward"]) == [1, 0, 0, 1]
+    assert list(t["v1_is_turn"]) == [0, 1, 0, 1]
+    assert list(t["v1_is_brake"]) == [0, 0, 1, 0]
+    assert list(t["v1_failure"]) == [0, 1, 1, 0]
+    assert list(t["v1_steer_prev"]) == ["straight", "straight", "hard_left", "straight"]
+    assert list(t["v1_throttle_next"]) == ["medium", "no_throttle", "high", "high"]
+    # 10 km/h -> 0 in one 50 ms step is -55 m/s^2; 0 -> 0.5 km/h is +2.8 m/s^2.
+    assert list(t["v1_accel_cat"]) == ["constant", "constant", "hard_brake", "accel"]
+    assert list(t["v1_reward_prev"]) == ["zero"] * 4
+
+
+def test_respawned_node_marks_the_step_before_a_reset():
+    rows = [{"episode": e, "step": s, "vehicle": v, "respawned": s == 0, "collision": (e, s) == (0, 2)}
+            for e in (0, 1) for s in range(3) for v in ("v1", "v2")]  # fmt: skip
+    t = pp.table_from_telemetry(_long(rows))
+    assert list(t["v1_respawned"]) == [0, 0, 1, 0, 0, 0]
+
+
+def test_bad_tables_raise_clear_errors():
+    with pytest.raises(ValueError, match="lacks columns"):
+        pp.table_from_telemetry(pd.DataFrame({"episode": [0]}))
+    with pytest.raises(ValueError, match="unknown vehicle"):
+        pp.table_from_telemetry(_long([{"episode": 0, "step": 0, "vehicle": "v3"}]))
+
+
+def test_load_logs_makes_episodes_unique_across_files(tmp_path, telemetry):
+    part = telemetry[telemetry["episode"] < 2]
+    part.to_csv(tmp_path / "a.csv", index=False)
+    part.to_csv(tmp_path / "b.csv", index=False)
+    long = pp.load_logs([tmp_path / "a.csv", tmp_path / "b.csv"])
+    assert long["episode"].nunique() == 4
+    with pytest.raises(FileNotFoundError):
+        pp.load_logs([tmp_path / "missing.csv"])

@@ -1,0 +1,158 @@
+"""Training: loss goes down, runs are reproducible from the seed, outputs and the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+
+from crrl_mj.perception.encoder import FrozenEncoder
+from crrl_mj.perception.train_vae import main, split_indices, train_vae
+from crrl_mj.perception.vae import VAEConfig
+
+FAST = {"batch_size": 8, "lr": 1e-3, "beta": 1.0, "progress": False}
+
+
+@pytest.fixture(scope="module")
+def short_run(frames, tmp_path_factory):
+    """Three epochs on 40 training frames: the run most tests inspect."""
+    out = tmp_path_factory.mktemp("run")
+    return train_vae(frames[:44], epochs=3, seed=1, out_dir=out, **FAST)
+
+
+def test_loss_decreases_within_a_few_epochs(short_run):
+    losses = [h["train_loss"] for h in short_run.history]
+    val = [h["val_loss"] for h in short_run.history]
+    assert len(losses) == 3
+    assert losses[-1] < losses[0]
+    assert val[-1] < val[0]
+
+
+def test_run_writes_encoder_preview_and_log(short_run, frames):
+    enc = FrozenEncoder.load(short_run.encoder_path)
+    assert enc.encode(frames[:2]).shape == (2, 95)
+    meta = enc.metadata
+    assert meta["seed"] == 1 and meta["epochs"] == 3
+    assert meta["class_accuracy"] == pytest.approx(short_run.class_accuracy)
+    assert 0.0 <= short_run.class_accuracy <= 1.0
+    assert "train_vae(" in meta["command"] and meta["vae_config"]["latent_dim"] == 95
+    preview = iio.imread(short_run.preview_path)
+    n_val = short_run.n_val
+    assert n_val == 4 and short_run.n_train == 40
+    # n_val rows of (input | 4 px gap | reconstruction), 4 px between rows, scaled 2x
+    assert preview.shape == (2 * (80 * n_val + 4 * (n_val - 1)), 2 * (160 * 2 + 4), 3)
+    log = json.loads(short_run.log_path.read_text())
+    assert len(log["history"]) == 3 and log["seed"] == 1
+    assert not list(short_run.encoder_path.parent.glob(".*tmp"))
+
+
+def test_training_is_reproducible_from_its_seed(frames, tmp_path):
+    runs = [
+        train_vae(frames[:20], epochs=1, seed=s, out_dir=tmp_path / str(i), **FAST)
+        for i, s in enumerate([5, 5, 6])
+    ]
+    a, b, c = (r.model.state_dict() for r in runs)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+    assert runs[0].history == runs[1].history
+
+
+def test_training_leaves_global_rng_alone(frames, tmp_path):
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    train_vae(frames[:12], epochs=1, seed=0, out_dir=tmp_path, **FAST)
+    assert torch.equal(torch.rand(3), expected)
+
+
+def test_rgb_reconstruction_mode_trains_and_is_scored(frames, tmp_path):
+    result = train_vae(
+        frames[:12], epochs=1, seed=0, out_dir=tmp_path, config=VAEConfig(recon="rgb"), **FAST
+    )
+    assert 0.0 <= result.class_accuracy <= 1.0
+    assert FrozenEncoder.load(result.encoder_path).config.recon == "rgb"
+
+
+def test_refuses_to_overwrite_an_encoder(short_run, frames):
+    before = short_run.encoder_path.read_bytes()
+    with pytest.raises(FileExistsError, match="encoder.pt"):
+        train_vae(frames[:12], epochs=1, seed=0, out_dir=short_run.encoder_path.parent, **FAST)
+    assert short_run.encoder_path.read_bytes() == before
+
+
+def test_split_holds_out_whole_episodes():
+    episodes = np.repeat(np.arange(10), 5)
+    train, val = split_indices(50, 0.2, seed=0, groups=episodes)
+    assert len(val) == 10 and len(train) == 40
+    assert not set(episodes[train]) & set(episodes[val])
+    train2, val2 = split_indices(50, 0.2, seed=0)
+    assert len(val2) == 10 and not set(train2) & set(val2)
+
+
+# ------------------------------------------------------------------------------------ CLI
+
+
+@pytest.fixture(scope="module")
+def frames_npz(frames, tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "frames.npz"
+    np.savez(path, frames=frames[:16], episode=np.repeat(np.arange(4), 4))
+    return path
+
+
+def test_cli_trains_and_records_the_command(frames_npz, tmp_path, capsys):
+    out = tmp_path / "vae"
+    argv = [f"frames={frames_npz}", f"out={out}", "epochs=1", "batch_size=4", "progress=false"]
+    assert main(argv) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["n_val"] == 4  # one of the four episodes
+    meta = FrozenEncoder.load(out / "encoder.pt").metadata
+    assert meta["command"].startswith("python -m crrl_mj.perception.train_vae frames=")
+    assert meta["train_config"]["split"] == "by group"
+    # a second run into the same folder is refused, nothing overwritten
+    assert main(argv) == 1
+    assert "already exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], "missing required key frames"),
+        (["frames={npz}"], "missing required key out"),
+        (["frames={npz}", "out={out}", "epoch=3"], "unknown key 'epoch'"),
+        (["frames={npz}", "out={out}", "epochs=three"], "not a valid int"),
+        (["frames={npz}", "out={out}", "epochs=0"], "epochs=0 must be >= 1"),
+        (["frames={npz}", "out={out}", "recon=mse"], "one of class, rgb"),
+        (["frames={npz}", "out={out}", "progress=maybe"], "not a valid bool"),
+        (["frames={npz}"], "missing required key out"),
+        (["frames={tmp}/missing.npz", "out={out}"], "not found"),
+        (["frames={tmp}/bad.npy", "out={out}"], "shape"),
+        (["frames={tmp}/junk.npz", "out={out}"], "cannot read"),
+        (["oops"], "expected key=value"),
+        (["frames={npz}", "out={out}", "device=tpu9"], "not a torch device"),
+    ],
+)
+def test_cli_bad_input_exits_1(args, message, frames_npz, tmp_path, capsys):
+    np.save(tmp_path / "bad.npy", np.zeros((3, 80, 80, 3), np.uint8))
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    argv = [a.format(npz=frames_npz, out=tmp_path / "out", tmp=tmp_path) for a in args]
+    assert main(argv) == 1
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # nothing written on bad input
+
+
+def test_cli_process_exit_status_and_help(tmp_path):
+    cmd = [sys.executable, "-m", "crrl_mj.perception.train_vae"]
+    bad = subprocess.run(
+        [*cmd, f"frames={tmp_path}/x.npz", f"out={tmp_path}"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 1 and "not found" in bad.stderr
+    helped = subprocess.run([*cmd, "--help"], capture_output=True, text=True, timeout=120)
+    assert helped.returncode == 0 and "frames=PATH" in helped.stdout

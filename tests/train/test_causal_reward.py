@@ -1,0 +1,85 @@
+"""Causal training reward on crafted steps (SPEC 6, paper "Multi-Modal Reward Architecture")."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from crrl_mj.train.reward import CausalRewardConfig, causal_reward, velocity_reward
+
+
+@pytest.mark.parametrize(
+    ("speed", "expected"),
+    [
+        (25.0, 1.5),
+        (15.01, 1.5),
+        (15.0, 1.0),
+        (10.5, 1.0),
+        (10.0, 0.5),
+        (5.5, 0.5),
+        (5.0, 0.2),
+        (2.5, 0.2),
+        (2.0, 0.0),
+        (1.0, 0.0),
+        (0.5, 0.0),
+        (0.49, -0.3),
+        (0.0, -0.3),
+    ],
+)
+def test_speed_tiers(speed: float, expected: float) -> None:
+    assert velocity_reward(speed) == expected
+    assert causal_reward(speed, collision=False, recovering=False).total == expected
+
+
+def test_collision_penalty() -> None:
+    result = causal_reward(12.0, collision=True, recovering=False)
+    assert result.terms["collision"] == -20.0 and result.total == pytest.approx(1.0 - 20.0)
+
+
+def test_recovery_progress_bonus_only_while_recovering_above_3kmh() -> None:
+    assert causal_reward(4.0, False, recovering=True).terms["recovery"] == 1.0
+    assert causal_reward(3.0, False, recovering=True).terms["recovery"] == 0.0
+    assert causal_reward(4.0, False, recovering=False).terms["recovery"] == 0.0
+
+
+def test_causal_shaping_while_recovering_above_1kmh() -> None:
+    result = causal_reward(1.5, False, recovering=True, failure_risk=0.2)
+    assert result.terms["causal"] == pytest.approx(0.4)
+    assert result.total == pytest.approx(0.0 + 0.4)
+    assert causal_reward(1.0, False, True, failure_risk=0.2).terms["causal"] == 0.0
+
+
+def test_no_shaping_outside_recovery() -> None:
+    result = causal_reward(8.0, False, recovering=False, failure_risk=0.0)
+    assert result.terms["causal"] == 0.0 and result.terms["recovery"] == 0.0
+    assert result.total == 0.5
+
+
+def test_full_recovery_step_sums_all_terms() -> None:
+    result = causal_reward(12.0, collision=True, recovering=True, failure_risk=0.6)
+    assert result.terms == pytest.approx(
+        {"velocity": 1.0, "collision": -20.0, "recovery": 1.0, "causal": 0.2}
+    )
+    assert result.total == pytest.approx(sum(result.terms.values()))
+
+
+@pytest.mark.parametrize("risk", [None, math.nan, math.inf])
+def test_failed_risk_query_gives_no_shaping_and_no_nan(risk: float | None) -> None:
+    result = causal_reward(6.0, False, recovering=True, failure_risk=risk)
+    assert result.terms["causal"] == 0.0 and math.isfinite(result.total)
+
+
+def test_never_nan_even_for_nan_speed_and_clamps_probabilities() -> None:
+    assert math.isfinite(causal_reward(math.nan, True, True, 0.5).total)
+    assert causal_reward(6.0, False, True, failure_risk=1.3).terms["causal"] == 0.0
+    assert causal_reward(6.0, False, True, failure_risk=-0.1).terms["causal"] == 0.5
+
+
+def test_config_overrides_and_validation() -> None:
+    config = CausalRewardConfig(collision_penalty=-5.0, causal_coefficient=1.0)
+    assert causal_reward(6.0, True, True, 0.5, config).terms == pytest.approx(
+        {"velocity": 0.5, "collision": -5.0, "recovery": 1.0, "causal": 0.5}
+    )
+    with pytest.raises(ValueError):
+        CausalRewardConfig(speed_tiers=((2.0, 0.2), (15.0, 1.5)))
