@@ -304,7 +304,11 @@ class RiskModel:
     def risk_ve(
         self, state: Mapping[str, object], candidates: np.ndarray, vehicle: str | None = None
     ) -> RiskResult:
-        """Reference: one pgmpy ``VariableElimination`` query per candidate (slow)."""
+        """Reference: one pgmpy ``VariableElimination`` query per candidate (slow).
+
+        Note: pgmpy prunes d-separated evidence CPDs, so for evidence of probability zero it
+        may return a finite number rather than NaN; ``risk`` checks P(evidence) > 0 itself.
+        """
         from pgmpy.inference import VariableElimination
 
         if self._ve is None:

@@ -53,7 +53,8 @@ from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
 from . import schemas
 from .errors import TelemetryFileError, TruncatedFileWarning
-from .writer import PROFILE
+from .schemas import RUN_METADATA_NAME
+from .writer import METADATA_CRC_KEY, PROFILE, metadata_crc
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset, crc
@@ -170,6 +171,17 @@ class _Scan:
     chunk_count: int = 0
     ours: bool = False
 
+    def _checked_metadata(self, record: Metadata) -> dict[str, str]:
+        data = dict(record.metadata)
+        stored = data.pop(METADATA_CRC_KEY, None)
+        if stored is None and not self.ours:
+            return data
+        if stored != metadata_crc(data):
+            raise TelemetryFileError(
+                self.state.path, f"corrupt: metadata record {record.name!r} failed its CRC check"
+            )
+        return data
+
     def records(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
         """Yield (schema, channel, message) in file order, CRC-checked chunk by chunk."""
         path = self.state.path
@@ -221,6 +233,8 @@ class _Scan:
                             raise corrupt(f"chunk {self.chunk_count} lacks its message index")
                         chunk_log_times = None
                     if isinstance(record, Chunk):
+                        if self.ours and RUN_METADATA_NAME not in self.metadata:
+                            raise corrupt(f"the {RUN_METADATA_NAME!r} metadata record is missing")
                         self.chunk_count += 1
                         if not self.decode_chunks:
                             continue
@@ -238,7 +252,7 @@ class _Scan:
                                 f"chunk {self.chunk_count} disagrees with its message index"
                             )
                     elif isinstance(record, Metadata):
-                        self.metadata[record.name] = dict(record.metadata)
+                        self.metadata[record.name] = self._checked_metadata(record)
                     elif isinstance(record, DataEnd):
                         if self.ours and record.data_section_crc == 0:
                             raise corrupt("the data end record lost its CRC")

@@ -13,8 +13,10 @@ Layout and guarantees (see docs/CONTRACTS.md for the channel contract):
   so a killed process loses at most the chunk in progress: ``min(chunk_size bytes,
   max_chunk_age_s seconds)`` of messages. There is no fsync: a power cut may lose what the OS
   had not written yet.
-* Integrity: chunk CRCs, the data-section CRC and the summary CRC are all written, so the
-  reader can refuse a damaged file instead of returning wrong values.
+* Integrity: chunk CRCs, the data-section CRC and the summary CRC are all written, plus a
+  ``crc32`` entry in each metadata record (metadata sits outside the chunks, and a cut-short
+  file has no data-section CRC), so the reader can refuse a damaged file instead of
+  returning wrong values.
 * Disk full or any other OSError while writing: one :class:`TelemetryWriteWarning`, the writer
   sets ``failed`` and ignores every later call. It never raises into the training loop. What
   was written before the failure stays readable as a cut-short file.
@@ -34,6 +36,7 @@ import os
 import subprocess
 import time
 import warnings
+import zlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -154,6 +157,28 @@ def _metadata_value(key: str, value: Any) -> str:
     return data.decode()
 
 
+METADATA_CRC_KEY = "crc32"
+"""Key of the CRC our writer adds to each metadata record.
+
+Metadata records sit outside the chunks; only the data-section CRC at the end of a complete
+file covers them, so a cut-short file would have none. The reader checks and removes it.
+"""
+
+
+def metadata_crc(record: Mapping[str, str]) -> str:
+    """CRC-32 (8 hex digits) of a metadata string map, ignoring its own CRC key."""
+    canonical = json.dumps(
+        {k: v for k, v in record.items() if k != METADATA_CRC_KEY}, sort_keys=True
+    )
+    return f"{zlib.crc32(canonical.encode()):08x}"
+
+
+def _with_crc(record: Mapping[str, str]) -> dict[str, str]:
+    if METADATA_CRC_KEY in record:
+        raise ValueError(f"metadata key {METADATA_CRC_KEY!r} is reserved for the writer's CRC")
+    return {**record, METADATA_CRC_KEY: metadata_crc(record)}
+
+
 def _timestamp(t_ns: int) -> Timestamp:
     return Timestamp(seconds=t_ns // 1_000_000_000, nanos=t_ns % 1_000_000_000)
 
@@ -244,6 +269,7 @@ class McapRunWriter:
             )
         run = {"config": "{}", "git_rev": git_revision(), **metadata}
         self._run_metadata = {str(k): _metadata_value(str(k), v) for k, v in run.items()}
+        _with_crc(self._run_metadata)  # refuse the reserved key before creating the file
 
         self.path = Path(path)
         self.failed = False
@@ -280,7 +306,7 @@ class McapRunWriter:
         )
         try:
             self._writer.start(profile=PROFILE, library="crrl_mj.telemetry")
-            self._writer.add_metadata(schemas.RUN_METADATA_NAME, self._run_metadata)
+            self._writer.add_metadata(schemas.RUN_METADATA_NAME, _with_crc(self._run_metadata))
         except OSError as exc:
             self._fail(exc)
 
@@ -486,7 +512,7 @@ class McapRunWriter:
         """Write an extra MCAP metadata record (values stored as strings / JSON)."""
         if not self._active():
             return
-        record = {str(k): _metadata_value(str(k), v) for k, v in data.items()}
+        record = _with_crc({str(k): _metadata_value(str(k), v) for k, v in data.items()})
         try:
             self._writer.add_metadata(name, record)
         except OSError as exc:

@@ -1,0 +1,77 @@
+"""Risk-query latency (compiled vs pgmpy VE) and fit time on ~100k synthetic rows.
+
+    python benchmarks/bench_causal.py [rows=100000] [time_budget_s=60]
+
+Targets (issue 5): <= 10 us per candidate for ``RiskModel.risk``; fit < 60 s on 100k rows.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+
+import numpy as np
+
+warnings.filterwarnings("ignore", category=FutureWarning)
+
+from crrl_mj.causal import model, preprocess, synthetic  # noqa: E402
+
+POOL = np.array([[0.0, -0.3], [-0.3, -0.3], [0.3, -0.3], [0.0, 0.4], [-0.4, 0.35], [0.4, 0.35]])
+STATE = {"speed_kmh": 3.0, "distance_m": 7.0, "ttc_s": 2.5, "closing_speed_mps": 2.0,
+         "heading_diff_rad": 3.0, "relative_position": "ahead", "approaching": True,
+         "recovering": True}  # fmt: skip
+
+
+def main(argv: list[str]) -> None:
+    opts = dict(a.split("=", 1) for a in argv)
+    rows = int(opts.get("rows", 100_000))
+    budget = float(opts.get("time_budget_s", 60))
+    steps = 250
+    episodes = max(1, rows // (2 * steps))
+
+    t0 = time.perf_counter()
+    long = synthetic.synthetic_telemetry(episodes, steps, seed=0)
+    t1 = time.perf_counter()
+    table = preprocess.table_from_telemetry(long)
+    t2 = time.perf_counter()
+    fitted = model.fit_risk_model(table, refine=True, time_budget_s=budget)
+    t3 = time.perf_counter()
+    md = fitted.metadata
+    print(f"telemetry rows: {len(long)} ({episodes} episodes), joined steps: {len(table)}")
+    print(f"generate {t1 - t0:.2f} s | preprocess (incl. Kalman TTC) {t2 - t1:.2f} s | "
+          f"fit {t3 - t2:.2f} s = structure {md['structure_seconds']} s "
+          f"(timed out: {md['structure_timed_out']}, +{len(md['edges_added'])} edges) + "
+          f"CPDs {md['cpd_seconds']} s + compile {md['compile_seconds']} s")  # fmt: skip
+    print(f"total causal pipeline (preprocess + fit): {t3 - t1:.2f} s")
+
+    for k in (1, 3, 6):
+        cands = POOL[:k]
+        n = 5000
+        start = time.perf_counter()
+        for _ in range(n):
+            fitted.risk(STATE, cands)
+        per_call = (time.perf_counter() - start) / n
+        print(f"compiled risk, K={k}: {per_call * 1e6:.1f} us/call, {per_call / k * 1e6:.2f} us/candidate")
+    big = np.random.default_rng(0).uniform(-1, 1, (1000, 2))
+    start = time.perf_counter()
+    for _ in range(200):
+        fitted.risk(STATE, big)
+    print(f"compiled risk, K=1000: {(time.perf_counter() - start) / 200 / 1000 * 1e6:.3f} us/candidate")
+
+    fitted.risk_ve(STATE, POOL[:1])  # build the VE engine outside the timing
+    start = time.perf_counter()
+    n = 10
+    for _ in range(n):
+        fitted.risk_ve(STATE, POOL[:1])
+    # risk_ve issues two queries (collision and failure) per candidate.
+    print(f"pgmpy VariableElimination: {(time.perf_counter() - start) / n / 2 * 1e3:.2f} ms/query")
+    start = time.perf_counter()
+    fitted.risk_do({"speed_kmh": 3.0, "distance_m": 7.0}, POOL[:1])
+    print(f"pgmpy CausalInference do-query: {(time.perf_counter() - start) / 2 * 1e3:.1f} ms/query")
+    diff = np.abs(fitted.risk(STATE, POOL).collision - fitted.risk_ve(STATE, POOL).collision).max()
+    print(f"max |compiled - VE| on the pool: {diff:.2e}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
