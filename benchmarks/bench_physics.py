@@ -16,10 +16,10 @@ from __future__ import annotations
 import argparse
 import time
 
-import mujoco
+import mujoco  # noqa: E402,I001
 import numpy as np
 
-import crrl_mj.envs as envs
+import crrl_mj.envs as envs  # first: selects headless EGL before mujoco is imported
 from crrl_mj.assets.roads import build_road
 from crrl_mj.assets.scene import compose
 from crrl_mj.envs.drivers import joint_action, pair_drivers

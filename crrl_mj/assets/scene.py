@@ -72,8 +72,9 @@ def compose(world: RoadWorld, *, num_npcs: int = 30, num_pedestrians: int = 10,
     wb.add_light(name="sun", pos=[0, 0, 200], dir=[0.3, 0.2, -1.0],
                  type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
     e = world.half_extent_m
+    # size[2] is the render grid spacing: a fine grid over 400 m costs ~15 ms a frame on llvmpipe
     wb.add_geom(name=tag(SemanticClass.TERRAIN, "ground"), type=mujoco.mjtGeom.mjGEOM_PLANE,
-                size=[e, e, 0.1], rgba=_rgba(SemanticClass.TERRAIN), friction=[1.0, 0.01, 0.001])
+                size=[e, e, 25.0], rgba=_rgba(SemanticClass.TERRAIN), friction=[1.0, 0.01, 0.001])
 
     for m in world.meshes:
         spec.add_mesh(name=m.name, uservert=m.mesh.vertices.ravel().tolist(),

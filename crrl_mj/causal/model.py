@@ -25,6 +25,7 @@ import pickle
 import tempfile
 import time
 import warnings
+from bisect import bisect_right
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +56,8 @@ STATE_NODES: dict[str, str] = {
 }
 #: Tolerance on the [-1, 1] action range (float noise from blending).
 ACTION_LIMIT = 1.0 + 1e-9
+#: Up to this many candidates ``risk`` indexes in plain Python (faster than numpy there).
+_SMALL_K = 16
 
 
 @dataclass(frozen=True)
@@ -118,6 +121,9 @@ class RiskModel:
         self._steer_edges = np.asarray(self.bins["steer_cat"].edges)
         self._throttle_edges = np.asarray(self.bins["throttle_cat"].edges)
         self._ve = None
+        self._relative_labels = list(
+            network.get_cpds("v2_relative_to_v1").state_names["v2_relative_to_v1"]
+        )
         self._joint: dict[str, np.ndarray] = {}
         self._tables: dict[tuple[str, frozenset[str]], _Table] = {}
         for v in preprocess.VEHICLES:
@@ -194,7 +200,7 @@ class RiskModel:
             if value is None:
                 continue
             if key == "relative_position":
-                labels = self.network.get_cpds("v2_relative_to_v1").state_names["v2_relative_to_v1"]
+                labels = self._relative_labels
                 if not isinstance(value, str) or value not in labels:
                     return codes, f"relative_position must be one of {list(labels)}, got {value!r}"
                 codes[key] = labels.index(value)
@@ -277,6 +283,8 @@ class RiskModel:
         offset = 0
         for key, code in codes.items():
             offset += code * strides[key]
+        if k <= _SMALL_K:
+            return self._risk_small(cand, offset, table)
         steer = cand[:, 0]
         throttle = np.abs(cand[:, 1])
         ok = (np.abs(steer) <= ACTION_LIMIT) & (throttle <= ACTION_LIMIT)  # False for NaN
@@ -290,12 +298,42 @@ class RiskModel:
         collision = np.where(valid, table.collision[idx], 1.0)
         failure = np.where(valid, table.failure[idx], 1.0)
         if not valid.all():
-            self.last_error = (
-                "action outside [-1, 1]^2 or not finite"
-                if not ok.all()
-                else "evidence has probability zero under the network"
-            )
+            self._explain_invalid(bool(ok.all()))
         return RiskResult(collision, failure, valid)
+
+    def _risk_small(self, cand: np.ndarray, offset: int, table: _Table) -> RiskResult:
+        """Plain-Python indexing for the arbiter's few candidates: numpy's per-call
+        overhead (~1 us per ufunc) would dominate at K <= 16."""
+        s_stride = table.strides["steer"]
+        t_stride = table.strides["throttle"]
+        s_edges = self.bins["steer_cat"].edges
+        t_edges = self.bins["throttle_cat"].edges
+        coll, fail, val = [], [], []
+        all_ok = True
+        for steer, throttle in cand.tolist():
+            throttle = abs(throttle)
+            if abs(steer) <= ACTION_LIMIT and throttle <= ACTION_LIMIT:  # False for NaN
+                i = offset + bisect_right(s_edges, steer) * s_stride + bisect_right(t_edges, throttle) * t_stride
+                if table.valid[i]:
+                    coll.append(float(table.collision[i]))
+                    fail.append(float(table.failure[i]))
+                    val.append(True)
+                    continue
+            else:
+                all_ok = False
+            coll.append(1.0)
+            fail.append(1.0)
+            val.append(False)
+        if not all(val):
+            self._explain_invalid(all_ok)
+        return RiskResult(np.array(coll), np.array(fail), np.array(val, dtype=bool))
+
+    def _explain_invalid(self, actions_ok: bool) -> None:
+        self.last_error = (
+            "evidence has probability zero under the network"
+            if actions_ok
+            else "action outside [-1, 1]^2 or not finite"
+        )
 
     def _invalid(self, k: int, reason: str) -> RiskResult:
         self.last_error = reason

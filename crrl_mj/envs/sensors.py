@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import mujoco
 import numpy as np
 
@@ -11,6 +13,8 @@ from crrl_mj.semantics import PALETTE, SemanticClass, class_of_name
 # collision_with codes (observation `{v}/collision_with`)
 NONE, VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2, 3
 PARTY_NAMES = ("none", "vehicle", "pedestrian", "static")
+# a plain int: comparing an array with the pybind enum falls back to per-element Python calls
+_GEOM_TYPE = int(mujoco.mjtObj.mjOBJ_GEOM)
 
 
 def geom_classes(model: mujoco.MjModel) -> np.ndarray:
@@ -27,7 +31,13 @@ class SegmentationCamera:
     """
 
     def __init__(self, model: mujoco.MjModel, camera_ids: tuple[int, ...]):
-        self.renderer = mujoco.Renderer(model, height=car.CAMERA_HEIGHT, width=car.CAMERA_WIDTH)
+        try:
+            self.renderer = mujoco.Renderer(model, height=car.CAMERA_HEIGHT, width=car.CAMERA_WIDTH)
+        except mujoco.FatalError as exc:
+            raise RuntimeError(
+                f"off-screen rendering failed ({exc}); MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}. "
+                "Import crrl_mj before mujoco (or set MUJOCO_GL=egl), or pass camera=False"
+            ) from exc
         self.renderer.enable_segmentation_rendering()
         self.camera_ids = camera_ids
         classes = geom_classes(model)
@@ -42,7 +52,7 @@ class SegmentationCamera:
         seg = self.renderer.render()
         ids = seg[..., 0]
         # only geoms (type 5) are drawn with our groups; anything else counts as background
-        return np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, ids, -1) + 1
+        return np.where(seg[..., 1] == _GEOM_TYPE, ids, -1) + 1
 
     def render(self, data: mujoco.MjData) -> list[np.ndarray]:
         """One (80, 160, 3) uint8 image per ego camera."""

@@ -150,7 +150,7 @@ def test_steering_off_the_road_sets_off_road_within_a_few_steps():
 def test_standing_still_counts_stalled_steps_and_stall_terminates_after_grace():
     env = _env(num_npcs=0, num_pedestrians=0, max_steps=400)
     env.reset()
-    for k in range(1, 11):
+    for _k in range(1, 11):
         ts = env.step(np.zeros((2, 2)))
     assert ts.observation["v1/stalled_steps"] == 10
     while not ts.last():

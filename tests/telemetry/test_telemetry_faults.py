@@ -241,20 +241,29 @@ def test_wrapper_keeps_stepping_on_a_full_disk(
     env.close()
 
 
-def test_no_single_bit_flip_returns_wrong_data(tmp_path: Path) -> None:
-    """Flip one bit at a sample of offsets over a whole small file: every read either
-    raises TelemetryFileError or returns exactly the original messages and metadata."""
+@pytest.mark.parametrize("cut", [False, True], ids=["complete", "cut-short"])
+def test_no_single_bit_flip_returns_wrong_data(tmp_path: Path, cut: bool) -> None:
+    """Flip one bit at a sample of offsets over a whole small file. A complete file must
+    raise TelemetryFileError or read back identical; a cut-short one may also read as cut
+    earlier (a damaged length looks like the cut), i.e. a prefix - never different values."""
     path = tmp_path / "small.mcap"
     with McapRunWriter(path, METADATA, chunk_size=300) as w:
         for step in range(10):
             w.log_telemetry("v1", {"episode": 0, "step": step, "x": step * 1.5}, step)
     original = path.read_bytes()
-    good_messages, good_metadata = list(iter_messages(path)), read_metadata(path)
+    if cut:
+        original = original[: int(len(original) * 0.6)]
+        path.write_bytes(original)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TruncatedFileWarning)
+        good_messages, good_metadata = list(iter_messages(path)), read_metadata(path)
+    assert len(good_messages) >= 3
     flipped = tmp_path / "flipped.mcap"
+    offsets = range(0, len(original), 5)
     refused = 0
-    for offset in range(0, len(original), 3):
+    for offset in offsets:
         data = bytearray(original)
-        data[offset] ^= 0x04
+        data[offset] ^= 1 << (offset % 8)
         flipped.write_bytes(bytes(data))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", TruncatedFileWarning)
@@ -263,5 +272,9 @@ def test_no_single_bit_flip_returns_wrong_data(tmp_path: Path) -> None:
             except TelemetryFileError:
                 refused += 1
                 continue
-        assert (messages, metadata) == (good_messages, good_metadata), f"offset {offset}"
-    assert refused > 0.95 * len(range(0, len(original), 3))
+        if cut:
+            assert metadata in (good_metadata, {}), f"offset {offset}"
+            assert messages == good_messages[: len(messages)], f"offset {offset}"
+        else:
+            assert (messages, metadata) == (good_messages, good_metadata), f"offset {offset}"
+    assert refused > (0.6 if cut else 0.95) * len(offsets)

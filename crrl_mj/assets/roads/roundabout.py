@@ -10,9 +10,23 @@ import numpy as np
 import trimesh
 
 from crrl_mj.assets.roads.common import (
-    KERB_HEIGHT_M, KERB_WIDTH_M, LANE_WIDTH_M, LINE_Z, ROAD_HALF_WIDTH_M, ROAD_Z, Pose2D,
-    RoadWorld, StaticGeom, VisualMesh, annulus, arc, bezier, dashes, kerb_and_sidewalk,
-    rectangle, roadside_props, segment_box,
+    KERB_HEIGHT_M,
+    KERB_WIDTH_M,
+    LANE_WIDTH_M,
+    LINE_Z,
+    ROAD_HALF_WIDTH_M,
+    ROAD_Z,
+    Pose2D,
+    RoadWorld,
+    StaticGeom,
+    VisualMesh,
+    annulus,
+    arc,
+    bezier,
+    dashes,
+    kerb_and_sidewalk,
+    roadside_props,
+    segment_box,
 )
 from crrl_mj.assets.roads.lanes import Lane, LaneGraph
 from crrl_mj.semantics import SemanticClass as C
@@ -126,7 +140,7 @@ def build(seed: int) -> RoadWorld:
 
     side = ROAD_HALF_WIDTH_M + 0.2 + 1.5
     paths = []
-    for k, phi in enumerate(arms):
+    for phi in arms:
         u, n = _rot(phi), _rot(phi + np.pi / 2)
         paths.append(np.array([(rout + 4) * u + side * n, (rout + 100) * u + side * n]))
         paths.append(np.array([(rout + 4) * u - side * n, (rout + 100) * u - side * n]))

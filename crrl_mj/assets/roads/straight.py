@@ -6,8 +6,17 @@ import numpy as np
 import trimesh
 
 from crrl_mj.assets.roads.common import (
-    LANE_WIDTH_M, LINE_Z, ROAD_HALF_WIDTH_M, ROAD_Z, Pose2D, RoadWorld, VisualMesh, dashes,
-    kerb_and_sidewalk, rectangle, roadside_props,
+    LANE_WIDTH_M,
+    LINE_Z,
+    ROAD_HALF_WIDTH_M,
+    ROAD_Z,
+    Pose2D,
+    RoadWorld,
+    VisualMesh,
+    dashes,
+    kerb_and_sidewalk,
+    rectangle,
+    roadside_props,
 )
 from crrl_mj.assets.roads.lanes import Lane, LaneGraph
 from crrl_mj.semantics import SemanticClass as C

@@ -10,8 +10,20 @@ import numpy as np
 import trimesh
 
 from crrl_mj.assets.roads.common import (
-    KERB_WIDTH_M, LANE_WIDTH_M, LINE_Z, ROAD_HALF_WIDTH_M, ROAD_Z, SIDEWALK_WIDTH_M, Pose2D,
-    RoadWorld, StaticGeom, VisualMesh, bezier, dashes, kerb_and_sidewalk, rectangle,
+    KERB_WIDTH_M,
+    LANE_WIDTH_M,
+    LINE_Z,
+    ROAD_HALF_WIDTH_M,
+    ROAD_Z,
+    SIDEWALK_WIDTH_M,
+    Pose2D,
+    RoadWorld,
+    StaticGeom,
+    VisualMesh,
+    bezier,
+    dashes,
+    kerb_and_sidewalk,
+    rectangle,
     roadside_props,
 )
 from crrl_mj.assets.roads.lanes import Lane, LaneGraph
