@@ -14,15 +14,18 @@ Single process, one core.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
-import mujoco  # noqa: E402,I001
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported (import sorting moves it up)
 
-import crrl_mj.envs as envs  # first: selects headless EGL before mujoco is imported
-from crrl_mj.assets.roads import build_road
-from crrl_mj.assets.scene import compose
-from crrl_mj.envs.drivers import joint_action, pair_drivers
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+import crrl_mj.envs as envs  # noqa: E402
+from crrl_mj.assets.roads import build_road  # noqa: E402
+from crrl_mj.assets.scene import compose  # noqa: E402
+from crrl_mj.envs.drivers import joint_action, pair_drivers  # noqa: E402
 
 
 def env_rate(name: str, steps: int, camera: bool) -> float:

@@ -68,12 +68,13 @@ def segmentation_frame(step: int, vehicle: int) -> np.ndarray:
 class PrebuiltEnv(dm_env.Environment):
     """Returns pre-built contract observations; costs ~nothing, so only logging is timed."""
 
-    def __init__(self, frames: int = 64) -> None:
+    def __init__(self, frames: int = 64, camera: bool = True) -> None:
         self._observations = []
         for step in range(frames):
             obs = {}
             for i, v in enumerate(("v1", "v2")):
-                obs[f"{v}/segmentation"] = segmentation_frame(step, i)
+                if camera:
+                    obs[f"{v}/segmentation"] = segmentation_frame(step, i)
                 obs[f"{v}/nav"] = np.array([0.5, 20.0, 20 / 22, 0.1, 0.05])
                 obs[f"{v}/speed_kmh"] = np.array(20.0 + step % 7)
                 obs[f"{v}/position"] = np.array([step * 0.3, 3.5 * i, 0.4])
@@ -114,13 +115,15 @@ def _steps_per_s(env: dm_env.Environment, steps: int, action: np.ndarray) -> flo
     return (time.perf_counter() - start) / steps
 
 
-def bench(steps: int, compression: str, chunk_size: int, out_dir: Path, episode_len: int) -> dict:
+def bench(
+    steps: int, compression: str, chunk_size: int, out_dir: Path, episode_len: int, camera: bool
+) -> dict:
     """Time ``steps`` fully logged steps; returns per-step figures."""
     action = np.zeros((2, 2))
-    bare_s = _steps_per_s(PrebuiltEnv(), steps, action)
+    bare_s = _steps_per_s(PrebuiltEnv(camera=camera), steps, action)
     path = out_dir / f"bench_{compression}_{chunk_size}.mcap"
     env = TelemetryWrapper(
-        PrebuiltEnv(), path, {"scenario": "bench", "seed": 0, "step_limit": episode_len},
+        PrebuiltEnv(camera=camera), path, {"scenario": "bench", "seed": 0, "step_limit": episode_len},
         compression=compression, chunk_size=chunk_size, overwrite=True,
     )
     env.reset()
@@ -140,10 +143,10 @@ def bench(steps: int, compression: str, chunk_size: int, out_dir: Path, episode_
     read_s = time.perf_counter() - read_start
     assert not summary.truncated and len(table) == 2 * (steps + 1)
     return {
-        "config": f"{compression}, {chunk_size // 1024} KiB chunks",
+        "config": f"{compression}, {chunk_size // 1024} KiB" + ("" if camera else ", no images"),
         "log_ms": (logged_s - bare_s) * 1e3,
         "bytes_per_step": size / (steps + 1),
-        "raw_image_bytes": 2 * H * W * 3,
+        "raw_image_bytes": 2 * H * W * 3 if camera else 0,
         "close_ms": close_s * 1e3,
         "read_s": read_s,
         "messages": summary.message_count,
@@ -154,26 +157,39 @@ def bench(steps: int, compression: str, chunk_size: int, out_dir: Path, episode_
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=2000, help="logged steps per config")
+    parser.add_argument(
+        "--repeats", type=int, default=3,
+        help="runs per config; the fastest is reported (the machine is shared)",
+    )
     parser.add_argument("--episode-len", type=int, default=500, help="steps between flushes")
     parser.add_argument(
-        "--configs", nargs="+", default=["zstd:1024", "lz4:1024", "none:1024", "zstd:256"],
-        help="compression:chunk_KiB pairs to compare (first = the writer's default)",
+        "--configs", nargs="+",
+        default=["zstd:256", "zstd:1024", "lz4:256", "none:256", "zstd:256:noimg"],
+        help="compression:chunk_KiB[:noimg] to compare (first = the writer's default; noimg = "
+        "camera=False rollouts, telemetry/pose/reward only)",
     )
     args = parser.parse_args()
     warnings.simplefilter("error")  # a warning while logging would be a bug here
-    print(f"full logging, 2 vehicles, {args.steps} steps, telemetry + reward + pose + "
-          f"{H}x{W} rgb8 image per vehicle + scene per step")
-    print(f"{'config':<26}{'log ms/step':>12}{'% of 5 ms':>10}{'% of 20 ms':>11}"
+    print(f"full logging, 2 vehicles, {args.steps} steps: telemetry + reward + pose + "
+          f"{H}x{W} rgb8 image per vehicle per step, /scene every 20 steps")
+    print(f"{'config':<28}{'log ms/step':>12}{'% of 5 ms':>10}{'% of 20 ms':>11}"
           f"{'bytes/step':>12}{'ratio':>7}{'chunks':>8}{'read s':>8}")
     with tempfile.TemporaryDirectory() as tmp:
         for config in args.configs:
-            compression, chunk_kib = config.split(":")
-            r = bench(args.steps, compression, int(chunk_kib) * 1024, Path(tmp), args.episode_len)
-            print(f"{r['config']:<26}{r['log_ms']:>12.3f}{r['log_ms'] / 5 * 100:>9.1f}%"
+            compression, chunk_kib, *flags = config.split(":")
+            runs = [
+                bench(args.steps, compression, int(chunk_kib) * 1024, Path(tmp),
+                      args.episode_len, camera="noimg" not in flags)
+                for _ in range(args.repeats)
+            ]
+            r = min(runs, key=lambda run: run["log_ms"])
+            ratio = f"{r['raw_image_bytes'] / r['bytes_per_step']:.0f}x" if r["raw_image_bytes"] else "-"
+            print(f"{r['config']:<28}{r['log_ms']:>12.3f}{r['log_ms'] / 5 * 100:>9.1f}%"
                   f"{r['log_ms'] / 20 * 100:>10.1f}%{r['bytes_per_step']:>12.0f}"
-                  f"{r['raw_image_bytes'] / r['bytes_per_step']:>6.0f}x{r['chunks']:>8}"
+                  f"{ratio:>7}{r['chunks']:>8}"
                   f"{r['read_s']:>8.2f}")
-    print("ratio = raw image bytes per step / file bytes per step; read s = summarize + "
+    print(f"log ms/step = best of {args.repeats}: wrapped step time minus bare env step time; "
+          "ratio = raw image bytes per step / file bytes per step; read s = summarize + "
           "episode_table over the whole file")
 
 

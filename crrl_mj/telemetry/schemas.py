@@ -29,6 +29,8 @@ _VEHICLE_RE = re.compile(r"^[A-Za-z0-9_]+$")
 
 def check_vehicle(vehicle: str) -> str:
     """Return ``vehicle`` if it can be a topic segment, else raise ValueError."""
+    if vehicle in VEHICLES:  # the per-step fast path
+        return vehicle
     if not isinstance(vehicle, str) or not _VEHICLE_RE.match(vehicle):
         raise ValueError(f"vehicle name must match [A-Za-z0-9_]+ (e.g. 'v1'), got {vehicle!r}")
     return vehicle

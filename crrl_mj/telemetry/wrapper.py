@@ -59,7 +59,8 @@ class TelemetryWrapper(dm_env.Environment):
         metadata: the run metadata (scenario, seed, step_limit, config, git_rev).
         log_images: log ``{v}/segmentation`` frames when the observation has them.
         image_every: log a frame every this many steps of an episode (step 0 included).
-        log_scene: log the ``/scene`` cubes for Foxglove's 3D panel.
+        scene_every: log the ``/scene`` car cubes for Foxglove's 3D panel at each episode
+            start and every this many steps (the cubes follow ``/{v}/pose``); 0 disables.
         vehicles: vehicle names, in the row order of action and reward.
         **writer_options: passed to :class:`McapRunWriter` (chunk_size, compression,
             overwrite, max_chunk_age_s, car_size_m).
@@ -73,7 +74,7 @@ class TelemetryWrapper(dm_env.Environment):
         *,
         log_images: bool = True,
         image_every: int = 1,
-        log_scene: bool = True,
+        scene_every: int = 20,
         vehicles: Sequence[str] = schemas.VEHICLES,
         **writer_options: Any,
     ) -> None:
@@ -83,7 +84,9 @@ class TelemetryWrapper(dm_env.Environment):
         self._vehicles = tuple(schemas.check_vehicle(v) for v in vehicles)
         self._log_images = log_images
         self._image_every = int(image_every)
-        self._log_scene = log_scene
+        if scene_every < 0:
+            raise ValueError(f"scene_every must be >= 0, got {scene_every}")
+        self._scene_every = int(scene_every)
         self.writer = McapRunWriter(path, metadata, **writer_options)
         """The underlying writer (e.g. for ``log_metrics`` or its ``failed`` flag)."""
         self.episode = -1
@@ -219,15 +222,16 @@ class TelemetryWrapper(dm_env.Environment):
         time_s, t_ns = self._times()
         respawned = timestep.first()
         reward = timestep.reward
-        rewards = None if reward is None else np.broadcast_to(
-            np.asarray(reward, dtype=np.float64), (len(self._vehicles),)
-        )
-        actions = None if action is None else np.asarray(action, dtype=np.float64)
+        rewards = None
+        if reward is not None:
+            rewards = np.asarray(reward, dtype=np.float64).ravel().tolist()
+            if len(rewards) == 1:  # a scalar reward is shared by the vehicles
+                rewards = rewards * len(self._vehicles)
+        actions = None if action is None else np.asarray(action, dtype=np.float64).tolist()
         diverged = bool(observation.get("physics_diverged", False))
         with_images = (
             self._log_images and self.step_in_episode % self._image_every == 0
         )
-        cars: dict[str, tuple[list[float], float]] = {}
         for i, vehicle in enumerate(self._vehicles):
             prefix = f"{vehicle}/"
             get = observation.get
@@ -265,9 +269,10 @@ class TelemetryWrapper(dm_env.Environment):
                 "collision_with": schemas.COLLISION_WITH_NAMES[collision_code],
                 "stalled_steps": 0 if stalled is None else int(stalled),
                 "reward": None if rewards is None else float(rewards[i]),
-                "respawned": respawned,
+                # the env also flags a failed ego put back at its spawn mid-episode
+                "respawned": respawned or bool(observation.get(f"{vehicle}/respawned", False)),
                 "recovering": False,
-                "action": None if actions is None else actions[i, :2].tolist(),
+                "action": None if actions is None else actions[i][:2],
                 "physics_diverged": diverged,
             }
             annotation = self._annotations.pop(vehicle, None)
@@ -284,10 +289,9 @@ class TelemetryWrapper(dm_env.Environment):
                 )
             if position is not None and yaw is not None:
                 self.writer.log_pose(vehicle, position, yaw, t_ns)
-                cars[vehicle] = (position, yaw)
             if with_images:
                 image = get(prefix + "segmentation")
                 if image is not None:
                     self.writer.log_image(vehicle, image, t_ns)
-        if self._log_scene and cars:
-            self.writer.log_scene(cars, t_ns)
+        if self._scene_every and self.step_in_episode % self._scene_every == 0:
+            self.writer.log_scene(self._vehicles, t_ns)

@@ -60,10 +60,13 @@ from mcap_protobuf.schema import register_schema as register_protobuf_schema
 from . import schemas
 from .errors import NonFiniteValueWarning, TelemetryWriteWarning
 
-DEFAULT_CHUNK_SIZE = 1 << 20
-"""1 MiB uncompressed: ~13 steps with two 80x160 images, ~500 steps without images."""
+DEFAULT_CHUNK_SIZE = 256 << 10
+"""256 KiB uncompressed: ~3 steps with two 80x160 images, ~150 steps without images.
 
-DEFAULT_MAX_CHUNK_AGE_S = 5.0
+Measured (benchmarks/bench_telemetry.py) to cost the same time and size per step as 1 MiB
+chunks, so the smaller crash loss is free."""
+
+DEFAULT_MAX_CHUNK_AGE_S = 2.0
 """A chunk open longer than this (wall clock) is closed at the next message."""
 
 DEFAULT_CAR_SIZE_M = (4.7, 1.9, 1.5)
@@ -482,28 +485,32 @@ class McapRunWriter:
         )
         self._log_proto(schemas.pose_topic(vehicle), message, t)
 
-    def log_scene(
-        self, cars: Mapping[str, tuple[Sequence[float], float]], t_ns: int
-    ) -> None:
-        """Log ``/scene``: one SceneUpdate with a cube per car, ``{vehicle: (position, yaw)}``."""
+    def log_scene(self, vehicles: Sequence[str], t_ns: int) -> None:
+        """Log ``/scene``: one SceneUpdate with a cube per car, attached to the car's frame.
+
+        The cubes are ``frame_locked`` to the ``{vehicle}`` frames of ``/{v}/pose``, so
+        Foxglove's 3D panel moves them with the transforms; the update only has to be
+        repeated now and then (the wrapper sends one per episode start and every
+        ``scene_every`` steps), which keeps its cost off the per-step budget.
+        """
         if not self._active():
             return
         t = _check_time(t_ns)
         stamp = _timestamp(t)
         length, width, height = self._car_size_m
         entities = []
-        for vehicle, (position, yaw) in cars.items():
+        for vehicle in vehicles:
             schemas.check_vehicle(vehicle)
-            x, y, z = (float(c) for c in position)
             r, g, b, a = CAR_COLOURS_RGBA.get(vehicle, _OTHER_CAR_RGBA)
             cube = CubePrimitive(
-                pose=Pose(position=Vector3(x=x, y=y, z=z), orientation=_yaw_quaternion(yaw)),
+                pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
                 size=Vector3(x=length, y=width, z=height),
                 color=Color(r=r, g=g, b=b, a=a),
             )
             entities.append(
                 SceneEntity(
-                    timestamp=stamp, frame_id=schemas.WORLD_FRAME, id=vehicle, cubes=[cube]
+                    timestamp=stamp, frame_id=vehicle, id=vehicle, frame_locked=True,
+                    cubes=[cube],
                 )
             )
         self._log_proto(schemas.SCENE_TOPIC, SceneUpdate(entities=entities), t)

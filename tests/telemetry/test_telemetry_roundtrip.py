@@ -57,7 +57,7 @@ def full_file(tmp_path: Path) -> Path:
                     writer.log_reward(
                         v, {"episode": episode, "step": step, "reward": 1.0,
                             "terms": {"speed": 0.7, "lane": 0.3}}, t)
-                writer.log_scene({"v1": ([step, 0, 0], 0.0), "v2": ([step, 1, 0], 1.0)}, t)
+                writer.log_scene(("v1", "v2"), t)
                 t += STEP_NS
         writer.log_recovery_event("v2", {
             "episode": 1, "step": 2, "event": "start", "trigger": "stalled",
@@ -97,8 +97,10 @@ def test_every_channel_round_trips(full_file: Path) -> None:
 
     _, scene = by_topic["/scene"][1]
     assert [e.id for e in scene.entities] == ["v1", "v2"]
-    cube = scene.entities[1].cubes[0]
-    assert cube.pose.position.y == 1.0 and cube.size.x > cube.size.y > 0
+    entity = scene.entities[1]
+    assert entity.frame_id == "v2" and entity.frame_locked  # follows the /v2/pose frame
+    cube = entity.cubes[0]
+    assert cube.pose.orientation.w == 1.0 and cube.size.x > cube.size.y > 0
 
     _, reward = by_topic["/v1/reward"][0]
     assert reward["terms"] == {"speed": 0.7, "lane": 0.3}

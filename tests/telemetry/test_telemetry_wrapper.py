@@ -53,14 +53,14 @@ def _run(path: Path, **kwargs) -> FakeDrivingEnv:
 
 def test_message_counts(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
-    fake = _run(path, image_every=2)
+    fake = _run(path, image_every=2, scene_every=4)
     assert fake.closed  # closing the wrapper closes the env ...
     summary = summarize(path)
     assert not summary.truncated  # ... and finishes the file
     steps = EPISODES * (EPISODE_LEN + 1)
     images_per_episode = len(range(0, EPISODE_LEN + 1, 2))
     counts = {t: c.message_count for t, c in summary.channels.items()}
-    expected = {"/scene": steps, "/v2/recovery": 1}
+    expected = {"/scene": EPISODES * 2, "/v2/recovery": 1}  # steps 0 and 4
     for v in VEHICLES:
         expected |= {f"/{v}/telemetry": steps, f"/{v}/pose": steps,
                      f"/{v}/reward": EPISODES * EPISODE_LEN,
