@@ -143,7 +143,7 @@ def test_steering_off_the_road_sets_off_road_within_a_few_steps():
         if ts.observation["v1/off_road"]:
             steps_until = k
             break
-    assert steps_until is not None
+    assert steps_until is not None and steps_until < 60  # under 3 s from a standstill
     assert abs(ts.observation["v1/lane_offset_m"]) > 2.0 or ts.observation["v1/nav"][3] > 0.6
 
 
