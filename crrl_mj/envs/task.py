@@ -151,12 +151,9 @@ class DrivingTask(base.Task):
         d = physics.data
         d.qpos[c.qpos_adr:c.qpos_adr + 7] = [x, y, car.REST_HEIGHT_M, *yaw_quat(yaw)]
         d.qvel[c.qvel_adr:c.qvel_adr + 6] = 0.0
-        # wheels and suspension of this car back to rest
-        jnt = np.flatnonzero(np.isin(physics.model.jnt_bodyid, _subtree(physics.model, c.body_id)))
-        for j in jnt:
-            if j != physics.model.body_jntadr[c.body_id]:
-                d.qpos[physics.model.jnt_qposadr[j]] = 0.0
-                d.qvel[physics.model.jnt_dofadr[j]] = 0.0
+        # wheels, steering and suspension of this car back to rest (all 1-dof joints)
+        d.qpos[physics.model.jnt_qposadr[c.joint_ids]] = 0.0
+        d.qvel[physics.model.jnt_dofadr[c.joint_ids]] = 0.0
         physics.fleet.applied[k] = 0.0
 
     def _write_traffic(self, physics: DrivingPhysics) -> None:
@@ -278,14 +275,3 @@ def validate_action(action) -> np.ndarray:
         raise ValueError(f"action must be finite, got {a.tolist()}")
     return np.clip(a, -1.0, 1.0)
 
-
-def _subtree(model, root: int) -> list[int]:
-    out = []
-    for b in range(model.nbody):
-        p = b
-        while p > 0:
-            if p == root:
-                out.append(b)
-                break
-            p = int(model.body_parentid[p])
-    return out

@@ -38,6 +38,7 @@ class CarIndex:
     driven_dof: tuple[int, int]
     camera_id: int
     geom_ids: np.ndarray  # every geom of the car (chassis + wheels)
+    joint_ids: np.ndarray  # every joint below the free joint (suspension, steer, roll)
 
     @classmethod
     def find(cls, model: mujoco.MjModel, prefix: str) -> CarIndex:
@@ -53,6 +54,7 @@ class CarIndex:
         jnt = mujoco.mjtObj.mjOBJ_JOINT
         subtree = [b for b in range(model.nbody) if _is_descendant(model, b, body)]
         geoms = np.flatnonzero(np.isin(model.geom_bodyid, subtree))
+        joints = np.setdiff1d(np.flatnonzero(np.isin(model.jnt_bodyid, subtree)), [root])
         return cls(
             prefix=prefix,
             body_id=body,
@@ -64,6 +66,7 @@ class CarIndex:
             driven_dof=tuple(int(model.jnt_dofadr[obj(jnt, n)]) for n in car.DRIVEN_ROLL_JOINTS),
             camera_id=obj(mujoco.mjtObj.mjOBJ_CAMERA, car.SEGMENTATION_CAMERA),
             geom_ids=geoms,
+            joint_ids=joints,
         )
 
 

@@ -125,7 +125,8 @@ def chunk_data_offsets(path: Path) -> list[tuple[int, int]]:
     """(offset, length) of each chunk's compressed payload in a complete file."""
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
-    assert summary is not None
+    if summary is None:
+        raise ValueError(f"{path} has no summary section: chunk offsets need a complete file")
     return [
         (c.chunk_start_offset + c.chunk_length - c.compressed_size, c.compressed_size)
         for c in summary.chunk_indexes
