@@ -65,6 +65,10 @@ def compose(world: RoadWorld, *, num_npcs: int = 30, num_pedestrians: int = 10,
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.visual.quality.shadowsize = 0  # shadows cost ~10x per frame on software EGL
     spec.visual.quality.offsamples = 0
+    # coarser tessellation of spheres/cylinders/capsules (trees, poles, wheels, pedestrians):
+    # halves a segmentation frame on llvmpipe (9.8 -> 4.9 ms) with 99.7 % of pixels unchanged
+    spec.visual.quality.numslices = 12
+    spec.visual.quality.numstacks = 6
     spec.visual.global_.offwidth, spec.visual.global_.offheight = render_size
     spec.visual.map.zfar = 400.0
     spec.stat.extent = 50.0

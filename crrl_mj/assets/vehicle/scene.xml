@@ -3,7 +3,7 @@
   <include file="vehicle.xml"/>
   <option timestep="0.005" integrator="implicitfast"/>
   <visual>
-    <quality shadowsize="0" offsamples="0"/>
+    <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6"/>
     <global offwidth="640" offheight="480"/>
   </visual>
   <worldbody>
