@@ -1,0 +1,34 @@
+"""Where the shipped artefacts live (``crrl_mj/artifacts``) and how to regenerate them.
+
+``encoder.pt`` (frozen VAE encoder) and ``driver.pt`` (pretrained PPO driver) are produced by
+the project's own commands; ``PROVENANCE.md`` next to them says which command, config and
+seed made each file and how long it took. No file is ever downloaded.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+ARTIFACTS_DIR = Path(__file__).resolve().parents[1] / "artifacts"
+ENCODER_FILE = "encoder.pt"
+DRIVER_FILE = "driver.pt"
+
+REGENERATE_ENCODER = ("python -m crrl_mj.perception.collect out=data/frames.npz && "
+                      "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae")
+REGENERATE_DRIVER = "python -m crrl_mj.train.pretrain"
+
+
+def shipped_encoder_path(check: bool = True) -> Path:
+    """Path of the shipped frozen encoder; ``FileNotFoundError`` naming the command if missing."""
+    path = ARTIFACTS_DIR / ENCODER_FILE
+    if check and not path.is_file():
+        raise FileNotFoundError(f"shipped encoder {path} is missing; regenerate it with: {REGENERATE_ENCODER}")
+    return path
+
+
+def shipped_driver_path(check: bool = True) -> Path:
+    """Path of the shipped pretrained driver checkpoint; ``FileNotFoundError`` if missing."""
+    path = ARTIFACTS_DIR / DRIVER_FILE
+    if check and not path.is_file():
+        raise FileNotFoundError(f"shipped pretrained driver {path} is missing; regenerate it with: {REGENERATE_DRIVER}")
+    return path

@@ -1,0 +1,146 @@
+"""Policy observations (frozen VAE latent + nav features) and the frozen driving policy.
+
+- :class:`ObservationEncoder`: segmentation frames + nav features of any number of cars ->
+  the 100-d policy observation (95-d posterior mean of the frozen encoder, then the 5 nav
+  features of SPEC 3), batched in one encoder call.
+- :class:`DrivingPolicy`: a trained actor (from one of our rsl-rl checkpoints) plus its
+  encoder; ``act(segmentation, nav)`` returns deterministic (mean) actions. This is how V1
+  replays the frozen pretrained driver and how evaluation runs every condition.
+- :func:`build_actor`: the rsl-rl 5.x ``MLPModel`` a config describes, outside a runner.
+
+Checkpoint files are what :class:`crrl_mj.train.trainer.Trainer` writes: rsl-rl's dict
+(``actor_state_dict``, ``critic_state_dict``, ``optimizer_state_dict``, ``iter``) plus a
+``crrl_mj`` entry with the training config, the encoder path and RNG states.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from crrl_mj.perception import FrozenEncoder
+from crrl_mj.train import artifacts
+
+LATENT_DIM = 95
+NAV_DIM = 5
+OBS_DIM = LATENT_DIM + NAV_DIM
+OBS_GROUP = "policy"
+
+
+class ObservationEncoder:
+    """Frames + nav -> 100-d policy observations, one batched encoder call."""
+
+    def __init__(self, encoder: FrozenEncoder | str | os.PathLike[str] | None = None) -> None:
+        if encoder is None:
+            encoder = artifacts.shipped_encoder_path()
+        if not isinstance(encoder, FrozenEncoder):
+            encoder = FrozenEncoder.load(encoder)
+        if encoder.latent_dim != LATENT_DIM:
+            raise ValueError(f"encoder latent_dim is {encoder.latent_dim}, the policy expects {LATENT_DIM}")
+        self.encoder = encoder
+
+    @property
+    def path(self) -> Path | None:
+        return self.encoder.path
+
+    def __call__(self, segmentation: np.ndarray, nav: np.ndarray) -> torch.Tensor:
+        """(B, 80, 160, 3) uint8 and (B, 5) -> (B, 100) float32 tensor."""
+        seg = np.asarray(segmentation)
+        nav = np.asarray(nav, dtype=np.float32)
+        if seg.shape[0] != nav.shape[0] or nav.shape[1:] != (NAV_DIM,):
+            raise ValueError(f"segmentation {seg.shape} and nav {nav.shape} must be (B, 80, 160, 3) and (B, 5)")
+        latent = self.encoder.encode(np.ascontiguousarray(seg), batch_size=64)
+        return torch.from_numpy(np.concatenate([latent, nav], axis=1))
+
+
+def dummy_obs(batch: int = 1) -> TensorDict:
+    """A zero observation TensorDict with the policy's layout (builds models outside an env)."""
+    return TensorDict({OBS_GROUP: torch.zeros(batch, OBS_DIM)}, batch_size=[batch])
+
+
+def build_actor(train_cfg: dict[str, Any]) -> torch.nn.Module:
+    """The actor ``MLPModel`` of an rsl-rl 5.x train config (weights freshly initialised)."""
+    from rsl_rl.utils import resolve_callable
+
+    actor_cfg = dict(train_cfg["actor"])
+    cls = resolve_callable(actor_cfg.pop("class_name"))
+    obs_groups = train_cfg.get("obs_groups") or {"actor": [OBS_GROUP], "critic": [OBS_GROUP]}
+    return cls(dummy_obs(), obs_groups, "actor", 2, **actor_cfg)
+
+
+def set_action_std(actor: torch.nn.Module, std: float) -> None:
+    """Set the Gaussian action std of an rsl-rl actor (scalar or log parameterisation)."""
+    dist = actor.distribution
+    with torch.no_grad():
+        if hasattr(dist, "std_param"):
+            dist.std_param.fill_(float(std))
+        else:
+            dist.log_std_param.fill_(float(np.log(std)))
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a checkpoint file written by the trainer; one-line errors for bad files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {exc}") from exc
+    if not isinstance(payload, dict) or "actor_state_dict" not in payload:
+        raise ValueError(f"{path}: not an rsl-rl checkpoint (no actor_state_dict)")
+    if "crrl_mj" not in payload or "train_cfg" not in payload["crrl_mj"]:
+        raise ValueError(f"{path}: not a crrl_mj checkpoint (no crrl_mj.train_cfg); train it with crrl_mj")
+    return payload
+
+
+class DrivingPolicy:
+    """A frozen driver: encoder + actor, deterministic actions.
+
+    Args:
+        actor: an rsl-rl ``MLPModel`` actor.
+        encoder: its :class:`ObservationEncoder` (default: the shipped encoder).
+    """
+
+    def __init__(self, actor: torch.nn.Module, encoder: ObservationEncoder | None = None, *,
+                 path: Path | None = None, metadata: dict[str, Any] | None = None) -> None:
+        self.actor = actor.eval()
+        for p in self.actor.parameters():
+            p.requires_grad_(False)
+        self.encoder = encoder or ObservationEncoder()
+        self.path = path
+        self.metadata = dict(metadata or {})
+
+    @classmethod
+    def load(cls, checkpoint: str | os.PathLike[str], encoder: str | os.PathLike[str] | ObservationEncoder | None = None
+             ) -> DrivingPolicy:
+        """Load a trainer checkpoint; the encoder defaults to the one the checkpoint names
+        (if that file exists) else the shipped one."""
+        payload = load_checkpoint(checkpoint)
+        meta = payload["crrl_mj"]
+        actor = build_actor(meta["train_cfg"])
+        actor.load_state_dict(payload["actor_state_dict"])
+        if not isinstance(encoder, ObservationEncoder):
+            if encoder is None:
+                named = meta.get("encoder")
+                encoder = named if named and Path(named).is_file() else None
+            encoder = ObservationEncoder(encoder)
+        return cls(actor, encoder, path=Path(checkpoint), metadata={k: v for k, v in meta.items() if k != "rng"})
+
+    def observe(self, segmentation: np.ndarray, nav: np.ndarray) -> torch.Tensor:
+        return self.encoder(segmentation, nav)
+
+    def act_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic actions for (B, 100) observations (unclipped, as rsl-rl's actor)."""
+        with torch.inference_mode():
+            return self.actor(TensorDict({OBS_GROUP: obs}, batch_size=[obs.shape[0]]))
+
+    def act(self, segmentation: np.ndarray, nav: np.ndarray) -> np.ndarray:
+        """(B, 80, 160, 3) uint8 + (B, 5) -> (B, 2) float32 (steer, throttle) in [-1, 1]."""
+        a = self.act_obs(self.observe(segmentation, nav))
+        return np.clip(a.numpy().astype(np.float32), -1.0, 1.0)

@@ -1,0 +1,303 @@
+"""The PPO training loop around rsl-rl 5.x: atomic checkpoints, exact resume, std schedule.
+
+rsl-rl's ``OnPolicyRunner`` builds the algorithm from the 5.x config; this module runs the
+iterations itself (same calls as ``OnPolicyRunner.learn``: ``act`` -> ``env.step`` ->
+``process_env_step`` per step, ``compute_returns`` + ``update`` per iteration) so that it can:
+
+- write checkpoints atomically (temp file + ``os.replace``) with the RNG states (torch, numpy,
+  python), the env's iteration counter, the train config and the encoder path;
+- resume: ``Trainer.load(path)`` restores all of that and restarts the worlds at that
+  iteration's seeded episodes, so ``2 + 2`` iterations equal ``4`` exactly on CPU;
+- set the action std per iteration (pretraining decays 0.2 -> 0.05; causal training keeps 0.6);
+- hold the actor during ``critic_warmup`` iterations (a warm-started actor is not wrecked by
+  an untrained critic);
+- stop cleanly between iterations (``request_stop``, used by the SIGINT/SIGTERM handlers);
+- log scalars to TensorBoard and keep every finished episode's summary for plots.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import random
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rsl_rl.runners import OnPolicyRunner
+
+from crrl_mj.train.policy import set_action_std
+
+CHECKPOINT_FORMAT = "crrl_mj.checkpoint"
+
+
+def default_train_cfg(*, stage: str = "causal", num_steps_per_env: int = 500, num_mini_batches: int = 4,
+                      learning_rate: float = 1e-4, init_std: float = 0.6) -> dict[str, Any]:
+    """rsl-rl 5.x config with the paper's PPO table (SPEC 6).
+
+    Actor/critic MLP 500-300-100 tanh, lr 1e-4 fixed schedule, gamma 0.99, clip 0.2, entropy
+    0.01, value coefficient 0.5, 7 epochs. ``stage`` only picks the algorithm class:
+    pretraining is plain PPO, causal training stores executed actions.
+    """
+    return {
+        "algorithm": {
+            "class_name": "crrl_mj.train.ppo:ExecutedActionPPO" if stage == "causal" else "PPO",
+            "learning_rate": float(learning_rate),
+            "schedule": "fixed",
+            "gamma": 0.99,
+            "lam": 0.95,
+            "clip_param": 0.2,
+            "entropy_coef": 0.01,
+            "value_loss_coef": 0.5,
+            "num_learning_epochs": 7,
+            "num_mini_batches": int(num_mini_batches),
+            "max_grad_norm": 1.0,
+            "desired_kl": 0.01,
+            "use_clipped_value_loss": True,
+        },
+        "actor": {
+            "class_name": "MLPModel",
+            "hidden_dims": [500, 300, 100],
+            "activation": "tanh",
+            "obs_normalization": True,
+            "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": float(init_std),
+                                 "learn_std": False},
+        },
+        "critic": {
+            "class_name": "MLPModel",
+            "hidden_dims": [500, 300, 100],
+            "activation": "tanh",
+            "obs_normalization": True,
+        },
+        "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
+        "num_steps_per_env": int(num_steps_per_env),
+        "save_interval": 1,
+        "check_for_nan": True,
+    }
+
+
+@dataclass
+class StdSchedule:
+    """Linear action-std schedule: ``start`` at iteration 0 to ``end`` at ``iterations``."""
+
+    start: float
+    end: float
+    iterations: int
+
+    def __call__(self, iteration: int) -> float:
+        if self.iterations <= 0:
+            return self.end
+        frac = min(max(iteration / self.iterations, 0.0), 1.0)
+        return self.start + (self.end - self.start) * frac
+
+
+def atomic_torch_save(payload: Any, path: Path) -> Path:
+    """``torch.save`` to a temp file in the same folder, fsync, ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+class Trainer:
+    """PPO on a :class:`~crrl_mj.train.vecenv.DrivingVecEnv` (or any VecEnv with
+    ``set_iteration`` and ``extras["episodes"]``); see the module docstring."""
+
+    def __init__(self, env, train_cfg: dict[str, Any], run_dir: str | Path | None, *, seed: int = 0,
+                 std_schedule: Callable[[int], float] | None = None, critic_warmup: int = 0,
+                 tensorboard: bool = True, metadata: dict[str, Any] | None = None) -> None:
+        if env.rollout_steps != train_cfg["num_steps_per_env"]:
+            raise ValueError("env.rollout_steps must equal num_steps_per_env (iterations start at episode boundaries)")
+        self.seed = int(seed)
+        _seed_everything(self.seed)
+        self.env = env
+        self.train_cfg = copy.deepcopy(train_cfg)
+        self.runner = OnPolicyRunner(env, copy.deepcopy(train_cfg), log_dir=None, device="cpu")
+        self.alg = self.runner.alg
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.std_schedule = std_schedule
+        self.critic_warmup = int(critic_warmup)
+        self.metadata = dict(metadata or {})
+        self.iteration = 0
+        self.episodes: list[dict[str, Any]] = []
+        self.history: list[dict[str, float]] = []
+        self._stop = False
+        self._obs = env.get_observations()
+        self.writer = None
+        if tensorboard and self.run_dir is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(log_dir=str(self.run_dir / "tensorboard"))
+
+    @property
+    def actor(self) -> torch.nn.Module:
+        return self.alg.get_policy()
+
+    # ------------------------------------------------------------------ loop
+    def request_stop(self) -> None:
+        """Finish the running iteration, then stop (signal handlers call this)."""
+        self._stop = True
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop
+
+    def iterate(self) -> dict[str, float]:
+        """One PPO iteration (rollout of ``num_steps_per_env`` steps + update)."""
+        t0 = time.perf_counter()
+        if self.std_schedule is not None:
+            set_action_std(self.actor, self.std_schedule(self.iteration))
+        alg, env = self.alg, self.env
+        obs = self._obs
+        alg.train_mode()
+        episodes: list[dict[str, Any]] = []
+        reward_sum = 0.0
+        overridden = 0.0
+        steps = int(self.train_cfg["num_steps_per_env"])
+        with torch.inference_mode():
+            for _ in range(steps):
+                actions = alg.act(obs)
+                obs, rewards, dones, extras = env.step(actions)
+                alg.process_env_step(obs, rewards, dones, extras)
+                reward_sum += float(rewards.sum())
+                overridden += float(getattr(alg, "overridden_fraction", 0.0))
+                for e in extras.get("episodes", ()):
+                    episodes.append(dict(e, iteration=self.iteration))
+            alg.compute_returns(obs)
+        collect_s = time.perf_counter() - t0
+        held = copy.deepcopy(self.actor.state_dict()) if self.iteration < self.critic_warmup else None
+        loss = alg.update()
+        if held is not None:
+            self.actor.load_state_dict(held)
+        self._obs = obs
+        self.iteration += 1
+        self.episodes.extend(episodes)
+        n_samples = steps * env.num_envs
+        stats: dict[str, float] = {
+            "iteration": float(self.iteration),
+            "mean_step_reward": reward_sum / n_samples,
+            "episodes": float(len(episodes)),
+            "collect_s": collect_s,
+            "update_s": time.perf_counter() - t0 - collect_s,
+            "env_steps_per_s": steps * env.num_worlds / max(collect_s, 1e-9),
+            "action_std": float(self.actor.output_std.mean()) if hasattr(self.actor, "distribution") else 0.0,
+            "recovery_action_share": overridden / steps,
+            **{f"loss/{k}": float(v) for k, v in loss.items()},
+        }
+        for key in {k for e in episodes for k, v in e.items() if isinstance(v, float)}:
+            vals = [e[key] for e in episodes if isinstance(e.get(key), float)]
+            stats[f"episode/{key}"] = float(np.mean(vals))
+        self.history.append(stats)
+        if self.writer is not None:
+            for k, v in stats.items():
+                if k != "iteration":
+                    self.writer.add_scalar(k if "/" in k else f"train/{k}", v, self.iteration)
+            self.writer.flush()
+        return stats
+
+    def learn(self, iterations: int, *, checkpoint_every: int = 1,
+              callback: Callable[[dict[str, float]], None] | None = None) -> int:
+        """Run up to ``iterations`` more iterations (fewer if a stop is requested); returns how
+        many ran. Saves ``model_{it}.pt`` + ``last.pt`` into ``run_dir/checkpoints``."""
+        done = 0
+        for _ in range(int(iterations)):
+            if self._stop:
+                break
+            stats = self.iterate()
+            done += 1
+            if self.run_dir is not None and (self.iteration % max(checkpoint_every, 1) == 0 or self._stop
+                                             or done == iterations):
+                self.save_checkpoint()
+            if callback is not None:
+                callback(stats)
+        return done
+
+    # ------------------------------------------------------------------ checkpoints
+    def state(self) -> dict[str, Any]:
+        payload = self.alg.save()
+        payload["iter"] = self.iteration
+        payload["infos"] = None
+        payload["crrl_mj"] = {
+            "format": CHECKPOINT_FORMAT,
+            "iteration": self.iteration,
+            "seed": self.seed,
+            "train_cfg": self.train_cfg,
+            "encoder": str(self.env.encoder.path) if getattr(self.env.encoder, "path", None) else None,
+            "metadata": self.metadata,
+            "rng": _rng_state(),
+            "history": self.history,
+        }
+        return payload
+
+    def save_checkpoint(self, path: str | Path | None = None) -> Path:
+        if path is None:
+            if self.run_dir is None:
+                raise ValueError("no run_dir: give a checkpoint path")
+            path = self.run_dir / "checkpoints" / f"model_{self.iteration}.pt"
+        payload = self.state()
+        path = atomic_torch_save(payload, Path(path))
+        if self.run_dir is not None and path.parent == self.run_dir / "checkpoints":
+            atomic_torch_save(payload, path.parent / "last.pt")
+        return path
+
+    def load(self, path: str | Path, *, resume: bool = True) -> None:
+        """``resume=True``: restore everything (weights, optimizer, RNG, iteration, env seeds).
+        ``resume=False``: weights only (actor, critic, normalisers), iteration stays 0."""
+        payload = torch.load(Path(path), map_location="cpu", weights_only=False)
+        if not isinstance(payload, dict) or payload.get("crrl_mj", {}).get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{path}: not a crrl_mj training checkpoint")
+        if resume:
+            self.alg.load(payload, None, True)
+            meta = payload["crrl_mj"]
+            self.iteration = int(meta["iteration"])
+            self.history = list(meta.get("history", []))
+            _set_rng_state(meta["rng"])
+            self.env.set_iteration(self.iteration)
+            self._obs = self.env.get_observations()
+        else:
+            self.alg.load(payload, {"actor": True, "critic": True}, True)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+    def write_json(self, name: str, obj: Any) -> Path | None:
+        if self.run_dir is None:
+            return None
+        path = self.run_dir / name
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps(obj, indent=2, default=str))
+        os.replace(tmp, path)
+        return path
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _rng_state() -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])

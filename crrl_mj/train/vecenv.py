@@ -1,0 +1,280 @@
+"""``rsl_rl.env.VecEnv`` over N scenario worlds (Gymnasium vector env underneath).
+
+Each world is a :class:`~crrl_mj.train.gym_env.DrivingGymEnv` with both egos; the worlds run
+in worker processes through Gymnasium's ``AsyncVectorEnv`` (``vectorization="async"``, shared
+memory for the frames, same-step auto-reset) or in-process (``"sync"``, for tests and
+single-world runs). The learning egos (``learners``, default V2 only) are the rows PPO sees:
+``num_envs = worlds x len(learners)``, world-major. An ego that does not learn is driven by
+``other_policy`` (a frozen :class:`~crrl_mj.train.policy.DrivingPolicy`, e.g. V1 replaying the
+pretrained driver, evaluated here in the main process on the same batched encoder call) or,
+without one, by the scripted lane follower inside its world.
+
+Observations are ``TensorDict({"policy": (num_envs, 100)})``: the frozen encoder's 95-d
+posterior mean of the ego's segmentation frame + its 5 nav features. Frames of every world and
+ego are encoded in one batched call in the main process.
+
+Iteration boundaries (``rollout_steps``): every ``rollout_steps`` steps all worlds are reset to
+fresh episodes seeded by ``(seed, iteration, world)``, and the step reports them done with
+``time_outs`` set (a truncation, so PPO bootstraps). Each PPO iteration therefore starts from
+a state that depends only on the seed and the iteration index, which is what makes a resumed
+run identical to an uninterrupted one. ``set_iteration(k)`` jumps there (used on resume).
+
+``extras``: ``time_outs`` (num_envs,), ``log`` (means of the episodes that ended this step,
+``Episode/...`` keys for rsl-rl's logger), ``episodes`` (one summary dict per ended episode
+with ``world`` and ``scenario``), ``executed_actions`` / ``executed_mask`` (the commands the
+recovery arbiter actually sent, for :class:`~crrl_mj.train.ppo.ExecutedActionPPO`).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from crrl_mj.envs import ALL_SCENARIOS
+from crrl_mj.envs.task import EGO_NAMES
+from crrl_mj.train.gym_env import DrivingGymEnv
+from crrl_mj.train.policy import OBS_GROUP, DrivingPolicy, ObservationEncoder
+
+VECTORIZATIONS = ("async", "sync")
+
+
+def episode_seed(seed: int, iteration: int, world: int) -> int:
+    """Seed of the episode world ``world`` starts at iteration ``iteration``."""
+    return int(np.random.SeedSequence([int(seed), int(iteration), int(world), 0x5EED]).generate_state(1)[0])
+
+
+def _make_world(kwargs: dict[str, Any]) -> gym.Env:
+    import torch as _torch  # workers: leave the cores to the simulators
+
+    _torch.set_num_threads(1)
+    return DrivingGymEnv(**kwargs)
+
+
+class DrivingVecEnv(VecEnv):
+    """See the module docstring.
+
+    Args:
+        scenarios: one scenario name per world (or one name and ``num_worlds``).
+        num_worlds: worlds when ``scenarios`` is a single name.
+        learners: egos whose rows PPO controls, e.g. ``("v2",)`` or ``("v1", "v2")``.
+        encoder: the observation encoder (default: shipped encoder).
+        other_policy: frozen driver of the non-learning ego(s); None = scripted driver.
+        seed: base seed (worlds' props: ``seed + world``; episodes: :func:`episode_seed`).
+        max_steps: episode step limit.
+        rollout_steps: steps per PPO iteration (None: no forced resets).
+        env_kwargs: more :class:`DrivingGymEnv` arguments (recovery, reward, terminate_on,
+            risk_model path, num_npcs, ...), the same for every world.
+        telemetry_dir: write ``world_{i}_{scenario}.mcap`` there (None: no MCAP).
+        vectorization: ``"async"`` (processes) or ``"sync"`` (in-process).
+    """
+
+    def __init__(
+        self,
+        scenarios: str | Sequence[str],
+        *,
+        num_worlds: int = 1,
+        learners: Sequence[str] = ("v2",),
+        encoder: ObservationEncoder | None = None,
+        other_policy: DrivingPolicy | None = None,
+        seed: int = 0,
+        max_steps: int = 500,
+        rollout_steps: int | None = None,
+        env_kwargs: dict[str, Any] | None = None,
+        telemetry_dir: str | Path | None = None,
+        vectorization: str = "async",
+        device: str = "cpu",
+        cfg: dict | None = None,
+    ) -> None:
+        if isinstance(scenarios, str):
+            scenarios = [scenarios] * int(num_worlds)
+        self.scenarios = list(scenarios)
+        if not self.scenarios:
+            raise ValueError("need at least one world")
+        for s in self.scenarios:
+            if s not in ALL_SCENARIOS:
+                raise ValueError(f"unknown scenario {s!r}; valid scenarios: {', '.join(ALL_SCENARIOS)}")
+        bad = [v for v in learners if v not in EGO_NAMES]
+        if bad or not learners or len(set(learners)) != len(learners):
+            raise ValueError(f"learners must be distinct names from {EGO_NAMES}, got {tuple(learners)}")
+        if vectorization not in VECTORIZATIONS:
+            raise ValueError(f"unknown vectorization {vectorization!r}; allowed: {', '.join(VECTORIZATIONS)}")
+        if rollout_steps is not None and int(rollout_steps) < 1:
+            raise ValueError(f"rollout_steps must be >= 1, got {rollout_steps}")
+        self.learner_idx = [EGO_NAMES.index(v) for v in learners]
+        self.other_idx = [k for k in range(len(EGO_NAMES)) if k not in self.learner_idx]
+        self.learners = tuple(learners)
+        self.encoder = encoder or ObservationEncoder()
+        self.other_policy = other_policy
+        self.seed = int(seed)
+        self.num_worlds = len(self.scenarios)
+        self.num_envs = self.num_worlds * len(self.learner_idx)
+        self.num_actions = 2
+        self.max_episode_length = int(max_steps)
+        self.rollout_steps = None if rollout_steps is None else int(rollout_steps)
+        self.device = device
+        self.cfg = cfg or {}
+        self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.long)
+        self.iteration = 0
+        self._t_in_iteration = 0
+
+        env_kwargs = dict(env_kwargs or {})
+        drivers = ["policy" if (k in self.learner_idx or other_policy is not None) else "scripted"
+                   for k in range(len(EGO_NAMES))]
+        fns = []
+        self.telemetry_paths: list[Path] = []
+        for w, scenario in enumerate(self.scenarios):
+            kw = dict(env_kwargs, scenario=scenario, seed=self.seed + w, max_steps=self.max_episode_length,
+                      drivers=tuple(drivers))
+            if telemetry_dir is not None:
+                path = Path(telemetry_dir) / f"world_{w}_{scenario}.mcap"
+                self.telemetry_paths.append(path)
+                kw["telemetry"] = str(path)
+                meta = dict(kw.get("telemetry_metadata") or {})
+                meta.setdefault("world", w)
+                kw["telemetry_metadata"] = meta
+            fns.append(functools.partial(_make_world, kw))
+        if vectorization == "async" and self.num_worlds > 1:
+            self.vec = AsyncVectorEnv(fns, shared_memory=True, context="spawn",
+                                      autoreset_mode=AutoresetMode.SAME_STEP)
+        else:
+            self.vec = SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+        self._closed = False
+        raw, _ = self.vec.reset(seed=self._seeds(0))
+        self._obs_all = self._encode(raw)
+
+    # ------------------------------------------------------------------ rsl-rl API
+    def get_observations(self) -> TensorDict:
+        return self._learner_obs(self._obs_all)
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        actions = actions.detach().to("cpu", torch.float32)
+        if actions.shape != (self.num_envs, self.num_actions):
+            raise ValueError(f"actions must have shape {(self.num_envs, self.num_actions)}, got {tuple(actions.shape)}")
+        W, L = self.num_worlds, len(self.learner_idx)
+        full = np.zeros((W, len(EGO_NAMES), 2), dtype=np.float32)
+        full[:, self.learner_idx] = actions.numpy().reshape(W, L, 2)
+        if self.other_policy is not None and self.other_idx:
+            other_obs = self._obs_all[:, self.other_idx].reshape(-1, self._obs_all.shape[-1])
+            other_act = self.other_policy.act_obs(other_obs).numpy()
+            full[:, self.other_idx] = np.clip(other_act, -1.0, 1.0).reshape(W, len(self.other_idx), 2)
+        raw, _, term, trunc, infos = self.vec.step(full)
+        done_w = np.logical_or(term, trunc)
+        final = infos.get("final_info", {})
+        rewards_w = self._merge(infos, final, "rewards", done_w, (W, len(EGO_NAMES)))
+        executed_w = self._merge(infos, final, "executed", done_w, (W, len(EGO_NAMES), 2))
+        recovering_w = self._merge(infos, final, "recovering", done_w, (W, len(EGO_NAMES))).astype(bool)
+        episodes = self._episodes(final, done_w)
+
+        self._t_in_iteration += 1
+        timeout_w = np.logical_and(trunc, np.logical_not(term))
+        if self.rollout_steps is not None and self._t_in_iteration >= self.rollout_steps:
+            # iteration boundary: every world restarts from its (seed, iteration) episode
+            summaries = self._summaries() if np.any(~done_w) else []
+            for w in np.flatnonzero(~done_w):
+                summary = dict(summaries[w])
+                summary.update(world=int(w), scenario=self.scenarios[w], truncated_by_iteration=True)
+                episodes.append(summary)
+            timeout_w = np.logical_or(timeout_w, ~done_w)
+            done_w = np.ones(W, dtype=bool)
+            self.iteration += 1
+            self._t_in_iteration = 0
+            raw, _ = self.vec.reset(seed=self._seeds(self.iteration))
+        self._obs_all = self._encode(raw)
+
+        rewards = torch.as_tensor(rewards_w[:, self.learner_idx].reshape(-1), dtype=torch.float32)
+        dones = torch.as_tensor(np.repeat(done_w, L), dtype=torch.long)
+        time_outs = torch.as_tensor(np.repeat(timeout_w, L), dtype=torch.long)
+        self.episode_length_buf += 1
+        self.episode_length_buf[dones.bool()] = 0
+        extras: dict[str, Any] = {
+            "time_outs": time_outs,
+            "executed_actions": torch.as_tensor(executed_w[:, self.learner_idx].reshape(-1, 2), dtype=torch.float32),
+            "executed_mask": torch.as_tensor(recovering_w[:, self.learner_idx].reshape(-1)),
+            "episodes": episodes,
+        }
+        # rows that were not overridden must carry the policy's action bit for bit
+        extras["executed_actions"] = torch.where(extras["executed_mask"].unsqueeze(-1), extras["executed_actions"], actions)
+        if episodes:
+            keys = [k for k, v in episodes[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)
+                    and k != "world"]
+            extras["log"] = {f"Episode/{k}": float(np.mean([e[k] for e in episodes if k in e])) for k in keys}
+        return self._learner_obs(self._obs_all), rewards, dones, extras
+
+    # ------------------------------------------------------------------ control
+    def set_iteration(self, iteration: int) -> None:
+        """Restart every world at the first episode of ``iteration`` (resume)."""
+        self.iteration = int(iteration)
+        self._t_in_iteration = 0
+        raw, _ = self.vec.reset(seed=self._seeds(self.iteration))
+        self._obs_all = self._encode(raw)
+        self.episode_length_buf.zero_()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self.vec.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    # ------------------------------------------------------------------ internals
+    def _seeds(self, iteration: int) -> list[int]:
+        return [episode_seed(self.seed, iteration, w) for w in range(self.num_worlds)]
+
+    def _encode(self, raw: dict[str, np.ndarray]) -> torch.Tensor:
+        """(W, 2, 100) observations of every ego (non-learners zero when scripted)."""
+        W, E = self.num_worlds, len(EGO_NAMES)
+        needed = self.learner_idx + (self.other_idx if self.other_policy is not None else [])
+        needed = sorted(needed)
+        seg = raw["segmentation"][:, needed].reshape(-1, *raw["segmentation"].shape[2:])
+        nav = raw["nav"][:, needed].reshape(-1, raw["nav"].shape[-1])
+        enc = self.encoder(seg, nav).reshape(W, len(needed), -1)
+        out = torch.zeros(W, E, enc.shape[-1])
+        out[:, needed] = enc
+        return out
+
+    def _learner_obs(self, obs_all: torch.Tensor) -> TensorDict:
+        x = obs_all[:, self.learner_idx].reshape(self.num_envs, -1)
+        return TensorDict({OBS_GROUP: x}, batch_size=[self.num_envs])
+
+    @staticmethod
+    def _merge(infos: dict, final: dict, key: str, done: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        out = np.zeros(shape, dtype=np.float64)
+        if key in infos:
+            live = infos.get(f"_{key}", np.ones(shape[0], bool))
+            out[live] = np.stack(list(infos[key][live])) if np.any(live) else out[live]
+        if np.any(done) and key in final:
+            mask = final.get(f"_{key}", done)
+            sel = np.logical_and(done, mask)
+            if np.any(sel):
+                out[sel] = np.stack(list(final[key][sel]))
+        return out
+
+    def _episodes(self, final: dict, done: np.ndarray) -> list[dict[str, Any]]:
+        out = []
+        ep = final.get("episode")
+        if ep is None or not np.any(done):
+            return out
+        mask = final.get("_episode", done)
+        for w in np.flatnonzero(np.logical_and(done, mask)):
+            rec = {k: float(v[w]) for k, v in ep.items() if not k.startswith("_")}
+            rec.update(world=int(w), scenario=self.scenarios[w], truncated_by_iteration=False)
+            out.append(rec)
+        return out
+
+    def _summaries(self) -> list[dict[str, Any]]:
+        if isinstance(self.vec, SyncVectorEnv):
+            return [dict(e.unwrapped.episode_summary()) for e in self.vec.envs]
+        return [dict(r) for r in self.vec.call("episode_summary")]

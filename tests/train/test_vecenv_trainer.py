@@ -1,0 +1,152 @@
+"""The rsl-rl VecEnv adapter and the trainer: rsl-rl compatibility, executed actions,
+atomic checkpoints and exact resume."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from rsl_rl.runners import OnPolicyRunner
+
+from crrl_mj.train.policy import OBS_DIM, DrivingPolicy, ObservationEncoder
+from crrl_mj.train.trainer import StdSchedule, Trainer, default_train_cfg
+from crrl_mj.train.vecenv import DrivingVecEnv
+
+SMALL = {"num_npcs": 2, "num_pedestrians": 1}
+
+
+def make_env(encoder_file, *, steps=6, learners=("v2",), worlds=1, max_steps=50, **kw):
+    env_kwargs = dict(SMALL, **kw.pop("env_kwargs", {}))
+    return DrivingVecEnv("straight", num_worlds=worlds, learners=learners,
+                         encoder=ObservationEncoder(str(encoder_file)), seed=3, max_steps=max_steps,
+                         rollout_steps=steps, env_kwargs=env_kwargs, vectorization="sync", **kw)
+
+
+def test_observations_are_latent_plus_nav(encoder_file):
+    env = make_env(encoder_file, learners=("v1", "v2"))
+    try:
+        obs = env.get_observations()["policy"]
+        assert obs.shape == (2, OBS_DIM)
+        assert torch.isfinite(obs).all()
+        # the last 5 columns are the nav features: both cars start at rest, so speed is ~0
+        assert float(obs[:, -4].abs().max()) < 1.0
+    finally:
+        env.close()
+
+
+def test_iteration_boundary_resets_with_time_outs(encoder_file):
+    env = make_env(encoder_file, steps=4)
+    try:
+        for i in range(4):
+            obs, rew, dones, extras = env.step(torch.tensor([[0.0, 0.5]]))
+            assert rew.shape == (1,) and dones.shape == (1,)
+            if i < 3:
+                assert not dones.any()
+        # the fourth step ends the iteration: done, flagged as a truncation, episode summary out
+        assert dones.tolist() == [1] and extras["time_outs"].tolist() == [1]
+        assert extras["episodes"] and extras["episodes"][0]["truncated_by_iteration"]
+        assert "Episode/reward_v2" in extras["log"]
+        assert env.iteration == 1
+    finally:
+        env.close()
+
+
+def test_short_onpolicyrunner_learn(encoder_file, tmp_path):
+    """The adapter satisfies rsl-rl's own runner (5.x config layout)."""
+    env = make_env(encoder_file, steps=5)
+    try:
+        cfg = default_train_cfg(stage="pretrain", num_steps_per_env=5, num_mini_batches=1)
+        runner = OnPolicyRunner(env, cfg, log_dir=str(tmp_path / "rsl"), device="cpu")
+        before = [p.clone() for p in runner.alg.get_policy().parameters()]
+        runner.learn(2)
+        after = list(runner.alg.get_policy().parameters())
+        assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
+        assert list((tmp_path / "rsl").glob("model_*.pt"))
+    finally:
+        env.close()
+
+
+def test_executed_actions_reach_the_buffer_under_recovery(encoder_file):
+    """A stalled V2 under heuristic recovery: the stored actions are the arbiter's commands."""
+    env = make_env(encoder_file, steps=60, max_steps=100, env_kwargs={"recovery": ("none", "heuristic"), "reward": "causal",
+                                                      "terminate_on": ()})
+    try:
+        cfg = default_train_cfg(stage="causal", num_steps_per_env=60, num_mini_batches=1)
+        trainer = Trainer(env, cfg, None, seed=0, tensorboard=False)
+        alg = trainer.alg
+        obs = env.get_observations()
+        seen_override = False
+        with torch.inference_mode():
+            for _ in range(60):
+                alg.act(obs)
+                sampled = alg.transition.actions.clone()
+                # hold V2 still so the stall trigger fires after 50 steps
+                stop = torch.zeros_like(sampled)
+                alg.transition.actions = stop
+                obs, rew, dones, extras = env.step(stop)
+                alg.process_env_step(obs, rew, dones, extras)
+                if bool(extras["executed_mask"].any()):
+                    seen_override = True
+                    stored = alg.storage.actions[alg.storage.step - 1]
+                    assert torch.equal(stored, extras["executed_actions"])
+                    assert not torch.equal(stored, stop)
+                    logp = alg.storage.actions_log_prob[alg.storage.step - 1]
+                    assert torch.isfinite(logp).all()
+        assert seen_override, "the stall trigger never fired"
+    finally:
+        env.close()
+
+
+def _run(encoder_file, tmp_path, name, plan):
+    env = make_env(encoder_file, steps=5)
+    try:
+        cfg = default_train_cfg(stage="pretrain", num_steps_per_env=5, num_mini_batches=1)
+        sched = StdSchedule(0.2, 0.05, 4)
+        trainer = Trainer(env, cfg, tmp_path / name, seed=7, std_schedule=sched, tensorboard=False)
+        trainer.learn(plan[0])
+        if len(plan) > 1:
+            ckpt = tmp_path / name / "checkpoints" / "last.pt"
+            trainer.close()
+            env.close()
+            env = make_env(encoder_file, steps=5)
+            trainer = Trainer(env, cfg, tmp_path / name, seed=12345, std_schedule=sched, tensorboard=False)
+            trainer.load(ckpt)
+            trainer.learn(plan[1])
+        return {k: v.clone() for k, v in trainer.actor.state_dict().items()}, trainer.iteration
+    finally:
+        env.close()
+
+
+def test_resume_two_plus_two_equals_four(encoder_file, tmp_path):
+    straight, it_a = _run(encoder_file, tmp_path, "a", [4])
+    resumed, it_b = _run(encoder_file, tmp_path, "b", [2, 2])
+    assert it_a == it_b == 4
+    for k in straight:
+        assert torch.equal(straight[k], resumed[k]), k
+    # the std schedule reached its end value
+    assert torch.allclose(resumed["distribution.std_param"], torch.full((2,), 0.05 + 0.15 * 0.25))
+
+
+def test_checkpoint_roundtrip_into_driving_policy(encoder_file, tmp_path):
+    env = make_env(encoder_file, steps=5)
+    try:
+        cfg = default_train_cfg(stage="pretrain", num_steps_per_env=5, num_mini_batches=1)
+        trainer = Trainer(env, cfg, tmp_path / "run", seed=1, tensorboard=False)
+        trainer.learn(1)
+        path = tmp_path / "run" / "checkpoints" / "last.pt"
+        assert path.is_file() and not list(path.parent.glob("*.tmp"))
+        policy = DrivingPolicy.load(path)
+        obs = env.get_observations()["policy"]
+        expected = trainer.actor(env.get_observations())  # deterministic mean
+        got = policy.act_obs(obs)
+        assert torch.allclose(expected, got)
+        seg = np.zeros((3, 80, 160, 3), np.uint8)
+        acts = policy.act(seg, np.zeros((3, 5), np.float32))
+        assert acts.shape == (3, 2) and np.all(np.abs(acts) <= 1.0)
+    finally:
+        env.close()
+
+
+def test_bad_learner_name_is_rejected(encoder_file):
+    with pytest.raises(ValueError, match="learners"):
+        make_env(encoder_file, learners=("v3",))
