@@ -17,7 +17,9 @@ iterations itself (same calls as ``OnPolicyRunner.learn``: ``act`` -> ``env.step
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import io
 import json
 import os
 import random
@@ -127,7 +129,8 @@ class Trainer:
         _seed_everything(self.seed)
         self.env = env
         self.train_cfg = copy.deepcopy(train_cfg)
-        self.runner = OnPolicyRunner(env, copy.deepcopy(train_cfg), log_dir=None, device="cpu")
+        with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints both models
+            self.runner = OnPolicyRunner(env, copy.deepcopy(train_cfg), log_dir=None, device="cpu")
         self.alg = self.runner.alg
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.std_schedule = std_schedule

@@ -1,0 +1,99 @@
+"""``python -m crrl_mj.train task=tjunction``: the main job (see ``crrl_mj.train.pipeline``).
+
+Stages: pretrained artefacts (shipped, or regenerated) -> collect logs -> fit the causal model
+-> causal training of V2 next to the frozen pretrained V1. Configuration is Hydra (structured
+config ``crrl_mj.train.config.TrainConfig``, groups ``task`` and ``preset``), composed with
+Hydra's compose API so that a bad value is one line on stderr and exit code 1 before anything
+is written. SIGINT / SIGTERM finish the running iteration, save, close the MCAP files and exit
+130 / 143; ``resume=<run folder>`` continues.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+USAGE = """usage: python -m crrl_mj.train [task=straight|roundabout|tjunction] [preset=default|paper|smoke] [key=value ...]
+
+Trains CRRL on one scenario: uses the shipped VAE encoder and pretrained driver (or regenerates
+them), collects two-vehicle logs, fits the causal Bayesian network, then trains V2 with the
+recovery arbiter and the causal reward while V1 replays the frozen pretrained policy.
+Outputs go to a fresh folder <out>/<task> (printed at the end): config.json, logs/,
+causal_model.pkl, checkpoints/, train_logs/ (MCAP), tensorboard/, training_curve.png, summary.md.
+
+"""
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    keep = []
+    for ln in lines:
+        if ln.startswith(("Config search path", "provider=", "Set the environment variable")):
+            break
+        if ln.startswith(("full_key:", "object_type=", "reference_type=")):
+            continue
+        keep.append(ln)
+    out = " ".join(keep) if keep else type(exc).__name__
+    if exc.__cause__ is not None and str(exc.__cause__).strip():
+        out += ": " + _one_line(exc.__cause__)
+    if out.startswith("Could not override"):
+        out = out.split(". To append")[0] + ": no such option (see --help)"
+    return out
+
+
+def compose(argv: list[str]):
+    """Hydra-compose ``argv`` overrides into a validated :class:`TrainConfig` object."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+    from hydra.core.config_store import ConfigStore
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    from crrl_mj.train.config import TrainConfig, validate
+
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    bad = [a for a in argv if "=" not in a]
+    if bad:
+        raise ValueError(f"argument {bad[0]!r} is not key=value; try --help")
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="crrl_mj.train.conf", version_base="1.3"):
+        cfg = hydra_compose(config_name="config", overrides=list(argv))
+    obj = OmegaConf.to_object(cfg)
+    validate(obj)
+    return obj
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a in ("-h", "--help", "help") for a in argv):
+        from crrl_mj.train.config import help_text
+
+        print(USAGE + help_text())
+        return 0
+    try:
+        from hydra.errors import HydraException
+        from omegaconf.errors import OmegaConfBaseException
+
+        try:
+            cfg = compose(argv)
+        except (HydraException, OmegaConfBaseException, ValueError) as exc:
+            print(f"error: {_one_line(exc)}", file=sys.stderr)
+            return 1
+    except ImportError as exc:  # pragma: no cover - broken install
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+    from crrl_mj.cli import fresh_dir
+    from crrl_mj.train.pipeline import Pipeline
+
+    run_dir = Path(cfg.resume) if cfg.resume else fresh_dir(Path(cfg.out) / cfg.task.name)
+    print(f"[crrl_mj.train] run folder: {run_dir}", flush=True)
+    code = Pipeline(cfg, run_dir, progress=cfg.progress).run()
+    print(f"[crrl_mj.train] outputs in {run_dir} (summary: {run_dir / 'summary.md'})")
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,2 @@
+# scenario: roundabout
+name: roundabout

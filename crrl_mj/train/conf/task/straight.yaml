@@ -1,0 +1,2 @@
+# scenario: straight
+name: straight

@@ -1,0 +1,2 @@
+# scenario: tjunction
+name: tjunction

@@ -1,0 +1,111 @@
+"""Typed configuration of ``python -m crrl_mj.train`` (Hydra structured config).
+
+The dataclasses are the schema registered in Hydra's ConfigStore, so a wrong type
+(``lr=abc``) or an unknown key (``episode=3``) fails at composition with Hydra's message;
+:func:`validate` adds the range checks. Every field's ``help`` is what ``--help`` prints.
+No torch / mujoco import here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+from crrl_mj.envs import ALL_SCENARIOS
+
+SELECTORS = ("causal", "heuristic")
+PRIORS = ("marginal", "BDeu")
+STAGE_NAMES = ("artifacts", "collect", "fit", "train")
+PRESETS = ("default", "paper", "smoke")
+
+
+@dataclass
+class TaskConfig:
+    name: str = field(default="tjunction", metadata={"help": "scenario (pick with task=straight|roundabout|tjunction)"})
+
+
+@dataclass
+class TrainConfig:
+    task: TaskConfig = field(default_factory=TaskConfig)
+    episodes: int = field(default=60, metadata={"help": "causal-training episodes of V2 (paper preset: 2000)"})
+    max_steps: int = field(default=500, metadata={"help": "control steps (50 ms) per episode (paper: 500)"})
+    worlds: int = field(default=2, metadata={"help": "parallel worlds (one process each)"})
+    seed: int = field(default=0, metadata={"help": "seed of every stage"})
+    lr: float = field(default=1e-4, metadata={"help": "PPO learning rate (paper: 1e-4)"})
+    action_std: float = field(default=0.6, metadata={"help": "fixed Gaussian action std in causal training (paper: 0.6)"})
+    mini_batches: int = field(default=4, metadata={"help": "PPO mini-batches per epoch (7 epochs per update)"})
+    selector: str = field(default="causal", metadata={"help": "recovery selection while training: causal (risk-ranked) | heuristic (cycling)"})
+    collect_episodes: int = field(default=6, metadata={"help": "episodes of logs for the causal model"})
+    collect_noise: float = field(default=0.3, metadata={"help": "std of the exploration noise on V2 while collecting"})
+    causal_prior: str = field(default="marginal", metadata={"help": "CPD prior: marginal | BDeu"})
+    fit_refine: bool = field(default=True, metadata={"help": "refine the expert DAG by constrained structure learning"})
+    fit_time_budget_s: float = field(default=60.0, metadata={"help": "time budget of the structure refinement, s"})
+    stages: list[str] = field(default_factory=lambda: list(STAGE_NAMES),
+                              metadata={"help": "stages to run, e.g. stages=[fit,train]: artifacts, collect, fit, train"})
+    out: str = field(default="runs/train", metadata={"help": "run folder root (a fresh folder is made; never overwritten)"})
+    resume: str = field(default="", metadata={"help": "existing run folder to continue in place (skips finished stages)"})
+    encoder: str = field(default="", metadata={"help": "frozen encoder file (default: crrl_mj/artifacts/encoder.pt)"})
+    pretrained: str = field(default="", metadata={"help": "pretrained driver checkpoint (default: crrl_mj/artifacts/driver.pt)"})
+    regenerate: bool = field(default=False, metadata={"help": "regenerate encoder + driver instead of using the shipped ones"})
+    regen_episodes: int = field(default=6, metadata={"help": "frame-collection episodes per scenario when regenerating"})
+    regen_vae_epochs: int = field(default=20, metadata={"help": "VAE epochs when regenerating"})
+    regen_ppo_iterations: int = field(default=20, metadata={"help": "PPO pretraining iterations when regenerating"})
+    npcs: int = field(default=30, metadata={"help": "NPC cars per world"})
+    pedestrians: int = field(default=10, metadata={"help": "pedestrians per world"})
+    log_images: bool = field(default=False, metadata={"help": "log segmentation frames (every 5th step) to MCAP"})
+    vectorization: str = field(default="async", metadata={"help": "async (processes) | sync (in-process)"})
+    progress: bool = field(default=True, metadata={"help": "show progress bars"})
+
+
+def validate(cfg: TrainConfig) -> None:
+    """Range and choice checks Hydra's type checks do not cover; ``ValueError`` on the first bad value."""
+    if cfg.task.name not in ALL_SCENARIOS:
+        raise ValueError(f"task={cfg.task.name!r} is not a scenario; valid: {', '.join(ALL_SCENARIOS)}")
+    for name in ("episodes", "max_steps", "worlds", "mini_batches", "collect_episodes"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name}={getattr(cfg, name)} must be >= 1")
+    for name in ("npcs", "pedestrians", "regen_episodes", "regen_vae_epochs", "regen_ppo_iterations"):
+        if getattr(cfg, name) < 0:
+            raise ValueError(f"{name}={getattr(cfg, name)} must be >= 0")
+    for name in ("lr", "action_std", "fit_time_budget_s"):
+        if not getattr(cfg, name) > 0:
+            raise ValueError(f"{name}={getattr(cfg, name)} must be > 0")
+    if cfg.collect_noise < 0:
+        raise ValueError(f"collect_noise={cfg.collect_noise} must be >= 0")
+    if cfg.selector not in SELECTORS:
+        raise ValueError(f"selector={cfg.selector!r}; valid: {', '.join(SELECTORS)}")
+    if cfg.causal_prior not in PRIORS:
+        raise ValueError(f"causal_prior={cfg.causal_prior!r}; valid: {', '.join(PRIORS)}")
+    if cfg.vectorization not in ("async", "sync"):
+        raise ValueError(f"vectorization={cfg.vectorization!r}; valid: async, sync")
+    bad = [s for s in cfg.stages if s not in STAGE_NAMES]
+    if bad or not cfg.stages:
+        raise ValueError(f"stages={list(cfg.stages)}: valid stages are {', '.join(STAGE_NAMES)}")
+    from pathlib import Path
+
+    for name in ("encoder", "pretrained"):
+        value = getattr(cfg, name)
+        if value and not Path(value).is_file():
+            raise ValueError(f"{name}={value!r}: no such file")
+    if cfg.resume and not Path(cfg.resume).is_dir():
+        raise ValueError(f"resume={cfg.resume!r}: no such run folder")
+
+
+def help_text() -> str:
+    """Every option with its default and meaning (the body of ``--help``)."""
+    lines = ["options (key=value, Hydra syntax):",
+             f"  {'task':<22} {'tjunction':<12} scenario: {' | '.join(ALL_SCENARIOS)}",
+             f"  {'preset':<22} {'default':<12} scale: default (~30 min on 2 cores) | paper (2,000 episodes) | smoke (seconds)"]
+    for f in fields(TrainConfig):
+        if f.name == "task":
+            continue
+        default = f.default_factory() if f.default_factory is not dataclass_missing() else f.default
+        if isinstance(default, list):
+            default = "[" + ",".join(default) + "]"
+        lines.append(f"  {f.name:<22} {str(default):<12} {f.metadata.get('help', '')}")
+    return "\n".join(lines)
+
+
+def dataclass_missing():
+    import dataclasses
+
+    return dataclasses.MISSING

@@ -1,0 +1,264 @@
+"""Pretraining of the PPO driver without recovery (SPEC 3 reward, SPEC 6 PPO, std 0.2 -> 0.05).
+
+    python -m crrl_mj.train.pretrain frames=data/frames.npz iterations=60 out=runs/pretrain
+
+Two phases, both recorded in the run folder:
+
+1. **Behaviour-cloning warm start** (optional, ``frames=``): the actor's mean is fitted to the
+   scripted lane follower's clean actions (``expert_action``) on the frames of
+   ``python -m crrl_mj.perception.collect``, seen through the frozen encoder. The data was
+   collected with perturbations, so it also shows how to steer back from off-lane states. This
+   replaces the paper's long PPO-from-scratch run, which does not fit a 2-core CPU; PPO then
+   trains on top of it with the paper's reward and hyperparameters.
+2. **PPO** on the driving task without recovery: SPEC 3 reward and terminations, both egos
+   learn with the shared policy (two samples per rendered world step), action std decaying
+   linearly 0.2 -> 0.05, the critic warmed up for ``critic_warmup`` iterations with the actor
+   held, checkpoints atomic and resumable (``resume=<run>/checkpoints/last.pt``).
+
+Outputs in a fresh folder (never overwritten): ``config.json`` (this config + git revision),
+``bc.json``, ``checkpoints/``, ``tensorboard/``, ``history.json``, ``driver.pt`` (the final
+actor + critic without optimizer state: what ``ship=true`` copies to
+``crrl_mj/artifacts/driver.pt``). Run ``--help`` for every key.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crrl_mj.cli import CliError, fresh_dir, parse_key_values, run_cli
+
+PRETRAIN_TERMINATIONS = ("collision", "lane", "stall", "overspeed")
+
+
+@dataclass
+class PretrainConfig:
+    out: str = field(default="runs/pretrain", metadata={"help": "run folder (a fresh one is made)"})
+    encoder: str = field(default="", metadata={"help": "frozen encoder file (default: the shipped one)"})
+    frames: str = field(default="", metadata={"help": "collect .npz for the behaviour-cloning warm start ('' = none)"})
+    bc_epochs: int = field(default=40, metadata={"help": "behaviour-cloning epochs (0 = skip)"})
+    bc_lr: float = field(default=1e-3, metadata={"help": "behaviour-cloning learning rate"})
+    iterations: int = field(default=60, metadata={"help": "PPO iterations (0 = behaviour cloning only)"})
+    steps_per_iteration: int = field(default=500, metadata={"help": "steps per world per PPO iteration (= episode limit)"})
+    scenarios: tuple[str, ...] = field(default=("straight", "roundabout"), metadata={"help": "one world per entry, comma-separated"})
+    learners: tuple[str, ...] = field(default=("v1", "v2"), metadata={"help": "egos that learn (the others are scripted)"})
+    std_start: float = field(default=0.2, metadata={"help": "action std at iteration 0"})
+    std_end: float = field(default=0.05, metadata={"help": "action std at the last iteration"})
+    lr: float = field(default=1e-4, metadata={"help": "PPO learning rate (paper: 1e-4)"})
+    critic_warmup: int = field(default=5, metadata={"help": "first iterations that update the critic only"})
+    mini_batches: int = field(default=4, metadata={"help": "PPO mini-batches per epoch"})
+    npcs: int = field(default=30, metadata={"help": "NPC cars per world"})
+    pedestrians: int = field(default=10, metadata={"help": "pedestrians per world"})
+    seed: int = field(default=0, metadata={"help": "seed of everything (worlds, episodes, torch)"})
+    resume: str = field(default="", metadata={"help": "checkpoint to resume from (e.g. <run>/checkpoints/last.pt)"})
+    vectorization: str = field(default="async", metadata={"help": "async (one process per world) | sync"})
+    ship: bool = field(default=False, metadata={"help": "copy the result to crrl_mj/artifacts/driver.pt"})
+
+    def __post_init__(self) -> None:
+        from crrl_mj.envs import ALL_SCENARIOS
+
+        for s in self.scenarios:
+            if s not in ALL_SCENARIOS:
+                raise CliError(f"scenarios: {s!r} is not a scenario; valid: {', '.join(ALL_SCENARIOS)}")
+        if not self.scenarios:
+            raise CliError("scenarios must name at least one world")
+        for v in self.learners:
+            if v not in ("v1", "v2"):
+                raise CliError(f"learners: {v!r} is not an ego; valid: v1, v2")
+        for name in ("bc_epochs", "iterations", "critic_warmup", "npcs", "pedestrians"):
+            if getattr(self, name) < 0:
+                raise CliError(f"{name}={getattr(self, name)} must be >= 0")
+        for name in ("steps_per_iteration", "mini_batches"):
+            if getattr(self, name) < 1:
+                raise CliError(f"{name}={getattr(self, name)} must be >= 1")
+        for name in ("std_start", "std_end", "lr", "bc_lr"):
+            if not getattr(self, name) > 0:
+                raise CliError(f"{name}={getattr(self, name)} must be > 0")
+        if self.vectorization not in ("async", "sync"):
+            raise CliError(f"vectorization={self.vectorization!r}; valid: async, sync")
+        if self.frames and not Path(self.frames).is_file():
+            raise CliError(f"frames={self.frames!r}: no such file (make one with python -m crrl_mj.perception.collect)")
+        if self.resume and not Path(self.resume).is_file():
+            raise CliError(f"resume={self.resume!r}: no such checkpoint")
+        if self.encoder and not Path(self.encoder).is_file():
+            raise CliError(f"encoder={self.encoder!r}: no such file")
+
+
+# ---------------------------------------------------------------------- behaviour cloning
+def load_bc_dataset(path: str | Path, encoder) -> dict[str, np.ndarray]:
+    """Frames .npz (``collect`` format) -> policy observations and expert actions."""
+    from crrl_mj.semantics import PALETTE
+
+    with np.load(path) as data:
+        missing = [k for k in ("classes", "nav", "expert_action") if k not in data.files]
+        if missing:
+            raise ValueError(f"{path}: lacks {missing} (not a crrl_mj.perception.collect file?)")
+        classes = data["classes"]
+        nav = data["nav"].astype(np.float32)
+        target = data["expert_action"].astype(np.float32)
+        episode = data["episode"] if "episode" in data.files else np.zeros(len(classes), int)
+    obs = np.empty((len(classes), 100), np.float32)
+    for start in range(0, len(classes), 512):
+        chunk = PALETTE[classes[start:start + 512]]
+        obs[start:start + len(chunk)] = encoder(chunk, nav[start:start + 512]).numpy()
+    return {"obs": obs, "target": target, "episode": np.asarray(episode)}
+
+
+def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, lr: float, seed: int,
+                    batch_size: int = 256) -> dict[str, Any]:
+    """Fit the actor's mean to the expert actions (MSE); set both normalisers from the data.
+
+    Held-out episodes (every 10th) measure the fit. Returns the loss history.
+    """
+    import torch
+
+    x = torch.from_numpy(data["obs"])
+    y = torch.from_numpy(data["target"])
+    held = (data["episode"] % 10) == 9
+    if held.all() or not held.any():
+        held = np.arange(len(x)) % 10 == 9
+    tr, va = torch.from_numpy(~held), torch.from_numpy(held)
+    with torch.no_grad():
+        mean, var = x[tr].mean(0, keepdim=True), x[tr].var(0, keepdim=True)
+        for model in (actor, critic):
+            norm = model.obs_normalizer
+            norm._mean.copy_(mean)
+            norm._var.copy_(var)
+            norm._std.copy_(var.sqrt())
+            norm.count.fill_(int(tr.sum()))
+    params = list(actor.mlp.parameters())
+    opt = torch.optim.Adam(params, lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    xt, yt = x[tr], y[tr]
+    history = []
+    for epoch in range(epochs):
+        perm = torch.randperm(len(xt), generator=gen)
+        total = 0.0
+        for i in range(0, len(xt), batch_size):
+            idx = perm[i:i + batch_size]
+            pred = actor.mlp(actor.obs_normalizer(xt[idx]))
+            loss = torch.nn.functional.mse_loss(pred, yt[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        with torch.no_grad():
+            pv = actor.mlp(actor.obs_normalizer(x[va]))
+            val = float(torch.nn.functional.mse_loss(pv, y[va]))
+            steer_mae = float((pv[:, 0] - y[va][:, 0]).abs().mean())
+        history.append({"epoch": epoch + 1, "train_mse": total / len(xt), "val_mse": val, "val_steer_mae": steer_mae})
+    return {"history": history, "n_train": int(tr.sum()), "n_val": int(va.sum())}
+
+
+# ---------------------------------------------------------------------- export
+def export_driver(checkpoint: str | Path, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    """Copy a checkpoint without optimizer / RNG state (small, for shipping)."""
+    import torch
+
+    from crrl_mj.train.trainer import atomic_torch_save
+
+    payload = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    payload.pop("optimizer_state_dict", None)
+    meta = dict(payload["crrl_mj"])
+    meta.pop("rng", None)
+    meta["exported_from"] = str(checkpoint)
+    meta["metadata"] = {**meta.get("metadata", {}), **(extra or {})}
+    payload["crrl_mj"] = meta
+    return atomic_torch_save(payload, Path(path))
+
+
+# ---------------------------------------------------------------------- main
+def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) -> dict[str, Any]:
+    """Both phases into the (existing, fresh) folder ``out``; returns a summary dict."""
+    import torch
+    from tqdm import tqdm
+
+    from crrl_mj.telemetry.writer import git_revision
+    from crrl_mj.train.artifacts import ARTIFACTS_DIR, DRIVER_FILE
+    from crrl_mj.train.policy import ObservationEncoder
+    from crrl_mj.train.signals import graceful_stop
+    from crrl_mj.train.trainer import StdSchedule, Trainer, default_train_cfg
+    from crrl_mj.train.vecenv import DrivingVecEnv
+
+    torch.set_num_threads(2)
+    t_start = time.perf_counter()
+    config = {"pretrain": asdict(cfg), "git_rev": git_revision()}
+    (out / "config.json").write_text(json.dumps(config, indent=2, default=list))
+    encoder = ObservationEncoder(cfg.encoder or None)
+    train_cfg = default_train_cfg(stage="pretrain", num_steps_per_env=cfg.steps_per_iteration,
+                                  num_mini_batches=cfg.mini_batches, learning_rate=cfg.lr, init_std=cfg.std_start)
+    env = DrivingVecEnv(list(cfg.scenarios), learners=tuple(cfg.learners), encoder=encoder, seed=cfg.seed,
+                        max_steps=cfg.steps_per_iteration, rollout_steps=cfg.steps_per_iteration,
+                        env_kwargs={"num_npcs": cfg.npcs, "num_pedestrians": cfg.pedestrians,
+                                    "terminate_on": PRETRAIN_TERMINATIONS, "reward": "pretrain"},
+                        vectorization=cfg.vectorization)
+    summary: dict[str, Any] = {"run_dir": str(out)}
+    try:
+        trainer = Trainer(env, train_cfg, out, seed=cfg.seed,
+                          std_schedule=StdSchedule(cfg.std_start, cfg.std_end, max(cfg.iterations - 1, 1)),
+                          critic_warmup=cfg.critic_warmup, metadata={"stage": "pretrain", "config": asdict(cfg)})
+        if cfg.resume:
+            trainer.load(cfg.resume)
+            print(f"resumed from {cfg.resume} at iteration {trainer.iteration}")
+        elif cfg.frames and cfg.bc_epochs > 0:
+            t0 = time.perf_counter()
+            data = load_bc_dataset(cfg.frames, encoder)
+            bc = behaviour_clone(trainer.actor, trainer.alg.critic, data, epochs=cfg.bc_epochs, lr=cfg.bc_lr,
+                                 seed=cfg.seed)
+            bc["seconds"] = time.perf_counter() - t0
+            bc["frames"] = cfg.frames
+            (out / "bc.json").write_text(json.dumps(bc, indent=2))
+            last = bc["history"][-1]
+            print(f"behaviour cloning: {bc['n_train']} frames, val mse {last['val_mse']:.4f}, "
+                  f"steer mae {last['val_steer_mae']:.3f} ({bc['seconds']:.0f} s)")
+            summary["bc"] = last
+        remaining = max(cfg.iterations - trainer.iteration, 0)
+        bar = tqdm(total=cfg.iterations, initial=trainer.iteration, desc="pretrain PPO", unit="it",
+                   disable=not progress)
+
+        def show(stats: dict[str, float]) -> None:
+            bar.update(1)
+            bar.set_postfix(r_step=f"{stats['mean_step_reward']:.3f}",
+                            ep_len=f"{stats.get('episode/length', float('nan')):.0f}",
+                            std=f"{stats['action_std']:.3f}", sps=f"{stats['env_steps_per_s']:.0f}")
+
+        with graceful_stop(trainer.request_stop) as stop:
+            trainer.learn(remaining, callback=show)
+        bar.close()
+        if trainer.iteration == 0 or not (out / "checkpoints" / "last.pt").is_file():
+            trainer.save_checkpoint()
+        trainer.write_json("history.json", trainer.history)
+        trainer.write_json("episodes.json", trainer.episodes)
+        trainer.close()
+        minutes = (time.perf_counter() - t_start) / 60
+        driver = export_driver(out / "checkpoints" / "last.pt", out / DRIVER_FILE,
+                               {"command": "python -m crrl_mj.train.pretrain", "wall_minutes": round(minutes, 1),
+                                "iterations": trainer.iteration})
+        summary.update(driver=str(driver), iterations=trainer.iteration, minutes=minutes,
+                       exit_code=stop.exit_code)
+        if cfg.ship and stop.exit_code == 0:
+            ARTIFACTS_DIR.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(driver, ARTIFACTS_DIR / DRIVER_FILE)
+            summary["shipped"] = str(ARTIFACTS_DIR / DRIVER_FILE)
+    finally:
+        env.close()
+    return summary
+
+
+def main(argv: list[str]) -> int:
+    cfg = parse_key_values(argv, PretrainConfig, prog="python -m crrl_mj.train.pretrain", doc=__doc__)
+    out = fresh_dir(cfg.out)
+    summary = run_pretraining(cfg, out)
+    print(f"pretrained driver: {summary['driver']} ({summary['iterations']} iterations, "
+          f"{summary['minutes']:.1f} min); run folder: {out}")
+    return int(summary.get("exit_code", 0))
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_cli(main))
