@@ -1,0 +1,100 @@
+"""``python -m crrl_mj.train``: bad input is refused before anything is written, and a short
+end-to-end run produces every artefact (checkpoint, MCAP with recovery events, causal model,
+training-curve plot, summary)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from crrl_mj.train.__main__ import main
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["task=highway"], "Available options in 'task'"),
+        (["episodez=3"], "no such option"),
+        (["lr=abc"], "could not be converted to Float"),
+        (["episodes=-4"], "episodes=-4 must be >= 1"),
+        (["selector=random"], "selector='random'"),
+        (["stages=[fit,bogus]"], "valid stages"),
+        (["preset=huge"], "Available options in 'preset'"),
+    ],
+)
+def test_bad_input_exits_1_and_writes_nothing(args, message, tmp_path, capsys):
+    out = tmp_path / "runs"
+    assert main([*args, f"out={out}"]) == 1
+    err = capsys.readouterr().err
+    assert message in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_help_lists_every_option(capsys):
+    from dataclasses import fields
+
+    from crrl_mj.train.config import TrainConfig
+
+    assert main(["--help"]) == 0
+    text = capsys.readouterr().out
+    for f in fields(TrainConfig):
+        assert f"  {f.name} " in text or f.name == "task"
+    assert "preset" in text and "tjunction" in text
+
+
+def _still_driver(encoder_file, tmp_path):
+    """A pretrained-driver checkpoint whose mean action is (0, 0): a car that never starts,
+    so the stall trigger (51 slow steps) must fire inside a 60-step episode."""
+    from crrl_mj.train.policy import ObservationEncoder
+    from crrl_mj.train.trainer import Trainer, default_train_cfg
+    from crrl_mj.train.vecenv import DrivingVecEnv
+
+    env = DrivingVecEnv("straight", encoder=ObservationEncoder(str(encoder_file)), max_steps=5, rollout_steps=5,
+                        env_kwargs={"num_npcs": 1, "num_pedestrians": 0}, vectorization="sync")
+    try:
+        trainer = Trainer(env, default_train_cfg(stage="pretrain", num_steps_per_env=5), None, tensorboard=False)
+        with torch.no_grad():
+            last = trainer.actor.mlp[-1]
+            last.weight.zero_()
+            last.bias.zero_()
+        return trainer.save_checkpoint(tmp_path / "still_driver.pt")
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_short_end_to_end_train(encoder_file, tmp_path):
+    driver = _still_driver(encoder_file, tmp_path)
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "crrl_mj.train", "task=straight", "preset=smoke", f"out={out}",
+           f"encoder={encoder_file}", f"pretrained={driver}", "action_std=0.01", "collect_noise=0.0",
+           "progress=false"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    run = out / "straight"
+    assert str(run) in proc.stdout
+    for name in ("config.json", "causal_model.pkl", "checkpoints/last.pt", "training_curve.png", "summary.md",
+                 "episodes.json"):
+        assert (run / name).is_file(), name
+    from crrl_mj.telemetry import reader
+
+    files = sorted((run / "train_logs").rglob("*.mcap"))
+    assert files
+    events = [r for f in files for r in reader.recovery_events(f).to_dict("records")]
+    starts = [e for e in events if e["event"] == "start" and e["vehicle"] == "v2"]
+    assert starts and all(e["trigger"] == "stalled" for e in starts)
+    assert any(e["event"] == "action" and e["risks"] for e in events)  # risk-ranked: scored candidates
+    episodes = json.loads((run / "episodes.json").read_text())
+    assert len(episodes) == 2 and all(e["recoveries_v2"] >= 1 for e in episodes)
+    # the checkpoint resumes: a second session with resume= continues to more episodes
+    proc = subprocess.run(cmd + [f"resume={run}", "episodes=3", "stages=[train]"], capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert len(json.loads((run / "episodes.json").read_text())) == 3
+    assert (run / "config.resume_1.json").is_file()
+
