@@ -214,18 +214,22 @@ class DrivingGymEnv(gym.Env):
         self._followers = [LaneFollower(lanes, v, target_speed_kmh=target_speed_kmh, perturb_prob=perturb_prob)
                            if d == "scripted" else None for v, d in zip(EGO_NAMES, self.drivers, strict=True)]
 
-        h, w = car.CAMERA_HEIGHT, car.CAMERA_WIDTH
-        spaces = {"nav": gym.spaces.Box(-np.inf, np.inf, (2, 5), np.float32)}
-        if self.camera:
-            spaces["segmentation"] = gym.spaces.Box(0, 255, (2, h, w, 3), np.uint8)
-        self.observation_space = gym.spaces.Dict(spaces)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (2, 2), np.float32)
+        self.observation_space, self.action_space = self.spaces(self.camera)
         self._obs: Mapping[str, Any] | None = None
         self._episode_seed = int(seed)
         self._episodes = 0
         self._steps = 0
         self._stats = self._new_stats()
         self._seed_streams(int(seed))
+
+    @staticmethod
+    def spaces(camera: bool = True) -> tuple[gym.spaces.Dict, gym.spaces.Box]:
+        """(observation_space, action_space) of an env with or without cameras."""
+        h, w = car.CAMERA_HEIGHT, car.CAMERA_WIDTH
+        spaces = {"nav": gym.spaces.Box(-np.inf, np.inf, (2, 5), np.float32)}
+        if camera:
+            spaces["segmentation"] = gym.spaces.Box(0, 255, (2, h, w, 3), np.uint8)
+        return gym.spaces.Dict(spaces), gym.spaces.Box(-1.0, 1.0, (2, 2), np.float32)
 
     # ------------------------------------------------------------------ seeding
     def _seed_streams(self, seed: int) -> None:

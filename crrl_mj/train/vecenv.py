@@ -52,7 +52,19 @@ def episode_seed(seed: int, iteration: int, world: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(iteration), int(world), 0x5EED]).generate_state(1)[0])
 
 
-def _make_world(kwargs: dict[str, Any]) -> gym.Env:
+class _SpacesOnly(gym.Env):
+    """What ``AsyncVectorEnv`` builds in the main process to read the spaces: no simulator,
+    no EGL context, no MCAP file (the real world is built once, in its worker)."""
+
+    def __init__(self, camera: bool) -> None:
+        self.observation_space, self.action_space = DrivingGymEnv.spaces(camera)
+
+
+def _make_world(kwargs: dict[str, Any], spaces_only_in_main: bool = False) -> gym.Env:
+    import multiprocessing
+
+    if spaces_only_in_main and multiprocessing.parent_process() is None:
+        return _SpacesOnly(bool(kwargs.get("camera", True)))
     import torch as _torch  # workers: leave the cores to the simulators
 
     _torch.set_num_threads(1)
@@ -141,12 +153,13 @@ class DrivingVecEnv(VecEnv):
                 meta = dict(kw.get("telemetry_metadata") or {})
                 meta.setdefault("world", w)
                 kw["telemetry_metadata"] = meta
-            fns.append(functools.partial(_make_world, kw))
+            fns.append(kw)
         if vectorization == "async" and self.num_worlds > 1:
-            self.vec = AsyncVectorEnv(fns, shared_memory=True, context="spawn",
-                                      autoreset_mode=AutoresetMode.SAME_STEP)
+            self.vec = AsyncVectorEnv([functools.partial(_make_world, kw, True) for kw in fns], shared_memory=True,
+                                      context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)
         else:
-            self.vec = SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+            self.vec = SyncVectorEnv([functools.partial(_make_world, kw) for kw in fns],
+                                     autoreset_mode=AutoresetMode.SAME_STEP)
         self._closed = False
         raw, _ = self.vec.reset(seed=self._seeds(0))
         self._obs_all = self._encode(raw)

@@ -1,0 +1,61 @@
+"""Pretraining: the behaviour-cloning warm start fits the expert, the CLI refuses bad input,
+and a tiny run writes a driver that DrivingPolicy loads."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from crrl_mj.train.policy import DrivingPolicy, build_actor
+from crrl_mj.train.pretrain import behaviour_clone, main
+from crrl_mj.train.trainer import default_train_cfg
+
+
+def test_behaviour_cloning_fits_a_learnable_expert():
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(2000, 100)).astype(np.float32) * 3.0 + 1.0
+    w = rng.normal(size=(100, 2)).astype(np.float32) / 10
+    target = np.tanh(obs @ w).astype(np.float32)
+    cfg = default_train_cfg(stage="pretrain")
+    actor, critic = build_actor(cfg), build_actor(cfg)
+    out = behaviour_clone(actor, critic, {"obs": obs, "target": target, "episode": np.arange(2000) // 20},
+                          epochs=15, lr=1e-3, seed=0)
+    hist = out["history"]
+    assert hist[-1]["val_mse"] < 0.2 * hist[0]["val_mse"]
+    # normalisers carry the data's statistics (so PPO starts from the same inputs)
+    assert torch.allclose(actor.obs_normalizer.mean, torch.from_numpy(obs.mean(0)), atol=0.3)
+
+
+def test_cli_rejects_bad_values(tmp_path, capsys):
+    from crrl_mj.cli import run_cli
+
+    for args, msg in ((["iterations=-1"], "iterations=-1"), (["scenarios=straight,moon"], "'moon'"),
+                      (["frames=/nope.npz"], "no such file"), (["lr=fast"], "expected float")):
+        assert run_cli(main, [*args, f"out={tmp_path / 'o'}"]) == 1
+        assert msg in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_tiny_pretraining_run_writes_a_loadable_driver(encoder_file, tmp_path):
+    from crrl_mj.cli import run_cli
+
+    rng = np.random.default_rng(0)
+    n = 40
+    frames = tmp_path / "frames.npz"
+    np.savez(frames, classes=rng.integers(0, 5, (n, 80, 160)).astype(np.uint8),
+             nav=rng.normal(size=(n, 5)).astype(np.float32), expert_action=rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+             episode=np.arange(n) // 4)
+    out = tmp_path / "pre"
+    code = run_cli(main, [f"out={out}", f"encoder={encoder_file}", f"frames={frames}", "bc_epochs=2", "iterations=2",
+                          "steps_per_iteration=10", "scenarios=straight", "npcs=1", "pedestrians=0",
+                          "vectorization=sync", "critic_warmup=1"])
+    assert code == 0
+    assert json.loads((out / "bc.json").read_text())["history"]
+    hist = json.loads((out / "history.json").read_text())
+    assert [round(h["action_std"], 6) for h in hist] == [0.2, 0.05]
+    policy = DrivingPolicy.load(out / "driver.pt")
+    assert "optimizer_state_dict" not in torch.load(out / "driver.pt", weights_only=False)
+    act = policy.act(np.zeros((2, 80, 160, 3), np.uint8), np.zeros((2, 5), np.float32))
+    assert act.shape == (2, 2)
