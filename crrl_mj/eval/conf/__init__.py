@@ -1,0 +1,1 @@
+"""Hydra config module of ``python -m crrl_mj.eval`` (``config.yaml``)."""

@@ -1,0 +1,240 @@
+"""Typed configuration of ``python -m crrl_mj.eval`` (Hydra structured config).
+
+:class:`EvalConfig` is the schema: Hydra rejects unknown keys and values of the wrong type;
+:func:`validate` adds the range and consistency checks (and checks that the checkpoint and
+risk-model files exist) before anything is written. Every field's ``help`` metadata feeds
+``--help``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import textwrap
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from crrl_mj.cli import CliError
+from crrl_mj.envs import ALL_SCENARIOS
+
+from .conditions import CONDITION_NAMES, CONDITIONS
+
+REWARD_MODES = ("causal", "pretrain")
+HOLM_FAMILIES = ("all", "comparison")
+
+
+def _help(text: str) -> dict[str, str]:
+    return {"help": text}
+
+
+@dataclass
+class EvalConfig:
+    """Every option of the four-condition evaluation; defaults follow the paper."""
+
+    conditions: list[str] = field(
+        default_factory=lambda: list(CONDITION_NAMES),
+        metadata=_help(
+            "ablation conditions to run, a list such as [A,D]: A pretrained/no recovery, "
+            "B pretrained + heuristic cycling, C causal-trained + heuristic cycling, "
+            "D causal-trained + causal risk-ranked"
+        ),
+    )
+    scenarios: list[str] = field(
+        default_factory=lambda: list(ALL_SCENARIOS),
+        metadata=_help(f"scenarios, a list from [{','.join(ALL_SCENARIOS)}]"),
+    )
+    episodes: int = field(default=20, metadata=_help("episodes per condition and scenario (>= 1)"))
+    max_steps: int = field(
+        default=500,
+        metadata=_help("control steps (50 ms) per episode (>= 1); episodes never end early"),
+    )
+    seed: int = field(
+        default=0,
+        metadata=_help(
+            "base seed (>= 0): world seed, and with the scenario it fixes the episode seeds, "
+            "the same for every condition (paired episodes start alike)"
+        ),
+    )
+    workers: int = field(
+        default=2,
+        metadata=_help("worker processes (>= 1; 0 runs the episodes in this process)"),
+    )
+    recovery_timeout: int = field(
+        default=30,
+        metadata=_help("recovery timeout in evaluation, recovery actions (>= 1; paper: 30)"),
+    )
+    pretrained: str | None = field(
+        default=None,
+        metadata=_help(
+            "pretrained driver checkpoint (V1, and V2 in A/B); default: the shipped one. In the "
+            "three model paths, {scenario} stands for each scenario's name (quote it for Hydra: "
+            "'causal_trained=\"runs/train/{scenario}/checkpoints/last.pt\"')"
+        ),
+    )
+    causal_trained: str | None = field(
+        default=None,
+        metadata=_help("causal-trained V2 checkpoint; required by conditions C and D"),
+    )
+    risk_model: str | None = field(
+        default=None,
+        metadata=_help(
+            "fitted crrl_mj.causal RiskModel (.pkl); required by condition D. When given, every "
+            "condition's env gets it, so the causal reward's shaping term is computed alike"
+        ),
+    )
+    out: str = field(
+        default="runs/eval",
+        metadata=_help("run folder; if it exists and is not empty, out_1, out_2, ... is used"),
+    )
+    reward: str = field(
+        default="causal",
+        metadata=_help(
+            "reward summed into the 'reward' metric: causal (SPEC 6, the paper's evaluation "
+            "reward) or pretrain (SPEC 3)"
+        ),
+    )
+    episodes_per_task: int = field(
+        default=0,
+        metadata=_help(
+            "split each condition x scenario into worker tasks of at most this many episodes "
+            "(one env and MCAP file each); 0: one task per condition x scenario"
+        ),
+    )
+    holm_family: str = field(
+        default="all",
+        metadata=_help(
+            "family of the Holm correction: all (every test of the statistics table) or "
+            "comparison (each pairwise comparison separately)"
+        ),
+    )
+    log_images: bool = field(
+        default=False, metadata=_help("also log V1/V2 segmentation frames to the MCAP files")
+    )
+    progress: bool = field(default=True, metadata=_help("show a tqdm progress bar over episodes"))
+
+
+OPTION_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(EvalConfig))
+
+
+def _check_choices(key: str, values: list[str], allowed: tuple[str, ...]) -> None:
+    if not values:
+        raise CliError(f"{key} is empty; choose from {list(allowed)}")
+    unknown = [v for v in values if v not in allowed]
+    if unknown:
+        raise CliError(f"{key}: unknown {unknown}; valid: {list(allowed)}")
+    duplicated = sorted({v for v in values if values.count(v) > 1})
+    if duplicated:
+        raise CliError(f"{key}: {duplicated} given more than once")
+
+
+SCENARIO_PLACEHOLDER = "{scenario}"
+"""In ``pretrained``/``causal_trained``/``risk_model``: replaced by each scenario's name, for
+models trained per scenario (``python -m crrl_mj.train task=...`` writes one run per task)."""
+
+
+def scenario_path(path: str | None, scenario: str) -> str | None:
+    """``path`` with :data:`SCENARIO_PLACEHOLDER` replaced by ``scenario`` (None stays None)."""
+    return None if path is None else str(path).replace(SCENARIO_PLACEHOLDER, scenario)
+
+
+def _check_file(key: str, path: str | None, needed_by: str, scenarios: list[str]) -> None:
+    if path is None or str(path).strip() == "":
+        raise CliError(f"{key}=PATH is required by {needed_by}")
+    for scenario in scenarios if SCENARIO_PLACEHOLDER in path else scenarios[:1]:
+        resolved = scenario_path(path, scenario)
+        if not Path(resolved).is_file():
+            which = f" (scenario {scenario})" if SCENARIO_PLACEHOLDER in path else ""
+            raise CliError(f"{key}={resolved}: no such file{which}")
+
+
+def validate(cfg: EvalConfig) -> EvalConfig:
+    """Range and consistency checks Hydra's schema cannot express; raises :class:`CliError`.
+
+    Also resolves ``pretrained`` to the shipped driver when not given. Nothing is written.
+    """
+    cfg.conditions = [str(c).upper() for c in cfg.conditions]
+    _check_choices("conditions", cfg.conditions, CONDITION_NAMES)
+    cfg.scenarios = [str(s) for s in cfg.scenarios]
+    _check_choices("scenarios", cfg.scenarios, ALL_SCENARIOS)
+    for key, minimum in (("episodes", 1), ("max_steps", 1), ("recovery_timeout", 1),
+                         ("seed", 0), ("workers", 0), ("episodes_per_task", 0)):
+        value = getattr(cfg, key)
+        if value < minimum:
+            raise CliError(f"{key}={value}: must be >= {minimum}")
+    if cfg.reward not in REWARD_MODES:
+        raise CliError(f"reward={cfg.reward!r}: valid: {list(REWARD_MODES)}")
+    if cfg.holm_family not in HOLM_FAMILIES:
+        raise CliError(f"holm_family={cfg.holm_family!r}: valid: {list(HOLM_FAMILIES)}")
+    if not str(cfg.out).strip():
+        raise CliError("out is empty; give a run folder")
+    out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"out={cfg.out}: exists and is not a folder")
+
+    # V1 drives the pretrained policy in every condition, so it is always needed.
+    if cfg.pretrained is None:
+        cfg.pretrained = str(default_pretrained_path())
+    _check_file("pretrained", cfg.pretrained, "every condition (V1 drives it)", cfg.scenarios)
+    causal = [c for c in cfg.conditions if CONDITIONS[c].policy == "causal_trained"]
+    if causal:
+        _check_file("causal_trained", cfg.causal_trained, f"condition(s) {', '.join(causal)}",
+                    cfg.scenarios)
+    risk = [c for c in cfg.conditions if CONDITIONS[c].needs_risk_model]
+    if risk:
+        _check_file("risk_model", cfg.risk_model, f"condition(s) {', '.join(risk)}",
+                    cfg.scenarios)
+    elif cfg.risk_model:  # optional elsewhere (reward shaping), but then it must exist
+        _check_file("risk_model", cfg.risk_model, "", cfg.scenarios)
+    if cfg.causal_trained and not causal:  # not used, but a typo should not go unnoticed
+        _check_file("causal_trained", cfg.causal_trained, "", cfg.scenarios)
+    return cfg
+
+
+def default_pretrained_path() -> Path:
+    """The shipped pretrained driver checkpoint (``crrl_mj.train.artifacts``)."""
+    try:
+        from crrl_mj.train.artifacts import shipped_driver_path
+
+        return Path(shipped_driver_path())
+    except (ImportError, OSError) as exc:
+        raise CliError(f"{exc} (or give pretrained=PATH)") from None
+
+
+def help_text() -> str:
+    """The ``--help`` page: usage, every option with its default, examples."""
+    lines = [
+        "usage: python -m crrl_mj.eval [key=value ...]",
+        "",
+        "Four-condition ablation (paper, section 'Four-Condition Ablation'): per condition and",
+        "scenario, episodes of V1 (pretrained, no recovery) and V2 (the condition's policy and",
+        "recovery); every step goes to MCAP, the per-episode metrics are computed from the MCAP",
+        "files, then the paper's tables, plots, statistics and report.md go to the run folder.",
+        "Metrics are V2's; V1's are kept in episodes.csv (vehicle=v1) for reference.",
+        "",
+        "options:",
+    ]
+    for f in dataclasses.fields(EvalConfig):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if isinstance(default, list):
+            default = "[" + ",".join(default) + "]"
+        elif default is None:
+            default = "null"
+        elif isinstance(default, bool):
+            default = str(default).lower()
+        lines.append(f"  {f.name}={default}")
+        lines += textwrap.wrap(f.metadata.get("help", ""), width=94, initial_indent="      ",
+                               subsequent_indent="      ", break_on_hyphens=False)
+    lines += [
+        "",
+        "examples:",
+        "  python -m crrl_mj.eval conditions=[A,B] episodes=5",
+        "  python -m crrl_mj.eval causal_trained=runs/train/tjunction/checkpoints/last.pt \\",
+        "      risk_model=runs/train/tjunction/causal_model.pkl scenarios=[tjunction]",
+        "  python -m crrl_mj.eval 'causal_trained=\"runs/train/{scenario}/checkpoints/last.pt\"' \\",
+        "      'risk_model=\"runs/train/{scenario}/causal_model.pkl\"'",
+        "  python -m crrl_mj.eval pretrained=my_driver.pt causal_trained=v2.pt risk_model=m.pkl "
+        "out=runs/eval_mine",
+        "",
+        "Lists use Hydra syntax: key=[a,b]. Hydra flags: --cfg job (print the config), "
+        "--hydra-help.",
+    ]
+    return "\n".join(lines)

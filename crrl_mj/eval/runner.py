@@ -1,0 +1,423 @@
+"""Runs the ablation's episodes in worker processes, then reads the metrics from MCAP.
+
+Work is split into :class:`EpisodeTask` s: by default one per (condition, scenario), or
+chunks of ``episodes_per_task`` episodes. A task builds one ``DrivingGymEnv`` (V1 without
+recovery, V2 with the condition's recovery mode, no terminations, telemetry to one MCAP
+file) and the two frozen policies (V1 pretrained; V2 pretrained for A/B, causal-trained for
+C/D), plays its episodes with deterministic actions, closes the file and reads the per-episode
+metrics back from it (:func:`crrl_mj.eval.metrics.episode_metrics`). Tasks run in a
+``spawn`` process pool (``workers`` processes, one torch/BLAS thread each); ``workers=0``
+runs them in this process.
+
+Pairing: episode *k* of scenario *s* gets the seed ``episode_seeds(seed, s)[k]`` in every
+condition and the world seed is ``seed`` everywhere, so ``reset(seed=...)`` starts paired
+episodes alike (what differs afterwards is the policy and the recovery).
+
+The environment and the policy loader are injectable (``env_factory(task)`` and
+``policy_loader(path)``, picklable top-level callables) so the runner can be tested with
+small fakes; the defaults use ``crrl_mj.train.gym_env.DrivingGymEnv`` and
+``crrl_mj.train.policy.DrivingPolicy``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import time
+import traceback
+import zlib
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from crrl_mj.cli import fresh_dir
+
+from .conditions import CONDITIONS, V1_RECOVERY
+from .config import EvalConfig, scenario_path
+from .errors import EvalError
+from .metrics import episode_metrics
+
+EnvFactory = Callable[["EpisodeTask"], Any]
+PolicyLoader = Callable[[str], Any]
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One worker job: some episodes of one condition in one scenario, one MCAP file."""
+
+    index: int
+    condition: str
+    scenario: str
+    part: int
+    episode_ids: tuple[int, ...]
+    """Episode indices within the (condition, scenario) cell, shared across conditions."""
+    episode_seeds: tuple[int, ...]
+    mcap_path: str
+    world_seed: int
+    max_steps: int
+    policies: tuple[str, str]
+    """Checkpoint paths for (V1, V2)."""
+    recovery: tuple[str, str]
+    """Recovery modes for (V1, V2)."""
+    risk_model: str | None
+    recovery_timeout: int
+    reward: str
+    log_images: bool
+
+    @property
+    def label(self) -> str:
+        return f"{self.condition}/{self.scenario}" + (f" part {self.part}" if self.part else "")
+
+    def metadata(self) -> dict[str, Any]:
+        """Extra MCAP run metadata: what this file is within the evaluation."""
+        return {
+            "eval": json.dumps({
+                "condition": self.condition, "scenario": self.scenario, "part": self.part,
+                "episode_ids": list(self.episode_ids), "episode_seeds": list(self.episode_seeds),
+                "policies": list(self.policies), "recovery": list(self.recovery),
+                "risk_model": self.risk_model, "recovery_timeout": self.recovery_timeout,
+                "reward": self.reward,
+            }),
+        }
+
+
+@dataclass
+class EvalResult:
+    """What :func:`run_evaluation` produced."""
+
+    run_dir: Path
+    report_path: Path
+    episodes: pd.DataFrame
+    timing: dict[str, float]
+
+
+def episode_seeds(seed: int, scenario: str, episodes: int) -> list[int]:
+    """Per-episode reset seeds of a scenario: the same in every condition.
+
+    A prefix property holds: the first k seeds do not depend on ``episodes``, so a short run
+    replays the first episodes of a long one.
+    """
+    sequence = np.random.SeedSequence([int(seed), zlib.crc32(scenario.encode())])
+    return [int(s) for s in sequence.generate_state(int(episodes), dtype=np.uint32)]
+
+
+def plan_tasks(cfg: EvalConfig, run_dir: str | Path) -> list[EpisodeTask]:
+    """The worker tasks of a validated config, MCAP files under ``run_dir/mcap``."""
+    mcap_dir = Path(run_dir) / "mcap"
+    chunk = cfg.episodes_per_task or cfg.episodes
+    tasks: list[EpisodeTask] = []
+    for scenario in cfg.scenarios:
+        seeds = episode_seeds(cfg.seed, scenario, cfg.episodes)
+        pretrained = scenario_path(cfg.pretrained, scenario)
+        risk_model = scenario_path(cfg.risk_model, scenario) if cfg.risk_model else None
+        for condition_name in cfg.conditions:
+            condition = CONDITIONS[condition_name]
+            v2_policy = (pretrained if condition.policy == "pretrained"
+                         else scenario_path(cfg.causal_trained, scenario))
+            parts = range(0, cfg.episodes, chunk)
+            for part, start in enumerate(parts):
+                ids = tuple(range(start, min(start + chunk, cfg.episodes)))
+                suffix = f"_part{part}" if len(parts) > 1 else ""
+                tasks.append(EpisodeTask(
+                    index=len(tasks),
+                    condition=condition_name,
+                    scenario=scenario,
+                    part=part if len(parts) > 1 else 0,
+                    episode_ids=ids,
+                    episode_seeds=tuple(seeds[i] for i in ids),
+                    mcap_path=str(mcap_dir / f"{condition_name}_{scenario}{suffix}.mcap"),
+                    world_seed=int(cfg.seed),
+                    max_steps=int(cfg.max_steps),
+                    policies=(str(pretrained), str(v2_policy)),
+                    recovery=(V1_RECOVERY, condition.recovery),
+                    # Given to every condition when configured, so that the causal reward's
+                    # shaping term is computed the same way wherever a recovery runs.
+                    risk_model=risk_model,
+                    recovery_timeout=int(cfg.recovery_timeout),
+                    reward=cfg.reward,
+                    log_images=bool(cfg.log_images),
+                ))
+    return tasks
+
+
+# ------------------------------------------------------------------ defaults (real env/policy)
+def make_env(task: EpisodeTask) -> Any:
+    """The evaluation ``DrivingGymEnv`` of a task (no terminations, MCAP telemetry)."""
+    from crrl_mj.train.gym_env import DrivingGymEnv
+    from crrl_mj.train.recovery import RecoveryConfig
+
+    return DrivingGymEnv(
+        scenario=task.scenario,
+        seed=task.world_seed,
+        max_steps=task.max_steps,
+        recovery=task.recovery,
+        risk_model=task.risk_model,
+        recovery_config=RecoveryConfig(timeout_steps=task.recovery_timeout),
+        reward=task.reward,
+        terminate_on=(),
+        telemetry=task.mcap_path,
+        telemetry_metadata=task.metadata(),
+        log_images=task.log_images,
+    )
+
+
+def load_policy(path: str) -> Any:
+    """A frozen ``DrivingPolicy`` (one torch thread: the workers are the parallelism)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from crrl_mj.train.policy import DrivingPolicy
+
+    return DrivingPolicy.load(path)
+
+
+# ------------------------------------------------------------------ one task
+_POLICY_CACHE: dict[tuple[Any, str], Any] = {}
+
+
+def _policy(loader: PolicyLoader, path: str) -> Any:
+    key = (loader, str(Path(path).resolve()))
+    if key not in _POLICY_CACHE:
+        _POLICY_CACHE[key] = loader(path)
+    return _POLICY_CACHE[key]
+
+
+def _act(v1_policy: Any, v2_policy: Any, obs: dict[str, np.ndarray]) -> np.ndarray:
+    seg, nav = obs.get("segmentation"), obs["nav"]
+    if v1_policy is v2_policy:  # one batched call for both cars
+        return np.asarray(v1_policy.act(seg, nav), dtype=np.float64).reshape(2, 2)
+    a1 = v1_policy.act(None if seg is None else seg[:1], nav[:1])
+    a2 = v2_policy.act(None if seg is None else seg[1:], nav[1:])
+    return np.concatenate([np.asarray(a1, np.float64).reshape(1, 2),
+                           np.asarray(a2, np.float64).reshape(1, 2)])
+
+
+def run_task(
+    task: EpisodeTask,
+    env_factory: EnvFactory | None = None,
+    policy_loader: PolicyLoader | None = None,
+    on_episode: Callable[[int], None] | None = None,
+) -> pd.DataFrame:
+    """Play a task's episodes, then return their metrics as read from its MCAP file.
+
+    Columns: ``condition, scenario, episode, seed, vehicle, mcap, local_episode`` and the
+    metric columns. Raises EvalError if the file does not hold the task's episodes.
+    """
+    env_factory = env_factory or make_env
+    policy_loader = policy_loader or load_policy
+    start = time.perf_counter()
+    v1_policy = _policy(policy_loader, task.policies[0])
+    v2_policy = _policy(policy_loader, task.policies[1])
+    env = env_factory(task)
+    steps = 0
+    try:
+        for seed in task.episode_seeds:
+            obs, _ = env.reset(seed=int(seed))
+            for _ in range(task.max_steps):
+                obs, _, terminated, truncated, _ = env.step(_act(v1_policy, v2_policy, obs))
+                steps += 1
+                if terminated or truncated:
+                    break
+            if on_episode is not None:
+                on_episode(steps)
+    finally:
+        env.close()
+    run_s = time.perf_counter() - start
+    return _task_metrics(task, run_s, steps)
+
+
+def _task_metrics(task: EpisodeTask, run_s: float, steps: int) -> pd.DataFrame:
+    metrics = episode_metrics(task.mcap_path)
+    local = sorted(metrics["episode"].unique())
+    if local != list(range(len(task.episode_ids))):
+        raise EvalError(
+            f"{task.mcap_path}: holds episodes {local}, expected 0-{len(task.episode_ids) - 1}"
+        )
+    metrics = metrics.rename(columns={"episode": "local_episode"})
+    metrics.insert(0, "episode", [task.episode_ids[i] for i in metrics["local_episode"]])
+    metrics.insert(0, "scenario", task.scenario)
+    metrics.insert(0, "condition", task.condition)
+    metrics.insert(3, "seed", [task.episode_seeds[i] for i in metrics["local_episode"]])
+    metrics["mcap"] = task.mcap_path
+    metrics.attrs["run_s"] = run_s
+    metrics.attrs["steps"] = steps
+    return metrics
+
+
+# ------------------------------------------------------------------ the process pool
+_PROGRESS_QUEUE: Any = None
+
+
+def _init_worker(queue: Any) -> None:
+    global _PROGRESS_QUEUE
+    _PROGRESS_QUEUE = queue
+    # One thread per library and process: the processes are the parallelism. LP_NUM_THREADS
+    # is Mesa llvmpipe's render thread count (software EGL); several workers each spawning
+    # one thread per core would oversubscribe the CPU. Set before mujoco/EGL load (the
+    # worker has imported neither yet); an explicit user setting of LP_NUM_THREADS wins.
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = "1"
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+def _worker_run(task: EpisodeTask, env_factory: EnvFactory, policy_loader: PolicyLoader
+                ) -> dict[str, Any]:
+    def report(_steps: int) -> None:
+        if _PROGRESS_QUEUE is not None:
+            _PROGRESS_QUEUE.put(task.index)
+
+    try:
+        metrics = run_task(task, env_factory, policy_loader, on_episode=report)
+        return {"metrics": metrics, "run_s": metrics.attrs["run_s"], "steps": metrics.attrs["steps"]}
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent as one line + log
+        return {"error": f"{type(exc).__name__}: {exc}".splitlines()[0],
+                "traceback": traceback.format_exc()}
+
+
+def _drain(queue: Any, bar: Any) -> None:
+    import queue as queue_module
+
+    while True:
+        try:
+            queue.get_nowait()
+        except (queue_module.Empty, OSError, EOFError):
+            return
+        bar.update(1)
+
+
+def execute_tasks(
+    tasks: Sequence[EpisodeTask],
+    workers: int,
+    *,
+    env_factory: EnvFactory | None = None,
+    policy_loader: PolicyLoader | None = None,
+    progress: bool = True,
+    error_log: str | Path | None = None,
+) -> list[dict[str, Any]]:
+    """Run every task; results in task order. One failed task stops the run (EvalError).
+
+    ``workers=0`` runs in this process; otherwise a ``spawn`` pool of
+    ``min(workers, len(tasks))`` processes. ``None`` factories mean :func:`make_env` and
+    :func:`load_policy`.
+    """
+    from tqdm.auto import tqdm
+
+    env_factory = env_factory or make_env
+    policy_loader = policy_loader or load_policy
+    total = sum(len(t.episode_ids) for t in tasks)
+    results: list[dict[str, Any] | None] = [None] * len(tasks)
+    with tqdm(total=total, unit="episode", desc="evaluation", disable=not progress,
+              dynamic_ncols=True) as bar:
+        if workers == 0:
+            for task in tasks:
+                results[task.index] = _worker_run_inline(task, env_factory, policy_loader, bar)
+                _raise_if_failed(task, results[task.index], error_log)
+            return results  # type: ignore[return-value]
+        ctx = mp.get_context("spawn")
+        queue = ctx.Queue()
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx,
+                                   initializer=_init_worker, initargs=(queue,))
+        try:
+            futures = {pool.submit(_worker_run, t, env_factory, policy_loader): t for t in tasks}
+            pending = set(futures)
+            while pending:
+                done, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
+                _drain(queue, bar)
+                for future in done:
+                    task = futures[future]
+                    try:
+                        result = future.result()
+                    except Exception as exc:  # noqa: BLE001 - e.g. a worker killed by the OS
+                        result = {"error": f"worker process failed: {type(exc).__name__}: {exc}",
+                                  "traceback": traceback.format_exc()}
+                    results[task.index] = result
+                    _raise_if_failed(task, result, error_log)
+            _drain(queue, bar)
+            bar.update(total - bar.n)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
+        queue.close()
+    return results  # type: ignore[return-value]
+
+
+def _worker_run_inline(task, env_factory, policy_loader, bar) -> dict[str, Any]:
+    try:
+        metrics = run_task(task, env_factory, policy_loader, on_episode=lambda _s: bar.update(1))
+        return {"metrics": metrics, "run_s": metrics.attrs["run_s"], "steps": metrics.attrs["steps"]}
+    except Exception as exc:  # noqa: BLE001 - same reporting as the pool path
+        return {"error": f"{type(exc).__name__}: {exc}".splitlines()[0],
+                "traceback": traceback.format_exc()}
+
+
+def _raise_if_failed(task: EpisodeTask, result: dict[str, Any], error_log) -> None:
+    if "error" not in result:
+        return
+    where = ""
+    if error_log is not None:
+        Path(error_log).write_text(f"task {task.label}\n{result.get('traceback', '')}")
+        where = f" (traceback in {error_log})"
+    raise EvalError(f"{task.label}: {result['error']}{where}")
+
+
+# ------------------------------------------------------------------ the whole evaluation
+def run_evaluation(
+    cfg: EvalConfig,
+    *,
+    env_factory: EnvFactory | None = None,
+    policy_loader: PolicyLoader | None = None,
+    versions_used: dict[str, str] | None = None,
+) -> EvalResult:
+    """Run a validated config end to end: episodes -> MCAP -> metrics -> report.
+
+    The run folder is ``fresh_dir(cfg.out)`` (never an existing, non-empty folder).
+    """
+    from omegaconf import OmegaConf
+
+    from .report import build_report
+
+    total_start = time.perf_counter()
+    run_dir = fresh_dir(cfg.out)
+    config = dataclasses.asdict(cfg)
+    config["out"] = str(run_dir)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(config)))
+    tasks = plan_tasks(cfg, run_dir)
+    (run_dir / "mcap").mkdir(exist_ok=True)
+
+    start = time.perf_counter()
+    results = execute_tasks(tasks, cfg.workers, env_factory=env_factory,
+                            policy_loader=policy_loader, progress=cfg.progress,
+                            error_log=run_dir / "error.log")
+    episodes_s = time.perf_counter() - start
+
+    episodes = pd.concat([r["metrics"] for r in results], ignore_index=True)
+    episodes["mcap"] = [os.path.relpath(p, run_dir) for p in episodes["mcap"]]
+    episodes = episodes.sort_values(["condition", "scenario", "episode", "vehicle"],
+                                    kind="stable").reset_index(drop=True)
+    episodes.to_csv(run_dir / "episodes.csv", index=False)
+
+    n_episodes = sum(len(t.episode_ids) for t in tasks)
+    n_steps = int(sum(r["steps"] for r in results))
+    timing = {
+        "episodes": n_episodes,
+        "control_steps": n_steps,
+        "workers": cfg.workers,
+        "tasks": len(tasks),
+        "episodes_wall_s": episodes_s,
+        "episodes_per_s": n_episodes / episodes_s if episodes_s > 0 else float("nan"),
+        "steps_per_s": n_steps / episodes_s if episodes_s > 0 else float("nan"),
+        "task_busy_s": float(sum(r["run_s"] for r in results)),
+    }
+    report = build_report(run_dir, episodes, config=config, versions_used=versions_used,
+                          timing=timing, holm_family=cfg.holm_family)
+    timing["total_wall_s"] = time.perf_counter() - total_start
+    (run_dir / "timing.json").write_text(json.dumps(timing, indent=2))
+    return EvalResult(run_dir, report.report_path, episodes, timing)

@@ -1,0 +1,147 @@
+"""Per-episode metrics from a hand-made MCAP log with known stalls, off-road steps, distance,
+collisions and recoveries (logged through the real TelemetryWrapper)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from eval_fakes import ScriptedEnv, VehicleScript
+
+from crrl_mj.eval.metrics import METRIC_COLUMNS, episode_metrics
+from crrl_mj.telemetry import TelemetryFileError, TelemetryWrapper
+
+T0 = 10  # steps of episode 0
+T1 = 4  # steps of episode 1
+
+
+def _episode0_v2() -> VehicleScript:
+    speeds = [0.0, 0.2, 0.4, 3.0, 6.0, 6.0, 0.1, 0.0, 6.0, 6.0, 6.0]
+    xy = [(3.0 * t, 4.0 * t) for t in range(6)]  # 5 m per step
+    xy += [(200.0 + 3.0 * (t - 6), 4.0 * (t - 6)) for t in range(6, T0 + 1)]  # respawn at row 6
+    return VehicleScript(
+        speed_kmh=speeds,
+        xy=xy,
+        off_road=[t in (3, 4, 5) for t in range(T0 + 1)],
+        collision=[t in (2, 3, 7) for t in range(T0 + 1)],
+        reward=[0.5 * t for t in range(1, T0 + 1)],
+        respawned=[t == 6 for t in range(T0 + 1)],
+    )
+
+
+def _constant(steps: int, speed: float, dx: float, reward: float) -> VehicleScript:
+    return VehicleScript(
+        speed_kmh=[speed] * (steps + 1),
+        xy=[(dx * t, 1.0) for t in range(steps + 1)],
+        off_road=[False] * (steps + 1),
+        collision=[False] * (steps + 1),
+        reward=[reward] * steps,
+    )
+
+
+RECOVERY_SCHEDULE = {
+    # step about to be taken -> events logged before it (as the arbiter does)
+    2: [{"event": "start", "trigger": "stalled"}, {"event": "action"}],
+    3: [{"event": "action"}],
+    4: [{"event": "action"}],
+    5: [{"event": "end", "outcome": "success", "duration_steps": 3}],
+    6: [{"event": "start", "trigger": "off_road"}, {"event": "action"}],
+    7: [{"event": "action"}],
+    8: [{"event": "action"}],
+    9: [{"event": "action"}],
+    10: [{"event": "end", "outcome": "timeout", "duration_steps": 4},
+         {"event": "start", "trigger": "collision"}, {"event": "action"}],
+}
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("metrics") / "handmade.mcap"
+    scripts = [
+        {"v1": _constant(T0, 8.0, 2.0, 1.0), "v2": _episode0_v2()},
+        {"v1": _constant(T1, 8.0, 2.0, 1.0), "v2": _constant(T1, 10.0, 1.0, 1.5)},
+    ]
+    env = TelemetryWrapper(ScriptedEnv(scripts), path,
+                           {"scenario": "straight", "seed": 0, "step_limit": T0}, log_images=False)
+    action = np.zeros((2, 2))
+    env.reset()
+    for step in range(1, T0 + 1):
+        for event in RECOVERY_SCHEDULE.get(step, []):
+            env.log_recovery_event("v2", {"pool": [], "candidates": [], "risks": [], "chosen": None,
+                                          "outcome": None, "duration_steps": None, **event})
+        if any(e["event"] == "action" for e in RECOVERY_SCHEDULE.get(step, [])):
+            env.annotate("v2", {"recovering": True})
+        env.step(action)
+    # the recovery still running is closed as interrupted at the next reset (no outcome)
+    env.log_recovery_event("v2", {"event": "end", "outcome": None, "duration_steps": 1})
+    env.reset()
+    for _ in range(T1):
+        env.step(action)
+    env.close()
+    return path
+
+
+def _row(metrics, episode: int, vehicle: str):
+    row = metrics[(metrics["episode"] == episode) & (metrics["vehicle"] == vehicle)]
+    assert len(row) == 1
+    return row.iloc[0]
+
+
+def test_columns_and_rows(log: Path) -> None:
+    metrics = episode_metrics(log)
+    assert list(metrics.columns) == list(METRIC_COLUMNS)
+    assert sorted(zip(metrics["episode"], metrics["vehicle"], strict=True)) == [
+        (0, "v1"), (0, "v2"), (1, "v1"), (1, "v2")]
+
+
+def test_driving_metrics_match_the_script(log: Path) -> None:
+    r = _row(episode_metrics(log), 0, "v2")
+    assert r["steps"] == T0
+    assert r["stalled_pct"] == pytest.approx(40.0)  # 0.2, 0.4, 0.1, 0.0 km/h of 10 steps
+    assert r["off_road_pct"] == pytest.approx(30.0)
+    assert r["distance_m"] == pytest.approx(45.0)  # 5 + 4 segments of 5 m; the respawn jump is not driven
+    assert r["reward"] == pytest.approx(27.5)
+    assert r["mean_speed_kmh"] == pytest.approx(3.37)
+    assert r["collisions"] == 2  # rows 2-3 are one contact, row 7 another
+    assert r["collision_steps"] == 3
+
+
+def test_recovery_metrics_match_the_events(log: Path) -> None:
+    r = _row(episode_metrics(log), 0, "v2")
+    assert r["recoveries"] == 3
+    assert r["successful_recoveries"] == 1
+    assert r["timeouts"] == 1
+    assert r["interrupted"] == 1
+    assert r["success_rate_pct"] == pytest.approx(100.0 / 3.0)
+    assert r["recovery_actions"] == 8
+    assert r["recovering_steps"] == 8
+    assert r["mean_recovery_duration"] == pytest.approx(3.5)  # finished ones: 3 and 4
+    assert not r["zero_recovery"]
+
+
+def test_zero_recovery_episode(log: Path) -> None:
+    r = _row(episode_metrics(log), 1, "v2")
+    assert r["steps"] == T1
+    assert r["distance_m"] == pytest.approx(4.0)
+    assert r["stalled_pct"] == 0.0 and r["off_road_pct"] == 0.0
+    assert r["reward"] == pytest.approx(1.5 * T1)
+    assert r["recoveries"] == 0 and r["zero_recovery"]
+    assert math.isnan(r["success_rate_pct"]) and math.isnan(r["mean_recovery_duration"])
+
+
+def test_v1_is_measured_separately(log: Path) -> None:
+    r = _row(episode_metrics(log, vehicles=["v1"]), 0, "v1")
+    assert r["distance_m"] == pytest.approx(2.0 * T0)
+    assert r["mean_speed_kmh"] == pytest.approx(8.0)
+    assert r["recoveries"] == 0 and r["collisions"] == 0
+
+
+def test_unreadable_file_is_one_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(TelemetryFileError, match="no such file"):
+        episode_metrics(tmp_path / "missing.mcap")
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(TelemetryFileError, match="not an MCAP file"):
+        episode_metrics(bad)
