@@ -43,6 +43,7 @@ class ObservationEncoder:
         if encoder.latent_dim != LATENT_DIM:
             raise ValueError(f"encoder latent_dim is {encoder.latent_dim}, the policy expects {LATENT_DIM}")
         self.encoder = encoder
+        self.fused = fuse_encoder(encoder.module)
 
     @property
     def path(self) -> Path | None:
@@ -50,12 +51,47 @@ class ObservationEncoder:
 
     def __call__(self, segmentation: np.ndarray, nav: np.ndarray) -> torch.Tensor:
         """(B, 80, 160, 3) uint8 and (B, 5) -> (B, 100) float32 tensor."""
-        seg = np.asarray(segmentation)
+        seg = np.ascontiguousarray(segmentation)
         nav = np.asarray(nav, dtype=np.float32)
+        if seg.ndim != 4 or seg.shape[1:] != (80, 160, 3) or seg.dtype != np.uint8:
+            raise ValueError(f"segmentation must be (B, 80, 160, 3) uint8, got {seg.shape} {seg.dtype}")
         if seg.shape[0] != nav.shape[0] or nav.shape[1:] != (NAV_DIM,):
             raise ValueError(f"segmentation {seg.shape} and nav {nav.shape} must be (B, 80, 160, 3) and (B, 5)")
-        latent = self.encoder.encode(np.ascontiguousarray(seg), batch_size=64)
-        return torch.from_numpy(np.concatenate([latent, nav], axis=1))
+        with torch.inference_mode():
+            x = torch.from_numpy(seg).permute(0, 3, 1, 2).float()
+            latent = self.fused(x)
+        return torch.cat([latent, torch.from_numpy(nav)], dim=1)
+
+
+def fuse_encoder(encoder: torch.nn.Module) -> torch.nn.Module:
+    """Inference copy of a frozen :class:`~crrl_mj.perception.Encoder` that outputs the posterior
+    mean, with each BatchNorm (running statistics) folded into its convolution and the
+    uint8 -> [0, 1] scaling folded into the first one: the same numbers (to float rounding,
+    checked in the tests) at about half the CPU time, which is on the per-step hot path."""
+    import copy
+
+    from torch import nn
+
+    mods = list(encoder.conv)
+    layers: list[nn.Module] = []
+    for i in range(0, len(mods), 3):
+        conv, bn, act = mods[i:i + 3]
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        weight = conv.weight * scale[:, None, None, None]
+        bias = bn.bias - bn.running_mean * scale
+        if conv.bias is not None:
+            bias = bias + conv.bias * scale
+        if i == 0:
+            weight = weight / 255.0
+        fused = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, bias=True)
+        with torch.no_grad():
+            fused.weight.copy_(weight)
+            fused.bias.copy_(bias)
+        layers += [fused, nn.LeakyReLU(act.negative_slope)]
+    model = nn.Sequential(*layers, nn.Flatten(1), copy.deepcopy(encoder.fc), copy.deepcopy(encoder.mu)).eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model
 
 
 def dummy_obs(batch: int = 1) -> TensorDict:

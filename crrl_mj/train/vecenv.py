@@ -65,6 +65,10 @@ def _make_world(kwargs: dict[str, Any], spaces_only_in_main: bool = False) -> gy
 
     if spaces_only_in_main and multiprocessing.parent_process() is None:
         return _SpacesOnly(bool(kwargs.get("camera", True)))
+    import os
+
+    # one software-render thread per world: the worlds themselves are the parallelism
+    os.environ.setdefault("LP_NUM_THREADS", "1")
     import torch as _torch  # workers: leave the cores to the simulators
 
     _torch.set_num_threads(1)

@@ -150,3 +150,26 @@ def test_checkpoint_roundtrip_into_driving_policy(encoder_file, tmp_path):
 def test_bad_learner_name_is_rejected(encoder_file):
     with pytest.raises(ValueError, match="learners"):
         make_env(encoder_file, learners=("v3",))
+
+
+def test_fused_encoder_matches_the_frozen_encoder():
+    """BatchNorm folding must not change the latent the policy sees."""
+    from torch import nn
+
+    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
+
+    torch.manual_seed(1)
+    enc = Encoder(VAEConfig())
+    for m in enc.modules():  # non-trivial running statistics, as after training
+        if isinstance(m, nn.BatchNorm2d):
+            m.running_mean.normal_()
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.normal_()
+            m.bias.data.normal_()
+    frozen = FrozenEncoder(enc)
+    obs_enc = ObservationEncoder(frozen)
+    frames = np.random.default_rng(0).integers(0, 256, (5, 80, 160, 3)).astype(np.uint8)
+    nav = np.arange(25, dtype=np.float32).reshape(5, 5)
+    out = obs_enc(frames, nav).numpy()
+    np.testing.assert_allclose(out[:, :95], frozen.encode(frames), atol=1e-5, rtol=1e-4)
+    np.testing.assert_array_equal(out[:, 95:], nav)
