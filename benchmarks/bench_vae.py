@@ -1,27 +1,46 @@
 """VAE throughput on this machine: frozen-encoder inference and training (frames/s).
 
-    python benchmarks/bench_vae.py [--threads 2] [--encoder runs/vae/encoder.pt] [--seconds 3]
+    python benchmarks/bench_vae.py [--threads 2] [--encoder PATH | --random-weights] [--seconds 3]
 
-Uses synthetic frames (``crrl_mj.perception.synthetic``) and, without ``--encoder``, a
-randomly initialised network: throughput does not depend on the weights. Prints one line per
-measurement; the machine is shared, so the best of a few repeats is reported next to the
-median.
+Times the shipped encoder (``crrl_mj.perception.shipped_encoder_path()``, loaded through the
+real float16 file path) at batch 1 (one vehicle per call) and batch 32 (all vehicles of a
+batch of environments), unless ``--encoder`` names another file or ``--random-weights`` asks
+for a randomly initialised one (throughput does not depend on the weights). Frames are
+synthetic CityScapes scenes (``crrl_mj.perception.synthetic``); the cost does not depend on
+their content either. Prints one line per measurement; the machine is shared, so the best of a
+few repeats is reported next to the median.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 
-import torch
+# What `import crrl_mj` sets, but it must precede torch's OpenMP start (import sorting would put
+# torch first): spinning OpenMP threads next to other jobs on 2 cores made batch-1 calls ~20x
+# slower in our measurements.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from crrl_mj.perception.encoder import FrozenEncoder, save_frozen_encoder
-from crrl_mj.perception.synthetic import synthetic_frames
-from crrl_mj.perception.vae import VAE, VAEConfig, frames_to_class_ids, frames_to_tensor, vae_loss
+import torch  # noqa: E402
+
+from crrl_mj.perception.encoder import (  # noqa: E402
+    FrozenEncoder,
+    save_frozen_encoder,
+    shipped_encoder_path,
+)
+from crrl_mj.perception.synthetic import synthetic_frames  # noqa: E402
+from crrl_mj.perception.vae import (  # noqa: E402
+    VAE,
+    VAEConfig,
+    frames_to_class_ids,
+    frames_to_tensor,
+    vae_loss,
+)
 
 
 def frames_per_second(
@@ -47,24 +66,35 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    parser.add_argument(
-        "--encoder", type=Path, help="encoder file to time (default: random weights)"
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument(
+        "--encoder", type=Path, help="encoder file to time (default: the shipped encoder)"
+    )
+    which.add_argument(
+        "--random-weights", action="store_true", help="time a randomly initialised encoder"
     )
     parser.add_argument("--seconds", type=float, default=3.0, help="time per measurement")
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 32, 64])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 32])
     parser.add_argument("--train-batch", type=int, default=64)
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
     frames = synthetic_frames(max(max(args.batches), args.train_batch), seed=0)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+        f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, "
+        f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs"
+    )
 
-    if args.encoder is None:
+    if args.random_weights:
         with tempfile.TemporaryDirectory() as tmp:  # time the real load path, float16 file
             path = save_frozen_encoder(VAE().encoder, Path(tmp) / "encoder.pt")
             encoder = FrozenEncoder.load(path)
+        print("encoder: random weights")
     else:
-        encoder = FrozenEncoder.load(args.encoder)
+        encoder = FrozenEncoder.load(args.encoder or shipped_encoder_path())
+        acc = encoder.metadata.get("class_accuracy")
+        print(f"encoder: {encoder.path}" + (f" (held-out class accuracy {acc:.3f})" if acc else ""))
     for batch in args.batches:
         chunk = frames[:batch]
         best, median = frames_per_second(

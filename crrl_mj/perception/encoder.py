@@ -36,6 +36,33 @@ FORMAT_VERSION = 1
 ENCODER_FILENAME = "encoder.pt"
 
 
+#: Commands that rebuild the shipped encoder (details: ``crrl_mj/artifacts/PROVENANCE.md``).
+REGENERATE_COMMANDS = (
+    "python -m crrl_mj.perception.collect out=/work/data/frames.npz episodes=75 steps=1000 "
+    "every=15 seed=0 perturb=0.02 scenarios=straight,roundabout,tjunction",
+    "python -m crrl_mj.perception.train_vae frames=/work/data/frames.npz out=runs/vae epochs=8 "
+    "seed=0 threads=2",
+    "cp runs/vae/encoder.pt crrl_mj/artifacts/encoder.pt",
+)
+
+
+def shipped_encoder_path() -> Path:
+    """Path of the frozen encoder shipped with the package (``crrl_mj/artifacts/encoder.pt``).
+
+    Raises ``FileNotFoundError`` naming the commands that regenerate it if it is missing
+    (e.g. a source checkout without the artifact).
+    """
+    path = Path(__file__).resolve().parent.parent / "artifacts" / ENCODER_FILENAME
+    if not path.is_file():
+        raise FileNotFoundError(
+            errno.ENOENT,
+            "the shipped frozen encoder is missing; regenerate it with: "
+            + " && ".join(REGENERATE_COMMANDS),
+            str(path),
+        )
+    return path
+
+
 class EncoderFileError(RuntimeError):
     """An encoder file exists but cannot be used (corrupt, truncated, wrong format)."""
 

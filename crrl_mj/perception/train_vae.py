@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from crrl_mj.perception.encoder import ENCODER_FILENAME, save_frozen_encoder
 from crrl_mj.perception.vae import (
+    FRAME_HW,
     VAE,
     VAEConfig,
     check_frames,
@@ -36,7 +37,7 @@ from crrl_mj.perception.vae import (
     predicted_class_ids,
     vae_loss,
 )
-from crrl_mj.semantics import NUM_CLASSES, SemanticClass
+from crrl_mj.semantics import NUM_CLASSES, PALETTE, SemanticClass
 
 PREVIEW_FILENAME = "reconstruction.png"
 LOG_FILENAME = "train_vae.json"
@@ -127,7 +128,9 @@ def evaluate(
     loss_sum = 0.0
     try:
         for start in range(0, len(frames), batch_size):
-            x = frames_to_tensor(frames[start : start + batch_size], device)
+            x = frames_to_tensor(frames[start : start + batch_size], device).contiguous(
+                memory_format=torch.channels_last
+            )
             target = class_ids[start : start + batch_size].to(device).long()
             out = model(x, sample=False)
             loss_sum += float(vae_loss(out, x, target, beta=beta).total) * len(x)
@@ -168,6 +171,9 @@ def train_vae(
     lr: float = 1e-3,
     beta: float = 1.0,
     seed: int = 0,
+    lr_schedule: str = "cosine",
+    warmup_steps: int = 200,
+    class_weighting: str = "none",
     out_dir: str | os.PathLike[str],
     progress: bool = True,
     val_fraction: float = 0.1,
@@ -184,6 +190,20 @@ def train_vae(
     ``groups`` (per-frame episode ids) makes the held-out split by whole episodes.
     Refuses to start (``FileExistsError``) if ``out_dir`` already holds an encoder file.
     Metrics: see ``TrainResult``; they are computed on held-out frames, decoding z = mu.
+
+    Learning rate: ``lr_schedule="cosine"`` (default) warms up linearly over the first
+    ``warmup_steps`` gradient steps (at most a tenth of all steps) and then decays along a
+    cosine to ``lr / 100`` at the last step; ``"constant"`` keeps ``lr``. For a fixed epoch
+    budget the decay is worth several points of held-out class accuracy over a constant
+    rate, which keeps bouncing around the optimum at the end of training.
+
+    Class imbalance: road, sky and buildings cover ~70 % of the pixels, road lines, poles,
+    pedestrians and props ~1.5 %; an unweighted cross-entropy reaches > 90 % pixel accuracy
+    while never drawing the thin, rare classes. ``class_weighting="sqrt_inverse"`` weights
+    each pixel's cross-entropy by ``sqrt(median frequency / frequency)`` of its class
+    (training-frame frequencies, rescaled to a mean weight of 1 per pixel so the loss keeps its
+    scale relative to the KL, clipped to [0.1, 10]); ``"none"`` (default) is the plain
+    per-pixel cross-entropy. The held-out metrics are always unweighted.
     """
     check_frames(frames)
     if epochs < 1 or batch_size < 1:
@@ -192,6 +212,15 @@ def train_vae(
         raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
     if lr <= 0 or beta < 0:
         raise ValueError(f"need lr > 0 and beta >= 0, got lr={lr}, beta={beta}")
+    if class_weighting not in CLASS_WEIGHTINGS:
+        raise ValueError(
+            f"class_weighting must be one of {', '.join(CLASS_WEIGHTINGS)}, got {class_weighting!r}"
+        )
+    if lr_schedule not in LR_SCHEDULES or warmup_steps < 0:
+        raise ValueError(
+            f"lr_schedule must be one of {', '.join(LR_SCHEDULES)} and warmup_steps >= 0, "
+            f"got {lr_schedule!r}, {warmup_steps}"
+        )
     out_dir = Path(out_dir)
     encoder_path = out_dir / ENCODER_FILENAME
     if encoder_path.exists():
@@ -208,10 +237,15 @@ def train_vae(
     all_ids = torch.from_numpy(frames_to_class_ids(frames))
     all_frames = torch.from_numpy(frames)  # shares memory; batches are gathered by index
     val_frames, val_ids = all_frames[val_idx], all_ids[val_idx]
+    weights = None
+    if class_weighting != "none" and config.recon == "class":
+        counts = np.bincount(all_ids[train_idx].numpy().ravel(), minlength=NUM_CLASSES)
+        weights = torch.from_numpy(class_weights_from_frequencies(counts)).to(device)
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = VAE(config).to(device)
+        # channels-last convolutions train ~1.3x faster on CPU (oneDNN) than NCHW; same model
+        model = VAE(config).to(device, memory_format=torch.channels_last)
     optimiser = torch.optim.Adam(model.parameters(), lr=lr)
     noise = torch.Generator(device=device).manual_seed(seed + 1)
     shuffle = torch.Generator().manual_seed(seed + 2)
@@ -223,6 +257,9 @@ def train_vae(
         shuffle=True,
         generator=shuffle,
         drop_last=len(train_idx) > batch_size,
+    )
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimiser, lr_factor(lr_schedule, total_steps=epochs * len(loader), warmup=warmup_steps)
     )
 
     history: list[dict[str, float]] = []
@@ -239,12 +276,15 @@ def train_vae(
             disable=not progress,
         )
         for idx in batch_bar:
-            x = frames_to_tensor(all_frames[idx], device)
+            x = frames_to_tensor(all_frames[idx], device).contiguous(
+                memory_format=torch.channels_last
+            )
             target = all_ids[idx].to(device).long()
-            terms = vae_loss(model(x, generator=noise), x, target, beta=beta)
+            terms = vae_loss(model(x, generator=noise), x, target, beta=beta, class_weights=weights)
             optimiser.zero_grad(set_to_none=True)
             terms.total.backward()
             optimiser.step()
+            scheduler.step()
             batch_terms = [float(t.detach()) for t in terms]
             sums += np.multiply(batch_terms, len(idx))
             seen += len(idx)
@@ -262,6 +302,7 @@ def train_vae(
                 "train_kl": train_kl,
                 "val_loss": val_loss,
                 "val_class_accuracy": accuracy,
+                "lr_end": float(optimiser.param_groups[0]["lr"]),
             }
         )
         epoch_bar.set_postfix(
@@ -283,6 +324,10 @@ def train_vae(
         "lr": lr,
         "beta": beta,
         "seed": seed,
+        "lr_schedule": lr_schedule,
+        "warmup_steps": warmup_steps,
+        "class_weighting": class_weighting,
+        "class_weights": None if weights is None else [round(float(w), 4) for w in weights],
         "val_fraction": val_fraction,
         "split": "by group" if groups is not None else "by frame",
         "device": str(device),
@@ -328,6 +373,55 @@ def train_vae(
     )
 
 
+#: Per-class loss weightings of ``train_vae`` (see its docstring).
+CLASS_WEIGHTINGS = ("none", "sqrt_inverse")
+
+
+def class_weights_from_frequencies(
+    counts: np.ndarray, clip: tuple[float, float] = (0.1, 10.0)
+) -> np.ndarray:
+    """Per-class cross-entropy weights ``sqrt(median / frequency)`` from pixel ``counts``.
+
+    The median is over the classes present; absent classes get weight 1 (they never occur
+    as a target, so it does not matter). Weights are rescaled so that their pixel-weighted
+    mean is 1 (the weighted loss keeps the plain one's scale, so ``beta`` keeps its meaning)
+    and then clipped to ``clip``, which bounds the weight of a class seen on a handful of
+    pixels.
+    """
+    counts = np.asarray(counts, dtype=np.float64)
+    present = counts > 0
+    if not present.any():
+        return np.ones(len(counts), np.float32)
+    freq = counts / counts.sum()
+    weights = np.ones(len(counts))
+    weights[present] = np.sqrt(np.median(freq[present]) / freq[present])
+    weights /= float((freq * weights).sum())
+    return np.clip(weights, *clip).astype(np.float32)
+
+
+#: Learning-rate schedules of ``train_vae`` (see its docstring).
+LR_SCHEDULES = ("cosine", "constant")
+#: The cosine schedule ends at this fraction of the peak learning rate.
+COSINE_FINAL_FRACTION = 0.01
+
+
+def lr_factor(schedule: str, *, total_steps: int, warmup: int):
+    """Multiplier of the base learning rate per gradient step (for ``LambdaLR``)."""
+    if schedule == "constant":
+        return lambda step: 1.0
+    total = max(total_steps, 1)
+    warmup = min(warmup, total // 10)
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = min((step - warmup) / max(total - warmup, 1), 1.0)
+        cosine = 0.5 * (1.0 + np.cos(np.pi * progress))
+        return float(COSINE_FINAL_FRACTION + (1.0 - COSINE_FINAL_FRACTION) * cosine)
+
+    return factor
+
+
 def _describe_call(frames: np.ndarray, train_config: dict[str, Any]) -> str:
     args = ", ".join(f"{k}={v!r}" for k, v in train_config.items())
     return f"frames=<{frames.shape} uint8>, {args}"
@@ -340,13 +434,16 @@ def _describe_call(frames: np.ndarray, train_config: dict[str, Any]) -> str:
 class CliArgs:
     """Keys of the command line (``key=value``); defaults are the training defaults."""
 
-    frames: str = ""  # .npz (array "frames", optional "episode") or .npy, (N, 80, 160, 3) uint8
+    frames: str = ""  # .npz ("frames" or "classes", optional "episode") or .npy
     out: str = ""  # output folder; must not already hold encoder.pt
     epochs: int = 30
     batch_size: int = 64
     lr: float = 1e-3
     beta: float = 1.0
     seed: int = 0
+    lr_schedule: str = "cosine"
+    warmup_steps: int = 200
+    class_weighting: str = "none"
     val_fraction: float = 0.1
     latent_dim: int = 95
     recon: str = "class"  # "class" (cross-entropy over classes) or "rgb" (BCE on pixels)
@@ -356,13 +453,17 @@ class CliArgs:
 
 
 _HELP = {
-    "frames": "path to .npz (key 'frames', optional 'episode' for a by-episode split) or .npy",
+    "frames": "path to .npz (key 'frames' colours or 'classes' ids as written by "
+    "crrl_mj.perception.collect; optional 'episode' for a by-episode split) or .npy",
     "out": "output folder (created); refuses to overwrite an existing encoder.pt",
     "epochs": "passes over the training frames",
     "batch_size": "frames per gradient step",
     "lr": "Adam learning rate",
     "beta": "KL weight (1 = plain VAE)",
     "seed": "seed for init, shuffling, noise and the held-out split",
+    "lr_schedule": "cosine (linear warm-up, cosine decay to lr/100) | constant",
+    "warmup_steps": "linear warm-up steps of the cosine schedule (at most 10% of all steps)",
+    "class_weighting": "none | sqrt_inverse (rare classes weigh more in the cross-entropy)",
     "val_fraction": "held-out fraction of frames (or of episodes), in (0, 1)",
     "latent_dim": "latent size (the paper: 95)",
     "recon": "reconstruction loss: class | rgb",
@@ -423,6 +524,13 @@ def parse_args(argv: Sequence[str]) -> CliArgs:
         ("batch_size", args.batch_size >= 2, ">= 2"),
         ("lr", args.lr > 0, "> 0"),
         ("beta", args.beta >= 0, ">= 0"),
+        ("lr_schedule", args.lr_schedule in LR_SCHEDULES, "one of " + ", ".join(LR_SCHEDULES)),
+        ("warmup_steps", args.warmup_steps >= 0, ">= 0"),
+        (
+            "class_weighting",
+            args.class_weighting in CLASS_WEIGHTINGS,
+            "one of " + ", ".join(CLASS_WEIGHTINGS),
+        ),
         ("val_fraction", 0 < args.val_fraction < 1, "in (0, 1)"),
         ("latent_dim", args.latent_dim >= 1, ">= 1"),
         ("recon", args.recon in ("class", "rgb"), "one of class, rgb"),
@@ -441,7 +549,12 @@ def parse_args(argv: Sequence[str]) -> CliArgs:
 
 
 def load_frames(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read frames (and per-frame episode ids, if stored) from a .npz or .npy file."""
+    """Read frames (and per-frame episode ids, if stored) from a .npz or .npy file.
+
+    A .npz holds either ``frames`` (N, 80, 160, 3) uint8 colours or ``classes`` (N, 80, 160)
+    uint8 class ids (what ``python -m crrl_mj.perception.collect`` writes), which are turned
+    into CityScapes colours with ``PALETTE``, the env's ``{v}/segmentation`` encoding.
+    """
     path = Path(path)
     if not path.is_file():
         raise CliError(f"frames file not found: {path}")
@@ -452,9 +565,26 @@ def load_frames(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | 
     episodes = None
     if isinstance(data, np.lib.npyio.NpzFile):
         with data:
-            if "frames" not in data.files:
-                raise CliError(f"{path}: no array 'frames' (has {', '.join(data.files) or 'none'})")
-            frames = data["frames"]
+            if "frames" in data.files:
+                frames = data["frames"]
+            elif "classes" in data.files:
+                classes = data["classes"]
+                if (
+                    classes.dtype != np.uint8
+                    or classes.ndim != 3
+                    or classes.shape[1:] != FRAME_HW
+                    or (classes.size and int(classes.max()) >= NUM_CLASSES)
+                ):
+                    raise CliError(
+                        f"{path}: 'classes' must be (N, {FRAME_HW[0]}, {FRAME_HW[1]}) uint8 ids "
+                        f"< {NUM_CLASSES}, got {classes.shape} {classes.dtype}"
+                    )
+                frames = PALETTE[classes]
+            else:
+                raise CliError(
+                    f"{path}: no array 'frames' or 'classes' "
+                    f"(has {', '.join(data.files) or 'none'})"
+                )
             if "episode" in data.files:
                 episodes = data["episode"]
     else:
@@ -486,6 +616,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             lr=args.lr,
             beta=args.beta,
             seed=args.seed,
+            lr_schedule=args.lr_schedule,
+            warmup_steps=args.warmup_steps,
+            class_weighting=args.class_weighting,
             out_dir=args.out,
             progress=args.progress,
             val_fraction=args.val_fraction,

@@ -230,14 +230,21 @@ def predicted_class_ids(logits: torch.Tensor, recon: ReconMode) -> np.ndarray:
 
 
 def vae_loss(
-    out: VAEOutput, x: torch.Tensor, target_ids: torch.Tensor | None, *, beta: float
+    out: VAEOutput,
+    x: torch.Tensor,
+    target_ids: torch.Tensor | None,
+    *,
+    beta: float,
+    class_weights: torch.Tensor | None = None,
 ) -> LossTerms:
     """Negative ELBO with a weighted KL: recon + beta * KL, both per frame.
 
     Reconstruction is summed over pixels (cross-entropy over classes, or BCE over the three
     colour channels) and KL over latent dimensions, then averaged over the batch, so
     ``beta=1`` is the plain VAE objective. ``target_ids`` (B, 80, 160) int64 is required in
-    class mode; ``x`` (B, 3, 80, 160) in [0, 1] is the RGB target.
+    class mode; ``x`` (B, 3, 80, 160) in [0, 1] is the RGB target. ``class_weights``
+    (NUM_CLASSES,) scales each pixel's cross-entropy by the weight of its true class (class
+    mode only; see ``train_vae.class_weights_from_frequencies``).
     """
     batch = x.shape[0]
     if out.logits.shape[1] == 3:
@@ -245,7 +252,9 @@ def vae_loss(
     else:
         if target_ids is None:
             raise ValueError("class-mode reconstruction needs target_ids")
-        recon = F.cross_entropy(out.logits, target_ids, reduction="sum") / batch
+        recon = (
+            F.cross_entropy(out.logits, target_ids, weight=class_weights, reduction="sum") / batch
+        )
     kl = -0.5 * torch.sum(1.0 + out.logvar - out.mu.pow(2) - out.logvar.exp()) / batch
     return LossTerms(recon + beta * kl, recon, kl)
 

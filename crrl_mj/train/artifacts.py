@@ -14,8 +14,9 @@ ENCODER_FILE = "encoder.pt"
 DRIVER_FILE = "driver.pt"
 
 REGENERATE_ENCODER = ("python -m crrl_mj.perception.collect out=data/frames.npz && "
-                      "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae")
-REGENERATE_DRIVER = "python -m crrl_mj.train.pretrain"
+                      "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=8 seed=0")
+REGENERATE_DRIVER = ("python -m crrl_mj.train.pretrain frames=data/frames.npz encoder=crrl_mj/artifacts/encoder.pt "
+                     "iterations=30 scenarios=straight,roundabout,tjunction seed=0")
 
 
 def shipped_encoder_path(check: bool = True) -> Path:

@@ -87,6 +87,7 @@ class Pipeline:
                                f"episodes={cfg.regen_episodes}", f"seed={cfg.seed}"])
                 self._run([sys.executable, "-m", "crrl_mj.perception.train_vae", f"frames={frames}",
                            f"out={art / 'vae'}", f"epochs={cfg.regen_vae_epochs}", f"seed={cfg.seed}"])
+                enc = art / "vae" / "encoder.pt"
         drv = Path(cfg.pretrained) if cfg.pretrained else artifacts.shipped_driver_path(check=False)
         if cfg.regenerate or not drv.is_file():
             drv = art / "pretrain" / artifacts.DRIVER_FILE

@@ -156,3 +156,82 @@ def test_cli_process_exit_status_and_help(tmp_path):
     assert bad.returncode == 1 and "not found" in bad.stderr
     helped = subprocess.run([*cmd, "--help"], capture_output=True, text=True, timeout=120)
     assert helped.returncode == 0 and "frames=PATH" in helped.stdout
+
+
+# ------------------------------------------------------------- schedule and class weights
+
+
+def test_cosine_schedule_warms_up_then_decays_to_a_hundredth():
+    from crrl_mj.perception.train_vae import COSINE_FINAL_FRACTION, lr_factor
+
+    f = lr_factor("cosine", total_steps=1000, warmup=50)
+    assert f(0) == pytest.approx(1 / 50) and f(49) == pytest.approx(1.0)
+    decay = [f(s) for s in range(50, 1000)]
+    assert all(a >= b for a, b in zip(decay, decay[1:], strict=False))  # monotone decay
+    assert f(999) == pytest.approx(COSINE_FINAL_FRACTION, abs=1e-4)
+    assert lr_factor("cosine", total_steps=20, warmup=200)(0) == pytest.approx(0.5)  # <= 10 %
+    assert {lr_factor("constant", total_steps=10, warmup=5)(s) for s in range(10)} == {1.0}
+
+
+def test_run_log_records_the_learning_rate_it_ended_with(short_run):
+    lrs = [h["lr_end"] for h in short_run.history]
+    assert lrs[-1] == pytest.approx(1e-3 * 0.01) and lrs[0] > lrs[-1]
+
+
+def test_class_weights_favour_rare_classes_and_keep_the_loss_scale():
+    from crrl_mj.perception.train_vae import class_weights_from_frequencies
+
+    counts = np.array([0, 500_000, 5_000, 300_000, 1, 194_999], dtype=np.int64)
+    w = class_weights_from_frequencies(counts)
+    assert w.dtype == np.float32 and w.shape == (6,)
+    assert w[2] > w[5] > w[1]  # rarer class, larger weight
+    assert 0.1 <= w[0] <= 10.0  # an absent class: never a target, any finite weight will do
+    assert w[4] == pytest.approx(10.0)  # a class seen on one pixel is clipped
+    freq = counts / counts.sum()
+    assert float((freq * w).sum()) == pytest.approx(1.0, abs=0.01)  # mean weight per pixel
+
+
+def test_uniform_class_weights_equal_the_plain_loss(frames):
+    from crrl_mj.perception.vae import VAE, frames_to_class_ids, frames_to_tensor, vae_loss
+    from crrl_mj.semantics import NUM_CLASSES
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        model = VAE().eval()
+    x = frames_to_tensor(frames[:2], "cpu")
+    ids = torch.from_numpy(frames_to_class_ids(frames[:2])).long()
+    with torch.no_grad():
+        out = model(x, sample=False)
+        plain = vae_loss(out, x, ids, beta=1.0)
+        ones = vae_loss(out, x, ids, beta=1.0, class_weights=torch.ones(NUM_CLASSES))
+        heavy = torch.ones(NUM_CLASSES)
+        heavy[int(ids[0, 0, 0])] = 5.0
+        weighted = vae_loss(out, x, ids, beta=1.0, class_weights=heavy)
+    assert torch.allclose(plain.recon, ones.recon)
+    assert weighted.recon > plain.recon
+
+
+def test_weighted_training_records_its_weights(frames, tmp_path):
+    result = train_vae(
+        frames[:12], epochs=1, seed=0, out_dir=tmp_path, class_weighting="sqrt_inverse", **FAST
+    )
+    config = json.loads(result.log_path.read_text())["train_config"]
+    assert config["class_weighting"] == "sqrt_inverse"
+    assert len(config["class_weights"]) == 13 and max(config["class_weights"]) > 1.0
+    with pytest.raises(ValueError, match="class_weighting"):
+        train_vae(frames[:12], epochs=1, out_dir=tmp_path / "x", class_weighting="focal", **FAST)
+
+
+@pytest.mark.parametrize(
+    ("arg", "message"),
+    [
+        ("class_weighting=focal", "one of none, sqrt_inverse"),
+        ("lr_schedule=step", "one of cosine, constant"),
+        ("warmup_steps=-1", "warmup_steps=-1 must be >= 0"),
+    ],
+)
+def test_cli_rejects_bad_schedule_and_weighting(arg, message, frames_npz, tmp_path, capsys):
+    argv = [f"frames={frames_npz}", f"out={tmp_path / 'out'}", arg]
+    assert main(argv) == 1
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -1,0 +1,72 @@
+"""The encoder shipped in crrl_mj/artifacts: loads, meets the issue's target, encodes env frames."""
+
+from __future__ import annotations
+
+import errno
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import crrl_mj.envs as envs
+from crrl_mj.perception import FrozenEncoder, shipped_encoder_path
+from crrl_mj.perception import encoder as encoder_mod
+
+
+@pytest.fixture(scope="module")
+def shipped() -> FrozenEncoder:
+    return FrozenEncoder.load(shipped_encoder_path())
+
+
+@pytest.fixture(scope="module")
+def env_frames() -> np.ndarray:
+    """(4, 80, 160, 3): both egos' frames at reset and 20 steps later, tiny straight world."""
+    env = envs.load("straight", seed=0, num_npcs=2, num_pedestrians=0)
+    try:
+        ts = env.reset()
+        first = [ts.observation["v1/segmentation"], ts.observation["v2/segmentation"]]
+        for _ in range(20):
+            ts = env.step(np.array([[0.0, 0.8], [0.0, 0.8]]))
+        later = [ts.observation["v1/segmentation"], ts.observation["v2/segmentation"]]
+    finally:
+        env.close()
+    return np.stack(first + later)
+
+
+def test_shipped_file_is_inside_the_package():
+    path = shipped_encoder_path()
+    assert path.is_file() and path.name == "encoder.pt"
+    assert path.parent.name == "artifacts" and path.parent.parent.name == "crrl_mj"
+    assert (path.parent / "PROVENANCE.md").is_file()
+
+
+def test_shipped_encoder_encodes_a_real_env_frame(shipped, env_frames):
+    z = shipped.encode(env_frames[:1])
+    assert z.shape == (1, 95) and z.dtype == np.float32
+    assert np.all(np.isfinite(z))
+    # deterministic, and frames of different scenes give different latents
+    np.testing.assert_array_equal(shipped.encode(env_frames[:1]), z)
+    latents = shipped.encode(env_frames)
+    assert np.all(np.isfinite(latents))
+    assert np.linalg.norm(latents[0] - latents[1]) > 1e-3
+    np.testing.assert_allclose(latents[:1], z, rtol=1e-5, atol=1e-5)  # batching is irrelevant
+
+
+def test_shipped_encoder_records_its_training(shipped):
+    meta = shipped.metadata
+    assert meta["class_accuracy"] >= 0.90  # the issue's held-out target
+    assert meta["train_config"]["split"] == "by group"  # held out by whole episodes
+    assert meta["n_train"] + meta["n_val"] >= 8000
+    assert "crrl_mj.perception.train_vae" in meta["command"]
+    assert shipped.config.latent_dim == 95
+
+
+def test_missing_shipped_encoder_says_how_to_regenerate(monkeypatch, tmp_path):
+    fake_module_file = tmp_path / "perception" / "encoder.py"
+    monkeypatch.setattr(encoder_mod, "__file__", str(fake_module_file))
+    with pytest.raises(FileNotFoundError) as info:
+        encoder_mod.shipped_encoder_path()
+    assert info.value.errno == errno.ENOENT
+    assert Path(info.value.filename) == tmp_path / "artifacts" / "encoder.pt"
+    assert "crrl_mj.perception.collect" in str(info.value)
+    assert "crrl_mj.perception.train_vae" in str(info.value)
