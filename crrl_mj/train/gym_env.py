@@ -131,6 +131,10 @@ class DrivingGymEnv(gym.Env):
         log_images: also log segmentation frames to MCAP (every ``image_every`` steps).
         num_npcs, num_pedestrians, camera, spawn_jitter: passed to ``crrl_mj.envs.load``.
         target_speed_kmh, perturb_prob: scripted drivers' settings.
+        latent_encoder: path of a frozen encoder file: the observation then carries
+            ``"latent"`` (2, 95) float32 (the policy's latent of each ego's frame, computed
+            here) instead of the frames. Vector envs use it to encode inside the worker
+            processes, so rendering and encoding of different worlds overlap (imports torch).
     """
 
     metadata = {"render_modes": []}
@@ -158,6 +162,7 @@ class DrivingGymEnv(gym.Env):
         spawn_jitter: bool = True,
         target_speed_kmh: float = 20.0,
         perturb_prob: float = 0.0,
+        latent_encoder: str | Path | None = None,
     ) -> None:
         if scenario not in ALL_SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r}; valid scenarios: {', '.join(ALL_SCENARIOS)}")
@@ -214,7 +219,14 @@ class DrivingGymEnv(gym.Env):
         self._followers = [LaneFollower(lanes, v, target_speed_kmh=target_speed_kmh, perturb_prob=perturb_prob)
                            if d == "scripted" else None for v, d in zip(EGO_NAMES, self.drivers, strict=True)]
 
-        self.observation_space, self.action_space = self.spaces(self.camera)
+        self._latent = None
+        if latent_encoder is not None:
+            if not self.camera:
+                raise ValueError("latent_encoder needs camera=True")
+            from crrl_mj.train.policy import ObservationEncoder  # torch, on request only
+
+            self._latent = ObservationEncoder(latent_encoder)
+        self.observation_space, self.action_space = self.spaces(self.camera, latent=self._latent is not None)
         self._obs: Mapping[str, Any] | None = None
         self._episode_seed = int(seed)
         self._episodes = 0
@@ -223,11 +235,13 @@ class DrivingGymEnv(gym.Env):
         self._seed_streams(int(seed))
 
     @staticmethod
-    def spaces(camera: bool = True) -> tuple[gym.spaces.Dict, gym.spaces.Box]:
-        """(observation_space, action_space) of an env with or without cameras."""
+    def spaces(camera: bool = True, latent: bool = False) -> tuple[gym.spaces.Dict, gym.spaces.Box]:
+        """(observation_space, action_space) of an env with or without cameras / latents."""
         h, w = car.CAMERA_HEIGHT, car.CAMERA_WIDTH
         spaces = {"nav": gym.spaces.Box(-np.inf, np.inf, (2, 5), np.float32)}
-        if camera:
+        if latent:
+            spaces["latent"] = gym.spaces.Box(-np.inf, np.inf, (2, 95), np.float32)
+        elif camera:
             spaces["segmentation"] = gym.spaces.Box(0, 255, (2, h, w, 3), np.uint8)
         return gym.spaces.Dict(spaces), gym.spaces.Box(-1.0, 1.0, (2, 2), np.float32)
 
@@ -328,7 +342,11 @@ class DrivingGymEnv(gym.Env):
     def _observation(self, o: Mapping[str, Any]) -> dict[str, np.ndarray]:
         out = {"nav": np.stack([o[f"{v}/nav"] for v in EGO_NAMES]).astype(np.float32)}
         if self.camera:
-            out["segmentation"] = np.stack([o[f"{v}/segmentation"] for v in EGO_NAMES])
+            seg = np.stack([o[f"{v}/segmentation"] for v in EGO_NAMES])
+            if self._latent is not None:
+                out["latent"] = self._latent(seg, out["nav"])[:, :95].numpy()
+            else:
+                out["segmentation"] = seg
         return out
 
     def _risk_state(self, obs: Mapping[str, Any], k: int) -> dict[str, object]:

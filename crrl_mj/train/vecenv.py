@@ -56,15 +56,15 @@ class _SpacesOnly(gym.Env):
     """What ``AsyncVectorEnv`` builds in the main process to read the spaces: no simulator,
     no EGL context, no MCAP file (the real world is built once, in its worker)."""
 
-    def __init__(self, camera: bool) -> None:
-        self.observation_space, self.action_space = DrivingGymEnv.spaces(camera)
+    def __init__(self, camera: bool, latent: bool) -> None:
+        self.observation_space, self.action_space = DrivingGymEnv.spaces(camera, latent)
 
 
 def _make_world(kwargs: dict[str, Any], spaces_only_in_main: bool = False) -> gym.Env:
     import multiprocessing
 
     if spaces_only_in_main and multiprocessing.parent_process() is None:
-        return _SpacesOnly(bool(kwargs.get("camera", True)))
+        return _SpacesOnly(bool(kwargs.get("camera", True)), kwargs.get("latent_encoder") is not None)
     import os
 
     # one software-render thread per world: the worlds themselves are the parallelism
@@ -91,6 +91,10 @@ class DrivingVecEnv(VecEnv):
             risk_model path, num_npcs, ...), the same for every world.
         telemetry_dir: write ``world_{i}_{scenario}.mcap`` there (None: no MCAP).
         vectorization: ``"async"`` (processes) or ``"sync"`` (in-process).
+        encode_in_workers: with ``"async"``, each world process encodes its own two frames
+            (default; rendering and encoding of different worlds overlap, ~2x the steps/s
+            of encoding in the main process, which then only runs the MLPs). Needs an
+            encoder loaded from a file. The latents are the same either way.
     """
 
     def __init__(
@@ -107,6 +111,7 @@ class DrivingVecEnv(VecEnv):
         env_kwargs: dict[str, Any] | None = None,
         telemetry_dir: str | Path | None = None,
         vectorization: str = "async",
+        encode_in_workers: bool = True,
         device: str = "cpu",
         cfg: dict | None = None,
     ) -> None:
@@ -143,6 +148,10 @@ class DrivingVecEnv(VecEnv):
         self._t_in_iteration = 0
 
         env_kwargs = dict(env_kwargs or {})
+        self.encode_in_workers = bool(encode_in_workers and vectorization == "async" and len(self.scenarios) > 1
+                                      and self.encoder.path is not None)
+        if self.encode_in_workers:
+            env_kwargs["latent_encoder"] = str(self.encoder.path)
         drivers = ["policy" if (k in self.learner_idx or other_policy is not None) else "scripted"
                    for k in range(len(EGO_NAMES))]
         fns = []
@@ -253,6 +262,9 @@ class DrivingVecEnv(VecEnv):
     def _encode(self, raw: dict[str, np.ndarray]) -> torch.Tensor:
         """(W, 2, 100) observations of every ego (non-learners zero when scripted)."""
         W, E = self.num_worlds, len(EGO_NAMES)
+        if "latent" in raw:  # encoded in the workers
+            obs = np.concatenate([raw["latent"], raw["nav"]], axis=-1)
+            return torch.from_numpy(np.ascontiguousarray(obs, dtype=np.float32))
         needed = self.learner_idx + (self.other_idx if self.other_policy is not None else [])
         needed = sorted(needed)
         seg = raw["segmentation"][:, needed].reshape(-1, *raw["segmentation"].shape[2:])

@@ -173,3 +173,23 @@ def test_fused_encoder_matches_the_frozen_encoder():
     out = obs_enc(frames, nav).numpy()
     np.testing.assert_allclose(out[:, :95], frozen.encode(frames), atol=1e-5, rtol=1e-4)
     np.testing.assert_array_equal(out[:, 95:], nav)
+
+
+def test_encoding_in_the_workers_gives_the_same_observations(encoder_file):
+    """Async worlds encode their own frames by default; the latents equal main-process ones."""
+    kw = dict(num_worlds=2, learners=("v1", "v2"), encoder=ObservationEncoder(str(encoder_file)), seed=5,
+              max_steps=20, rollout_steps=20, env_kwargs=SMALL, vectorization="async")
+    a = DrivingVecEnv("straight", encode_in_workers=True, **kw)
+    b = DrivingVecEnv("straight", encode_in_workers=False, **kw)
+    try:
+        assert a.encode_in_workers and not b.encode_in_workers
+        torch.testing.assert_close(a.get_observations()["policy"], b.get_observations()["policy"], atol=1e-5, rtol=1e-4)
+        act = torch.tensor([[0.1, 0.5], [0.0, 0.4], [-0.1, 0.6], [0.0, 0.3]])
+        for _ in range(3):
+            oa, ra, *_ = a.step(act)
+            ob, rb, *_ = b.step(act)
+        torch.testing.assert_close(oa["policy"], ob["policy"], atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(ra, rb)
+    finally:
+        a.close()
+        b.close()
