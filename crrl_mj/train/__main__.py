@@ -62,6 +62,11 @@ def compose(argv: list[str]):
         cfg = hydra_compose(config_name="config", overrides=list(argv))
     obj = OmegaConf.to_object(cfg)
     validate(obj)
+    if obj.resume:
+        from crrl_mj.train.config import resume_config
+
+        obj = resume_config(obj, argv)
+        validate(obj)
     return obj
 
 

@@ -86,8 +86,58 @@ def validate(cfg: TrainConfig) -> None:
         value = getattr(cfg, name)
         if value and not Path(value).is_file():
             raise ValueError(f"{name}={value!r}: no such file")
-    if cfg.resume and not Path(cfg.resume).is_dir():
-        raise ValueError(f"resume={cfg.resume!r}: no such run folder")
+    if cfg.mini_batches > cfg.worlds * cfg.max_steps:
+        raise ValueError(f"mini_batches={cfg.mini_batches} must be <= worlds x max_steps = "
+                         f"{cfg.worlds * cfg.max_steps} (samples per PPO update)")
+    if cfg.resume:
+        if not (Path(cfg.resume) / "config.json").is_file():
+            raise ValueError(f"resume={cfg.resume!r}: not a crrl_mj.train run folder (no config.json)")
+    else:
+        stages = set(cfg.stages)
+        if "train" in stages and "fit" not in stages:
+            raise ValueError("stages: 'train' needs the causal model of this run: include 'fit' "
+                             "(or continue an existing run with resume=<run folder>)")
+        if "fit" in stages and "collect" not in stages:
+            raise ValueError("stages: 'fit' needs this run's logs: include 'collect' "
+                             "(or continue an existing run with resume=<run folder>)")
+
+
+#: Options that must keep the value a run started with when it is resumed (exact resume).
+FIXED_ON_RESUME = ("task", "worlds", "max_steps", "seed", "lr", "action_std", "mini_batches", "selector",
+                   "encoder", "pretrained", "npcs", "pedestrians", "causal_prior", "collect_noise")
+
+
+def resume_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
+    """The resumed run's saved config, with only the keys given on the command line applied.
+
+    Raises ``ValueError`` when one of :data:`FIXED_ON_RESUME` is given a different value or a
+    preset is chosen (a preset would silently change many keys).
+    """
+    import dataclasses
+    import json
+    from pathlib import Path
+
+    saved = json.loads((Path(cfg.resume) / "config.json").read_text())["config"]
+    given = {a.split("=", 1)[0].lstrip("+~") for a in argv if "=" in a}
+    if "preset" in given:
+        raise ValueError("preset cannot be chosen when resuming; the run keeps its own config "
+                         "(override single keys, e.g. episodes=200)")
+    values = {}
+    for f in fields(TrainConfig):
+        if f.name == "task":
+            values["task"] = TaskConfig(**saved["task"])
+            if "task" in given and cfg.task.name != saved["task"]["name"]:
+                raise ValueError(f"task={cfg.task.name!r} differs from the resumed run's task "
+                                 f"{saved['task']['name']!r}")
+            continue
+        mine, theirs = getattr(cfg, f.name), saved.get(f.name, getattr(cfg, f.name))
+        if f.name in given or f.name == "resume":
+            if f.name in FIXED_ON_RESUME and mine != theirs:
+                raise ValueError(f"{f.name}={mine!r} cannot change when resuming (the run used {theirs!r})")
+            values[f.name] = mine
+        else:
+            values[f.name] = theirs
+    return dataclasses.replace(cfg, **values)
 
 
 def help_text() -> str:

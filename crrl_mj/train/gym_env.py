@@ -255,7 +255,14 @@ class DrivingGymEnv(gym.Env):
                 f.rng = np.random.default_rng(int(s))
 
     # ------------------------------------------------------------------ gym API
+    def set_next_seed(self, seed: int | None) -> None:
+        """Seed the next reset, also one the vector env triggers itself (auto-reset)."""
+        self._pending_seed = None if seed is None else int(seed)
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is None and getattr(self, "_pending_seed", None) is not None:
+            seed = self._pending_seed
+        self._pending_seed = None
         super().reset(seed=seed)
         if seed is not None:
             self._episode_seed = int(seed)
@@ -273,6 +280,8 @@ class DrivingGymEnv(gym.Env):
         self._steps = 0
         self._stats = self._new_stats()
         self._obs = ts.observation
+        o = ts.observation
+        self._stats["last_xy"] = np.stack([np.asarray(o[f"{v}/position"])[:2] for v in EGO_NAMES])
         return self._observation(ts.observation), {"seed": self._episode_seed}
 
     def step(self, action):
@@ -323,6 +332,8 @@ class DrivingGymEnv(gym.Env):
             "recovering": recovering,
             "speed_kmh": np.array([o[f"{v}/speed_kmh"] for v in EGO_NAMES], dtype=np.float64),
             "diverged": diverged,
+            # which ego's failure ended the episode (terminated): the other one was truncated
+            "failed": np.asarray(self._base.task.failed, dtype=bool).copy() if terminated else np.zeros(2, bool),
         }
         if ts.last():
             info["episode"] = self.episode_summary()
@@ -376,7 +387,8 @@ class DrivingGymEnv(gym.Env):
         speed = np.array([o[f"{v}/speed_kmh"] for v in EGO_NAMES])
         s["reward"] += rewards
         s["speed_sum"] += speed
-        s["collisions"] += np.array([float(o[f"{v}/collision_impulse"]) > 0.0 for v in EGO_NAMES])
+        s["collisions"] += np.array([float(o[f"{v}/collision_impulse"]) > 0.0 or int(o[f"{v}/collision_with"]) != 0
+                                     for v in EGO_NAMES])
         s["off_road_steps"] += np.array([bool(o[f"{v}/off_road"]) for v in EGO_NAMES])
         s["stalled_steps"] += speed < self.recovery_config.stall_speed_kmh
         s["recovery_steps"] += recovering

@@ -96,10 +96,12 @@ class Pipeline:
                 from crrl_mj.train.pretrain import PretrainConfig, run_pretraining
 
                 frames = art / "frames.npz"
+                last = art / "pretrain" / "checkpoints" / "last.pt"
                 pre = PretrainConfig(out=str(art / "pretrain"), encoder=str(enc),
                                      frames=str(frames) if frames.is_file() else "",
                                      iterations=cfg.regen_ppo_iterations, seed=cfg.seed,
-                                     npcs=cfg.npcs, pedestrians=cfg.pedestrians)
+                                     npcs=cfg.npcs, pedestrians=cfg.pedestrians,
+                                     resume=str(last) if last.is_file() else "")
                 (art / "pretrain").mkdir(parents=True, exist_ok=True)
                 summary = run_pretraining(pre, art / "pretrain", progress=self.progress)
                 if summary.get("exit_code"):
@@ -168,7 +170,12 @@ class Pipeline:
         if self.model_path.exists():
             self._log(f"fit: {self.model_path} exists, skipped")
             return
-        files = sorted((self.run_dir / "logs").rglob("*.mcap"))
+        complete = self.run_dir / "logs" / "COMPLETE"
+        if complete.is_file():  # only the session that finished (not an interrupted one)
+            files = [Path(p) for p in json.loads(complete.read_text())["files"]]
+            files = [p if p.is_absolute() else Path.cwd() / p for p in files]
+        else:
+            files = sorted((self.run_dir / "logs").rglob("*.mcap"))
         if not files:
             raise RuntimeError(f"fit: no logs under {self.run_dir / 'logs'}; run the collect stage first")
         long = preprocess.load_logs(files)
@@ -220,10 +227,7 @@ class Pipeline:
                                         "pretrained": str(self.driver_path), "causal_model": str(self.model_path)})
             last = self.run_dir / "checkpoints" / "last.pt"
             if last.is_file():
-                trainer.load(last)
-                episodes_file = self.run_dir / "episodes.json"
-                if episodes_file.is_file():
-                    trainer.episodes = json.loads(episodes_file.read_text())
+                trainer.load(last)  # also restores the episode summaries
                 self._log(f"train: resumed at iteration {trainer.iteration} from {last}")
             else:
                 trainer.load(self.driver_path, resume=False)  # V2 starts from V1's weights
@@ -252,7 +256,7 @@ class Pipeline:
             self.exit_code = stop.exit_code
             if stop.exit_code:
                 self._log(f"train: stopped by signal at iteration {trainer.iteration}; resume with "
-                          f"python -m crrl_mj.train task={cfg.task.name} resume={self.run_dir}")
+                          f"python -m crrl_mj.train resume={self.run_dir} (the run's own config is reused)")
         finally:
             env.close()
         if trainer.episodes:

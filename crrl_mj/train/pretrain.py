@@ -24,6 +24,7 @@ actor + critic without optimizer state: what ``ship=true`` copies to
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -231,21 +232,25 @@ def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) ->
         with graceful_stop(trainer.request_stop) as stop:
             trainer.learn(remaining, callback=show)
         bar.close()
-        if trainer.iteration == 0 or not (out / "checkpoints" / "last.pt").is_file():
+        if not (out / "checkpoints" / "last.pt").is_file():
             trainer.save_checkpoint()
         trainer.write_json("history.json", trainer.history)
         trainer.write_json("episodes.json", trainer.episodes)
         trainer.close()
         minutes = (time.perf_counter() - t_start) / 60
-        driver = export_driver(out / "checkpoints" / "last.pt", out / DRIVER_FILE,
-                               {"command": "python -m crrl_mj.train.pretrain", "wall_minutes": round(minutes, 1),
-                                "iterations": trainer.iteration})
-        summary.update(driver=str(driver), iterations=trainer.iteration, minutes=minutes,
-                       exit_code=stop.exit_code)
-        if cfg.ship and stop.exit_code == 0:
-            ARTIFACTS_DIR.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(driver, ARTIFACTS_DIR / DRIVER_FILE)
-            summary["shipped"] = str(ARTIFACTS_DIR / DRIVER_FILE)
+        summary.update(iterations=trainer.iteration, minutes=minutes, exit_code=stop.exit_code,
+                       driver=None, checkpoint=str(out / "checkpoints" / "last.pt"))
+        if stop.exit_code == 0:  # a stopped run is resumed, never exported as "the" driver
+            driver = export_driver(out / "checkpoints" / "last.pt", out / DRIVER_FILE,
+                                   {"command": "python -m crrl_mj.train.pretrain", "wall_minutes": round(minutes, 1),
+                                    "iterations": trainer.iteration})
+            summary["driver"] = str(driver)
+            if cfg.ship:
+                ARTIFACTS_DIR.mkdir(parents=True, exist_ok=True)
+                tmp = ARTIFACTS_DIR / f".{DRIVER_FILE}.tmp"
+                shutil.copyfile(driver, tmp)
+                os.replace(tmp, ARTIFACTS_DIR / DRIVER_FILE)
+                summary["shipped"] = str(ARTIFACTS_DIR / DRIVER_FILE)
     finally:
         env.close()
     return summary
@@ -255,8 +260,12 @@ def main(argv: list[str]) -> int:
     cfg = parse_key_values(argv, PretrainConfig, prog="python -m crrl_mj.train.pretrain", doc=__doc__)
     out = fresh_dir(cfg.out)
     summary = run_pretraining(cfg, out)
-    print(f"pretrained driver: {summary['driver']} ({summary['iterations']} iterations, "
-          f"{summary['minutes']:.1f} min); run folder: {out}")
+    if summary["driver"]:
+        print(f"pretrained driver: {summary['driver']} ({summary['iterations']} iterations, "
+              f"{summary['minutes']:.1f} min); run folder: {out}")
+    else:
+        print(f"stopped at iteration {summary['iterations']}; resume with: python -m crrl_mj.train.pretrain "
+              f"resume={summary['checkpoint']} out=... (same options)")
     return int(summary.get("exit_code", 0))
 
 

@@ -110,10 +110,25 @@ def atomic_torch_save(payload: Any, path: Path) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        _fsync_dir(path.parent)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make a rename durable (POSIX); a no-op where directories cannot be opened."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 class Trainer:
@@ -213,19 +228,20 @@ class Trainer:
             self.writer.flush()
         return stats
 
-    def learn(self, iterations: int, *, checkpoint_every: int = 1,
+    def learn(self, iterations: int, *, keep_every: int = 10,
               callback: Callable[[dict[str, float]], None] | None = None) -> int:
         """Run up to ``iterations`` more iterations (fewer if a stop is requested); returns how
-        many ran. Saves ``model_{it}.pt`` + ``last.pt`` into ``run_dir/checkpoints``."""
+        many ran. After every iteration ``run_dir/checkpoints/last.pt`` is rewritten
+        (atomically); ``model_{it}.pt`` is kept every ``keep_every`` iterations and at the end."""
         done = 0
         for _ in range(int(iterations)):
             if self._stop:
                 break
             stats = self.iterate()
             done += 1
-            if self.run_dir is not None and (self.iteration % max(checkpoint_every, 1) == 0 or self._stop
-                                             or done == iterations):
-                self.save_checkpoint()
+            if self.run_dir is not None:
+                keep = self.iteration % max(keep_every, 1) == 0 or self._stop or done == iterations
+                self.save_checkpoint(keep=keep)
             if callback is not None:
                 callback(stats)
         return done
@@ -244,19 +260,22 @@ class Trainer:
             "metadata": self.metadata,
             "rng": _rng_state(),
             "history": self.history,
+            "episodes": self.episodes,
         }
         return payload
 
-    def save_checkpoint(self, path: str | Path | None = None) -> Path:
-        if path is None:
-            if self.run_dir is None:
-                raise ValueError("no run_dir: give a checkpoint path")
-            path = self.run_dir / "checkpoints" / f"model_{self.iteration}.pt"
+    def save_checkpoint(self, path: str | Path | None = None, *, keep: bool = True) -> Path:
+        """Write ``path`` (default: ``run_dir/checkpoints/model_{it}.pt`` when ``keep``, and
+        always ``last.pt`` next to it); returns the path written last."""
         payload = self.state()
-        path = atomic_torch_save(payload, Path(path))
-        if self.run_dir is not None and path.parent == self.run_dir / "checkpoints":
-            atomic_torch_save(payload, path.parent / "last.pt")
-        return path
+        if path is not None:
+            return atomic_torch_save(payload, Path(path))
+        if self.run_dir is None:
+            raise ValueError("no run_dir: give a checkpoint path")
+        folder = self.run_dir / "checkpoints"
+        if keep:
+            atomic_torch_save(payload, folder / f"model_{self.iteration}.pt")
+        return atomic_torch_save(payload, folder / "last.pt")
 
     def load(self, path: str | Path, *, resume: bool = True) -> None:
         """``resume=True``: restore everything (weights, optimizer, RNG, iteration, env seeds).
@@ -269,6 +288,7 @@ class Trainer:
             meta = payload["crrl_mj"]
             self.iteration = int(meta["iteration"])
             self.history = list(meta.get("history", []))
+            self.episodes = list(meta.get("episodes", []))
             _set_rng_state(meta["rng"])
             self.env.set_iteration(self.iteration)
             self._obs = self.env.get_observations()

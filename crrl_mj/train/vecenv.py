@@ -66,7 +66,12 @@ def _make_world(kwargs: dict[str, Any], spaces_only_in_main: bool = False) -> gy
     if spaces_only_in_main and multiprocessing.parent_process() is None:
         return _SpacesOnly(bool(kwargs.get("camera", True)), kwargs.get("latent_encoder") is not None)
     import os
+    import signal
 
+    # the main process owns shutdown: Ctrl-C (sent to the whole process group) must not kill
+    # a world mid-step or mid-MCAP-write; it is closed by the main process after the iteration
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # one software-render thread per world: the worlds themselves are the parallelism
     os.environ.setdefault("LP_NUM_THREADS", "1")
     import torch as _torch  # workers: leave the cores to the simulators
@@ -198,27 +203,39 @@ class DrivingVecEnv(VecEnv):
         rewards_w = self._merge(infos, final, "rewards", done_w, (W, len(EGO_NAMES)))
         executed_w = self._merge(infos, final, "executed", done_w, (W, len(EGO_NAMES), 2))
         recovering_w = self._merge(infos, final, "recovering", done_w, (W, len(EGO_NAMES))).astype(bool)
+        failed_w = self._merge(infos, final, "failed", done_w, (W, len(EGO_NAMES))).astype(bool)
         episodes = self._episodes(final, done_w)
 
         self._t_in_iteration += 1
-        timeout_w = np.logical_and(trunc, np.logical_not(term))
+        # per ego row: a terminated episode is terminal only for the ego whose failure ended
+        # it (the other ego was cut short: a truncation, PPO bootstraps its value)
+        timeout_e = np.logical_and(done_w[:, None], ~np.logical_and(term[:, None], failed_w))
         if self.rollout_steps is not None and self._t_in_iteration >= self.rollout_steps:
-            # iteration boundary: every world restarts from its (seed, iteration) episode
-            summaries = self._summaries() if np.any(~done_w) else []
-            for w in np.flatnonzero(~done_w):
+            # iteration boundary: every world restarts from its (seed, iteration) episode; the
+            # worlds that just ended were already auto-reset with that seed (set_next_seed)
+            running = ~done_w
+            summaries = self._summaries() if np.any(running) else []
+            for w in np.flatnonzero(running):
                 summary = dict(summaries[w])
                 summary.update(world=int(w), scenario=self.scenarios[w], truncated_by_iteration=True)
                 episodes.append(summary)
-            timeout_w = np.logical_or(timeout_w, ~done_w)
+            timeout_e = np.logical_or(timeout_e, running[:, None])
             done_w = np.ones(W, dtype=bool)
             self.iteration += 1
             self._t_in_iteration = 0
-            raw, _ = self.vec.reset(seed=self._seeds(self.iteration))
+            if np.any(running):
+                fresh, _ = self._reset_worlds(running, self._seeds(self.iteration))
+                for key in raw:
+                    raw[key][running] = fresh[key][running]
+        if self.rollout_steps is not None and self._t_in_iteration == self.rollout_steps - 1:
+            # a world that ends on the boundary step auto-resets straight into the next
+            # iteration's seeded episode (no second reset, no one-row episode in the logs)
+            self._set_next_seeds(self._seeds(self.iteration + 1))
         self._obs_all = self._encode(raw)
 
         rewards = torch.as_tensor(rewards_w[:, self.learner_idx].reshape(-1), dtype=torch.float32)
         dones = torch.as_tensor(np.repeat(done_w, L), dtype=torch.long)
-        time_outs = torch.as_tensor(np.repeat(timeout_w, L), dtype=torch.long)
+        time_outs = torch.as_tensor(timeout_e[:, self.learner_idx].reshape(-1), dtype=torch.long)
         self.episode_length_buf += 1
         self.episode_length_buf[dones.bool()] = 0
         extras: dict[str, Any] = {
@@ -240,6 +257,7 @@ class DrivingVecEnv(VecEnv):
         """Restart every world at the first episode of ``iteration`` (resume)."""
         self.iteration = int(iteration)
         self._t_in_iteration = 0
+        self._set_next_seeds([None] * self.num_worlds)
         raw, _ = self.vec.reset(seed=self._seeds(self.iteration))
         self._obs_all = self._encode(raw)
         self.episode_length_buf.zero_()
@@ -302,6 +320,19 @@ class DrivingVecEnv(VecEnv):
             rec.update(world=int(w), scenario=self.scenarios[w], truncated_by_iteration=False)
             out.append(rec)
         return out
+
+    def _set_next_seeds(self, seeds: list[int]) -> None:
+        if isinstance(self.vec, SyncVectorEnv):
+            for env, seed in zip(self.vec.envs, seeds, strict=True):
+                env.unwrapped.set_next_seed(seed)
+        else:
+            self.vec.set_attr("_pending_seed", list(seeds))
+
+    def _reset_worlds(self, mask: np.ndarray, seeds: list[int]):
+        """Reset only the worlds in ``mask`` (the others keep their fresh auto-reset)."""
+        seeds = [s if m else None for s, m in zip(seeds, mask, strict=True)]
+        self._set_next_seeds([None] * len(seeds))
+        return self.vec.reset(seed=seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})
 
     def _summaries(self) -> list[dict[str, Any]]:
         if isinstance(self.vec, SyncVectorEnv):

@@ -24,6 +24,9 @@ from crrl_mj.train.__main__ import main
         (["selector=random"], "selector='random'"),
         (["stages=[fit,bogus]"], "valid stages"),
         (["preset=huge"], "Available options in 'preset'"),
+        (["stages=[train]"], "'train' needs the causal model"),
+        (["mini_batches=5000", "worlds=1", "max_steps=100"], "mini_batches=5000 must be <="),
+        (["resume=/tmp"], "not a crrl_mj.train run folder"),
     ],
 )
 def test_bad_input_exits_1_and_writes_nothing(args, message, tmp_path, capsys):
@@ -92,8 +95,10 @@ def test_short_end_to_end_train(encoder_file, tmp_path):
     episodes = json.loads((run / "episodes.json").read_text())
     assert len(episodes) == 2 and all(e["recoveries_v2"] >= 1 for e in episodes)
     # the checkpoint resumes: a second session with resume= continues to more episodes
-    proc = subprocess.run(cmd + [f"resume={run}", "episodes=3", "stages=[train]"], capture_output=True, text=True,
-                          timeout=600)
+    # resume reuses the run's own config: only the keys given here change
+    resume = [sys.executable, "-m", "crrl_mj.train", f"resume={run}", "episodes=3", "stages=[train]", "progress=false"]
+    assert main([f"resume={run}", "worlds=3"]) == 1  # fixed on resume: refused
+    proc = subprocess.run(resume, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert len(json.loads((run / "episodes.json").read_text())) == 3
     assert (run / "config.resume_1.json").is_file()

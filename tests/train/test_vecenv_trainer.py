@@ -193,3 +193,36 @@ def test_encoding_in_the_workers_gives_the_same_observations(encoder_file):
     finally:
         a.close()
         b.close()
+
+
+def test_failure_of_one_ego_is_terminal_only_for_that_ego(encoder_file):
+    """V1 drives off the lane (a pretraining termination); V2 was fine: its row is a truncation."""
+    env = make_env(encoder_file, steps=200, max_steps=200, learners=("v1", "v2"),
+                   env_kwargs={"terminate_on": ("lane",)})
+    try:
+        act = torch.tensor([[1.0, 1.0], [0.0, 0.0]])  # V1 full lock + throttle, V2 parked
+        for _ in range(200):
+            obs, rew, dones, extras = env.step(act)
+            if dones.any():
+                break
+        assert dones.tolist() == [1, 1]
+        assert extras["time_outs"].tolist() == [0, 1]
+        assert float(rew[0]) == -10.0  # SPEC 3 terminal penalty for the failed ego only
+    finally:
+        env.close()
+
+
+def test_iteration_boundary_logs_no_phantom_episodes(encoder_file, tmp_path):
+    """Episodes that end on the boundary auto-reset straight into the next iteration's
+    seeded episode: every logged episode has exactly rollout_steps steps."""
+    from crrl_mj.telemetry import reader
+
+    env = make_env(encoder_file, steps=8, max_steps=8, telemetry_dir=tmp_path)
+    try:
+        for _ in range(8 * 3):
+            env.step(torch.tensor([[0.0, 0.5]]))
+    finally:
+        env.close()
+    table = reader.episode_table(env.telemetry_paths[0], vehicle="v2")
+    counts = table.groupby("episode").size()
+    assert list(counts.iloc[:3]) == [9, 9, 9]  # reset row + 8 steps, no 1-row episodes
