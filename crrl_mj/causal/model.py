@@ -22,7 +22,6 @@ import gzip
 import math
 import os
 import pickle
-import tempfile
 import time
 import warnings
 from bisect import bisect_right
@@ -37,6 +36,7 @@ from pgmpy.models import DiscreteBayesianNetwork
 
 from crrl_mj.causal import graph, preprocess
 from crrl_mj.causal.preprocess import Bins
+from crrl_mj.fsutil import atomic_write
 
 FORMAT_NAME = "crrl_mj.causal.RiskModel"
 FORMAT_VERSION = 1
@@ -418,18 +418,10 @@ class RiskModel:
             "metadata": self.metadata,
         }
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=1) as f:
-                # The CPDs are large but mostly identical prior cells: gzip -1 shrinks them
-                # ~100x in a fraction of a second.
-                pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
-            with open(tmp, "rb") as f:
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_write(path) as raw, gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=1) as f:
+            # The CPDs are large but mostly identical prior cells: gzip -1 shrinks them
+            # ~100x in a fraction of a second.
+            pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
         return path
 
     @classmethod

@@ -44,7 +44,6 @@ import json
 import os
 import shlex
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -52,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from crrl_mj.cli import CliError, parse_key_values, run_cli
+from crrl_mj.fsutil import atomic_write
 from crrl_mj.perception.train_vae import _git_revision
 
 _ALL_SCENARIOS = ("straight", "roundabout", "tjunction")  # == crrl_mj.envs.ALL_SCENARIOS
@@ -303,19 +303,8 @@ def write_npz_atomic(path: str | os.PathLike[str], arrays: dict[str, np.ndarray]
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it 0600; a data set is for sharing
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, shared=True) as f:  # a data set is for sharing
+        np.savez_compressed(f, **arrays)
     return path
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import errno
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from crrl_mj.fsutil import atomic_write
 from crrl_mj.perception.vae import Encoder, VAEConfig, check_frames, frames_to_tensor
 
 FORMAT = "crrl_mj.frozen_encoder"
@@ -92,16 +92,8 @@ def save_frozen_encoder(
         # types that ``weights_only`` loading accepts, and rejects anything else early
         "metadata": json.loads(json.dumps(dict(metadata or {}))),
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as f:
+        torch.save(payload, f)
     return path
 
 

@@ -23,7 +23,6 @@ import io
 import json
 import os
 import random
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ import numpy as np
 import torch
 from rsl_rl.runners import OnPolicyRunner
 
+from crrl_mj.fsutil import atomic_write
 from crrl_mj.train.policy import set_action_std
 
 CHECKPOINT_FORMAT = "crrl_mj.checkpoint"
@@ -100,35 +100,10 @@ class StdSchedule:
 
 
 def atomic_torch_save(payload: Any, path: Path) -> Path:
-    """``torch.save`` to a temp file in the same folder, fsync, ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a rename durable (POSIX); a no-op where directories cannot be opened."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    """``torch.save`` through :func:`crrl_mj.fsutil.atomic_write`."""
+    with atomic_write(path) as f:
+        torch.save(payload, f)
+    return Path(path)
 
 
 class Trainer:
