@@ -26,7 +26,7 @@ class TaskConfig:
 @dataclass
 class TrainConfig:
     task: TaskConfig = field(default_factory=TaskConfig)
-    episodes: int = field(default=60, metadata={"help": "causal-training episodes of V2 (paper preset: 2000)"})
+    episodes: int = field(default=100, metadata={"help": "causal-training episodes of V2 (paper preset: 2000)"})
     max_steps: int = field(default=500, metadata={"help": "control steps (50 ms) per episode (paper: 500)"})
     worlds: int = field(default=2, metadata={"help": "parallel worlds (one process each)"})
     seed: int = field(default=0, metadata={"help": "seed of every stage"})

@@ -1,5 +1,5 @@
 # @package _global_
-# Default scale: finishes in about 30 minutes on a 2-core CPU (see README, "Measured").
-episodes: 60
+# Default scale: about 20 minutes on a 2-core CPU (README, "Benchmarks and measured results").
+episodes: 100
 collect_episodes: 6
 worlds: 2
