@@ -28,6 +28,9 @@ STALL_SPEED_KMH = 1.0
 STALL_GRACE_STEPS = 200  # the first 10 s may be slow
 TERMINAL_REWARD = -10.0
 OFF_ROAD_DISTANCE_M = 2.0
+# An ego faster than this is a physics blow-up (the car tops out at 60 km/h on full drive):
+# observed after hard contacts, a few steps before MuJoCo itself reports instability.
+MAX_PLAUSIBLE_SPEED_KMH = 150.0
 
 
 def speed_factor(v_kmh: np.ndarray) -> np.ndarray:
@@ -183,6 +186,11 @@ class DrivingTask(base.Task):
     def after_step(self, physics: DrivingPhysics) -> None:
         self.steps += 1
         speed = physics.speed_kmh()
+        if not np.all(np.isfinite(speed)) or np.any(speed > MAX_PLAUSIBLE_SPEED_KMH):
+            from dm_control.rl import control
+
+            raise control.PhysicsError(f"ego speed {np.round(speed, 1).tolist()} km/h is beyond "
+                                       f"{MAX_PLAUSIBLE_SPEED_KMH} km/h: the simulation blew up")
         self.stalled_steps = np.where(speed < STALL_SPEED_KMH, self.stalled_steps + 1, 0).astype(np.int32)
         lane = physics.lane_state()
         failed = np.zeros(len(EGO_NAMES), dtype=bool)

@@ -172,6 +172,17 @@ def test_physics_divergence_truncates_with_flag_and_reset_recovers():
     assert all(np.isfinite(v).all() for v in ts.observation.values())
 
 
+def test_implausible_speed_counts_as_a_divergence():
+    """A blow-up that MuJoCo does not flag yet (hundreds of km/h after a hard contact)."""
+    env = _env()
+    env.reset()
+    car = env.physics.fleet.cars[1]
+    env.physics.data.qvel[car.qvel_adr] = 80.0  # 288 km/h along x, finite
+    ts = env.step(np.zeros((2, 2)))
+    assert ts.step_type == StepType.LAST and ts.discount == 1.0
+    assert bool(ts.observation["physics_diverged"])
+
+
 def test_respawn_mode_keeps_the_episode_going():
     env = _env(num_npcs=0, num_pedestrians=0, respawn=True, max_steps=400)
     env.reset()
