@@ -166,6 +166,8 @@ class Trainer:
             for _ in range(steps):
                 actions = alg.act(obs)
                 obs, rewards, dones, extras = env.step(actions)
+                if self.train_cfg.get("check_for_nan", True):
+                    check_finite(obs, rewards)
                 alg.process_env_step(obs, rewards, dones, extras)
                 reward_sum += float(rewards.sum())
                 overridden += float(getattr(alg, "overridden_fraction", 0.0))
@@ -255,7 +257,13 @@ class Trainer:
     def load(self, path: str | Path, *, resume: bool = True) -> None:
         """``resume=True``: restore everything (weights, optimizer, RNG, iteration, env seeds).
         ``resume=False``: weights only (actor, critic, normalisers), iteration stays 0."""
-        payload = torch.load(Path(path), map_location="cpu", weights_only=False)
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint not found: {path}")
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # zip / pickle / torch errors alike: unusable file
+            raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {exc}") from exc
         if not isinstance(payload, dict) or payload.get("crrl_mj", {}).get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{path}: not a crrl_mj training checkpoint")
         if resume:
@@ -283,6 +291,15 @@ class Trainer:
         tmp.write_text(json.dumps(obj, indent=2, default=str))
         os.replace(tmp, path)
         return path
+
+
+def check_finite(obs, rewards: torch.Tensor) -> None:
+    """``ValueError`` naming the observation group (or the rewards) holding NaN or inf."""
+    for key, tensor in obs.items():
+        if not torch.isfinite(tensor).all():
+            raise ValueError(f"the environment returned non-finite values (NaN or inf) in observation group {key!r}")
+    if not torch.isfinite(rewards).all():
+        raise ValueError("the environment returned non-finite rewards (NaN or inf)")
 
 
 def _seed_everything(seed: int) -> None:
