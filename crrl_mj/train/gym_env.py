@@ -21,7 +21,7 @@ the action rows outside recovery). ``terminated`` is a failure under ``terminate
 
 Seeding: ``seed`` fixes the world (props); ``reset(seed=s)`` re-seeds the episode stream (spawn
 jitter, traffic, scripted perturbations), so the same ``s`` starts the same episode. A reset
-without a seed continues the stream. Nothing here imports torch.
+without a seed continues the stream. torch is imported only with ``latent_encoder``.
 """
 
 from __future__ import annotations
