@@ -60,6 +60,11 @@ def _per_ego(value: str | Sequence[str], allowed: tuple[str, ...], name: str) ->
     return values  # type: ignore[return-value]
 
 
+def _collided(obs: Mapping[str, Any], vehicle: str) -> bool:
+    """This step's collision event of ``vehicle``: the arbiter's own test."""
+    return VehicleState.from_observation(obs, vehicle).collision
+
+
 class _RewardOverride(dm_env.Environment):
     """Sits under the telemetry wrapper and swaps in the causal reward, so MCAP logs it."""
 
@@ -82,8 +87,7 @@ class _RewardOverride(dm_env.Environment):
         rewards = np.zeros(len(EGO_NAMES))
         diverged = bool(obs.get("physics_diverged", False))
         for k, v in enumerate(EGO_NAMES):
-            collision = float(obs[f"{v}/collision_impulse"]) > 0.0 or int(obs[f"{v}/collision_with"]) != 0
-            r = causal_reward(float(obs[f"{v}/speed_kmh"]), collision, bool(self.recovering[k]),
+            r = causal_reward(float(obs[f"{v}/speed_kmh"]), _collided(obs, v), bool(self.recovering[k]),
                               self.failure_risk[k], self.config)
             rewards[k] = 0.0 if diverged else r.total
             self.terms[k] = dict(r.terms)
@@ -228,6 +232,7 @@ class DrivingGymEnv(gym.Env):
             self._latent = ObservationEncoder(latent_encoder)
         self.observation_space, self.action_space = self.spaces(self.camera, latent=self._latent is not None)
         self._obs: Mapping[str, Any] | None = None
+        self._pending_seed: int | None = None
         self._episode_seed = int(seed)
         self._episodes = 0
         self._steps = 0
@@ -260,7 +265,7 @@ class DrivingGymEnv(gym.Env):
         self._pending_seed = None if seed is None else int(seed)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        if seed is None and getattr(self, "_pending_seed", None) is not None:
+        if seed is None and self._pending_seed is not None:
             seed = self._pending_seed
         self._pending_seed = None
         super().reset(seed=seed)
@@ -279,10 +284,9 @@ class DrivingGymEnv(gym.Env):
         self._episodes += 1
         self._steps = 0
         self._stats = self._new_stats()
-        self._obs = ts.observation
-        o = ts.observation
+        o = self._obs = ts.observation
         self._stats["last_xy"] = np.stack([np.asarray(o[f"{v}/position"])[:2] for v in EGO_NAMES])
-        return self._observation(ts.observation), {"seed": self._episode_seed}
+        return self._observation(o), {"seed": self._episode_seed}
 
     def step(self, action):
         if self._obs is None:
@@ -355,7 +359,12 @@ class DrivingGymEnv(gym.Env):
         if self.camera:
             seg = np.stack([o[f"{v}/segmentation"] for v in EGO_NAMES])
             if self._latent is not None:
-                out["latent"] = self._latent(seg, out["nav"])[:, :95].numpy()
+                # only the policy-driven egos need a latent (a scripted ego's row stays zero)
+                rows = [k for k, d in enumerate(self.drivers) if d == "policy"]
+                latent = np.zeros((len(EGO_NAMES), 95), np.float32)
+                if rows:
+                    latent[rows] = self._latent(seg[rows], out["nav"][rows])[:, :95].numpy()
+                out["latent"] = latent
             else:
                 out["segmentation"] = seg
         return out
@@ -387,8 +396,7 @@ class DrivingGymEnv(gym.Env):
         speed = np.array([o[f"{v}/speed_kmh"] for v in EGO_NAMES])
         s["reward"] += rewards
         s["speed_sum"] += speed
-        s["collisions"] += np.array([float(o[f"{v}/collision_impulse"]) > 0.0 or int(o[f"{v}/collision_with"]) != 0
-                                     for v in EGO_NAMES])
+        s["collisions"] += np.array([_collided(o, v) for v in EGO_NAMES])
         s["off_road_steps"] += np.array([bool(o[f"{v}/off_road"]) for v in EGO_NAMES])
         s["stalled_steps"] += speed < self.recovery_config.stall_speed_kmh
         s["recovery_steps"] += recovering

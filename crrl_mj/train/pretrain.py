@@ -160,11 +160,10 @@ def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, 
 # ---------------------------------------------------------------------- export
 def export_driver(checkpoint: str | Path, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
     """Copy a checkpoint without optimizer / RNG state (small, for shipping)."""
-    import torch
-
+    from crrl_mj.train.policy import load_checkpoint
     from crrl_mj.train.trainer import atomic_torch_save
 
-    payload = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    payload = load_checkpoint(checkpoint)
     payload.pop("optimizer_state_dict", None)
     meta = dict(payload["crrl_mj"])
     meta.pop("rng", None)

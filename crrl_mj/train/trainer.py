@@ -34,7 +34,7 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 
 from crrl_mj.fsutil import atomic_write
-from crrl_mj.train.policy import set_action_std
+from crrl_mj.train.policy import load_checkpoint, set_action_std
 
 CHECKPOINT_FORMAT = "crrl_mj.checkpoint"
 
@@ -257,14 +257,8 @@ class Trainer:
     def load(self, path: str | Path, *, resume: bool = True) -> None:
         """``resume=True``: restore everything (weights, optimizer, RNG, iteration, env seeds).
         ``resume=False``: weights only (actor, critic, normalisers), iteration stays 0."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"checkpoint not found: {path}")
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=False)
-        except Exception as exc:  # zip / pickle / torch errors alike: unusable file
-            raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {exc}") from exc
-        if not isinstance(payload, dict) or payload.get("crrl_mj", {}).get("format") != CHECKPOINT_FORMAT:
+        payload = load_checkpoint(path)
+        if payload["crrl_mj"].get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{path}: not a crrl_mj training checkpoint")
         if resume:
             self.alg.load(payload, None, True)

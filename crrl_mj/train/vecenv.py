@@ -238,14 +238,15 @@ class DrivingVecEnv(VecEnv):
         time_outs = torch.as_tensor(timeout_e[:, self.learner_idx].reshape(-1), dtype=torch.long)
         self.episode_length_buf += 1
         self.episode_length_buf[dones.bool()] = 0
+        mask = torch.as_tensor(recovering_w[:, self.learner_idx].reshape(-1))
+        executed = torch.as_tensor(executed_w[:, self.learner_idx].reshape(-1, 2), dtype=torch.float32)
         extras: dict[str, Any] = {
             "time_outs": time_outs,
-            "executed_actions": torch.as_tensor(executed_w[:, self.learner_idx].reshape(-1, 2), dtype=torch.float32),
-            "executed_mask": torch.as_tensor(recovering_w[:, self.learner_idx].reshape(-1)),
+            # rows that were not overridden carry the policy's action bit for bit
+            "executed_actions": torch.where(mask.unsqueeze(-1), executed, actions),
+            "executed_mask": mask,
             "episodes": episodes,
         }
-        # rows that were not overridden must carry the policy's action bit for bit
-        extras["executed_actions"] = torch.where(extras["executed_mask"].unsqueeze(-1), extras["executed_actions"], actions)
         if episodes:
             keys = [k for k, v in episodes[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)
                     and k != "world"]
@@ -257,7 +258,6 @@ class DrivingVecEnv(VecEnv):
         """Restart every world at the first episode of ``iteration`` (resume)."""
         self.iteration = int(iteration)
         self._t_in_iteration = 0
-        self._set_next_seeds([None] * self.num_worlds)
         raw, _ = self.vec.reset(seed=self._seeds(self.iteration))
         self._obs_all = self._encode(raw)
         self.episode_length_buf.zero_()
@@ -330,8 +330,8 @@ class DrivingVecEnv(VecEnv):
 
     def _reset_worlds(self, mask: np.ndarray, seeds: list[int]):
         """Reset only the worlds in ``mask`` (the others keep their fresh auto-reset)."""
+        # an explicit seed takes precedence over (and clears) a pending one
         seeds = [s if m else None for s, m in zip(seeds, mask, strict=True)]
-        self._set_next_seeds([None] * len(seeds))
         return self.vec.reset(seed=seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})
 
     def _summaries(self) -> list[dict[str, Any]]:
