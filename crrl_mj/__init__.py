@@ -16,3 +16,13 @@ os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
+
+
+def _register() -> None:
+    # Gymnasium ids (crrl_mj/TJunction-v0, ...): entry points are strings, so nothing heavy loads
+    from crrl_mj.gym_envs import register_gymnasium_envs
+
+    register_gymnasium_envs()
+
+
+_register()
