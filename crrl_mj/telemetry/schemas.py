@@ -16,6 +16,8 @@ VEHICLES: tuple[str, ...] = ("v1", "v2")
 
 WORLD_FRAME = "world"
 SCENE_TOPIC = "/scene"
+LOG_TOPIC = "/log"
+"""foxglove.Log lines (recovery starts/ends) for Foxglove's Log panel."""
 METRICS_TOPIC = "/train/metrics"
 RUN_METADATA_NAME = "run"
 RUN_METADATA_REQUIRED = ("scenario", "seed", "step_limit")
@@ -49,6 +51,16 @@ def segmentation_topic(vehicle: str) -> str:
 def pose_topic(vehicle: str) -> str:
     """``/{v}/pose``: foxglove.FrameTransform world -> vehicle."""
     return f"/{vehicle}/pose"
+
+
+def camera_calibration_topic(vehicle: str) -> str:
+    """``/{v}/camera_calibration``: foxglove.CameraCalibration of the segmentation camera."""
+    return f"/{vehicle}/camera_calibration"
+
+
+def camera_transform_topic(vehicle: str) -> str:
+    """``/{v}/camera_transform``: foxglove.FrameTransform car -> camera optical frame."""
+    return f"/{vehicle}/camera_transform"
 
 
 def recovery_topic(vehicle: str) -> str:

@@ -12,9 +12,17 @@ time step returned by ``step``, starts a new episode too); the reset step is ste
 
 Time: ``time_s`` is the physics time of the step (``env.physics.data.time`` when the
 environment has one, else ``step * control_timestep``, 0.05 s by default). Message log times
-are ``episode start + (time_s - time_s at reset)`` in ns, with each episode starting one
-control step after the previous episode's last message, so log times increase strictly
-across the whole file.
+are ``origin + episode start + (time_s - time_s at reset)`` in ns, with each episode starting
+one control step after the previous episode's last message, so log times increase strictly
+across the whole file. ``origin`` is the wall clock when the file was opened (Foxglove then
+shows the run's real date, not 1970); pass ``time_origin_ns=0`` for byte-reproducible files.
+
+Foxglove without setup (when the environment has MuJoCo ``physics``): at every episode start the
+road meshes, props and lane lines (``/scene``, entities ``world/static`` and ``world/lanes``)
+and each segmentation camera's ``/{v}/camera_calibration`` + ``/{v}/camera_transform``; every
+``traffic_every`` steps the NPC cars and pedestrians (``/scene``, entity ``world/traffic``);
+recovery starts and ends also as ``foxglove.Log`` lines on ``/log``. A layout for these topics
+ships as ``crrl_mj/telemetry/foxglove_layout.json`` (Foxglove: Layouts -> Import from file).
 
 ``recovering`` and ``action`` default to False and the action row given to ``step``; the
 recovery module overrides them (or adds fields) for the next step with :meth:`annotate`.
@@ -23,6 +31,7 @@ recovery module overrides them (or adds fields) for the next step with :meth:`an
 from __future__ import annotations
 
 import os
+import time
 import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -31,6 +40,7 @@ import dm_env
 import numpy as np
 
 from . import schemas
+from .foxglove import SceneBuilder, camera_calibration, camera_transform, recovery_log
 from .writer import McapRunWriter
 
 DEFAULT_CONTROL_TIMESTEP_S = 0.05
@@ -61,6 +71,9 @@ class TelemetryWrapper(dm_env.Environment):
         image_every: log a frame every this many steps of an episode (step 0 included).
         scene_every: log the ``/scene`` car cubes for Foxglove's 3D panel at each episode
             start and every this many steps (the cubes follow ``/{v}/pose``); 0 disables.
+        traffic_every: log the NPC cars and pedestrians every this many steps; 0 disables
+            (also the static road scene and camera calibrations, logged per episode).
+        time_origin_ns: log time of the file's first message; default: the wall clock now.
         vehicles: vehicle names, in the row order of action and reward.
         **writer_options: passed to :class:`McapRunWriter` (chunk_size, compression,
             overwrite, max_chunk_age_s, car_size_m).
@@ -75,6 +88,8 @@ class TelemetryWrapper(dm_env.Environment):
         log_images: bool = True,
         image_every: int = 1,
         scene_every: int = 20,
+        traffic_every: int = 1,
+        time_origin_ns: int | None = None,
         vehicles: Sequence[str] = schemas.VEHICLES,
         **writer_options: Any,
     ) -> None:
@@ -87,6 +102,11 @@ class TelemetryWrapper(dm_env.Environment):
         if scene_every < 0:
             raise ValueError(f"scene_every must be >= 0, got {scene_every}")
         self._scene_every = int(scene_every)
+        if traffic_every < 0:
+            raise ValueError(f"traffic_every must be >= 0, got {traffic_every}")
+        self._traffic_every = int(traffic_every)
+        self._scene_builder: SceneBuilder | None = None
+        self._scene_checked = False
         self.writer = McapRunWriter(path, metadata, **writer_options)
         """The underlying writer (e.g. for ``log_metrics`` or its ``failed`` flag)."""
         self.episode = -1
@@ -96,7 +116,10 @@ class TelemetryWrapper(dm_env.Environment):
         self._annotations: dict[str, dict[str, Any]] = {}
         self._reward_terms: dict[str, Mapping[str, Any]] = {}
         self._last_t_ns = -1
-        self._episode_start_ns = 0
+        origin = time.time_ns() if time_origin_ns is None else int(time_origin_ns)
+        if origin < 0:
+            raise ValueError(f"time_origin_ns must be >= 0, got {origin}")
+        self._episode_start_ns = origin
         self._episode_time0_s = 0.0
         self._missing_warned = False
         control_timestep = getattr(env, "control_timestep", None)
@@ -171,7 +194,11 @@ class TelemetryWrapper(dm_env.Environment):
         ``episode`` and ``step`` are filled in unless the event gives them.
         """
         record = {"episode": self.episode, "step": self.step_in_episode, **event}
-        self.writer.log_recovery_event(vehicle, record, max(self._last_t_ns, 0))
+        t_ns = max(self._last_t_ns, 0)
+        self.writer.log_recovery_event(vehicle, record, t_ns)
+        line = recovery_log(vehicle, record, t_ns)
+        if line is not None:
+            self.writer.log_foxglove(schemas.LOG_TOPIC, line, t_ns)
 
     # ------------------------------------------------------------------ internals
     def _begin_episode(self) -> None:
@@ -295,3 +322,47 @@ class TelemetryWrapper(dm_env.Environment):
                     self.writer.log_image(vehicle, image, t_ns)
         if self._scene_every and self.step_in_episode % self._scene_every == 0:
             self.writer.log_scene(self._vehicles, t_ns)
+        if self._traffic_every:
+            self._log_world(t_ns)
+
+    def _raw_model(self) -> tuple[Any, Any] | None:
+        physics = getattr(self._env, "physics", None)
+        if physics is None or not hasattr(physics, "model"):
+            return None
+        model, data = physics.model, physics.data
+        return getattr(model, "ptr", model), getattr(data, "ptr", data)
+
+    def _log_world(self, t_ns: int) -> None:
+        """Road/props/lanes and cameras at episode start, NPCs and pedestrians every few steps."""
+        if not self._scene_checked:
+            self._scene_checked = True
+            raw = self._raw_model()
+            if raw is not None and hasattr(raw[0], "geom_bodyid"):
+                task = getattr(self._env, "task", None)
+                graph = getattr(getattr(task, "world", None), "lanes", None)
+                lanes = [lane.points for lane in getattr(graph, "lanes", ())]
+                self._scene_builder = SceneBuilder(raw[0], lanes)
+        builder = self._scene_builder
+        if builder is None:
+            return
+        model, data = self._raw_model()
+        if self.step_in_episode == 0:
+            self.writer.log_foxglove(schemas.SCENE_TOPIC, builder.static_update(t_ns), t_ns)
+            self._log_cameras(model, t_ns)
+        if self.step_in_episode % self._traffic_every == 0:
+            self.writer.log_foxglove(schemas.SCENE_TOPIC, builder.moving_update(data, t_ns), t_ns)
+
+    def _log_cameras(self, model: Any, t_ns: int) -> None:
+        import mujoco  # the env has MuJoCo physics, so this is already loaded
+
+        from crrl_mj.assets import vehicle as car
+
+        for vehicle in self._vehicles:
+            cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, f"{vehicle}/segmentation")
+            if cam < 0:
+                continue
+            calibration = camera_calibration(vehicle, float(model.cam_fovy[cam]), car.CAMERA_WIDTH,
+                                             car.CAMERA_HEIGHT, t_ns)
+            self.writer.log_foxglove(schemas.camera_calibration_topic(vehicle), calibration, t_ns)
+            transform = camera_transform(vehicle, model.cam_pos[cam], model.cam_quat[cam], t_ns)
+            self.writer.log_foxglove(schemas.camera_transform_topic(vehicle), transform, t_ns)

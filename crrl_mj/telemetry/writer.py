@@ -515,6 +515,12 @@ class McapRunWriter:
             )
         self._log_proto(schemas.SCENE_TOPIC, SceneUpdate(entities=entities), t)
 
+    def log_foxglove(self, topic: str, message: Any, t_ns: int) -> None:
+        """Log any Foxglove protobuf ``message`` (SceneUpdate, CameraCalibration, Log, ...)."""
+        if not self._active():
+            return
+        self._log_proto(topic, message, _check_time(t_ns))
+
     def log_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Write an extra MCAP metadata record (values stored as strings / JSON)."""
         if not self._active():

@@ -60,7 +60,9 @@ def test_message_counts(tmp_path: Path) -> None:
     steps = EPISODES * (EPISODE_LEN + 1)
     images_per_episode = len(range(0, EPISODE_LEN + 1, 2))
     counts = {t: c.message_count for t, c in summary.channels.items()}
-    expected = {"/scene": EPISODES * 2, "/v2/recovery": 1}  # steps 0 and 4
+    # steps 0 and 4; the recovery start is also a foxglove.Log line (the fake has no MuJoCo
+    # model, so no road scene, traffic or camera calibration)
+    expected = {"/scene": EPISODES * 2, "/v2/recovery": 1, "/log": 1}
     for v in VEHICLES:
         expected |= {f"/{v}/telemetry": steps, f"/{v}/pose": steps,
                      f"/{v}/reward": EPISODES * EPISODE_LEN,
