@@ -50,7 +50,7 @@ def compose(argv: list[str]):
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
-    from crrl_mj.train.config import TrainConfig, validate
+    from crrl_mj.train.config import TrainConfig, check_keys, validate
 
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
@@ -60,13 +60,16 @@ def compose(argv: list[str]):
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="crrl_mj.train.conf", version_base="1.3"):
         cfg = hydra_compose(config_name="config", overrides=list(argv))
+    check_keys(OmegaConf.to_container(cfg, resolve=False))
     obj = OmegaConf.to_object(cfg)
     validate(obj)
     if obj.resume:
         from crrl_mj.train.config import resume_config
+        from crrl_mj.train.trainer import check_resume_folder
 
         obj = resume_config(obj, argv)
         validate(obj)
+        check_resume_folder(obj.resume)
     return obj
 
 

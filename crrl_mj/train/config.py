@@ -102,6 +102,23 @@ def validate(cfg: TrainConfig) -> None:
                              "(or continue an existing run with resume=<run folder>)")
 
 
+def check_keys(composed: dict) -> None:
+    """``ValueError`` naming the first key of a composed config that :class:`TrainConfig` lacks.
+
+    Hydra's ``+key=value`` appends keys the structured schema does not declare, and
+    ``OmegaConf.to_object`` then drops them silently; this refuses them instead.
+    """
+    allowed = {f.name for f in fields(TrainConfig)}
+    task_allowed = {f.name for f in fields(TaskConfig)}
+    for key, value in composed.items():
+        if key not in allowed:
+            raise ValueError(f"{key}: no such option; valid options: task, preset, {', '.join(sorted(allowed - {'task'}))}")
+        if key == "task" and isinstance(value, dict):
+            for sub in value:
+                if sub not in task_allowed:
+                    raise ValueError(f"task.{sub}: no such option; valid: {', '.join(f'task.{k}' for k in task_allowed)}")
+
+
 #: Options that must keep the value a run started with when it is resumed (exact resume).
 FIXED_ON_RESUME = ("task", "worlds", "max_steps", "seed", "lr", "action_std", "mini_batches", "selector",
                    "encoder", "pretrained", "npcs", "pedestrians", "causal_prior", "collect_noise")

@@ -119,20 +119,46 @@ def set_action_std(actor: torch.nn.Module, std: float) -> None:
             dist.log_std_param.fill_(float(np.log(std)))
 
 
+CONVERT_COMMAND = "python -m crrl_mj.train.convert_checkpoint"
+
+
 def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read a checkpoint file written by the trainer; one-line errors for bad files."""
+    """Read a checkpoint file written by the trainer; one-line errors for bad files.
+
+    The file is read with ``torch.load(weights_only=True)``: only tensors and plain data
+    (dict, list, tuple, str, int, float, bool, None) are accepted, so no file can run code
+    when it is opened. A file holding other pickled objects (a checkpoint from before RNG
+    states were stored as plain data, or a crafted payload) is refused with a line naming
+    the converter for files the user trusts.
+    """
+    import pickle
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {exc}") from exc
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights_only" in str(exc) or "Unsupported global" in str(exc) or "Unsupported operand" in str(exc):
+            raise ValueError(
+                f"{path}: refused: it holds pickled Python objects beyond tensors and plain data "
+                f"(an old-format checkpoint, or a crafted file); if you trust it, convert it with: "
+                f"{CONVERT_COMMAND} {path} NEW.pt --trust") from None
+        raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {_first_line(exc)}") from None
+    except Exception as exc:  # noqa: BLE001 - zip, pickle and torch errors alike mean "unusable file"
+        raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {_first_line(exc)}") from None
     if not isinstance(payload, dict) or "actor_state_dict" not in payload:
         raise ValueError(f"{path}: not an rsl-rl checkpoint (no actor_state_dict)")
-    if "crrl_mj" not in payload or "train_cfg" not in payload["crrl_mj"]:
+    if not isinstance(payload.get("crrl_mj"), dict) or "train_cfg" not in payload["crrl_mj"]:
         raise ValueError(f"{path}: not a crrl_mj checkpoint (no crrl_mj.train_cfg); train it with crrl_mj")
     return payload
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    if not lines:
+        return type(exc).__name__
+    return f"{type(exc).__name__}: {lines[0].split('. ')[0]}"
 
 
 class DrivingPolicy:

@@ -258,7 +258,9 @@ class Trainer:
         """``resume=True``: restore everything (weights, optimizer, RNG, iteration, env seeds).
         ``resume=False``: weights only (actor, critic, normalisers), iteration stays 0."""
         payload = load_checkpoint(path)
-        if payload["crrl_mj"].get("format") != CHECKPOINT_FORMAT:
+        if resume:
+            check_resumable(payload, path)
+        elif payload["crrl_mj"].get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{path}: not a crrl_mj training checkpoint")
         if resume:
             self.alg.load(payload, None, True)
@@ -287,6 +289,59 @@ class Trainer:
         return path
 
 
+def check_resumable(payload: dict[str, Any], path: str | Path) -> None:
+    """``ValueError`` (one line) unless ``payload`` is a full training checkpoint (weights,
+    optimizer, RNG states, iteration): an exported driver holds only the weights."""
+    meta = payload["crrl_mj"]
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: not a crrl_mj training checkpoint")
+    missing = [k for k in ("optimizer_state_dict", "critic_state_dict") if k not in payload]
+    missing += [f"crrl_mj.{k}" for k in ("rng", "iteration") if k not in meta]
+    if missing:
+        what = "an exported driver" if "exported_from" in meta else "not a full training checkpoint"
+        raise ValueError(f"{path}: {what} (no {', '.join(missing)}), so training cannot resume from it; "
+                         f"resume from a checkpoints/model_<it>.pt of the run, or pass it as pretrained=")
+
+
+def last_good_checkpoint(folder: str | Path) -> Path | None:
+    """The newest ``model_<it>.pt`` in ``folder`` that loads as a resumable checkpoint, if any."""
+    found = []
+    for p in Path(folder).glob("model_*.pt"):
+        it = p.stem.removeprefix("model_")
+        if it.isdigit():
+            found.append((int(it), p))
+    for _, p in sorted(found, reverse=True):
+        try:
+            check_resumable(load_checkpoint(p), p)
+        except (OSError, ValueError):
+            continue
+        return p
+    return None
+
+
+def check_resume_folder(run_dir: str | Path) -> None:
+    """Before resuming a run whose training stage has started (``checkpoints/``, ``history.json``
+    or ``episodes.json`` exist): ``ValueError`` (one line, naming the file and the last good
+    ``model_<it>.pt``) unless ``checkpoints/last.pt`` is a readable training checkpoint, so a
+    resume never starts training over silently."""
+    run_dir = Path(run_dir)
+    folder = run_dir / "checkpoints"
+    last = folder / "last.pt"
+    started = folder.is_dir() and any(folder.iterdir())
+    started = started or (run_dir / "history.json").is_file() or (run_dir / "episodes.json").is_file()
+    if not started and not last.exists():
+        return
+    try:
+        if not last.is_file():
+            raise ValueError(f"{last} is missing but training had started in {run_dir}")
+        check_resumable(load_checkpoint(last), last)
+    except (OSError, ValueError) as exc:
+        good = last_good_checkpoint(folder)
+        hint = (f"the last good checkpoint is {good}: copy it to {last} to resume from it" if good
+                else f"no readable model_<it>.pt in {folder}; start a fresh run instead")
+        raise ValueError(f"cannot resume: {exc}; {hint}") from None
+
+
 def check_finite(obs, rewards: torch.Tensor) -> None:
     """``ValueError`` naming the observation group (or the rewards) holding NaN or inf."""
     for key, tensor in obs.items():
@@ -303,10 +358,29 @@ def _seed_everything(seed: int) -> None:
 
 
 def _rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    return plain_rng_state({"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+                            "python": random.getstate()})
 
 
 def _set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    npy = state["numpy"]
+    np.random.set_state((npy["bit_generator"], npy["keys"].numpy().astype(np.uint32), npy["pos"],
+                         npy["has_gauss"], npy["cached_gaussian"]))
+    py = state["python"]
+    random.setstate((py["version"], tuple(py["state"]), py["gauss_next"]))
+
+
+def plain_rng_state(state: dict[str, Any]) -> dict[str, Any]:
+    """RNG states as tensors and plain data, so that checkpoints load with ``weights_only=True``:
+    numpy's ``get_state()`` tuple (with its uint32 key array, which ``weights_only`` refuses)
+    becomes a dict holding an int64 tensor, python's ``getstate()`` a dict holding a list.
+    Also converts the states of checkpoints written before this layout."""
+    if isinstance(state.get("numpy"), dict):
+        return state
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    version, mt, gauss_next = state["python"]
+    return {"torch": state["torch"],
+            "numpy": {"bit_generator": str(name), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+                      "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+            "python": {"version": int(version), "state": [int(x) for x in mt], "gauss_next": gauss_next}}
