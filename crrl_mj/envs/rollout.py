@@ -14,22 +14,28 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from crrl_mj.cli import CliError, fresh_dir, parse_key_values, run_cli
+from crrl_mj.cli import SEED_MAX, CliError, fresh_dir, parse_key_values, run_cli
+
+#: The scripted driver's target speed range, km/h (the car tops out near 60 km/h).
+SPEED_RANGE_KMH = (1.0, 60.0)
 
 
 @dataclass
 class RolloutConfig:
     task: str = field(default="straight", metadata={"help": "scenario: straight | roundabout | tjunction"})
-    episodes: int = field(default=1, metadata={"help": "number of episodes (>= 1)"})
-    steps: int = field(default=500, metadata={"help": "control steps per episode at 20 Hz (>= 1)"})
-    seed: int = field(default=0, metadata={"help": "world + episode seed"})
+    episodes: int = field(default=1, metadata={"help": "number of episodes (>= 1)", "min": 1, "max": 100_000})
+    steps: int = field(default=500, metadata={"help": "control steps per episode at 20 Hz (>= 1)", "min": 1,
+                                              "max": 1_728_000})
+    seed: int = field(default=0, metadata={"help": f"world + episode seed (0..{SEED_MAX})", "min": 0, "max": SEED_MAX})
     out: str = field(default="runs/rollout", metadata={"help": "output folder (a fresh one is made)"})
     camera: bool = field(default=True, metadata={"help": "render and log the segmentation cameras"})
     video: bool = field(default=False, metadata={"help": "write a GIF of both cameras per episode"})
-    npcs: int = field(default=30, metadata={"help": "NPC cars"})
-    pedestrians: int = field(default=10, metadata={"help": "pedestrians"})
-    speed: float = field(default=20.0, metadata={"help": "scripted driver target speed, km/h"})
-    perturb: float = field(default=0.0, metadata={"help": "per-step probability of a perturbation burst"})
+    npcs: int = field(default=30, metadata={"help": "NPC cars (0 .. the scene's capacity)", "min": 0})
+    pedestrians: int = field(default=10, metadata={"help": "pedestrians (0 .. the scene's capacity)", "min": 0})
+    speed: float = field(default=20.0, metadata={"help": "scripted driver target speed, km/h (1..60)",
+                                                 "min": SPEED_RANGE_KMH[0], "max": SPEED_RANGE_KMH[1]})
+    perturb: float = field(default=0.0, metadata={"help": "per-step probability of a perturbation burst (0..1)",
+                                                  "min": 0.0, "max": 1.0})
     respawn: bool = field(default=False, metadata={"help": "respawn failed egos instead of ending the episode"})
 
     def __post_init__(self) -> None:
@@ -37,16 +43,15 @@ class RolloutConfig:
 
         if self.task not in ALL_SCENARIOS:
             raise CliError(f"task={self.task!r} is not a scenario; valid: {', '.join(ALL_SCENARIOS)}")
-        for name in ("episodes", "steps"):
-            if getattr(self, name) < 1:
-                raise CliError(f"{name}={getattr(self, name)} must be >= 1")
-        for name in ("npcs", "pedestrians"):
-            if getattr(self, name) < 0:
-                raise CliError(f"{name}={getattr(self, name)} must be >= 0")
         if self.video and not self.camera:
             raise CliError("video=true needs camera=true")
-        if not 0.0 <= self.perturb <= 1.0:
-            raise CliError(f"perturb={self.perturb} must be in [0, 1]")
+        import crrl_mj.envs as envs
+
+        try:  # types, ranges and the scene's NPC / pedestrian capacity, before any folder is made
+            envs.check_options(self.task, self.seed, camera=self.camera, max_steps=self.steps,
+                               num_npcs=self.npcs, num_pedestrians=self.pedestrians, respawn=self.respawn)
+        except ValueError as exc:
+            raise CliError(str(exc).replace("num_npcs=", "npcs=").replace("num_pedestrians=", "pedestrians=")) from None
 
 
 def main(argv: list[str]) -> int:

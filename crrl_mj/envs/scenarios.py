@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import dm_env
 import numpy as np
 from dm_control.mujoco import wrapper
@@ -15,6 +17,39 @@ from crrl_mj.envs.task import CONTROL_TIMESTEP_S, DrivingTask, TaskOptions
 from crrl_mj.envs.vehicle import CarFleet
 
 DEFAULT_MAX_STEPS = 500  # the paper's episode length (25 s at 20 Hz)
+PEDESTRIAN_SPACING_M = 2.0  # capacity: one pedestrian per 2 m of walkway
+
+
+@functools.lru_cache(maxsize=32)
+def scene_capacity(name: str, seed: int = 0) -> tuple[int, int]:
+    """(NPC cars, pedestrians) scene ``name`` (world ``seed``) can hold.
+
+    NPC cars: a greedy packing of points 0.5 m apart along every lane, each kept if it is
+    ``SPAWN_CLEARANCE_M`` (12 m) from every kept one and clear of the ego spawn zones, the
+    rule :class:`~crrl_mj.envs.traffic.Traffic` places NPCs by (random spots, 50 tries each),
+    so a larger ``num_npcs`` could never be placed (without this check the extra ones stayed
+    parked below the ground, silently). Measured: straight 59, roundabout 48, tjunction 41;
+    random placement reaches ~45 / ~36 / ~32 of them. Pedestrians walk their paths without a
+    clearance rule: one per 2 m of walkway.
+    """
+    from crrl_mj.envs.traffic import SPAWN_CLEARANCE_M, LaneTable
+
+    world = build_road(name, seed)
+    table = LaneTable(world.lanes)
+    keep = np.array([(x, y, r) for x, y, r in world.keep_clear], dtype=float).reshape(-1, 3)
+    placed: list[np.ndarray] = []
+    for lane in range(len(table.length)):
+        s = np.arange(0.0, table.length[lane], 0.5)
+        xy, _ = table.pose(np.full(len(s), lane), s)
+        if len(keep):  # the same margin as Traffic.reset
+            clear = (np.hypot(xy[:, None, 0] - keep[:, 0], xy[:, None, 1] - keep[:, 1]) >= keep[:, 2] + 10.0).all(axis=1)
+            xy = xy[clear]
+        for p in xy:
+            if placed and np.min(np.hypot(*(np.asarray(placed) - p).T)) < SPAWN_CLEARANCE_M:
+                continue
+            placed.append(p)
+    walkway = sum(float(np.linalg.norm(np.asarray(p[-1]) - np.asarray(p[0]))) for p in world.pedestrian_paths)
+    return len(placed), int(walkway // PEDESTRIAN_SPACING_M)
 
 
 class DrivingEnvironment(control.Environment):
