@@ -13,7 +13,7 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from crrl_mj.cli import CliError
+from crrl_mj.cli import SEED_MAX, CliError, check_value
 from crrl_mj.envs import ALL_SCENARIOS
 
 from .conditions import CONDITION_NAMES, CONDITIONS
@@ -155,11 +155,10 @@ def validate(cfg: EvalConfig) -> EvalConfig:
     _check_choices("conditions", cfg.conditions, CONDITION_NAMES)
     cfg.scenarios = [str(s) for s in cfg.scenarios]
     _check_choices("scenarios", cfg.scenarios, ALL_SCENARIOS)
-    for key, minimum in (("episodes", 1), ("max_steps", 1), ("recovery_timeout", 1),
-                         ("seed", 0), ("workers", 0), ("episodes_per_task", 0)):
-        value = getattr(cfg, key)
-        if value < minimum:
-            raise CliError(f"{key}={value}: must be >= {minimum}")
+    for key, minimum, maximum in (("episodes", 1, 1_000_000), ("max_steps", 1, 1_728_000),
+                                  ("recovery_timeout", 1, None), ("seed", 0, SEED_MAX), ("workers", 0, 256),
+                                  ("episodes_per_task", 0, None)):
+        setattr(cfg, key, check_value(key, getattr(cfg, key), int, min=minimum, max=maximum))
     if cfg.reward not in REWARD_MODES:
         raise CliError(f"reward={cfg.reward!r}: valid: {list(REWARD_MODES)}")
     if cfg.holm_family not in HOLM_FAMILIES:
@@ -186,7 +185,35 @@ def validate(cfg: EvalConfig) -> EvalConfig:
         _check_file("risk_model", cfg.risk_model, "", cfg.scenarios)
     if cfg.causal_trained and not causal:  # not used, but a typo should not go unnoticed
         _check_file("causal_trained", cfg.causal_trained, "", cfg.scenarios)
+    _check_loadable(cfg)
     return cfg
+
+
+def _check_loadable(cfg: EvalConfig) -> None:
+    """Open every model file once before anything is written: a corrupt, truncated, old-format
+    or crafted file is one line here rather than a failure in every worker. Checkpoints are
+    read with ``torch.load(weights_only=True)``, so none can run code."""
+    from crrl_mj.train.policy import load_checkpoint
+
+    seen: set[str] = set()
+    for key in ("pretrained", "causal_trained", "risk_model"):
+        path = getattr(cfg, key)
+        if not path:
+            continue
+        for scenario in cfg.scenarios if SCENARIO_PLACEHOLDER in path else cfg.scenarios[:1]:
+            resolved = scenario_path(path, scenario)
+            if resolved in seen:
+                continue
+            seen.add(resolved)
+            try:
+                if key == "risk_model":
+                    from crrl_mj.causal.model import RiskModel
+
+                    RiskModel.load(resolved)
+                else:
+                    load_checkpoint(resolved)
+            except (OSError, ValueError) as exc:
+                raise CliError(f"{key}={resolved}: {exc}") from None
 
 
 def default_pretrained_path() -> Path:

@@ -134,17 +134,26 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
+    from crrl_mj.cli import CliError, check_distinct_paths
+    from crrl_mj.fsutil import atomic_write
+
     out: Path = args.out
+    try:
+        check_distinct_paths({"FILE": args.file}, {"--out": out})
+    except CliError as exc:
+        raise _UsageError(f"{exc} (--force never overwrites the input)") from None
     if out.exists() and not args.force:
         raise _UsageError(f"{out} already exists; pass --force to overwrite it")
+    if out.exists() and out.is_dir():
+        raise _UsageError(f"--out {out} is a folder; give a .csv file path")
     try:
         table = episode_table(args.file, episode=args.episode, vehicle=args.vehicle)
     except ValueError as exc:
         raise _UsageError(str(exc)) from None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial")
-    table.to_csv(tmp, index=False)
-    tmp.replace(out)  # never leave a half-written CSV under the requested name
+    # temp file + rename: never a half-written CSV under the requested name, nor a temp file
+    # left behind when writing fails (full disk, read-only folder)
+    with atomic_write(out, shared=True) as f:
+        f.write(table.to_csv(index=False).encode())
     print(f"wrote {len(table)} rows x {len(table.columns)} columns to {out}")
     return 0
 

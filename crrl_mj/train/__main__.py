@@ -62,6 +62,7 @@ def compose(argv: list[str]):
         cfg = hydra_compose(config_name="config", overrides=list(argv))
     check_keys(OmegaConf.to_container(cfg, resolve=False))
     obj = OmegaConf.to_object(cfg)
+    _check_seed(obj.seed)
     validate(obj)
     if obj.resume:
         from crrl_mj.train.config import resume_config
@@ -71,6 +72,17 @@ def compose(argv: list[str]):
         validate(obj)
         check_resume_folder(obj.resume)
     return obj
+
+
+#: The seed of every stage; collection adds 10,000 and each world its index, all within what
+#: ``np.random`` takes (2**32 - 1).
+TRAIN_SEED_MAX = 2**31 - 1
+
+
+def _check_seed(seed: int) -> None:
+    from crrl_mj.cli import check_value
+
+    check_value("seed", seed, int, min=0, max=TRAIN_SEED_MAX)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,7 +110,11 @@ def main(argv: list[str] | None = None) -> int:
 
     run_dir = Path(cfg.resume) if cfg.resume else fresh_dir(Path(cfg.out) / cfg.task.name)
     print(f"[crrl_mj.train] run folder: {run_dir}", flush=True)
-    code = Pipeline(cfg, run_dir, progress=cfg.progress).run()
+    try:
+        code = Pipeline(cfg, run_dir, progress=cfg.progress).run()
+    except OSError as exc:  # a full disk or a read-only folder: the message names the file
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     print(f"[crrl_mj.train] outputs in {run_dir} (summary: {run_dir / 'summary.md'})")
     return code
 
