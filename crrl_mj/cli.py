@@ -18,11 +18,6 @@ class CliError(ValueError):
 SEED_MAX = 2**31 - 1
 
 
-def _type_name(typ) -> str:
-    return {bool: "a boolean (true/false)", int: "an integer", float: "a number", str: "a string"}.get(
-        typ, getattr(typ, "__name__", str(typ)))
-
-
 def check_value(key: str, value, typ, *, min=None, max=None, choices=None, exclusive_min: bool = False):  # noqa: A002
     """The one check behind every option (CLIs and ``crrl_mj.envs.load``): ``value`` as ``typ``
     or a :class:`CliError` naming the option, the value and what is allowed.
@@ -63,7 +58,7 @@ def check_value(key: str, value, typ, *, min=None, max=None, choices=None, exclu
     if min is not None and (value <= min if exclusive_min else value < min) or max is not None and value > max:
         lo = "" if min is None else (f"> {min}" if exclusive_min else f">= {min}")
         hi = "" if max is None else f"<= {max}"
-        raise bad("must be " + " and ".join(x for x in (lo, hi) if x))
+        raise CliError(f"{key}={value!r} must be " + " and ".join(x for x in (lo, hi) if x))
     if choices is not None and value not in choices:
         raise bad(f"valid: {', '.join(map(str, choices))}")
     return value
@@ -86,7 +81,7 @@ def _convert(key: str, raw: str, typ):
         try:
             value = typ(raw)
         except ValueError:
-            raise CliError(f"{key}={raw!r}: expected {_type_name(typ)}") from None
+            raise CliError(f"{key}={raw!r}: expected {typ.__name__}") from None
         if typ is float and not math.isfinite(value):
             raise CliError(f"{key}={raw!r}: expected a finite number")
         return value

@@ -158,7 +158,12 @@ def validate(cfg: EvalConfig) -> EvalConfig:
     for key, minimum, maximum in (("episodes", 1, 1_000_000), ("max_steps", 1, 1_728_000),
                                   ("recovery_timeout", 1, None), ("seed", 0, SEED_MAX), ("workers", 0, 256),
                                   ("episodes_per_task", 0, None)):
-        setattr(cfg, key, check_value(key, getattr(cfg, key), int, min=minimum, max=maximum))
+        value = check_value(key, getattr(cfg, key), int)
+        if value < minimum:
+            raise CliError(f"{key}={value}: must be >= {minimum}")
+        if maximum is not None and value > maximum:
+            raise CliError(f"{key}={value}: must be <= {maximum}")
+        setattr(cfg, key, value)
     if cfg.reward not in REWARD_MODES:
         raise CliError(f"reward={cfg.reward!r}: valid: {list(REWARD_MODES)}")
     if cfg.holm_family not in HOLM_FAMILIES:
@@ -185,35 +190,7 @@ def validate(cfg: EvalConfig) -> EvalConfig:
         _check_file("risk_model", cfg.risk_model, "", cfg.scenarios)
     if cfg.causal_trained and not causal:  # not used, but a typo should not go unnoticed
         _check_file("causal_trained", cfg.causal_trained, "", cfg.scenarios)
-    _check_loadable(cfg)
     return cfg
-
-
-def _check_loadable(cfg: EvalConfig) -> None:
-    """Open every model file once before anything is written: a corrupt, truncated, old-format
-    or crafted file is one line here rather than a failure in every worker. Checkpoints are
-    read with ``torch.load(weights_only=True)``, so none can run code."""
-    from crrl_mj.train.policy import load_checkpoint
-
-    seen: set[str] = set()
-    for key in ("pretrained", "causal_trained", "risk_model"):
-        path = getattr(cfg, key)
-        if not path:
-            continue
-        for scenario in cfg.scenarios if SCENARIO_PLACEHOLDER in path else cfg.scenarios[:1]:
-            resolved = scenario_path(path, scenario)
-            if resolved in seen:
-                continue
-            seen.add(resolved)
-            try:
-                if key == "risk_model":
-                    from crrl_mj.causal.model import RiskModel
-
-                    RiskModel.load(resolved)
-                else:
-                    load_checkpoint(resolved)
-            except (OSError, ValueError) as exc:
-                raise CliError(f"{key}={resolved}: {exc}") from None
 
 
 def default_pretrained_path() -> Path:

@@ -2,7 +2,9 @@
 
 Exit status: 0 on success (a cut-short file included: it is reported, then read), 1 with a
 one-line ``error:`` message on stderr for a missing, corrupt or non-MCAP file, an episode or
-vehicle that is not in the file, or an --out file that exists without --force.
+vehicle that is not in the file, an --out file that exists without --force or that is the
+input file. ``inspect`` on a damaged file (not merely cut short) prints what it recovered
+(every CRC-valid chunk, also after the damage) with a ``DAMAGED:`` line, then exits 1.
 """
 
 from __future__ import annotations
@@ -68,6 +70,14 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def _format_summary(summary: Summary) -> str:
     lines = [f"file: {summary.path}"]
+    for problem in summary.damage:
+        lines.append(f"DAMAGED: {problem}")
+    if summary.damage:
+        lines.append(
+            f"recovered: {summary.message_count} CRC-checked messages in {summary.chunk_count} chunks"
+            + (f", plus {summary.orphan_messages} whose channel record was lost"
+               if summary.orphan_messages else "")
+        )
     if summary.truncated:
         lines.append(
             "CUT SHORT: the writer did not finish (crash or full disk); showing every complete "
@@ -123,13 +133,19 @@ def _summary_json(summary: Summary) -> str:
         },
         "metadata": summary.metadata,
         "other_metadata": summary.other_metadata,
+        "damage": list(summary.damage),
+        "orphan_messages": summary.orphan_messages,
     }
     return json.dumps(data, indent=2)
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    summary = summarize(args.file)
+    summary = summarize(args.file, recover=True)
     print(_summary_json(summary) if args.json else _format_summary(summary))
+    if summary.damage:  # reported in full above; still an error: the file is not intact
+        print(f"error: {summary.path}: damaged, not merely cut short (see DAMAGED above); recovered "
+              f"{summary.message_count} CRC-checked messages in {summary.chunk_count} chunks", file=sys.stderr)
+        return 1
     return 0
 
 

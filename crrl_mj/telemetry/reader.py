@@ -20,6 +20,7 @@ same way as a complete one.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import struct
@@ -32,6 +33,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from mcap.data_stream import ReadDataStream
 from mcap.decoder import DecoderFactory
 from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
 from mcap.opcode import Opcode
@@ -167,9 +169,12 @@ class _Scan:
 
     state: _FileState
     decode_chunks: bool = True
+    recover: bool = False
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     chunk_count: int = 0
     ours: bool = False
+    damage: list[str] = field(default_factory=list)
+    orphan_messages: int = 0
 
     def _checked_metadata(self, record: Metadata) -> dict[str, str]:
         data = dict(record.metadata)
@@ -183,13 +188,24 @@ class _Scan:
         return data
 
     def records(self) -> Iterator[tuple[Schema | None, Channel, Message]]:
-        """Yield (schema, channel, message) in file order, CRC-checked chunk by chunk."""
+        """Yield (schema, channel, message) in file order, CRC-checked chunk by chunk.
+
+        A record that cannot be read is either **the cut** (a cut-short file whose last
+        record runs past the end and nothing valid follows) or **damage**: the bytes after it
+        still hold a CRC-valid chunk (e.g. a record's length field was damaged, so the record
+        seems to run past the end of a cut-short file) or the file is complete. Damage raises
+        :class:`TelemetryFileError` naming the byte offset, unless ``recover`` is set: then
+        the scan notes it in ``damage``, resumes at the next CRC-valid chunk and counts the
+        messages whose channel definition was lost in ``orphan_messages``.
+        """
         path = self.state.path
+        size = self.state.size
         schemas_by_id: dict[int, Schema] = {}
         channels: dict[int, Channel] = {}
         # log times per channel of the last chunk, for checking its message indexes
         chunk_log_times: dict[int, list[int]] | None = None
         seen_header = seen_data_end = False
+        yielded = 0
 
         def corrupt(problem: str) -> TelemetryFileError:
             return TelemetryFileError(path, f"corrupt: {problem}")
@@ -199,86 +215,204 @@ class _Scan:
                 schemas_by_id[record.id] = record
             elif isinstance(record, Channel):
                 if record.schema_id and record.schema_id not in schemas_by_id:
-                    raise corrupt(f"channel {record.topic!r} names a missing schema")
+                    if not self.damage:
+                        raise corrupt(f"channel {record.topic!r} names a missing schema")
                 channels[record.id] = record
             elif isinstance(record, Message):
                 channel = channels.get(record.channel_id)
                 if channel is None:
-                    raise corrupt(f"message on unknown channel id {record.channel_id}")
+                    if not self.damage:
+                        raise corrupt(f"message on unknown channel id {record.channel_id}")
+                    # its channel record sat in the damaged part: count it under a stand-in
+                    self.orphan_messages += 1
+                    channel = Channel(id=record.channel_id, topic=f"(channel {record.channel_id}: "
+                                      "record lost in the damage)", message_encoding="",
+                                      schema_id=0, metadata={})
+                    channels[record.channel_id] = channel
                 if chunk_log_times is not None:
                     chunk_log_times.setdefault(record.channel_id, []).append(record.log_time)
                 yield schemas_by_id.get(channel.schema_id), channel, record
 
-        with open(path, "rb") as f:
-            # No valid record is larger than the file: a damaged length field then fails
-            # fast instead of trying to allocate gigabytes.
-            reader = _StrictStreamReader(
-                f, emit_chunks=True, validate_crcs=True, record_size_limit=self.state.size
-            )
-            try:
-                for record in reader.records:
-                    if not seen_header:
-                        if not isinstance(record, Header):
-                            raise corrupt("the file does not start with an MCAP header")
-                        seen_header = True
-                        self.ours = record.profile == PROFILE
-                        continue
-                    if seen_data_end:
-                        if isinstance(record, _DATA_RECORDS):
-                            raise corrupt(f"a {type(record).__name__} record after the data end")
-                        if isinstance(record, (Schema, Channel)):
-                            continue  # the summary's copies; the data section had them
-                    if not isinstance(record, MessageIndex):
-                        if chunk_log_times:
-                            raise corrupt(f"chunk {self.chunk_count} lacks its message index")
-                        chunk_log_times = None
-                    if isinstance(record, Chunk):
-                        if self.ours and RUN_METADATA_NAME not in self.metadata:
-                            raise corrupt(f"the {RUN_METADATA_NAME!r} metadata record is missing")
-                        self.chunk_count += 1
-                        if not self.decode_chunks:
+        offset = 0
+        while True:
+            failure: TelemetryFileError | None = None
+            cut = False
+            with open(path, "rb") as f:
+                f.seek(offset)
+                # No valid record is larger than the file: a damaged length field then fails
+                # fast instead of trying to allocate gigabytes.
+                reader = _StrictStreamReader(
+                    f, skip_magic=offset > 0, emit_chunks=True, validate_crcs=True,
+                    record_size_limit=size,
+                )
+                stream = reader._stream
+                record_start = offset  # where the record being read or checked starts
+                next_start = offset + (0 if offset else len(MCAP_MAGIC))
+                try:
+                    for record in reader.records:
+                        record_start, next_start = next_start, offset + stream.count
+                        if not seen_header:
+                            if not isinstance(record, Header):
+                                raise corrupt("the file does not start with an MCAP header")
+                            seen_header = True
+                            self.ours = record.profile == PROFILE
                             continue
-                        chunk_log_times = {}
-                        for chunk_record in breakup_chunk(record, validate_crc=True):
-                            yield from inner(chunk_record)
-                    elif isinstance(record, MessageIndex):
-                        if chunk_log_times is None:
-                            if self.decode_chunks:
-                                raise corrupt("a message index that follows no chunk")
-                            continue
-                        times = chunk_log_times.pop(record.channel_id, None)
-                        if times != [t for t, _ in record.records]:
-                            raise corrupt(
-                                f"chunk {self.chunk_count} disagrees with its message index"
-                            )
-                    elif isinstance(record, Metadata):
-                        self.metadata[record.name] = self._checked_metadata(record)
-                    elif isinstance(record, DataEnd):
-                        if self.ours and record.data_section_crc == 0:
-                            raise corrupt("the data end record lost its CRC")
-                        seen_data_end = True
-                    elif isinstance(record, Footer):
-                        if not seen_data_end:
-                            raise corrupt("a footer record before the data end")
-                        break
-                    elif isinstance(record, (Schema, Channel, Message)):
-                        if self.ours:  # our writer puts these only inside chunks
-                            raise corrupt(f"a {type(record).__name__} record outside a chunk")
-                        yield from inner(record)
-                    elif not seen_data_end and not isinstance(record, Attachment):
-                        raise corrupt(f"a {type(record).__name__} record inside the data")
-            except TelemetryFileError:
-                raise
-            except (EndOfFile, struct.error, RecordLengthLimitExceeded) as exc:
-                # A record longer than the rest of the file is the one being written at the
-                # cut; in a complete file it can only be damage.
-                if self.state.complete:
-                    raise corrupt(f"a record runs past the end of the data ({_why(exc)})") from None
-            except Exception as exc:  # noqa: BLE001 - every parse failure means corrupt
-                where = f" in chunk {self.chunk_count}" if self.chunk_count else ""
-                raise TelemetryFileError(path, f"corrupt{where}: {_why(exc)}") from None
-        if self.state.complete and not seen_data_end:
+                        if seen_data_end:
+                            if isinstance(record, _DATA_RECORDS):
+                                raise corrupt(f"a {type(record).__name__} record after the data end")
+                            if isinstance(record, (Schema, Channel)):
+                                continue  # the summary's copies; the data section had them
+                        if not isinstance(record, MessageIndex):
+                            if chunk_log_times:
+                                raise corrupt(f"chunk {self.chunk_count} lacks its message index")
+                            chunk_log_times = None
+                        if isinstance(record, Chunk):
+                            if self.ours and RUN_METADATA_NAME not in self.metadata and not self.damage:
+                                raise corrupt(f"the {RUN_METADATA_NAME!r} metadata record is missing")
+                            if not self.decode_chunks:
+                                self.chunk_count += 1
+                                continue
+                            inner_records = breakup_chunk(record, validate_crc=True)
+                            self.chunk_count += 1
+                            chunk_log_times = {}
+                            for chunk_record in inner_records:
+                                for item in inner(chunk_record):
+                                    yielded += 1
+                                    yield item
+                        elif isinstance(record, MessageIndex):
+                            if chunk_log_times is None:
+                                if self.decode_chunks and not self.damage:
+                                    raise corrupt("a message index that follows no chunk")
+                                continue
+                            times = chunk_log_times.pop(record.channel_id, None)
+                            if times != [t for t, _ in record.records]:
+                                raise corrupt(
+                                    f"chunk {self.chunk_count} disagrees with its message index"
+                                )
+                        elif isinstance(record, Metadata):
+                            self.metadata[record.name] = self._checked_metadata(record)
+                        elif isinstance(record, DataEnd):
+                            if self.ours and record.data_section_crc == 0:
+                                raise corrupt("the data end record lost its CRC")
+                            seen_data_end = True
+                        elif isinstance(record, Footer):
+                            if not seen_data_end:
+                                raise corrupt("a footer record before the data end")
+                            break
+                        elif isinstance(record, (Schema, Channel, Message)):
+                            if self.ours:  # our writer puts these only inside chunks
+                                raise corrupt(f"a {type(record).__name__} record outside a chunk")
+                            yield from inner(record)
+                        elif not seen_data_end and not isinstance(record, Attachment):
+                            raise corrupt(f"a {type(record).__name__} record inside the data")
+                except TelemetryFileError as exc:
+                    failure = exc
+                except (EndOfFile, struct.error, RecordLengthLimitExceeded) as exc:
+                    # A record longer than the rest of the file is the one being written at
+                    # the cut, unless valid data follows it (checked below).
+                    record_start = next_start
+                    cut = not self.state.complete
+                    failure = corrupt(f"a record runs past the end of the data ({_why(exc)})")
+                except Exception as exc:  # noqa: BLE001 - every parse failure means corrupt
+                    where = f" in chunk {self.chunk_count}" if self.chunk_count else ""
+                    failure = TelemetryFileError(path, f"corrupt{where}: {_why(exc)}")
+            if failure is None:
+                break
+            resume_at = _next_valid_chunk(path, record_start + 1) if seen_header else None
+            if resume_at is None:
+                salvaged = _salvage_chunk(path, record_start, size) if cut else None
+                if cut and salvaged is None:
+                    break  # the cut: every complete chunk has been read
+                if salvaged is not None:  # a whole, CRC-valid chunk whose length field is wrong
+                    problem = (f"damaged, not cut short: the chunk at byte {record_start} is whole "
+                               "(its CRC passes) but its record length claims more bytes than the file holds")
+                    if not self.recover:
+                        raise TelemetryFileError(
+                            path, f"{problem}; {yielded} messages before it are intact "
+                            "(python -m crrl_mj.telemetry inspect reports what can be recovered)")
+                    self.damage.append(problem + "; its content was recovered")
+                    self.chunk_count += 1
+                    chunk_log_times = None
+                    for chunk_record in salvaged:
+                        for item in inner(chunk_record):
+                            yielded += 1
+                            yield item
+                    return
+                if not self.recover:
+                    raise failure
+                self.damage.append(f"{failure.problem} (at byte {record_start}); nothing valid after it")
+                return
+            if cut:
+                problem = (f"damaged, not cut short: the record at byte {record_start} claims to run "
+                           f"past the end of the file, yet a CRC-valid chunk starts at byte {resume_at} "
+                           "(a damaged record length)")
+            else:
+                problem = f"{failure.problem} (record at byte {record_start})"
+            if not self.recover:
+                raise TelemetryFileError(
+                    path, f"{problem}; {yielded} messages before it are intact "
+                    "(python -m crrl_mj.telemetry inspect reports what can be recovered)")
+            # A chunk whose outer length field is damaged still carries its own sizes and CRC:
+            # when that CRC passes, its content is intact and is read too.
+            salvaged = _salvage_chunk(path, record_start, resume_at)
+            if salvaged is not None:
+                problem += "; that chunk's content passed its CRC and was recovered"
+                self.damage.append(problem)
+                self.chunk_count += 1
+                chunk_log_times = {}
+                for chunk_record in salvaged:
+                    for item in inner(chunk_record):
+                        yielded += 1
+                        yield item
+            else:
+                self.damage.append(f"{problem}; skipped bytes {record_start}..{resume_at}")
+            chunk_log_times = None
+            offset = resume_at
+        if self.state.complete and not seen_data_end and not self.damage:
             raise corrupt("the data section has no end record")
+
+
+def _salvage_chunk(path: Path, start: int, end: int) -> list[Any] | None:
+    """The inner records of a chunk at ``start`` read by its own sizes (not the record's length
+    field), if the chunk's CRC passes; else None."""
+    with open(path, "rb") as f:
+        f.seek(start)
+        data = f.read(end - start)
+    if len(data) < 9 or data[0] != int(Opcode.CHUNK):
+        return None
+    try:
+        chunk = Chunk.read(ReadDataStream(io.BytesIO(data[9:])))
+        if not chunk.uncompressed_crc:
+            return None
+        return breakup_chunk(chunk, validate_crc=True)
+    except Exception:  # noqa: BLE001 - not an intact chunk
+        return None
+
+
+def _next_valid_chunk(path: Path, start: int) -> int | None:
+    """Offset of the first Chunk record at or after ``start`` whose CRC checks, if any."""
+    with open(path, "rb") as f:
+        f.seek(start)
+        data = f.read()
+    pos = 0
+    opcode = bytes([int(Opcode.CHUNK)])
+    while True:
+        i = data.find(opcode, pos)
+        if i < 0 or i + 9 > len(data):
+            return None
+        pos = i + 1
+        length = int.from_bytes(data[i + 1:i + 9], "little")
+        if not 0 < length <= len(data) - i - 9:
+            continue
+        try:
+            stream = ReadDataStream(io.BytesIO(data[i + 9:i + 9 + length]))
+            chunk = Chunk.read(stream)
+            if stream.count != length or not chunk.uncompressed_crc:
+                continue
+            breakup_chunk(chunk, validate_crc=True)
+        except Exception:  # noqa: BLE001 - not a chunk here
+            continue
+        return start + i
 
 
 def _why(exc: BaseException) -> str:
@@ -291,7 +425,7 @@ def _why(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
 
 
-def _open_scan(path: str | os.PathLike[str], *, decode_chunks: bool = True) -> _Scan:
+def _open_scan(path: str | os.PathLike[str], *, decode_chunks: bool = True, recover: bool = False) -> _Scan:
     state = _check_file(path)
     if not state.complete:
         warnings.warn(
@@ -301,7 +435,7 @@ def _open_scan(path: str | os.PathLike[str], *, decode_chunks: bool = True) -> _
             ),
             stacklevel=3,
         )
-    return _Scan(state, decode_chunks=decode_chunks)
+    return _Scan(state, decode_chunks=decode_chunks, recover=recover)
 
 
 class _Decoder:
@@ -430,11 +564,18 @@ class Summary:
     truncated: bool
     metadata: dict[str, str]
     other_metadata: dict[str, dict[str, str]]
+    damage: tuple[str, ...] = ()
+    orphan_messages: int = 0
 
 
-def summarize(path: str | os.PathLike[str]) -> Summary:
-    """Channels with counts and schema names, episodes, duration, cut-short flag, metadata."""
-    scan = _open_scan(path)
+def summarize(path: str | os.PathLike[str], *, recover: bool = False) -> Summary:
+    """Channels with counts and schema names, episodes, duration, cut-short flag, metadata.
+
+    ``recover=True`` summarises a damaged file too instead of raising: every CRC-valid chunk
+    (also those after the damage) is counted, ``damage`` says where the file is damaged and
+    ``orphan_messages`` counts valid messages whose channel record was in the damaged part.
+    """
+    scan = _open_scan(path, recover=recover)
     decode = _Decoder(scan.state.path)
     counts: dict[int, int] = {}
     channel_info: dict[int, tuple[str, str, str]] = {}
@@ -476,6 +617,8 @@ def summarize(path: str | os.PathLike[str]) -> Summary:
         truncated=not scan.state.complete,
         metadata=dict(metadata),
         other_metadata={k: v for k, v in scan.metadata.items() if k != schemas.RUN_METADATA_NAME},
+        damage=tuple(scan.damage),
+        orphan_messages=scan.orphan_messages,
     )
 
 

@@ -92,7 +92,11 @@ def test_unreadable_file_exits_1_with_one_line(rollout: Path, tmp_path: Path, ki
         flip_byte(path, offset + length // 3)
     for args in (("inspect", path), ("export", path, "--episode", "0", "--out", tmp_path / "o.csv")):
         proc = _cli(*args)
-        assert proc.returncode == 1 and proc.stdout == ""
+        assert proc.returncode == 1
+        if kind == "bit-flip" and args[0] == "inspect":  # reports what it recovered, as damaged
+            assert "DAMAGED" in proc.stdout and "recovered" in proc.stderr
+        else:
+            assert proc.stdout == ""
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith(f"error: {path}")
     assert not (tmp_path / "o.csv").exists()
