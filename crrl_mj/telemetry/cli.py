@@ -30,8 +30,15 @@ examples:
 _MAX_EPISODE_LINES = 20
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors (``error: ...; see --help``, exit 2) instead of usage + error."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"error: {message}; see {self.prog} --help\n")
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="python -m crrl_mj.telemetry",
         description="Inspect crrl_mj MCAP telemetry files and export episodes to CSV. "
         "Files are CRC-checked; a file cut short by a crash is read up to its last complete "
@@ -39,7 +46,8 @@ def _build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                     parser_class=_OneLineParser)
     inspect = commands.add_parser(
         "inspect",
         help="summarise a file: channels, message counts, episodes, duration, metadata",

@@ -112,11 +112,11 @@ def check_keys(composed: dict) -> None:
     task_allowed = {f.name for f in fields(TaskConfig)}
     for key, value in composed.items():
         if key not in allowed:
-            raise ValueError(f"{key}: no such option; valid options: task, preset, {', '.join(sorted(allowed - {'task'}))}")
+            raise ValueError(f"{key}={value}: no such option; valid options: task, preset, {', '.join(sorted(allowed - {'task'}))}")
         if key == "task" and isinstance(value, dict):
             for sub in value:
                 if sub not in task_allowed:
-                    raise ValueError(f"task.{sub}: no such option; valid: {', '.join(f'task.{k}' for k in task_allowed)}")
+                    raise ValueError(f"task.{sub}={value[sub]}: no such option; valid: {', '.join(f'task.{k}' for k in task_allowed)}")
 
 
 #: Options that must keep the value a run started with when it is resumed (exact resume).

@@ -216,3 +216,59 @@ def test_segmentation_sees_road_ahead_sky_above_and_the_other_car():
     img = env.step(np.zeros((2, 2))).observation["v1/segmentation"]
     assert frac(img[35:41, 72:88], SemanticClass.VEHICLE) > 0.8
     env.close()
+
+
+# ------------------------------------------------------------ issue 17: one option check in envs.load
+@pytest.mark.parametrize(("options", "message"), [
+    ({"camera": "no"}, "camera='no': expected a boolean"),
+    ({"respawn": "false"}, "respawn='false': expected a boolean"),
+    ({"spawn_jitter": 1}, "spawn_jitter=1: expected a boolean"),
+    ({"num_npcs": 2.5}, "num_npcs=2.5: expected an integer"),
+    ({"num_npcs": True}, "num_npcs=True: expected an integer"),
+    ({"num_npcs": -1}, "num_npcs=-1 must be >= 0"),
+    ({"num_pedestrians": "3"}, "num_pedestrians='3': expected an integer"),
+    ({"max_steps": 0}, "max_steps=0 must be >= 1"),
+    ({"terminate_on": "collision"}, "terminate_on='collision': expected a tuple"),
+    ({"terminate_on": ("crash",)}, "terminate_on='crash'"),
+    ({"seed": -1}, "seed=-1 must be >= 0"),
+    ({"seed": 2**40}, "seed=1099511627776 must be >= 0 and <= 4294967295"),
+    ({"cameras": False}, "unknown option 'cameras'"),
+])
+def test_bad_options_are_one_line_errors_before_anything_is_built(options, message):
+    with pytest.raises(ValueError) as info:
+        envs.load("straight", **options)
+    assert message in str(info.value) and "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("name", envs.ALL_SCENARIOS)
+def test_npc_and_pedestrian_capacity_is_an_error_naming_it(name):
+    max_npcs, max_peds = envs.capacity(name)
+    assert max_npcs >= 30 and max_peds >= 100  # the defaults (and check_options' shortcut) fit every scene
+    envs.check_options(name, num_npcs=max_npcs, num_pedestrians=max_peds)
+    for options, allowed in (({"num_npcs": 1000}, f"at most {max_npcs} NPC cars"),
+                             ({"num_npcs": 10_000}, f"0..{max_npcs}"),
+                             ({"num_npcs": max_npcs + 1}, f"0..{max_npcs}"),
+                             ({"num_pedestrians": max_peds + 1}, f"at most {max_peds} pedestrians")):
+        with pytest.raises(ValueError, match=allowed):
+            envs.load(name, **options)
+
+
+def test_capacity_is_what_traffic_can_place():
+    # Asking for the capacity places NPCs up to it and never more (the spawn rule's 12 m).
+    from crrl_mj.assets.roads import build_road
+    from crrl_mj.envs.traffic import Traffic
+
+    max_npcs, _ = envs.capacity("tjunction")
+    world = build_road("tjunction", 0)
+    traffic = Traffic(world, 2 * max_npcs, 0)
+    traffic.reset(np.random.default_rng(0), world.keep_clear)
+    assert 0.6 * max_npcs <= traffic.active.sum() <= max_npcs
+
+
+def test_numpy_integers_and_lists_are_accepted():
+    env = envs.load("straight", seed=np.int64(3), camera=np.bool_(False), num_npcs=np.int32(2),
+                    num_pedestrians=0, terminate_on=["collision"], max_steps=np.int64(5))
+    try:
+        assert env.reset().first()
+    finally:
+        env.close()

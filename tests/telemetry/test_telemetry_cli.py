@@ -109,3 +109,36 @@ def test_help_and_usage_errors(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as info:
         main(["export", "x.mcap"])  # --episode and --out are required
     assert info.value.code == 2
+
+
+def test_export_never_overwrites_its_own_input(rollout: Path) -> None:
+    before = rollout.read_bytes()
+    for out in (rollout, rollout.parent / "." / rollout.name):
+        proc = _cli("export", rollout, "--episode", "0", "--out", out, "--force")
+        assert proc.returncode == 1 and "is the input" in proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1
+    assert rollout.read_bytes() == before
+
+
+def test_failed_export_leaves_no_partial_file(rollout: Path, tmp_path: Path, monkeypatch, capsys) -> None:
+    import errno
+
+    import pandas
+
+    out = tmp_path / "csv" / "ep.csv"
+
+    def full_disk(self, *args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(pandas.DataFrame, "to_csv", full_disk)
+    assert main(["export", str(rollout), "--episode", "0", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(out) in err[0] and "No space left" in err[0]
+    assert list(out.parent.iterdir()) == []  # no .partial, no temp file, no CSV
+
+
+def test_argument_errors_are_one_line(rollout: Path) -> None:
+    for args in (("export", rollout, "--episode", "x", "--out", "o.csv"), ("inspect",), ("frobnicate",)):
+        proc = _cli(*args)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr

@@ -278,3 +278,76 @@ def test_no_single_bit_flip_returns_wrong_data(tmp_path: Path, cut: bool) -> Non
         else:
             assert (messages, metadata) == (good_messages, good_metadata), f"offset {offset}"
     assert refused > (0.6 if cut else 0.95) * len(offsets)
+
+
+# --------------------------------------------------------------- issue 17: cut short vs damaged
+def _chunked_file(tmp_path: Path, steps: int = 300) -> tuple[Path, list]:
+    from mcap.reader import make_reader
+
+    path = tmp_path / "chunked.mcap"
+    with McapRunWriter(path, METADATA, chunk_size=4096, max_chunk_age_s=None) as w:
+        for step in range(steps):
+            w.log_telemetry("v1", {"episode": 0, "step": step, "speed_kmh": step * 0.5}, step * 1000)
+    with open(path, "rb") as f:
+        return path, make_reader(f).get_summary().chunk_indexes
+
+
+def _damage_length(data: bytearray, chunk_start: int) -> None:
+    data[chunk_start + 1 + 6] ^= 0x40  # a high byte of the record's 8-byte length field
+
+
+def _inspect(path: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "crrl_mj.telemetry", "inspect", str(path)],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_damaged_cut_short_file_reports_its_recovered_messages(tmp_path: Path) -> None:
+    path, chunks = _chunked_file(tmp_path)
+    data = bytearray(path.read_bytes()[: chunks[-1].chunk_start_offset + 10])  # cut in the last chunk
+    good = tmp_path / "cut.mcap"
+    good.write_bytes(bytes(data))
+    with pytest.warns(TruncatedFileWarning):
+        expected = summarize(good).message_count  # every message of the complete chunks
+    assert expected > 200
+    _damage_length(data, chunks[0].chunk_start_offset)
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+
+    # strict readers refuse it, saying it is damaged rather than cut (no silent empty read)
+    with pytest.warns(TruncatedFileWarning), pytest.raises(TelemetryFileError, match="damaged, not cut short"):
+        list(iter_messages(damaged))
+    with pytest.warns(TruncatedFileWarning):
+        summary = summarize(damaged, recover=True)
+    assert summary.damage and summary.message_count == expected and summary.steps_per_episode == {0: expected}
+
+    proc = _inspect(damaged)
+    assert proc.returncode == 1
+    assert "DAMAGED" in proc.stdout and f"messages: {expected}" in proc.stdout and "CUT SHORT" in proc.stdout
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and f"recovered {expected}" in errors[0]
+    # the plain cut-short file is still only "cut short": exit 0, nothing damaged
+    proc = _inspect(good)
+    assert proc.returncode == 0 and "DAMAGED" not in proc.stdout and f"messages: {expected}" in proc.stdout
+
+
+def test_damaged_middle_chunk_is_skipped_and_the_rest_recovered(tmp_path: Path) -> None:
+    path, chunks = _chunked_file(tmp_path)
+    data = bytearray(path.read_bytes())
+    start, length = chunks[2].chunk_start_offset, chunks[2].chunk_length
+    data[start + length // 2] ^= 0xFF  # inside chunk 2's compressed payload: its CRC fails
+    path.write_bytes(bytes(data))
+    with pytest.raises(TelemetryFileError, match="CRC"):
+        summarize(path)
+    summary = summarize(path, recover=True)
+    assert summary.damage and summary.chunk_count == len(chunks) - 1
+    assert 0 < summary.message_count < 300
+    steps = sorted(m["step"] for m in _recovered_steps(path))
+    assert steps == sorted(set(steps))  # nothing duplicated
+
+
+def _recovered_steps(path: Path) -> list[dict]:
+    from crrl_mj.telemetry import reader
+
+    scan = reader._open_scan(path, recover=True)
+    decode = reader._Decoder(scan.state.path)
+    return [decode(s, c, m) for s, c, m in scan.records()]

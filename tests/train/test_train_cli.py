@@ -27,6 +27,10 @@ from crrl_mj.train.__main__ import main
         (["stages=[train]"], "'train' needs the causal model"),
         (["mini_batches=5000", "worlds=1", "max_steps=100"], "mini_batches=5000 must be <="),
         (["resume=/tmp"], "not a crrl_mj.train run folder"),
+        (["+foo=3"], "foo=3: no such option"),
+        (["+task.speed=3"], "task.speed=3: no such option"),
+        (["seed=-1"], "seed=-1 must be >= 0"),
+        (["seed=99999999999"], "seed=99999999999 must be >= 0 and <= 2147483647"),
     ],
 )
 def test_bad_input_exits_1_and_writes_nothing(args, message, tmp_path, capsys):
@@ -103,3 +107,46 @@ def test_short_end_to_end_train(encoder_file, tmp_path):
     assert len(json.loads((run / "episodes.json").read_text())) == 3
     assert (run / "config.resume_1.json").is_file()
 
+
+
+def _run_folder(tmp_path, encoder_file):
+    """A run folder whose training stage had started: config.json, history.json and
+    checkpoints/model_2.pt (a real, resumable checkpoint)."""
+    from dataclasses import asdict
+
+    from crrl_mj.train.config import TrainConfig
+    from crrl_mj.train.policy import ObservationEncoder
+    from crrl_mj.train.trainer import Trainer, default_train_cfg
+    from crrl_mj.train.vecenv import DrivingVecEnv
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"config": asdict(TrainConfig())}, default=list))
+    (run / "history.json").write_text("[1, 2]")
+    env = DrivingVecEnv("straight", encoder=ObservationEncoder(str(encoder_file)), max_steps=5, rollout_steps=5,
+                        env_kwargs={"num_npcs": 1, "num_pedestrians": 0}, vectorization="sync")
+    try:
+        trainer = Trainer(env, default_train_cfg(stage="pretrain", num_steps_per_env=5), None, tensorboard=False)
+        trainer.save_checkpoint(run / "checkpoints" / "model_2.pt")
+    finally:
+        env.close()
+    return run
+
+
+@pytest.mark.parametrize("last", ["missing", "truncated", "exported driver"])
+def test_resume_without_a_readable_last_pt_exits_1_naming_the_last_good_model(last, encoder_file, tmp_path, capsys):
+    from crrl_mj.train.pretrain import export_driver
+
+    run = _run_folder(tmp_path, encoder_file)
+    good = run / "checkpoints" / "model_2.pt"
+    target = run / "checkpoints" / "last.pt"
+    if last == "truncated":
+        target.write_bytes(good.read_bytes()[:700])
+    elif last == "exported driver":
+        export_driver(good, target)
+    before = sorted(p.name for p in run.rglob("*"))
+    assert main([f"resume={run}"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(target) in err[0] and str(good) in err[0], err
+    assert sorted(p.name for p in run.rglob("*")) == before  # nothing written, history kept
+    assert (run / "history.json").read_text() == "[1, 2]"

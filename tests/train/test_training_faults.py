@@ -100,3 +100,135 @@ def test_signal_finishes_the_iteration_saves_and_closes_mcap(signum, code, encod
         summary = reader.summarize(path)
         assert not summary.truncated  # finished with a footer: closed cleanly
     assert (run / "summary.md").is_file()
+
+
+# ---------------------------------------------------------------- issue 17: safe checkpoint loading
+class _Payload:
+    """Unpickling this creates ``marker``: what a crafted checkpoint would do."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _crafted(path, marker):
+    torch.save({"actor_state_dict": {}, "crrl_mj": {"train_cfg": {}}, "x": _Payload(marker)}, path)
+    return path
+
+
+def test_crafted_checkpoint_is_refused_and_its_payload_never_runs(encoder_file, tmp_path):
+    from crrl_mj.train.convert_checkpoint import main as convert_main
+    from crrl_mj.train.policy import DrivingPolicy, load_checkpoint
+
+    marker = tmp_path / "marker"
+    evil = _crafted(tmp_path / "evil.pt", marker)
+    for load in (load_checkpoint, DrivingPolicy.load):
+        with pytest.raises(ValueError, match="refused.*convert_checkpoint") as info:
+            load(evil)
+        assert "\n" not in str(info.value) and str(evil) in str(info.value)
+    env, trainer = _trainer(encoder_file, None)
+    try:
+        for resume in (True, False):
+            with pytest.raises(ValueError, match="refused"):
+                trainer.load(evil, resume=resume)
+    finally:
+        env.close()
+    assert convert_main([str(evil), str(tmp_path / "new.pt")]) == 1  # no --trust: not unpickled
+    assert not marker.exists()
+    assert not (tmp_path / "new.pt").exists()
+
+
+def test_trainer_checkpoints_load_with_weights_only_and_restore_every_rng(encoder_file, tmp_path):
+    import random
+
+    import numpy as np
+
+    env, trainer = _trainer(encoder_file, None)
+    try:
+        path = trainer.save_checkpoint(tmp_path / "ckpt.pt")
+        payload = torch.load(path, weights_only=True)  # raises if anything but tensors/plain data
+        assert payload["crrl_mj"]["iteration"] == 0
+        expected = (np.random.rand(3).tolist(), random.random(), torch.rand(2).tolist())
+        np.random.seed(123), random.seed(123), torch.manual_seed(123)
+        trainer.load(path)
+        assert (np.random.rand(3).tolist(), random.random(), torch.rand(2).tolist()) == expected
+    finally:
+        env.close()
+
+
+def test_shipped_artefacts_load_with_weights_only():
+    from crrl_mj.train import artifacts
+    from crrl_mj.train.policy import load_checkpoint
+
+    for path in (artifacts.shipped_driver_path(), artifacts.shipped_encoder_path()):
+        assert isinstance(torch.load(path, map_location="cpu", weights_only=True), dict)
+    load_checkpoint(artifacts.shipped_driver_path())
+
+
+def test_old_format_checkpoint_names_the_converter_which_makes_it_loadable(encoder_file, tmp_path, monkeypatch):
+    import random
+
+    import numpy as np
+
+    from crrl_mj.train.convert_checkpoint import main as convert_main
+    from crrl_mj.train.policy import load_checkpoint
+
+    env, trainer = _trainer(encoder_file, None)
+    try:
+        # the layout written before weights_only loading: numpy's tuple with a uint32 array
+        monkeypatch.setattr(trainer_mod, "_rng_state", lambda: {
+            "torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()})
+        old = trainer.save_checkpoint(tmp_path / "old.pt")
+        monkeypatch.undo()
+        with pytest.raises(ValueError, match=r"convert_checkpoint .*old\.pt NEW\.pt --trust"):
+            load_checkpoint(old)
+        assert convert_main([str(old), str(old), "--trust"]) == 1  # never over its own input
+        new = tmp_path / "new.pt"
+        assert convert_main([str(old), str(new), "--trust"]) == 0
+        assert convert_main([str(old), str(new), "--trust"]) == 1  # never over an existing file
+        expected = np.random.rand(2).tolist()
+        trainer.load(new)
+        assert np.random.rand(2).tolist() == expected  # the converted RNG state is the saved one
+    finally:
+        env.close()
+
+
+def test_exported_driver_is_not_resumable(encoder_file, tmp_path):
+    from crrl_mj.train.pretrain import export_driver
+
+    env, trainer = _trainer(encoder_file, None)
+    try:
+        full = trainer.save_checkpoint(tmp_path / "full.pt")
+        driver = export_driver(full, tmp_path / "driver.pt")
+        with pytest.raises(ValueError, match="exported driver.*cannot resume") as info:
+            trainer.load(driver)
+        assert "\n" not in str(info.value)
+        trainer.load(driver, resume=False)  # as pretrained weights it is fine
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("error", [OSError(errno.ENOSPC, "No space left on device"),
+                                   RuntimeError("[enforce fail at inline_container.cc:664] . unexpected pos 704 vs 598")])
+def test_full_disk_while_checkpointing_names_the_path(error, tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    path = tmp_path / "ckpt" / "last.pt"
+    atomic_torch_save({"value": 1}, path)
+
+    def fail(obj, f, *a, **k):
+        f.write(b"partial")
+        raise error
+
+    monkeypatch.setattr(trainer_mod.torch, "save", fail)
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10, 10, 0))
+    with pytest.raises(OSError, match="cannot write .*last.pt.*previous file is intact") as info:
+        atomic_torch_save({"value": 2}, path)
+    assert info.value.errno == errno.ENOSPC and "\n" not in str(info.value)
+    monkeypatch.undo()
+    assert torch.load(path)["value"] == 1
+    assert sorted(p.name for p in path.parent.iterdir()) == ["last.pt"]
