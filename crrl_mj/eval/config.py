@@ -190,7 +190,29 @@ def validate(cfg: EvalConfig) -> EvalConfig:
         _check_file("risk_model", cfg.risk_model, "", cfg.scenarios)
     if cfg.causal_trained and not causal:  # not used, but a typo should not go unnoticed
         _check_file("causal_trained", cfg.causal_trained, "", cfg.scenarios)
+    _refuse_unsafe_checkpoints(cfg)
     return cfg
+
+
+def _refuse_unsafe_checkpoints(cfg: EvalConfig) -> None:
+    """A checkpoint that would need unpickling arbitrary objects (a crafted or old-format file)
+    is refused here, before the run folder exists; other unreadable files are reported by the
+    worker that opens them. Reading with ``weights_only=True`` runs no code either way."""
+    try:
+        from crrl_mj.train.policy import UnsafeCheckpointError, load_checkpoint
+    except ImportError:  # pragma: no cover - torch missing: the workers will say so
+        return
+    for key in ("pretrained", "causal_trained"):
+        path = getattr(cfg, key)
+        if not path:
+            continue
+        for scenario in cfg.scenarios if SCENARIO_PLACEHOLDER in path else cfg.scenarios[:1]:
+            try:
+                load_checkpoint(scenario_path(path, scenario))
+            except UnsafeCheckpointError as exc:
+                raise CliError(f"{key}={exc}") from None
+            except (OSError, ValueError):
+                pass
 
 
 def default_pretrained_path() -> Path:

@@ -71,6 +71,13 @@ def compose(argv: list[str]):
         obj = resume_config(obj, argv)
         validate(obj)
         check_resume_folder(obj.resume)
+    if obj.pretrained:  # opened now (weights_only: runs no code), not after the run folder exists
+        from crrl_mj.train.policy import load_checkpoint
+
+        try:
+            load_checkpoint(obj.pretrained)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"pretrained={obj.pretrained}: {exc}") from None
     return obj
 
 

@@ -122,6 +122,10 @@ def set_action_std(actor: torch.nn.Module, std: float) -> None:
 CONVERT_COMMAND = "python -m crrl_mj.train.convert_checkpoint"
 
 
+class UnsafeCheckpointError(ValueError):
+    """A checkpoint holding pickled objects beyond tensors and plain data: refused unread."""
+
+
 def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Read a checkpoint file written by the trainer; one-line errors for bad files.
 
@@ -140,7 +144,7 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         if "weights_only" in str(exc) or "Unsupported global" in str(exc) or "Unsupported operand" in str(exc):
-            raise ValueError(
+            raise UnsafeCheckpointError(
                 f"{path}: refused: it holds pickled Python objects beyond tensors and plain data "
                 f"(an old-format checkpoint, or a crafted file); if you trust it, convert it with: "
                 f"{CONVERT_COMMAND} {path} NEW.pt --trust") from None

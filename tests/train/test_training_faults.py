@@ -232,3 +232,17 @@ def test_full_disk_while_checkpointing_names_the_path(error, tmp_path, monkeypat
     monkeypatch.undo()
     assert torch.load(path)["value"] == 1
     assert sorted(p.name for p in path.parent.iterdir()) == ["last.pt"]
+
+
+@pytest.mark.parametrize("module", ["crrl_mj.train", "crrl_mj.eval"])
+def test_crafted_pretrained_is_refused_by_the_clis_before_anything_is_written(module, tmp_path):
+    marker = tmp_path / "marker"
+    evil = _crafted(tmp_path / "evil.pt", marker)
+    out = tmp_path / "out"
+    args = ["task=straight"] if module == "crrl_mj.train" else ["conditions=[A]", "scenarios=[straight]"]
+    proc = subprocess.run([sys.executable, "-m", module, *args, f"pretrained={evil}", f"out={out}"],
+                          capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "refused" in lines[0] and "convert_checkpoint" in lines[0], proc.stderr[-2000:]
+    assert not marker.exists() and not out.exists()
