@@ -71,6 +71,12 @@ def compose(argv: list[str]):
         obj = resume_config(obj, argv)
         validate(obj)
         check_resume_folder(obj.resume)
+    import crrl_mj.envs as envs
+
+    try:  # the scene's NPC / pedestrian capacity, before any folder exists
+        envs.check_options(obj.task.name, obj.seed, num_npcs=obj.npcs, num_pedestrians=obj.pedestrians)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("num_npcs=", "npcs=").replace("num_pedestrians=", "pedestrians=")) from None
     if obj.pretrained:  # opened now (weights_only: runs no code), not after the run folder exists
         from crrl_mj.train.policy import load_checkpoint
 

@@ -143,11 +143,19 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        if "weights_only" in str(exc) or "Unsupported global" in str(exc) or "Unsupported operand" in str(exc):
+        # weights_only met a global it will not import (a class or function to call), or
+        # pickle opcodes it does not run, in what is a pickle (zip checkpoints and protocol-2+
+        # pickles start with PK / 0x80): refused. Anything else is just not a checkpoint.
+        text = str(exc)
+        with open(path, "rb") as f:
+            head = f.read(2)
+        if "GLOBAL" in text or ("Unsupported operand" in text and head[:1] in (b"\x80", b"P")):
             raise UnsafeCheckpointError(
                 f"{path}: refused: it holds pickled Python objects beyond tensors and plain data "
                 f"(an old-format checkpoint, or a crafted file); if you trust it, convert it with: "
                 f"{CONVERT_COMMAND} {path} NEW.pt --trust") from None
+        if head[:1] not in (b"\x80", b"P"):
+            raise ValueError(f"{path}: not a readable checkpoint (not a torch file, or corrupt)") from None
         raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {_first_line(exc)}") from None
     except Exception as exc:  # noqa: BLE001 - zip, pickle and torch errors alike mean "unusable file"
         raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {_first_line(exc)}") from None

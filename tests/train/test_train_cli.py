@@ -30,6 +30,7 @@ from crrl_mj.train.__main__ import main
         (["+foo=3"], "foo=3: no such option"),
         (["+task.speed=3"], "task.speed=3: no such option"),
         (["seed=-1"], "seed=-1 must be >= 0"),
+        (["npcs=1000", "task=straight"], "npcs=1000: the straight scene holds at most 59 NPC cars"),
         (["seed=99999999999"], "seed=99999999999 must be >= 0 and <= 2147483647"),
     ],
 )
