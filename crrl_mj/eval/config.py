@@ -13,7 +13,7 @@ import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from crrl_mj.cli import CliError
+from crrl_mj.cli import SEED_MAX, CliError, check_value
 from crrl_mj.envs import ALL_SCENARIOS
 
 from .conditions import CONDITION_NAMES, CONDITIONS
@@ -155,11 +155,15 @@ def validate(cfg: EvalConfig) -> EvalConfig:
     _check_choices("conditions", cfg.conditions, CONDITION_NAMES)
     cfg.scenarios = [str(s) for s in cfg.scenarios]
     _check_choices("scenarios", cfg.scenarios, ALL_SCENARIOS)
-    for key, minimum in (("episodes", 1), ("max_steps", 1), ("recovery_timeout", 1),
-                         ("seed", 0), ("workers", 0), ("episodes_per_task", 0)):
-        value = getattr(cfg, key)
+    for key, minimum, maximum in (("episodes", 1, 1_000_000), ("max_steps", 1, 1_728_000),
+                                  ("recovery_timeout", 1, None), ("seed", 0, SEED_MAX), ("workers", 0, 256),
+                                  ("episodes_per_task", 0, None)):
+        value = check_value(key, getattr(cfg, key), int)
         if value < minimum:
             raise CliError(f"{key}={value}: must be >= {minimum}")
+        if maximum is not None and value > maximum:
+            raise CliError(f"{key}={value}: must be <= {maximum}")
+        setattr(cfg, key, value)
     if cfg.reward not in REWARD_MODES:
         raise CliError(f"reward={cfg.reward!r}: valid: {list(REWARD_MODES)}")
     if cfg.holm_family not in HOLM_FAMILIES:
@@ -186,7 +190,29 @@ def validate(cfg: EvalConfig) -> EvalConfig:
         _check_file("risk_model", cfg.risk_model, "", cfg.scenarios)
     if cfg.causal_trained and not causal:  # not used, but a typo should not go unnoticed
         _check_file("causal_trained", cfg.causal_trained, "", cfg.scenarios)
+    _refuse_unsafe_checkpoints(cfg)
     return cfg
+
+
+def _refuse_unsafe_checkpoints(cfg: EvalConfig) -> None:
+    """A checkpoint that would need unpickling arbitrary objects (a crafted or old-format file)
+    is refused here, before the run folder exists; other unreadable files are reported by the
+    worker that opens them. Reading with ``weights_only=True`` runs no code either way."""
+    try:
+        from crrl_mj.train.policy import UnsafeCheckpointError, load_checkpoint
+    except ImportError:  # pragma: no cover - torch missing: the workers will say so
+        return
+    for key in ("pretrained", "causal_trained"):
+        path = getattr(cfg, key)
+        if not path:
+            continue
+        for scenario in cfg.scenarios if SCENARIO_PLACEHOLDER in path else cfg.scenarios[:1]:
+            try:
+                load_checkpoint(scenario_path(path, scenario))
+            except UnsafeCheckpointError as exc:
+                raise CliError(f"{key}={exc}") from None
+            except (OSError, ValueError):
+                pass
 
 
 def default_pretrained_path() -> Path:

@@ -2,7 +2,9 @@
 
 Exit status: 0 on success (a cut-short file included: it is reported, then read), 1 with a
 one-line ``error:`` message on stderr for a missing, corrupt or non-MCAP file, an episode or
-vehicle that is not in the file, or an --out file that exists without --force.
+vehicle that is not in the file, an --out file that exists without --force or that is the
+input file. ``inspect`` on a damaged file (not merely cut short) prints what it recovered
+(every CRC-valid chunk, also after the damage) with a ``DAMAGED:`` line, then exits 1.
 """
 
 from __future__ import annotations
@@ -28,8 +30,15 @@ examples:
 _MAX_EPISODE_LINES = 20
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line errors (``error: ...; see --help``, exit 2) instead of usage + error."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"error: {message}; see {self.prog} --help\n")
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="python -m crrl_mj.telemetry",
         description="Inspect crrl_mj MCAP telemetry files and export episodes to CSV. "
         "Files are CRC-checked; a file cut short by a crash is read up to its last complete "
@@ -37,7 +46,8 @@ def _build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                     parser_class=_OneLineParser)
     inspect = commands.add_parser(
         "inspect",
         help="summarise a file: channels, message counts, episodes, duration, metadata",
@@ -68,6 +78,14 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def _format_summary(summary: Summary) -> str:
     lines = [f"file: {summary.path}"]
+    for problem in summary.damage:
+        lines.append(f"DAMAGED: {problem}")
+    if summary.damage:
+        lines.append(
+            f"recovered: {summary.message_count} CRC-checked messages in {summary.chunk_count} chunks"
+            + (f", plus {summary.orphan_messages} whose channel record was lost"
+               if summary.orphan_messages else "")
+        )
     if summary.truncated:
         lines.append(
             "CUT SHORT: the writer did not finish (crash or full disk); showing every complete "
@@ -123,28 +141,43 @@ def _summary_json(summary: Summary) -> str:
         },
         "metadata": summary.metadata,
         "other_metadata": summary.other_metadata,
+        "damage": list(summary.damage),
+        "orphan_messages": summary.orphan_messages,
     }
     return json.dumps(data, indent=2)
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    summary = summarize(args.file)
+    summary = summarize(args.file, recover=True)
     print(_summary_json(summary) if args.json else _format_summary(summary))
+    if summary.damage:  # reported in full above; still an error: the file is not intact
+        print(f"error: {summary.path}: damaged, not merely cut short (see DAMAGED above); recovered "
+              f"{summary.message_count} CRC-checked messages in {summary.chunk_count} chunks", file=sys.stderr)
+        return 1
     return 0
 
 
 def _export(args: argparse.Namespace) -> int:
+    from crrl_mj.cli import CliError, check_distinct_paths
+    from crrl_mj.fsutil import atomic_write
+
     out: Path = args.out
+    try:
+        check_distinct_paths({"FILE": args.file}, {"--out": out})
+    except CliError as exc:
+        raise _UsageError(f"{exc} (--force never overwrites the input)") from None
     if out.exists() and not args.force:
         raise _UsageError(f"{out} already exists; pass --force to overwrite it")
+    if out.exists() and out.is_dir():
+        raise _UsageError(f"--out {out} is a folder; give a .csv file path")
     try:
         table = episode_table(args.file, episode=args.episode, vehicle=args.vehicle)
     except ValueError as exc:
         raise _UsageError(str(exc)) from None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".partial")
-    table.to_csv(tmp, index=False)
-    tmp.replace(out)  # never leave a half-written CSV under the requested name
+    # temp file + rename: never a half-written CSV under the requested name, nor a temp file
+    # left behind when writing fails (full disk, read-only folder)
+    with atomic_write(out, shared=True) as f:
+        f.write(table.to_csv(index=False).encode())
     print(f"wrote {len(table)} rows x {len(table.columns)} columns to {out}")
     return 0
 

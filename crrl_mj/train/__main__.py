@@ -50,7 +50,7 @@ def compose(argv: list[str]):
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
-    from crrl_mj.train.config import TrainConfig, validate
+    from crrl_mj.train.config import TrainConfig, check_keys, validate
 
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
@@ -60,14 +60,42 @@ def compose(argv: list[str]):
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="crrl_mj.train.conf", version_base="1.3"):
         cfg = hydra_compose(config_name="config", overrides=list(argv))
+    check_keys(OmegaConf.to_container(cfg, resolve=False))
     obj = OmegaConf.to_object(cfg)
+    _check_seed(obj.seed)
     validate(obj)
     if obj.resume:
         from crrl_mj.train.config import resume_config
+        from crrl_mj.train.trainer import check_resume_folder
 
         obj = resume_config(obj, argv)
         validate(obj)
+        check_resume_folder(obj.resume)
+    import crrl_mj.envs as envs
+
+    try:  # the scene's NPC / pedestrian capacity, before any folder exists
+        envs.check_options(obj.task.name, obj.seed, num_npcs=obj.npcs, num_pedestrians=obj.pedestrians)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("num_npcs=", "npcs=").replace("num_pedestrians=", "pedestrians=")) from None
+    if obj.pretrained:  # opened now (weights_only: runs no code), not after the run folder exists
+        from crrl_mj.train.policy import load_checkpoint
+
+        try:
+            load_checkpoint(obj.pretrained)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"pretrained={obj.pretrained}: {exc}") from None
     return obj
+
+
+#: The seed of every stage; collection adds 10,000 and each world its index, all within what
+#: ``np.random`` takes (2**32 - 1).
+TRAIN_SEED_MAX = 2**31 - 1
+
+
+def _check_seed(seed: int) -> None:
+    from crrl_mj.cli import check_value
+
+    check_value("seed", seed, int, min=0, max=TRAIN_SEED_MAX)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,7 +123,11 @@ def main(argv: list[str] | None = None) -> int:
 
     run_dir = Path(cfg.resume) if cfg.resume else fresh_dir(Path(cfg.out) / cfg.task.name)
     print(f"[crrl_mj.train] run folder: {run_dir}", flush=True)
-    code = Pipeline(cfg, run_dir, progress=cfg.progress).run()
+    try:
+        code = Pipeline(cfg, run_dir, progress=cfg.progress).run()
+    except OSError as exc:  # a full disk or a read-only folder: the message names the file
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     print(f"[crrl_mj.train] outputs in {run_dir} (summary: {run_dir / 'summary.md'})")
     return code
 
