@@ -22,15 +22,67 @@ def geom_classes(model: mujoco.MjModel) -> np.ndarray:
     return np.array([class_of_name(model.geom(i).name) for i in range(model.ngeom)], dtype=np.int64)
 
 
+RENDER_PATHS = ("fast", "renderer")
+#: Environment variables that set the defaults of :class:`SegmentationCamera` (they reach the
+#: vector env's worker processes): ``CRRL_RENDER_PATH`` (``fast`` | ``renderer``),
+#: ``CRRL_RENDER_CULL`` (``none`` | ``frustum`` | ``frustum+distance``), ``CRRL_CULL_DISTANCE_M``.
+RENDER_ENV_VARS = ("CRRL_RENDER_PATH", "CRRL_RENDER_CULL", "CRRL_CULL_DISTANCE_M")
+
+
+def render_settings(render_path: str | None = None, cull: str | None = None,
+                    cull_distance_m: float | None = None) -> tuple[str, str, float]:
+    """Resolve the camera's render settings: arguments, else ``RENDER_ENV_VARS``, else defaults
+    (``"fast"``, ``"frustum"``, 80 m)."""
+    render_path = render_path or os.environ.get("CRRL_RENDER_PATH") or "fast"
+    cull = cull or os.environ.get("CRRL_RENDER_CULL") or "frustum"
+    if cull_distance_m is None:
+        raw = os.environ.get("CRRL_CULL_DISTANCE_M") or "80"
+        try:
+            cull_distance_m = float(raw)
+        except ValueError:
+            raise ValueError(f"CRRL_CULL_DISTANCE_M must be a number of metres, got {raw!r}") from None
+    return render_path, cull, float(cull_distance_m)
+
+
 class SegmentationCamera:
     """Renders each ego's front camera as CityScapes-coloured semantic segmentation.
 
-    One ``mujoco.Renderer`` (EGL) is shared by all cameras. The per-geom class lookup is built
-    once; the background (no geom) is sky. Only the visual groups are drawn (0-2), so the
-    collision-only geoms of the cars never show.
+    Only the visual groups are drawn (0-2), so the collision-only geoms of the cars never show;
+    the background (no geom) is sky. The per-geom class lookup is built once.
+
+    Args:
+        model: the compiled model.
+        camera_ids: the ego cameras, in output order.
+        render_path: ``"fast"`` (default): :class:`crrl_mj.envs.render.FastSegmentation`, the
+            low-level ``mjr_render`` path with per-camera culling, pixel-identical to the exact
+            path with the default ``cull="frustum"``; ``"renderer"``: the exact reference path,
+            one ``mujoco.Renderer`` with its segmentation mode (~1.6x the CPU per frame).
+        cull: culling of the fast path, see ``crrl_mj.envs.render.CULL_MODES``.
+            ``"frustum+distance"`` (also drop geoms beyond ``cull_distance_m``) is approximate:
+            0.0-0.2 % of pixels change at 80 m (README "Performance").
+        cull_distance_m: see ``cull``.
     """
 
-    def __init__(self, model: mujoco.MjModel, camera_ids: tuple[int, ...]):
+    def __init__(self, model: mujoco.MjModel, camera_ids: tuple[int, ...], *, render_path: str | None = None,
+                 cull: str | None = None, cull_distance_m: float | None = None):
+        from crrl_mj.envs.render import CULL_MODES, FastSegmentation, class_luts
+
+        render_path, cull, cull_distance_m = render_settings(render_path, cull, cull_distance_m)
+
+        if render_path not in RENDER_PATHS:
+            raise ValueError(f"unknown render_path {render_path!r}; allowed: {', '.join(RENDER_PATHS)}")
+        if cull not in CULL_MODES:
+            raise ValueError(f"unknown cull mode {cull!r}; allowed: {', '.join(CULL_MODES)}")
+        self.camera_ids = camera_ids
+        self.render_path = render_path
+        classes = geom_classes(model)
+        # index 0 = background (segid -1), then one entry per geom
+        self._colour_lut, self._class_lut = class_luts(classes)
+        self.renderer = self.fast = None
+        if render_path == "fast":
+            self.fast = FastSegmentation(model, camera_ids, classes, width=car.CAMERA_WIDTH,
+                                         height=car.CAMERA_HEIGHT, cull=cull, cull_distance_m=cull_distance_m)
+            return
         try:
             self.renderer = mujoco.Renderer(model, height=car.CAMERA_HEIGHT, width=car.CAMERA_WIDTH)
         except mujoco.FatalError as exc:
@@ -39,11 +91,6 @@ class SegmentationCamera:
                 "Import crrl_mj before mujoco (or set MUJOCO_GL=egl), or pass camera=False"
             ) from exc
         self.renderer.enable_segmentation_rendering()
-        self.camera_ids = camera_ids
-        classes = geom_classes(model)
-        # index 0 = background (segid -1), then one entry per geom
-        self._colour_lut = np.vstack([PALETTE[SemanticClass.SKY][None], PALETTE[classes]])
-        self._class_lut = np.concatenate([[SemanticClass.SKY], classes])
         self._option = mujoco.MjvOption()
         self._option.geomgroup[:] = [1, 1, 1, 0, 0, 0]
 
@@ -54,16 +101,24 @@ class SegmentationCamera:
         # only geoms (type 5) are drawn with our groups; anything else counts as background
         return np.where(seg[..., 1] == _GEOM_TYPE, ids, -1) + 1
 
+    def _all_segids(self, data: mujoco.MjData) -> list[np.ndarray]:
+        if self.fast is not None:
+            return self.fast.render_ids(data)
+        return [self._segids(data, cam) for cam in self.camera_ids]
+
     def render(self, data: mujoco.MjData) -> list[np.ndarray]:
         """One (80, 160, 3) uint8 image per ego camera."""
-        return [self._colour_lut[self._segids(data, cam)] for cam in self.camera_ids]
+        return [self._colour_lut[ids] for ids in self._all_segids(data)]
 
     def render_classes(self, data: mujoco.MjData) -> list[np.ndarray]:
         """One (80, 160) class-id image per ego camera."""
-        return [self._class_lut[self._segids(data, cam)] for cam in self.camera_ids]
+        return [self._class_lut[ids] for ids in self._all_segids(data)]
 
     def close(self) -> None:
-        self.renderer.close()
+        if self.fast is not None:
+            self.fast.close()
+        if self.renderer is not None:
+            self.renderer.close()
 
 
 class CollisionSensor:
