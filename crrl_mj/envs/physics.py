@@ -25,10 +25,11 @@ class DrivingPhysics(engine.Physics):
     def step(self, nstep: int = 1) -> None:
         """Advance ``nstep`` substeps, accumulating collision impulses after each one."""
         m, d = self.model.ptr, self.data.ptr
+        mj_step, accumulate = mujoco.mj_step, self.collisions.accumulate
         with self.check_invalid_state():
             for _ in range(nstep):
-                mujoco.mj_step(m, d)
-                self.collisions.accumulate(m, d)
+                mj_step(m, d)
+                accumulate(m, d)
             if not np.isfinite(d.qpos).all():
                 raise control.PhysicsError("non-finite physics state")
 

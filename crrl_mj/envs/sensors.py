@@ -155,6 +155,9 @@ class CollisionSensor:
                 self._party_of[e][np.ix_(own, mask)] = party[mask]
                 self._party_of[e][np.ix_(mask, own)] = party[mask][:, None]
         self._lut = lut
+        # one bytes row per geom: the per-substep test reads a handful of contacts in plain
+        # Python (cheaper than numpy's fancy indexing at this size)
+        self._lut_rows = [bytes(row) for row in lut]
         self._force = np.zeros(6)
         self.impulse = np.zeros(self.num_egos)
         self.party = np.zeros(self.num_egos, dtype=np.int32)
@@ -169,16 +172,23 @@ class CollisionSensor:
         ncon = data.ncon
         if ncon == 0:
             return
-        g = data.contact.geom[:ncon]
-        bits = self._lut[g[:, 0], g[:, 1]]
-        if not bits.any():
+        rows = self._lut_rows
+        hits = None
+        for i, (a, b) in enumerate(data.contact.geom[:ncon].tolist()):
+            if rows[a][b]:
+                if hits is None:
+                    hits = []
+                hits.append((i, a, b))
+        if hits is None:
             return
-        for i in np.flatnonzero(bits):
-            mujoco.mj_contactForce(model, data, int(i), self._force)
+        dt = model.opt.timestep
+        for i, a, b in hits:
+            mujoco.mj_contactForce(model, data, i, self._force)
             fn = abs(self._force[0])
+            bits = rows[a][b]
             for e in range(self.num_egos):
-                if bits[i] & (1 << e):
-                    self.impulse[e] += fn * model.opt.timestep
+                if bits & (1 << e):
+                    self.impulse[e] += fn * dt
                     if fn >= self._peak[e]:  # the hardest contact names the other party
                         self._peak[e] = fn
-                        self.party[e] = self._party_of[e][g[i, 0], g[i, 1]]
+                        self.party[e] = self._party_of[e][a, b]

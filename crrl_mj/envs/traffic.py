@@ -9,6 +9,14 @@ physically simulated egos collide with them; they never react to being hit (like
 autopilot at the moment of impact).
 
 Pedestrians walk back and forth along sidewalk and crossing polylines at 1.0-1.6 m/s.
+
+``Traffic(..., fast=True)`` (default) runs the lane changes and respawns of all NPCs with
+precomputed successor lists and lane starts, one bounded-integer draw per decision and one
+vectorised occupancy test for all respawns of a step, and replaces ``np.clip`` by
+``minimum``/``maximum``: the same random draws in the same order and the same arithmetic, so
+the poses are bit-identical to ``fast=False`` (the original per-agent update, kept as the
+reference; ``tests/envs/test_fast_paths.py`` compares them over 2,000 steps). ~5x less CPU
+per traffic step on tjunction (README "Performance").
 """
 
 from __future__ import annotations
@@ -51,8 +59,9 @@ class LaneTable:
 class Traffic:
     """NPC cars + pedestrians of one scene. ``step`` advances them by one control step."""
 
-    def __init__(self, world: RoadWorld, num_npcs: int, num_pedestrians: int):
+    def __init__(self, world: RoadWorld, num_npcs: int, num_pedestrians: int, *, fast: bool = True):
         self.world = world
+        self.fast = bool(fast)
         self.table = LaneTable(world.lanes)
         self.num_npcs = num_npcs
         self.num_peds = num_pedestrians
@@ -75,6 +84,12 @@ class Traffic:
         self._path_dir = np.array([p[-1] - p[0] for p in paths]) if paths else np.zeros((0, 2))
         self._path_len = np.linalg.norm(self._path_dir, axis=1)
         self._rng = np.random.default_rng(0)
+        # fast path: per-lane successor lists, source lanes and lane start points
+        self._succ = [list(ln.successors) for ln in world.lanes.lanes]
+        self._sources = list(world.npc_source_lanes)
+        n_lanes = len(self.table.length)
+        self._start_xy = self.table.pose(np.arange(n_lanes), np.zeros(n_lanes))[0] if n_lanes else np.zeros((0, 2))
+        self._path_yaw = np.arctan2(self._path_dir[:, 1], self._path_dir[:, 0]) if paths else np.zeros(0)
 
     # ---- episode setup -------------------------------------------------------------------
     def reset(self, rng: np.random.Generator, keep_clear: list[tuple[float, float, float]]) -> None:
@@ -109,6 +124,86 @@ class Traffic:
 
     # ---- stepping ------------------------------------------------------------------------
     def step(self, dt: float, ego_xy: np.ndarray) -> None:
+        if not self.fast:
+            return self._step_reference(dt, ego_xy)
+        if self.num_npcs:
+            self._step_npcs_fast(dt, ego_xy)
+        if self.num_peds and len(self._paths):
+            u = self.ped_u + self.ped_dir * self.ped_speed * dt
+            length = self._path_len[self.ped_path]
+            flip = (u > length) | (u < 0.0)
+            self.ped_u = np.minimum(np.maximum(u, 0.0), length)
+            if flip.any():
+                self.ped_dir[flip] *= -1.0
+            self._update_ped_pose_fast()
+
+    def _step_npcs_fast(self, dt: float, ego_xy: np.ndarray) -> None:
+        xy = self.xy
+        others = np.concatenate((xy[self.active], ego_xy, self.ped_xy))
+        c, s_ = np.cos(self.yaw)[:, None], np.sin(self.yaw)[:, None]
+        rx = others[None, :, 0] - xy[:, 0, None]
+        ry = others[None, :, 1] - xy[:, 1, None]
+        ahead = rx * c + ry * s_
+        lateral = -rx * s_ + ry * c
+        blocking = (ahead > 0.5) & (ahead < LOOKAHEAD_M) & (np.abs(lateral) < CORRIDOR_HALF_WIDTH_M)
+        gap = np.where(blocking, ahead - NPC_LENGTH_M, np.inf).min(axis=1)
+        safe = np.sqrt(2.0 * COMFORT_DECEL * np.maximum(gap - MIN_GAP_M, 0.0))
+        desired = np.minimum(self.target, safe)
+        self.speed += np.minimum(np.maximum(desired - self.speed, -MAX_DECEL * dt), MAX_ACCEL * dt)
+        self.speed = np.maximum(self.speed, 0.0)
+        self.s += self.speed * dt
+        self._advance_lanes_fast()
+        self.xy, self.yaw = self._pose_fast(self.lane, self.s)
+
+    def _pose_fast(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = self.table
+        u = np.minimum(np.maximum(s / t.spacing[lane], 0.0), t.count[lane] - 1.000001)
+        i = u.astype(int)  # u >= 0: truncation == floor
+        f = (u - i)[:, None]
+        g = t.offset[lane] + i
+        gxy = t.graph.xy
+        return gxy[g] * (1.0 - f) + gxy[g + 1] * f, t.graph.heading[g]
+
+    def _advance_lanes_fast(self) -> None:
+        length = self.table.length
+        due = np.flatnonzero(self.active & (self.s >= length[self.lane]))
+        if not len(due):
+            return
+        rng, lanes, s = self._rng, self.lane, self.s
+        respawn: list[tuple[int, int]] = []
+        for i in due.tolist():
+            cur = int(lanes[i])
+            nxt = self._succ[cur]
+            if nxt:  # rng.choice(list) == list[rng.integers(0, len)], same stream
+                s[i] -= length[cur]
+                lanes[i] = nxt[int(rng.integers(0, len(nxt)))]
+            else:
+                respawn.append((i, self._sources[int(rng.integers(0, len(self._sources)))]))
+        if not respawn:
+            return
+        idx = np.array([i for i, _ in respawn])
+        new = np.array([ln for _, ln in respawn])
+        active_xy = self.xy[self.active]
+        if len(active_xy):
+            rel = active_xy[None, :, :] - self._start_xy[new][:, None, :]
+            blocked = (np.hypot(rel[..., 0], rel[..., 1]) < SPAWN_CLEARANCE_M).any(axis=1)
+        else:
+            blocked = np.zeros(len(idx), dtype=bool)
+        wait, go = idx[blocked], ~blocked
+        s[wait] = length[lanes[wait]]  # wait at the lane end, try again next step
+        self.speed[wait] = 0.0
+        lanes[idx[go]] = new[go]
+        s[idx[go]] = 0.0
+
+    def _update_ped_pose_fast(self) -> None:
+        p = self.ped_path
+        d = self._path_dir[p]
+        f = self.ped_u / np.maximum(self._path_len[p], 1e-9)
+        self.ped_xy = self._path_start[p] + f[:, None] * d
+        self.ped_yaw = self._path_yaw[p] + np.where(self.ped_dir > 0, 0.0, np.pi)
+
+    # ---- reference (per-agent) update: the exact original path, fast=False ------------------
+    def _step_reference(self, dt: float, ego_xy: np.ndarray) -> None:
         if self.num_npcs:
             self._step_npcs(dt, ego_xy)
         if self.num_peds and len(self._paths):

@@ -90,7 +90,7 @@ def ackermann(steer: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     left = np.arctan(t / (1.0 - k * t))
     right = np.arctan(t / (1.0 + k * t))
     lim = car.STEER_JOINT_LIMIT_RAD
-    return np.clip(left, -lim, lim), np.clip(right, -lim, lim)
+    return np.minimum(np.maximum(left, -lim), lim), np.minimum(np.maximum(right, -lim), lim)
 
 
 def powertrain_torque(throttle: np.ndarray, forward_speed_kmh: np.ndarray) -> np.ndarray:
@@ -108,7 +108,7 @@ def powertrain_torque(throttle: np.ndarray, forward_speed_kmh: np.ndarray) -> np
     # Forward gear: full torque forward only while the pedal is pressed; reverse mirrored.
     upper = np.where(reverse, regen, np.where(a > 0.0, 1.0, regen))
     lower = np.where(reverse, -1.0, -regen)
-    return car.MAX_WHEEL_TORQUE_NM * np.clip(demand, lower, upper)
+    return car.MAX_WHEEL_TORQUE_NM * np.minimum(np.maximum(demand, lower), upper)
 
 
 class CarFleet:
@@ -123,6 +123,14 @@ class CarFleet:
         self._driven_dof = np.array([c.driven_dof for c in self.cars])
         self._qpos = np.array([c.qpos_adr for c in self.cars])
         self._qvel = np.array([c.qvel_adr for c in self.cars])
+        # precomputed gather indices (read-outs run several times per control step)
+        self._pos_idx = self._qpos[:, None] + np.arange(3)
+        self._quat_idx = self._qpos[:, None] + np.arange(3, 7)
+        self._vel_idx = self._qvel[:, None] + np.arange(3)
+        self._ctrl_idx = np.concatenate([self._steer_act[:, 0], self._steer_act[:, 1],
+                                         self._drive_act.ravel(), self._brake_act.ravel()])
+        self._n_drive = self._drive_act.shape[1]
+        self._n_brake = self._brake_act.shape[1]
         self.applied = np.zeros((n, 2))  # blended (steer, throttle)
         self.brake = np.zeros(n)
 
@@ -136,24 +144,23 @@ class CarFleet:
     def command(self, action: np.ndarray, brake: np.ndarray | None = None) -> None:
         """Blend a new (n, 2) command (steer, throttle) into the applied one."""
         a = car.COMMAND_BLEND
-        self.applied = (1.0 - a) * self.applied + a * np.clip(action, -1.0, 1.0)
-        self.brake = np.zeros(len(self)) if brake is None else np.clip(brake, 0.0, 1.0)
+        self.applied = (1.0 - a) * self.applied + a * np.minimum(np.maximum(action, -1.0), 1.0)
+        self.brake = np.zeros(len(self)) if brake is None else np.minimum(np.maximum(brake, 0.0), 1.0)
 
     def actuate(self, data: mujoco.MjData) -> None:
         """Write the applied command into ``data.ctrl`` (once per control step)."""
         left, right = ackermann(self.applied[:, 0])
-        data.ctrl[self._steer_act[:, 0]] = left
-        data.ctrl[self._steer_act[:, 1]] = right
         tau = powertrain_torque(self.applied[:, 1], self.forward_speed_kmh(data))
-        data.ctrl[self._drive_act] = tau[:, None]
-        data.ctrl[self._brake_act] = self.brake[:, None]
+        # one scatter into ctrl: (left, right, drive per wheel, brake per wheel), same values
+        data.ctrl[self._ctrl_idx] = np.concatenate(
+            [left, right, np.repeat(tau, self._n_drive), np.repeat(self.brake, self._n_brake)])
 
     # ---- read-outs -------------------------------------------------------------------
     def position(self, data: mujoco.MjData) -> np.ndarray:
-        return data.qpos[self._qpos[:, None] + np.arange(3)]
+        return data.qpos[self._pos_idx]
 
     def quaternion(self, data: mujoco.MjData) -> np.ndarray:
-        return data.qpos[self._qpos[:, None] + np.arange(3, 7)]
+        return data.qpos[self._quat_idx]
 
     def yaw(self, data: mujoco.MjData) -> np.ndarray:
         q = self.quaternion(data)
@@ -162,7 +169,7 @@ class CarFleet:
 
     def velocity(self, data: mujoco.MjData) -> np.ndarray:
         """Linear velocity, world frame (MuJoCo free joints store it that way)."""
-        return data.qvel[self._qvel[:, None] + np.arange(3)]
+        return data.qvel[self._vel_idx]
 
     def speed_kmh(self, data: mujoco.MjData) -> np.ndarray:
         return np.linalg.norm(self.velocity(data), axis=1) * 3.6

@@ -139,6 +139,9 @@ class DrivingGymEnv(gym.Env):
             ``"latent"`` (2, 95) float32 (the policy's latent of each ego's frame, computed
             here) instead of the frames. Vector envs use it to encode inside the worker
             processes, so rendering and encoding of different worlds overlap (imports torch).
+        latent_options: keyword options of that encoder's inference path
+            (:class:`~crrl_mj.train.policy.ObservationEncoder`: ``int8``, ``channels_last``;
+            default: its defaults). The vector env passes its own encoder's options.
     """
 
     metadata = {"render_modes": []}
@@ -167,6 +170,7 @@ class DrivingGymEnv(gym.Env):
         target_speed_kmh: float = 20.0,
         perturb_prob: float = 0.0,
         latent_encoder: str | Path | None = None,
+        latent_options: Mapping[str, Any] | None = None,
     ) -> None:
         if scenario not in ALL_SCENARIOS:
             raise ValueError(f"unknown scenario {scenario!r}; valid scenarios: {', '.join(ALL_SCENARIOS)}")
@@ -229,7 +233,7 @@ class DrivingGymEnv(gym.Env):
                 raise ValueError("latent_encoder needs camera=True")
             from crrl_mj.train.policy import ObservationEncoder  # torch, on request only
 
-            self._latent = ObservationEncoder(latent_encoder)
+            self._latent = ObservationEncoder(latent_encoder, **dict(latent_options or {}))
         self.observation_space, self.action_space = self.spaces(self.camera, latent=self._latent is not None)
         self._obs: Mapping[str, Any] | None = None
         self._pending_seed: int | None = None
@@ -363,7 +367,7 @@ class DrivingGymEnv(gym.Env):
                 rows = [k for k, d in enumerate(self.drivers) if d == "policy"]
                 latent = np.zeros((len(EGO_NAMES), 95), np.float32)
                 if rows:
-                    latent[rows] = self._latent(seg[rows], out["nav"][rows])[:, :95].numpy()
+                    latent[rows] = self._latent.latents(seg[rows]).numpy()
                 out["latent"] = latent
             else:
                 out["segmentation"] = seg

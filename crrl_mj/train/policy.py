@@ -32,10 +32,42 @@ OBS_DIM = LATENT_DIM + NAV_DIM
 OBS_GROUP = "policy"
 
 
-class ObservationEncoder:
-    """Frames + nav -> 100-d policy observations, one batched encoder call."""
+#: Environment variables that set :class:`ObservationEncoder`'s defaults (they reach the vector
+#: env's worker processes and every place that builds an encoder): ``CRRL_ENCODER_INT8``
+#: (``1``: dynamic int8 Linear layers; default ``0``), ``CRRL_ENCODER_CHANNELS_LAST``
+#: (``0``: contiguous NCHW convolutions; default ``1``).
+ENCODER_ENV_VARS = ("CRRL_ENCODER_INT8", "CRRL_ENCODER_CHANNELS_LAST")
 
-    def __init__(self, encoder: FrozenEncoder | str | os.PathLike[str] | None = None) -> None:
+
+def _env_flag(name: str, default: bool) -> bool:
+    raw = os.environ.get(name)
+    if raw is None or raw == "":
+        return default
+    if raw not in ("0", "1"):
+        raise ValueError(f"{name} must be 0 or 1, got {raw!r}")
+    return raw == "1"
+
+
+class ObservationEncoder:
+    """Frames + nav -> 100-d policy observations, one batched encoder call.
+
+    Inference runs the BatchNorm-folded copy of the encoder (:func:`fuse_encoder`). Options
+    (defaults from ``ENCODER_ENV_VARS``), measured against the exact float32 NCHW path on 600
+    rendered frames of the three scenarios (``python benchmarks/bench_train.py --encoder-error``,
+    figures in the README's "Performance" section):
+
+    - ``channels_last`` (default True): convolutions in NHWC memory layout (the frames arrive
+      as NHWC, so no transpose copy): the same numbers to float rounding (max |latent error|
+      ~1e-5), ~10-15 % less CPU.
+    - ``int8`` (default False, approximate): ``torch.ao`` dynamic int8 quantisation of the
+      two Linear layers (9,216 -> 1,024 -> 95, 95 % of the weights): ~35-50 % less CPU per
+      frame; latent error and the shipped driver's action difference are in the README.
+
+    ``ObservationEncoder(path, int8=False, channels_last=False)`` is the exact path.
+    """
+
+    def __init__(self, encoder: FrozenEncoder | str | os.PathLike[str] | None = None, *,
+                 int8: bool | None = None, channels_last: bool | None = None) -> None:
         if encoder is None:
             encoder = artifacts.shipped_encoder_path()
         if not isinstance(encoder, FrozenEncoder):
@@ -43,24 +75,57 @@ class ObservationEncoder:
         if encoder.latent_dim != LATENT_DIM:
             raise ValueError(f"encoder latent_dim is {encoder.latent_dim}, the policy expects {LATENT_DIM}")
         self.encoder = encoder
-        self.fused = fuse_encoder(encoder.module)
+        self.int8 = _env_flag("CRRL_ENCODER_INT8", False) if int8 is None else bool(int8)
+        self.channels_last = _env_flag("CRRL_ENCODER_CHANNELS_LAST", True) if channels_last is None else bool(channels_last)
+        fused = fuse_encoder(encoder.module)
+        if self.channels_last:
+            fused = fused.to(memory_format=torch.channels_last)
+        if self.int8:
+            fused = quantize_linear(fused)
+        self.fused = fused
 
     @property
     def path(self) -> Path | None:
         return self.encoder.path
 
+    @property
+    def options(self) -> dict[str, bool]:
+        """The keyword options that rebuild this encoder's inference path (for workers)."""
+        return {"int8": self.int8, "channels_last": self.channels_last}
+
+    def latents(self, segmentation: np.ndarray) -> torch.Tensor:
+        """(B, 80, 160, 3) uint8 -> (B, 95) float32 posterior means."""
+        seg = np.ascontiguousarray(segmentation)
+        if seg.ndim != 4 or seg.shape[1:] != (80, 160, 3) or seg.dtype != np.uint8:
+            raise ValueError(f"segmentation must be (B, 80, 160, 3) uint8, got {seg.shape} {seg.dtype}")
+        with torch.inference_mode():
+            x = torch.from_numpy(seg).permute(0, 3, 1, 2).float()  # NHWC memory = channels_last
+            if not self.channels_last:
+                x = x.contiguous()
+            return self.fused(x)
+
     def __call__(self, segmentation: np.ndarray, nav: np.ndarray) -> torch.Tensor:
         """(B, 80, 160, 3) uint8 and (B, 5) -> (B, 100) float32 tensor."""
-        seg = np.ascontiguousarray(segmentation)
         nav = np.asarray(nav, dtype=np.float32)
+        seg = np.asarray(segmentation)
         if seg.ndim != 4 or seg.shape[1:] != (80, 160, 3) or seg.dtype != np.uint8:
             raise ValueError(f"segmentation must be (B, 80, 160, 3) uint8, got {seg.shape} {seg.dtype}")
         if seg.shape[0] != nav.shape[0] or nav.shape[1:] != (NAV_DIM,):
             raise ValueError(f"segmentation {seg.shape} and nav {nav.shape} must be (B, 80, 160, 3) and (B, 5)")
-        with torch.inference_mode():
-            x = torch.from_numpy(seg).permute(0, 3, 1, 2).float()
-            latent = self.fused(x)
+        latent = self.latents(seg)
         return torch.cat([latent, torch.from_numpy(nav)], dim=1)
+
+
+def quantize_linear(model: torch.nn.Module) -> torch.nn.Module:
+    """Dynamic int8 copy of ``model``'s Linear layers (weights int8 per tensor, activations
+    quantised per batch at run time; convolutions stay float32)."""
+    import warnings
+
+    with warnings.catch_warnings():  # torch.ao's deprecation notices (the API still works in 2.x)
+        warnings.simplefilter("ignore")
+        from torch.ao.quantization import quantize_dynamic
+
+        return quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
 
 
 def fuse_encoder(encoder: torch.nn.Module) -> torch.nn.Module:

@@ -157,6 +157,7 @@ class DrivingVecEnv(VecEnv):
                                       and self.encoder.path is not None)
         if self.encode_in_workers:
             env_kwargs["latent_encoder"] = str(self.encoder.path)
+            env_kwargs["latent_options"] = self.encoder.options  # the same inference path there
         drivers = ["policy" if (k in self.learner_idx or other_policy is not None) else "scripted"
                    for k in range(len(EGO_NAMES))]
         fns = []
