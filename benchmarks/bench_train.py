@@ -1,15 +1,31 @@
-"""End-to-end training throughput and peak memory (issue 4 / issue 6 benchmarks).
+"""End-to-end training throughput, per-stage breakdown and peak memory (issues 4, 6, 14).
 
-Run: ``python benchmarks/bench_train.py [--worlds 2] [--iterations 3] [--steps 100] [--model M.pkl]``
+Run: ``python benchmarks/bench_train.py [--worlds 2] [--iterations 3] [--steps 100] [--model M.pkl]
+[--paths fast,int8,exact] [--quick] [--encoder-error]``
 
 Measures the causal-training loop as ``python -m crrl_mj.train`` runs it: ``--worlds`` worker
-processes rendering both segmentation cameras, the frozen encoder on every ego's frame, V1 on
-the frozen pretrained policy, V2 learning with the recovery arbiter (risk-ranked with
-``--model``, heuristic cycling without), the causal reward, MCAP telemetry, and PPO updates
-(7 epochs). Prints env steps/s (world steps per wall second, updates included), the same for
-the pretraining configuration (both egos learn, no recovery), the overhead of the arbiter +
-causal reward per step, and the peak resident memory of the main process plus workers, then
-extrapolates the default (60 episodes) and paper (2,000 episodes) presets.
+processes rendering both segmentation cameras and encoding their frames, V1 on the frozen
+pretrained policy, V2 learning with the recovery arbiter (risk-ranked with ``--model``,
+heuristic cycling without), the causal reward, MCAP telemetry, and PPO updates (7 epochs).
+
+For each inference path in ``--paths`` (run interleaved, A/B/A/B over ``--repeats``; medians):
+
+- ``exact``: ``mujoco.Renderer`` segmentation, float32 NCHW encoder, reference traffic update;
+- ``fast``: the defaults (culled low-level rendering, channels-last encoder, fast traffic);
+- ``bf16``: ``fast`` + the encoder in bfloat16 (approximate, opt-in);
+- ``int8``: ``fast`` + dynamic int8 Linear layers in the encoder (approximate, opt-in);
+
+it prints env steps/s (world steps per wall second, PPO updates included), the CPU time all
+processes spent per env step (main + workers, from /proc: the figure that does not depend on
+what else runs on the machine) and the rate that CPU time allows on two free cores, the
+per-stage CPU breakdown per env step (physics, render, encode, recovery + causal reward,
+MCAP, policy, PPO, IPC; the first five measured in one process on the same configuration,
+policy/PPO in the main process of the training run, IPC as the AsyncVectorEnv round trip of
+no-op worlds with the same spaces), and the projected wall time of ``preset=paper``
+(2,000 episodes x 500 steps = 1 M env steps). ``--quick`` skips the pretraining-configuration
+run and the arbiter overhead; ``--encoder-error`` also prints the int8 / channels-last encoder
+and bf16 encoder error against the exact path (latent and the shipped driver's actions, 600
+rendered frames).
 Uses the shipped encoder/driver when present, else random weights (same cost).
 """
 
@@ -23,6 +39,24 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+PATHS = {
+    "exact": {"CRRL_RENDER_PATH": "renderer", "CRRL_ENCODER_CHANNELS_LAST": "0", "CRRL_ENCODER_PRECISION": "fp32",
+              "CRRL_TRAFFIC_FAST": "0"},
+    "fast": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
+             "CRRL_TRAFFIC_FAST": "1"},
+    "bf16": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "bf16",
+             "CRRL_TRAFFIC_FAST": "1"},
+    "int8": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "int8",
+             "CRRL_TRAFFIC_FAST": "1"},
+}
+PAPER_STEPS = 2000 * 500
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def use_path(name: str) -> None:
+    """Select an inference path through the environment variables the workers inherit."""
+    os.environ.update(PATHS[name])
+
 
 def vm_hwm_kib(pid: int) -> int:
     try:
@@ -34,40 +68,83 @@ def vm_hwm_kib(pid: int) -> int:
     return 0
 
 
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (its threads included)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / _TICK
+    except (OSError, IndexError, ValueError):
+        return 0.0
+
+
+def _encoder():
+    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
+    from crrl_mj.train import artifacts
+    from crrl_mj.train.policy import ObservationEncoder
+
+    enc_path = artifacts.shipped_encoder_path(check=False)
+    return ObservationEncoder(enc_path if enc_path.is_file() else FrozenEncoder(Encoder(VAEConfig())))
+
+
+def _env_kwargs(args, pretrain: bool) -> dict:
+    if pretrain:
+        return {"terminate_on": ("collision", "lane", "stall", "overspeed"), "reward": "pretrain"}
+    kw = {"terminate_on": (), "reward": "causal", "recovery": ("none", "causal" if args.model else "heuristic")}
+    if args.model:
+        kw["risk_model"] = args.model
+    return kw
+
+
 def build(args, tmp: Path, *, pretrain: bool):
     import torch
 
-    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
     from crrl_mj.train import artifacts
-    from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder
+    from crrl_mj.train.policy import DrivingPolicy
     from crrl_mj.train.trainer import Trainer, default_train_cfg
     from crrl_mj.train.vecenv import DrivingVecEnv
 
-    enc_path = artifacts.shipped_encoder_path(check=False)
-    encoder = ObservationEncoder(enc_path if enc_path.is_file() else FrozenEncoder(Encoder(VAEConfig())))
+    encoder = _encoder()
     drv = artifacts.shipped_driver_path(check=False)
-    env_kwargs = {"terminate_on": (), "reward": "causal",
-                  "recovery": ("none", "causal" if args.model else "heuristic")}
-    if args.model:
-        env_kwargs["risk_model"] = args.model
-    if pretrain:
-        env_kwargs = {"terminate_on": ("collision", "lane", "stall", "overspeed"), "reward": "pretrain"}
     other = None
     if not pretrain and drv.is_file():
         other = DrivingPolicy.load(drv, encoder)
     env = DrivingVecEnv(["tjunction"] * args.worlds, learners=("v1", "v2") if pretrain else ("v2",),
                         encoder=encoder, other_policy=other, max_steps=args.steps, rollout_steps=args.steps,
-                        env_kwargs=env_kwargs, telemetry_dir=None if pretrain else tmp / "mcap",
+                        env_kwargs=_env_kwargs(args, pretrain),
+                        telemetry_dir=None if pretrain else tempfile.mkdtemp(prefix="mcap_", dir=tmp),
                         vectorization="async")
     cfg = default_train_cfg(stage="pretrain" if pretrain else "causal", num_steps_per_env=args.steps)
     torch.set_num_threads(2)
     return env, Trainer(env, cfg, None, tensorboard=False)
 
 
+class _Clock:
+    """Adds the CPU time of calls to ``obj.name`` to ``self.s``."""
+
+    def __init__(self, obj, name: str) -> None:
+        self.s, self.calls = 0.0, 0
+        fn = getattr(obj, name)
+
+        def timed(*a, **kw):
+            t = time.process_time()
+            try:
+                return fn(*a, **kw)
+            finally:
+                self.s += time.process_time() - t
+                self.calls += 1
+
+        setattr(obj, name, timed)
+
+
 def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
     env, trainer = build(args, tmp, pretrain=pretrain)
     try:
         trainer.iterate()  # warm-up (first frames, allocator)
+        policy = [_Clock(trainer.alg, "act")]
+        if env.other_policy is not None:
+            policy.append(_Clock(env.other_policy, "act_obs"))
+        pids = [os.getpid()] + [p.pid for p in getattr(env.vec, "processes", [])]
+        cpu0 = sum(cpu_s(p) for p in pids)
         t0 = time.perf_counter()
         collect = update = 0.0
         for _ in range(args.iterations):
@@ -75,13 +152,95 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
             collect += s["collect_s"]
             update += s["update_s"]
         wall = time.perf_counter() - t0
+        cpu = sum(cpu_s(p) for p in pids) - cpu0
         steps = args.iterations * args.steps * env.num_worlds
-        pids = [os.getpid()] + [p.pid for p in getattr(env.vec, "processes", [])]
         mem = sum(vm_hwm_kib(p) for p in pids) / 2**20
-        return {"steps_per_s": steps / wall, "collect_share": collect / wall, "update_s_per_it": update / args.iterations,
+        return {"steps_per_s": steps / wall, "cpu_ms_per_step": 1e3 * cpu / steps,
+                "collect_share": collect / wall, "update_s_per_it": update / args.iterations,
+                "ppo_ms_per_step": 1e3 * update / steps, "policy_ms_per_step": 1e3 * sum(c.s for c in policy) / steps,
                 "peak_gib": mem, "samples_per_s": steps * len(env.learner_idx) / wall}
     finally:
         env.close()
+
+
+def stage_breakdown(args, tmp: Path, steps: int) -> dict[str, float]:
+    """CPU ms per env step of the world-side stages, one world in this process."""
+    import numpy as np
+    import torch
+
+    from crrl_mj.train.gym_env import DrivingGymEnv
+
+    torch.set_num_threads(1)  # as in a worker
+    enc = _encoder()
+    kw = _env_kwargs(args, False)
+    path = tmp / f"breakdown_{time.monotonic_ns()}.mcap"
+    env = DrivingGymEnv("tjunction", seed=0, max_steps=10_000, telemetry=str(path),
+                        latent_encoder=str(enc.path) if enc.path else None, latent_options=enc.options, **kw)
+    try:
+        base = env._base
+        env.reset(seed=0)
+        clocks = {"render": _Clock(base.task.camera, "render"), "encode": _Clock(env._latent, "latents"),
+                  "base": _Clock(base, "step"), "telemetry": _Clock(env.telemetry, "step"), "gym": _Clock(env, "step")}
+        inner = env._override if env._override is not None else None
+        if inner is not None:
+            clocks["override"] = _Clock(inner, "step")
+        rng = np.random.default_rng(0)
+        for _ in range(steps):
+            a = np.column_stack([rng.uniform(-0.2, 0.2, 2), rng.uniform(0.3, 1.0, 2)])
+            env.step(a)
+        c = {k: v.s * 1e3 / steps for k, v in clocks.items()}
+        below_tel = c.get("override", c["base"])
+        return {"physics": c["base"] - c["render"], "render": c["render"], "encode": c["encode"],
+                "recovery+reward": (c["gym"] - c["telemetry"] - c["encode"]) + (below_tel - c["base"]),
+                "mcap": c["telemetry"] - below_tel}
+    finally:
+        env.close()
+
+
+class _NoopWorld:
+    """A world with the training spaces that does nothing: the IPC round trip alone."""
+
+    def __new__(cls):
+        import gymnasium as gym
+        import numpy as np
+
+        from crrl_mj.train.gym_env import DrivingGymEnv
+
+        class Noop(gym.Env):
+            def __init__(self):
+                self.observation_space, self.action_space = DrivingGymEnv.spaces(True, latent=True)
+                self._obs = self.observation_space.sample()
+
+            def reset(self, *, seed=None, options=None):
+                return self._obs, {}
+
+            def step(self, action):
+                info = {"rewards": np.zeros(2), "executed": np.zeros((2, 2), np.float32),
+                        "recovering": np.zeros(2, bool), "speed_kmh": np.zeros(2), "diverged": False,
+                        "failed": np.zeros(2, bool)}
+                return self._obs, 0.0, False, False, info
+
+        return Noop()
+
+
+def ipc_ms(worlds: int, steps: int = 300) -> float:
+    """Main-process wall ms per env step of an AsyncVectorEnv round trip with no-op worlds."""
+    import numpy as np
+    from gymnasium.vector import AsyncVectorEnv, AutoresetMode
+
+    vec = AsyncVectorEnv([_NoopWorld] * worlds, shared_memory=True, context="spawn",
+                         autoreset_mode=AutoresetMode.SAME_STEP)
+    try:
+        vec.reset(seed=0)
+        a = np.zeros((worlds, 2, 2), np.float32)
+        for _ in range(20):
+            vec.step(a)
+        t = time.perf_counter()
+        for _ in range(steps):
+            vec.step(a)
+        return 1e3 * (time.perf_counter() - t) / steps / worlds
+    finally:
+        vec.close()
 
 
 def overhead(args) -> tuple[float, float]:
@@ -107,27 +266,123 @@ def overhead(args) -> tuple[float, float]:
     return out[0], out[1]
 
 
+def encoder_error(per_scenario: int = 200) -> None:
+    """Latent / action error of the encoder options against the exact float32 NCHW path."""
+    import numpy as np
+    import torch
+
+    import crrl_mj.envs as envs
+    from crrl_mj.envs.drivers import joint_action, pair_drivers
+    from crrl_mj.train import artifacts
+    from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder
+
+    torch.set_num_threads(1)
+    frames, navs = [], []
+    for name in envs.ALL_SCENARIOS:
+        env = envs.load(name, seed=0, max_steps=100_000, terminate_on=())
+        ts, drivers, k = env.reset(), pair_drivers(env), 0
+        while len(frames) < per_scenario * (1 + envs.ALL_SCENARIOS.index(name)):
+            ts = env.step(joint_action(drivers, ts.observation))
+            k += 1
+            if ts.last():
+                ts = env.reset()
+            if k % 2 == 0:
+                for v in ("v1", "v2"):
+                    frames.append(ts.observation[f"{v}/segmentation"])
+                    navs.append(ts.observation[f"{v}/nav"])
+        env.close()
+    fr, nav = np.stack(frames), torch.from_numpy(np.stack(navs).astype(np.float32))
+    variants = {"exact": ("fp32", False), "channels_last": ("fp32", True), "bf16": ("bf16", True),
+                "int8": ("int8", True)}
+    encs = {k: ObservationEncoder(None, precision=pr, channels_last=c) for k, (pr, c) in variants.items()}
+    drv = artifacts.shipped_driver_path(check=False)
+    policy = DrivingPolicy.load(drv, encs["exact"]) if drv.is_file() else None
+    z = {k: e.latents(fr).numpy() for k, e in encs.items()}
+    print(f"encoder options vs the exact path on {len(fr)} rendered frames (3 scenarios):")
+    for k, e in encs.items():
+        d = z[k] - z["exact"]
+        line = (f"  {k:<19} latent max |err| {np.abs(d).max():.2e}, mean {np.abs(d).mean():.2e}, "
+                f"relative {np.linalg.norm(d) / np.linalg.norm(z['exact']):.2e}")
+        if policy is not None:
+            act = {n: np.clip(policy.act_obs(torch.cat([torch.from_numpy(z[n]), nav], 1)).numpy(), -1, 1)
+                   for n in ("exact", k)}
+            da = np.abs(act[k] - act["exact"])
+            line += f"; driver action max |diff| {da.max():.4f}, mean {da.mean():.5f}"
+        times = {}
+        for batch in (2, 4):
+            ts = []
+            for _ in range(40):
+                t = time.process_time()
+                e.latents(fr[:batch])
+                ts.append(time.process_time() - t)
+            times[batch] = 1e3 * float(np.median(ts)) / batch
+        print(line + f"; {times[2]:.2f} / {times[4]:.2f} ms CPU per frame at batch 2 / 4")
+
+
 def main() -> None:
+    import numpy as np
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--worlds", type=int, default=2)
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--steps", type=int, default=100, help="steps per world per iteration")
     p.add_argument("--model", default="", help="fitted causal model (.pkl) for risk-ranked recovery")
+    p.add_argument("--paths", default="fast", help=f"comma-separated inference paths from {list(PATHS)}")
+    p.add_argument("--repeats", type=int, default=1, help="interleaved end-to-end runs per path")
+    p.add_argument("--breakdown-steps", type=int, default=300)
+    p.add_argument("--quick", action="store_true", help="skip the pretraining run and the arbiter overhead")
+    p.add_argument("--encoder-error", action="store_true")
     args = p.parse_args()
+    paths = [s for s in args.paths.split(",") if s]
+    bad = [s for s in paths if s not in PATHS]
+    if bad or not paths:
+        p.error(f"unknown --paths {bad or args.paths!r}; allowed: {', '.join(PATHS)}")
+    if args.encoder_error:
+        use_path("fast")
+        encoder_error()
+    ipc = ipc_ms(args.worlds)
     with tempfile.TemporaryDirectory() as tmp:
-        causal = measure(args, Path(tmp), pretrain=False)
-        pre = measure(args, Path(tmp), pretrain=True)
-    base, rec = overhead(args)
-    print(f"causal training ({args.worlds} worlds, V2 learns, V1 frozen policy, recovery + MCAP): "
-          f"{causal['steps_per_s']:.1f} env steps/s (target >= 150), PPO update {causal['update_s_per_it']:.2f} s/iteration "
-          f"of {args.steps * args.worlds} samples, peak memory {causal['peak_gib']:.2f} GiB (target <= 4)")
-    print(f"pretraining ({args.worlds} worlds, both egos learn): {pre['steps_per_s']:.1f} env steps/s = "
-          f"{pre['samples_per_s']:.1f} samples/s, peak memory {pre['peak_gib']:.2f} GiB")
-    print(f"env step with camera: {base:.2f} ms plain, {rec:.2f} ms with arbiters + causal reward "
-          f"(overhead {100 * (rec - base) / base:+.1f} %, target <= 5 %)")
-    for name, episodes in (("default", 60), ("paper", 2000)):
-        minutes = episodes * 500 / causal["steps_per_s"] / 60
-        print(f"preset={name}: {episodes} episodes x 500 steps -> ~{minutes:.0f} min of causal training at this rate")
+        runs: dict[str, list[dict]] = {k: [] for k in paths}
+        stages: dict[str, dict] = {}
+        for _ in range(args.repeats):
+            for name in paths:  # interleaved A/B
+                use_path(name)
+                runs[name].append(measure(args, Path(tmp), pretrain=False))
+                r = runs[name][-1]
+                print(f"  run [{name}]: {r['steps_per_s']:.1f} env steps/s wall, {r['cpu_ms_per_step']:.2f} CPU ms "
+                      "per env step", flush=True)
+        for name in paths:
+            use_path(name)
+            stages[name] = stage_breakdown(args, Path(tmp), args.breakdown_steps)
+        pre = None
+        if not args.quick:
+            use_path(paths[0])
+            pre = measure(args, Path(tmp), pretrain=True)
+    for name in paths:
+        med = {k: float(np.median([r[k] for r in runs[name]])) for k in runs[name][0]}
+        st = dict(stages[name], policy=med["policy_ms_per_step"], PPO=med["ppo_ms_per_step"], IPC=ipc)
+        total = sum(st.values())
+        hours = PAPER_STEPS / med["steps_per_s"] / 3600
+        free = 2e3 / med["cpu_ms_per_step"]
+        print(f"[{name}] causal training ({args.worlds} worlds, V2 learns, V1 frozen policy, recovery + MCAP): "
+              f"{med['steps_per_s']:.1f} env steps/s wall (target >= 150); CPU {med['cpu_ms_per_step']:.2f} ms per "
+              f"env step over all processes -> {free:.0f} env steps/s on 2 free cores; PPO update "
+              f"{med['update_s_per_it']:.2f} s/iteration of {args.steps * args.worlds} samples, peak memory "
+              f"{med['peak_gib']:.2f} GiB (target <= 4)")
+        print(f"[{name}] per env step, CPU ms: " + ", ".join(f"{k} {v:.2f}" for k, v in st.items())
+              + f"; sum {total:.2f} (IPC: wall of a no-op round trip)")
+        print(f"[{name}] preset=paper: 2000 episodes x 500 steps = 1 M env steps -> {hours:.2f} h at the measured "
+              f"wall rate, {PAPER_STEPS / free / 3600:.2f} h at the CPU-time rate on 2 free cores (target <= 2 h)")
+    if pre is not None:
+        print(f"pretraining ({args.worlds} worlds, both egos learn, path {paths[0]}): {pre['steps_per_s']:.1f} env "
+              f"steps/s = {pre['samples_per_s']:.1f} samples/s, peak memory {pre['peak_gib']:.2f} GiB")
+        base, rec = overhead(args)
+        print(f"env step with camera: {base:.2f} ms plain, {rec:.2f} ms with arbiters + causal reward "
+              f"(overhead {100 * (rec - base) / base:+.1f} %, target <= 5 %)")
+        med = float(np.median([r["steps_per_s"] for r in runs[paths[0]]]))
+        for preset, episodes in (("default", 60), ("paper", 2000)):
+            minutes = episodes * 500 / med / 60
+            print(f"preset={preset}: {episodes} episodes x 500 steps -> ~{minutes:.0f} min of causal training at this rate")
 
 
 if __name__ == "__main__":

@@ -15,11 +15,14 @@ precomputed successor lists and lane starts, one bounded-integer draw per decisi
 vectorised occupancy test for all respawns of a step, and replaces ``np.clip`` by
 ``minimum``/``maximum``: the same random draws in the same order and the same arithmetic, so
 the poses are bit-identical to ``fast=False`` (the original per-agent update, kept as the
-reference; ``tests/envs/test_fast_paths.py`` compares them over 2,000 steps). ~5x less CPU
+reference, also selected by ``CRRL_TRAFFIC_FAST=0``; ``tests/envs/test_fast_paths.py`` compares
+them over 2,000 steps). ~5x less CPU
 per traffic step on tjunction (README "Performance").
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 
@@ -59,8 +62,13 @@ class LaneTable:
 class Traffic:
     """NPC cars + pedestrians of one scene. ``step`` advances them by one control step."""
 
-    def __init__(self, world: RoadWorld, num_npcs: int, num_pedestrians: int, *, fast: bool = True):
+    def __init__(self, world: RoadWorld, num_npcs: int, num_pedestrians: int, *, fast: bool | None = None):
         self.world = world
+        if fast is None:  # CRRL_TRAFFIC_FAST=0 selects the reference update (benchmarks, workers)
+            raw = os.environ.get("CRRL_TRAFFIC_FAST", "1")
+            if raw not in ("0", "1"):
+                raise ValueError(f"CRRL_TRAFFIC_FAST must be 0 or 1, got {raw!r}")
+            fast = raw == "1"
         self.fast = bool(fast)
         self.table = LaneTable(world.lanes)
         self.num_npcs = num_npcs

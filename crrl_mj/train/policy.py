@@ -33,10 +33,10 @@ OBS_GROUP = "policy"
 
 
 #: Environment variables that set :class:`ObservationEncoder`'s defaults (they reach the vector
-#: env's worker processes and every place that builds an encoder): ``CRRL_ENCODER_INT8``
-#: (``1``: dynamic int8 Linear layers; default ``0``), ``CRRL_ENCODER_CHANNELS_LAST``
-#: (``0``: contiguous NCHW convolutions; default ``1``).
-ENCODER_ENV_VARS = ("CRRL_ENCODER_INT8", "CRRL_ENCODER_CHANNELS_LAST")
+#: env's worker processes and every place that builds an encoder): ``CRRL_ENCODER_PRECISION``
+#: (``fp32`` default | ``bf16`` | ``int8``), ``CRRL_ENCODER_CHANNELS_LAST`` (``1`` default | ``0``).
+ENCODER_ENV_VARS = ("CRRL_ENCODER_PRECISION", "CRRL_ENCODER_CHANNELS_LAST")
+PRECISIONS = ("fp32", "bf16", "int8")
 
 
 def _env_flag(name: str, default: bool) -> bool:
@@ -53,45 +53,55 @@ class ObservationEncoder:
 
     Inference runs the BatchNorm-folded copy of the encoder (:func:`fuse_encoder`). Options
     (defaults from ``ENCODER_ENV_VARS``), measured against the exact float32 NCHW path on 600
-    rendered frames of the three scenarios (``python benchmarks/bench_train.py --encoder-error``,
-    figures in the README's "Performance" section):
+    rendered frames of the three scenarios (``python benchmarks/bench_train.py --encoder-error``;
+    CPU ms per frame at batch 2, one thread, 2-core Xeon with AVX-512 BF16/VNNI, loaded machine):
 
     - ``channels_last`` (default True): convolutions in NHWC memory layout (the frames arrive
       as NHWC, so no transpose copy): the same numbers to float rounding (max |latent error|
-      ~1e-5), ~10-15 % less CPU.
-    - ``int8`` (default False, approximate): ``torch.ao`` dynamic int8 quantisation of the
-      two Linear layers (9,216 -> 1,024 -> 95, 95 % of the weights): ~35-50 % less CPU per
-      frame; latent error and the shipped driver's action difference are in the README.
+      1.3e-6, driver actions identical), 3.6 -> 2.8 ms.
+    - ``precision="bf16"`` (approximate, opt-in): the folded encoder in bfloat16 (oneDNN
+      AVX-512 BF16 kernels; do not use on CPUs without them, it is emulated there): relative
+      latent error 3.9e-3, 2.6 ms at batch 2, 1.6 at batch 4.
+    - ``precision="int8"`` (approximate, opt-in): ``torch.ao`` dynamic int8 quantisation of
+      the two Linear layers (9,216 -> 1,024 -> 95): relative latent error 2.5e-2 (max 0.12),
+      the shipped driver's actions within 0.012 (mean 0.0018); 2.1-2.5 ms at batch 2.
 
-    ``ObservationEncoder(path, int8=False, channels_last=False)`` is the exact path.
+    ``ObservationEncoder(path, precision="fp32", channels_last=False)`` is the exact path.
     """
 
     def __init__(self, encoder: FrozenEncoder | str | os.PathLike[str] | None = None, *,
-                 int8: bool | None = None, channels_last: bool | None = None) -> None:
+                 precision: str | None = None, channels_last: bool | None = None) -> None:
         if encoder is None:
             encoder = artifacts.shipped_encoder_path()
         if not isinstance(encoder, FrozenEncoder):
             encoder = FrozenEncoder.load(encoder)
         if encoder.latent_dim != LATENT_DIM:
             raise ValueError(f"encoder latent_dim is {encoder.latent_dim}, the policy expects {LATENT_DIM}")
+        precision = precision or os.environ.get("CRRL_ENCODER_PRECISION") or "fp32"
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown encoder precision {precision!r} (CRRL_ENCODER_PRECISION); "
+                             f"allowed: {', '.join(PRECISIONS)}")
         self.encoder = encoder
-        self.int8 = _env_flag("CRRL_ENCODER_INT8", False) if int8 is None else bool(int8)
+        self.precision = precision
         self.channels_last = _env_flag("CRRL_ENCODER_CHANNELS_LAST", True) if channels_last is None else bool(channels_last)
         fused = fuse_encoder(encoder.module)
         if self.channels_last:
             fused = fused.to(memory_format=torch.channels_last)
-        if self.int8:
+        if precision == "int8":
             fused = quantize_linear(fused)
+        elif precision == "bf16":
+            fused = fused.to(torch.bfloat16)
         self.fused = fused
+        self._dtype = torch.bfloat16 if precision == "bf16" else torch.float32
 
     @property
     def path(self) -> Path | None:
         return self.encoder.path
 
     @property
-    def options(self) -> dict[str, bool]:
+    def options(self) -> dict[str, Any]:
         """The keyword options that rebuild this encoder's inference path (for workers)."""
-        return {"int8": self.int8, "channels_last": self.channels_last}
+        return {"precision": self.precision, "channels_last": self.channels_last}
 
     def latents(self, segmentation: np.ndarray) -> torch.Tensor:
         """(B, 80, 160, 3) uint8 -> (B, 95) float32 posterior means."""
@@ -99,10 +109,10 @@ class ObservationEncoder:
         if seg.ndim != 4 or seg.shape[1:] != (80, 160, 3) or seg.dtype != np.uint8:
             raise ValueError(f"segmentation must be (B, 80, 160, 3) uint8, got {seg.shape} {seg.dtype}")
         with torch.inference_mode():
-            x = torch.from_numpy(seg).permute(0, 3, 1, 2).float()  # NHWC memory = channels_last
+            x = torch.from_numpy(seg).permute(0, 3, 1, 2).to(self._dtype)  # NHWC memory = channels_last
             if not self.channels_last:
                 x = x.contiguous()
-            return self.fused(x)
+            return self.fused(x).float()
 
     def __call__(self, segmentation: np.ndarray, nav: np.ndarray) -> torch.Tensor:
         """(B, 80, 160, 3) uint8 and (B, 5) -> (B, 100) float32 tensor."""

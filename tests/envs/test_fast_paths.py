@@ -1,0 +1,228 @@
+"""The fast paths (issue 14) agree with the exact ones within their documented tolerances."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import crrl_mj  # noqa: F401  (MUJOCO_GL=egl before mujoco)
+import crrl_mj.envs as envs
+from crrl_mj.envs.drivers import joint_action, pair_drivers
+from crrl_mj.envs.sensors import CollisionSensor, SegmentationCamera
+from crrl_mj.envs.traffic import Traffic
+
+
+def _drive(env, steps, every):
+    """Yield every ``every``-th step of a scripted drive (both egos lane-following)."""
+    ts = env.reset()
+    drivers = pair_drivers(env)
+    for k in range(steps):
+        ts = env.step(joint_action(drivers, ts.observation))
+        if ts.last():
+            ts = env.reset()
+        if k % every == 0:
+            yield ts
+
+
+@pytest.fixture(scope="module")
+def cameras():
+    env = envs.load("tjunction", seed=0, camera=False, max_steps=10_000, terminate_on=())
+    env.reset()
+    m = env.physics.model.ptr
+    ids = tuple(c.camera_id for c in env.physics.fleet.cars)
+    cams = {
+        "exact": SegmentationCamera(m, ids, render_path="renderer"),
+        "none": SegmentationCamera(m, ids, render_path="fast", cull="none"),
+        "frustum": SegmentationCamera(m, ids, render_path="fast", cull="frustum"),
+        "distance": SegmentationCamera(m, ids, render_path="fast", cull="frustum+distance", cull_distance_m=80.0),
+        "size": SegmentationCamera(m, ids, render_path="fast", cull="frustum+size"),
+    }
+    yield env, cams
+    for c in cams.values():
+        c.close()
+    env.close()
+
+
+def test_culled_frames_match_the_exact_renderer(cameras):
+    env, cams = cameras
+    d = env.physics.data.ptr
+    worst = {k: 0.0 for k in cams}
+    culled_any = False
+    for _ in _drive(env, 240, 12):
+        ref = cams["exact"].render(d)
+        ref_cls = cams["exact"].render_classes(d)
+        for name, cam in cams.items():
+            img = cam.render(d)
+            worst[name] = max(worst[name], max(float((a != b).any(-1).mean()) for a, b in zip(img, ref, strict=True)))
+        # the class-id images agree too
+        for a, b in zip(cams["frustum"].render_classes(d), ref_cls, strict=True):
+            np.testing.assert_array_equal(a, b)
+        culled_any |= cams["frustum"].fast.culled > 0
+    assert culled_any, "frustum culling never culled anything: the test would not test it"
+    # behind-camera / outside-frustum culling and the low-level path are pixel-identical
+    assert worst["none"] == 0.0
+    assert worst["frustum"] == 0.0
+    # documented tolerances of the approximate modes (README "Performance")
+    assert worst["distance"] <= 0.05
+    assert worst["size"] <= 0.005
+
+
+def test_culling_restores_the_geom_groups(cameras):
+    env, cams = cameras
+    before = env.physics.model.geom_group.copy()
+    cams["distance"].render(env.physics.data.ptr)
+    np.testing.assert_array_equal(env.physics.model.geom_group, before)
+
+
+def test_bad_render_settings_are_one_line_errors(cameras, monkeypatch):
+    env, _ = cameras
+    m = env.physics.model.ptr
+    with pytest.raises(ValueError, match="render_path 'gpu'"):
+        SegmentationCamera(m, (0,), render_path="gpu")
+    with pytest.raises(ValueError, match="cull mode 'all'"):
+        SegmentationCamera(m, (0,), cull="all")
+    monkeypatch.setenv("CRRL_CULL_DISTANCE_M", "far")
+    with pytest.raises(ValueError, match="CRRL_CULL_DISTANCE_M"):
+        SegmentationCamera(m, (0,))
+
+
+@pytest.mark.parametrize("scenario", envs.ALL_SCENARIOS)
+def test_fast_traffic_is_bit_identical_to_the_per_agent_update(scenario):
+    env = envs.load(scenario, seed=0, camera=False)
+    world = env.task.world
+    fast, ref = Traffic(world, 30, 10, fast=True), Traffic(world, 30, 10, fast=False)
+    fast.reset(np.random.default_rng(3), world.keep_clear)
+    ref.reset(np.random.default_rng(3), world.keep_clear)
+    ego = np.array([[world.ego_spawns[v].x, world.ego_spawns[v].y] for v in ("v1", "v2")])
+    changes = 0
+    for _ in range(2000):
+        s_before = fast.s.copy()
+        fast.step(0.05, ego)
+        ref.step(0.05, ego)
+        changes += int((fast.s < s_before).sum())  # a lane change or respawn restarts s
+        for a, b in ((fast.xy, ref.xy), (fast.yaw, ref.yaw), (fast.speed, ref.speed), (fast.lane, ref.lane),
+                     (fast.ped_xy, ref.ped_xy), (fast.ped_yaw, ref.ped_yaw)):
+            np.testing.assert_array_equal(a, b)
+    assert changes > 0  # lane changes / respawns happened, so the rewritten branch ran
+    env.close()
+
+
+def _reference_accumulate(sensor: CollisionSensor, model, data, impulse, party, peak):
+    """The original numpy implementation of CollisionSensor.accumulate."""
+    import mujoco
+
+    ncon = data.ncon
+    if ncon == 0:
+        return
+    g = data.contact.geom[:ncon]
+    bits = sensor._lut[g[:, 0], g[:, 1]]
+    force = np.zeros(6)
+    for i in np.flatnonzero(bits):
+        mujoco.mj_contactForce(model, data, int(i), force)
+        fn = abs(force[0])
+        for e in range(sensor.num_egos):
+            if bits[i] & (1 << e):
+                impulse[e] += fn * model.opt.timestep
+                if fn >= peak[e]:
+                    peak[e] = fn
+                    party[e] = sensor._party_of[e][g[i, 0], g[i, 1]]
+
+
+def test_collision_sensor_matches_the_numpy_reference():
+    env = envs.load("tjunction", seed=0, camera=False, max_steps=10_000, terminate_on=(), num_npcs=30)
+    phys = env.physics
+    sensor = phys.collisions
+    ref = {"impulse": np.zeros(2), "party": np.zeros(2, np.int32), "peak": np.zeros(2)}
+    fast_accumulate = sensor.accumulate
+
+    def both(model, data):
+        fast_accumulate(model, data)
+        _reference_accumulate(sensor, model, data, ref["impulse"], ref["party"], ref["peak"])
+
+    sensor.accumulate = both
+    original_clear = sensor.clear
+
+    def clear():
+        original_clear()
+        for v in ref.values():
+            v[:] = 0
+
+    sensor.clear = clear
+    env.reset()
+    hits = 0
+    for _ in range(400):  # full throttle, slight right steer: into kerbs, props and traffic
+        ts = env.step(np.array([[0.3, 1.0], [0.3, 1.0]]))
+        if ts.last():
+            env.reset()
+            continue
+        np.testing.assert_array_equal(sensor.impulse, ref["impulse"])
+        np.testing.assert_array_equal(sensor.party, ref["party"])
+        hits += int((sensor.impulse > 0).any())
+    assert hits > 0
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def frames():
+    env = envs.load("tjunction", seed=1, max_steps=10_000, terminate_on=())
+    out, nav = [], []
+    for ts in _drive(env, 120, 5):
+        for v in ("v1", "v2"):
+            out.append(ts.observation[f"{v}/segmentation"])
+            nav.append(ts.observation[f"{v}/nav"])
+    env.close()
+    return np.stack(out), np.stack(nav).astype(np.float32)
+
+
+def test_encoder_options_agree_with_the_exact_encoder(frames):
+    torch = pytest.importorskip("torch")
+    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
+    from crrl_mj.train import artifacts
+    from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder
+
+    seg, nav = frames
+    path = artifacts.shipped_encoder_path(check=False)
+    base = path if path.is_file() else FrozenEncoder(Encoder(VAEConfig()))
+    exact = ObservationEncoder(base, precision="fp32", channels_last=False)
+    z = exact.latents(seg).numpy()
+    cl = ObservationEncoder(base, precision="fp32", channels_last=True).latents(seg).numpy()
+    q = ObservationEncoder(base, precision="int8", channels_last=True)
+    zq = q.latents(seg).numpy()
+    zb = ObservationEncoder(base, precision="bf16").latents(seg).numpy()
+    # bf16 (documented: relative error ~4e-3)
+    assert 0.0 < np.linalg.norm(zb - z) / np.linalg.norm(z) <= 0.02
+    # channels-last: float rounding only
+    assert np.abs(cl - z).max() <= 1e-4 * max(1.0, np.abs(z).max())
+    # int8 (documented: relative error ~2.5 %, max |err| ~0.12, driver actions within ~0.012)
+    rel = np.linalg.norm(zq - z) / np.linalg.norm(z)
+    assert 0.0 < rel <= 0.06
+    assert np.abs(zq - z).max() <= 0.3 * max(1.0, np.abs(z).max())
+    drv = artifacts.shipped_driver_path(check=False)
+    if path.is_file() and drv.is_file():
+        policy = DrivingPolicy.load(drv, exact)
+        navt = torch.from_numpy(nav)
+        a = policy.act_obs(torch.cat([torch.from_numpy(z), navt], 1)).numpy()
+        aq = policy.act_obs(torch.cat([torch.from_numpy(zq), navt], 1)).numpy()
+        assert np.abs(np.clip(aq, -1, 1) - np.clip(a, -1, 1)).max() <= 0.05
+    assert q.options == {"precision": "int8", "channels_last": True}
+    # the full observation keeps its layout
+    obs = q(seg[:2], nav[:2])
+    assert tuple(obs.shape) == (2, 100)
+
+
+def test_encoder_flags_from_the_environment(monkeypatch):
+    pytest.importorskip("torch")
+    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
+    from crrl_mj.train.policy import ObservationEncoder
+
+    enc = FrozenEncoder(Encoder(VAEConfig()))
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "int8")
+    monkeypatch.setenv("CRRL_ENCODER_CHANNELS_LAST", "0")
+    assert ObservationEncoder(enc).options == {"precision": "int8", "channels_last": False}
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp8")
+    with pytest.raises(ValueError, match="unknown encoder precision 'fp8'"):
+        ObservationEncoder(enc)
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
+    monkeypatch.setenv("CRRL_ENCODER_CHANNELS_LAST", "yes")
+    with pytest.raises(ValueError, match="CRRL_ENCODER_CHANNELS_LAST must be 0 or 1"):
+        ObservationEncoder(enc)
