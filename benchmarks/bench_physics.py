@@ -7,7 +7,12 @@ Prints, for each scenario with 2 egos, 30 NPC cars and 10 pedestrians:
 - raw mj_step rate (simulated s per wall s) and control steps/s of the bare physics
   (5 substeps per 50 ms control step, no Python task logic);
 - env.step() control steps/s with camera=False (physics + traffic + sensors + reward);
-- env.step() control steps/s with both segmentation cameras (EGL).
+- env.step() control steps/s with both segmentation cameras (EGL);
+- the ratio of env.step (camera=False) to bare mj_step CPU time per control step (issue 14
+  target <= 2.0), for the fast traffic update and the reference one (``CRRL_TRAFFIC_FAST=0``).
+``--render`` also prints, per scenario, CPU ms per segmentation frame of every render path /
+cull mode and the share of pixels that differ from the exact ``mujoco.Renderer`` path (frames
+every 10th step of a 400-step scripted drive, both cameras, medians).
 Single process, one core.
 """
 
@@ -46,10 +51,101 @@ def env_rate(name: str, steps: int, camera: bool) -> float:
     return rate
 
 
+def step_ratio(name: str, steps: int) -> tuple[float, float, float]:
+    """(bare CPU ms per control step, env.step CPU ms fast traffic, reference traffic)."""
+    out = []
+    for fast in ("1", "0"):
+        os.environ["CRRL_TRAFFIC_FAST"] = fast
+        env = envs.load(name, seed=0, camera=False, max_steps=100_000, terminate_on=())
+        ts = env.reset()
+        drivers = pair_drivers(env)
+        actions = []
+        for _ in range(steps):
+            a = joint_action(drivers, ts.observation)
+            actions.append(a)
+            ts = env.step(a)
+        m, d = env.physics.model.ptr, env.physics.data.ptr
+        bare, step = [], []
+        for _ in range(3):  # interleaved, medians
+            t = time.process_time()
+            mujoco.mj_step(m, d, 5 * steps)
+            bare.append((time.process_time() - t) / steps)
+            env.reset()
+            t = time.process_time()
+            for a in actions:
+                env.step(a)
+            step.append((time.process_time() - t) / steps)
+        out.append((float(np.median(bare)), float(np.median(step))))
+        env.close()
+    os.environ.pop("CRRL_TRAFFIC_FAST", None)
+    return 1e3 * out[0][0], 1e3 * out[0][1], 1e3 * out[1][1]
+
+
+def render_check(name: str) -> None:
+    from crrl_mj.envs.sensors import SegmentationCamera
+
+    env = envs.load(name, seed=0, camera=False, max_steps=10_000, terminate_on=())
+    ts = env.reset()
+    m, d = env.physics.model.ptr, env.physics.data.ptr
+    cams = tuple(c.camera_id for c in env.physics.fleet.cars)
+    modes = {"renderer (exact)": {"render_path": "renderer"},
+             "fast, cull=none": {"render_path": "fast", "cull": "none"},
+             "fast, cull=frustum (default)": {"render_path": "fast", "cull": "frustum"},
+             "fast, frustum+distance 80 m": {"render_path": "fast", "cull": "frustum+distance", "cull_distance_m": 80.0},
+             "fast, frustum+size 0.5 px": {"render_path": "fast", "cull": "frustum+size"}}
+    r = {k: SegmentationCamera(m, cams, **v) for k, v in modes.items()}
+    drivers = pair_drivers(env)
+    times = {k: [] for k in r}
+    diff = {k: [] for k in r}
+    for step in range(400):
+        ts = env.step(joint_action(drivers, ts.observation))
+        if ts.last():
+            ts = env.reset()
+        if step % 10:
+            continue
+        ref = None
+        for k, cam in r.items():  # interleaved per frame
+            t = time.process_time()
+            img = cam.render(d)
+            times[k].append((time.process_time() - t) / len(cams))
+            ref = img if ref is None else ref
+            diff[k].append(max(float((a != b).any(-1).mean()) for a, b in zip(img, ref)))
+    base = float(np.median(times["renderer (exact)"]))
+    for k in r:
+        t = float(np.median(times[k]))
+        print(f"  {name:<11} {k:<30} {1e3 * t:6.2f} ms/frame ({100 * (t / base - 1):+5.1f} %)  pixels changed: "
+              f"mean {100 * np.mean(diff[k]):.3f} %, max {100 * np.max(diff[k]):.3f} %")
+        r[k].close()
+    env.close()
+
+
+def _camera_worker(args: tuple[str, int, int]) -> tuple[float, float]:
+    name, steps, seed = args
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    rate = env_rate(name, steps, camera=True)
+    return rate, time.process_time()
+
+
+def side_by_side(name: str, steps: int, procs: int = 2) -> tuple[float, float]:
+    """(control steps/s summed over ``procs`` camera envs in parallel processes, CPU ms per step)."""
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(procs) as pool:
+        t = time.perf_counter()
+        res = pool.map(_camera_worker, [(name, steps, s) for s in range(procs)])
+        wall = time.perf_counter() - t
+    rates = [r for r, _ in res]
+    # each worker's own rate covers its timed loop; their sum is the side-by-side throughput
+    return float(sum(rates)), 1e3 * procs / float(sum(rates)) if wall > 0 else float("nan")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=1000, help="control steps per measurement")
     p.add_argument("--camera-steps", type=int, default=200, help="control steps with cameras")
+    p.add_argument("--render", action="store_true", help="also compare the render paths / cull modes")
+    p.add_argument("--side-by-side", type=int, default=0, metavar="STEPS",
+                   help="also run two camera envs (tjunction) in parallel processes for STEPS steps each")
     args = p.parse_args()
     print(f"{'scenario':<11} {'build s':>8} {'env s':>6} {'sim s/s':>8} {'bare ctl/s':>10} "
           f"{'env ctl/s':>10} {'env+cam ctl/s':>13}")
@@ -73,6 +169,22 @@ def main() -> None:
         rate = env_rate(name, args.steps, camera=False)
         cam = env_rate(name, args.camera_steps, camera=True)
         print(f"{name:<11} {build:8.3f} {env_build:6.2f} {sim_rate:8.1f} {bare:10.0f} {rate:10.0f} {cam:13.0f}")
+    print("physics-only env.step vs bare mj_step, CPU ms per control step (5 substeps), medians of 3 interleaved runs:")
+    for name in envs.ALL_SCENARIOS:
+        bare_ms, fast_ms, ref_ms = step_ratio(name, args.steps)
+        print(f"  {name:<11} bare {bare_ms:.3f}  env.step {fast_ms:.3f} ({fast_ms / bare_ms:.2f}x, target <= 2.0x, "
+              f"{1e3 / fast_ms:.0f} ctl/s)  reference traffic {ref_ms:.3f} ({ref_ms / bare_ms:.2f}x)")
+    if args.side_by_side:
+        for path in ("fast", "renderer"):
+            os.environ["CRRL_RENDER_PATH"] = path
+            total, _ = side_by_side("tjunction", args.side_by_side)
+            print(f"camera env (both cameras), two processes side by side, render path {path}: {total:.0f} control "
+                  f"steps/s in all (target >= 400)")
+        os.environ.pop("CRRL_RENDER_PATH", None)
+    if args.render:
+        print("segmentation render paths, CPU per frame vs the exact path:")
+        for name in envs.ALL_SCENARIOS:
+            render_check(name)
 
 
 if __name__ == "__main__":

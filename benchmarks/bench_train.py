@@ -144,7 +144,7 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
         if env.other_policy is not None:
             policy.append(_Clock(env.other_policy, "act_obs"))
         pids = [os.getpid()] + [p.pid for p in getattr(env.vec, "processes", [])]
-        cpu0 = sum(cpu_s(p) for p in pids)
+        cpu0 = [cpu_s(p) for p in pids]
         t0 = time.perf_counter()
         collect = update = 0.0
         for _ in range(args.iterations):
@@ -152,10 +152,12 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
             collect += s["collect_s"]
             update += s["update_s"]
         wall = time.perf_counter() - t0
-        cpu = sum(cpu_s(p) for p in pids) - cpu0
+        used = [cpu_s(p) - c for p, c in zip(pids, cpu0, strict=True)]
+        cpu = sum(used)
         steps = args.iterations * args.steps * env.num_worlds
         mem = sum(vm_hwm_kib(p) for p in pids) / 2**20
         return {"steps_per_s": steps / wall, "cpu_ms_per_step": 1e3 * cpu / steps,
+                "main_cpu_ms_per_step": 1e3 * used[0] / steps,
                 "collect_share": collect / wall, "update_s_per_it": update / args.iterations,
                 "ppo_ms_per_step": 1e3 * update / steps, "policy_ms_per_step": 1e3 * sum(c.s for c in policy) / steps,
                 "peak_gib": mem, "samples_per_s": steps * len(env.learner_idx) / wall}
@@ -366,7 +368,8 @@ def main() -> None:
         free = 2e3 / med["cpu_ms_per_step"]
         print(f"[{name}] causal training ({args.worlds} worlds, V2 learns, V1 frozen policy, recovery + MCAP): "
               f"{med['steps_per_s']:.1f} env steps/s wall (target >= 150); CPU {med['cpu_ms_per_step']:.2f} ms per "
-              f"env step over all processes -> {free:.0f} env steps/s on 2 free cores; PPO update "
+              f"env step over all processes ({med['main_cpu_ms_per_step']:.2f} in the main process) -> {free:.0f} "
+              f"env steps/s on 2 free cores; PPO update "
               f"{med['update_s_per_it']:.2f} s/iteration of {args.steps * args.worlds} samples, peak memory "
               f"{med['peak_gib']:.2f} GiB (target <= 4)")
         print(f"[{name}] per env step, CPU ms: " + ", ".join(f"{k} {v:.2f}" for k, v in st.items())
