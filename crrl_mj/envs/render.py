@@ -16,15 +16,18 @@
   in front of its near plane, or outside one of the four side planes of its view frustum is
   moved into a hidden geom group; planes (``rbound`` 0) and meshes (the road surface) are
   never culled. Such a geom cannot cover a pixel, so the frames are pixel-identical (checked
-  in ``tests/envs/test_fast_paths.py``). Measured (tjunction, 2 cameras, CPU time, medians):
-  see the README's "Performance" section.
+  in ``tests/envs/test_fast_paths.py``). Measured (``python benchmarks/bench_physics.py
+  --render``, CPU ms per frame, medians, loaded 2-core machine): 3.99 / 4.21 / 3.23 on
+  straight / roundabout / tjunction against 5.72 / 6.02 / 4.94 for ``mujoco.Renderer``
+  (-30 to -35 %); the low-level path without culling -12 to -16 %.
 - **Distance culling** (``cull="frustum+distance"``, option): also culls geoms whose nearest
-  point is farther than ``cull_distance_m`` (80 m) from the camera. Approximate: far geoms are
-  a few pixels tall at 160x80; measured pixel change in the README's "Performance" section and
-  bounded in the tests.
+  point is farther than ``cull_distance_m`` (80 m) from the camera. Approximate: far buildings
+  and trees are still several pixels tall at 160x80: 0.44-1.66 % of pixels change on average,
+  up to 3.4 % (roundabout), for -43 to -52 % CPU against ``mujoco.Renderer``.
 - **Size culling** (``cull="frustum+size"``, option): also culls geoms whose bounding sphere
   projects to a radius under ``cull_min_px`` pixels (0.5). Approximate, like distance culling,
-  but drops only what is sub-pixel, so far buildings and trees stay.
+  but drops only what is sub-pixel, so far buildings and trees stay: 0.010-0.016 % of pixels
+  change on average, at most 0.039 % (5 of 12,800), for -36 to -40 % CPU.
 - Shadows, reflections, skybox, fog and haze are off (segmentation draws flat ID colours;
   they only cost time).
 

@@ -56,10 +56,11 @@ class SegmentationCamera:
         render_path: ``"fast"`` (default): :class:`crrl_mj.envs.render.FastSegmentation`, the
             low-level ``mjr_render`` path with per-camera culling, pixel-identical to the exact
             path with the default ``cull="frustum"``; ``"renderer"``: the exact reference path,
-            one ``mujoco.Renderer`` with its segmentation mode (~1.6x the CPU per frame).
+            one ``mujoco.Renderer`` with its segmentation mode (1.4-1.5x the CPU per frame).
         cull: culling of the fast path, see ``crrl_mj.envs.render.CULL_MODES``.
             ``"frustum+distance"`` (also drop geoms beyond ``cull_distance_m``) is approximate:
-            0.0-0.2 % of pixels change at 80 m (README "Performance").
+            0.4-1.7 % of pixels change on average at 80 m, up to 3.4 %; ``"frustum+size"``
+            (drop sub-half-pixel geoms) changes at most 0.04 % (README "Performance").
         cull_distance_m: see ``cull``.
     """
 

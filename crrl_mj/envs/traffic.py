@@ -16,8 +16,8 @@ vectorised occupancy test for all respawns of a step, and replaces ``np.clip`` b
 ``minimum``/``maximum``: the same random draws in the same order and the same arithmetic, so
 the poses are bit-identical to ``fast=False`` (the original per-agent update, kept as the
 reference, also selected by ``CRRL_TRAFFIC_FAST=0``; ``tests/envs/test_fast_paths.py`` compares
-them over 2,000 steps). ~5x less CPU
-per traffic step on tjunction (README "Performance").
+them over 2,000 steps). 203-216 us instead of 342-459 us of CPU per traffic step (30 NPCs,
+10 pedestrians, loaded 2-core machine).
 """
 
 from __future__ import annotations

@@ -58,13 +58,14 @@ class ObservationEncoder:
 
     - ``channels_last`` (default True): convolutions in NHWC memory layout (the frames arrive
       as NHWC, so no transpose copy): the same numbers to float rounding (max |latent error|
-      1.3e-6, driver actions identical), 3.6 -> 2.8 ms.
+      1.4e-6, the shipped driver's actions identical), 4.55 -> 4.06 ms at batch 2.
     - ``precision="bf16"`` (approximate, opt-in): the folded encoder in bfloat16 (oneDNN
       AVX-512 BF16 kernels; do not use on CPUs without them, it is emulated there): relative
-      latent error 3.9e-3, 2.6 ms at batch 2, 1.6 at batch 4.
+      latent error 4.4e-3 (max 0.022), the shipped driver's actions within 0.0037 (mean
+      0.0005); 2.99 ms at batch 2, 1.75 at batch 4.
     - ``precision="int8"`` (approximate, opt-in): ``torch.ao`` dynamic int8 quantisation of
-      the two Linear layers (9,216 -> 1,024 -> 95): relative latent error 2.5e-2 (max 0.12),
-      the shipped driver's actions within 0.012 (mean 0.0018); 2.1-2.5 ms at batch 2.
+      the two Linear layers (9,216 -> 1,024 -> 95): relative latent error 2.6e-2 (max 0.11),
+      the driver's actions within 0.025 (mean 0.0024); 3.12 ms at batch 2, 2.08 at batch 4.
 
     ``ObservationEncoder(path, precision="fp32", channels_last=False)`` is the exact path.
     """
