@@ -132,8 +132,6 @@ def parse_key_values(argv: list[str], schema: type, *, prog: str, doc: str):
             raise CliError(f"argument {arg!r} is not key=value; try --help")
         if key not in fields:
             raise CliError(f"unknown option {key!r}; valid options: {', '.join(fields)}")
-        if key in values:
-            raise CliError(f"{key} given twice ({key}={values[key]!r} and {arg!r}); give it once")
         values[key] = _convert(key, raw, hints[key])
     for key, f in fields.items():
         rules = {k: f.metadata[k] for k in CHECK_KEYS if k in f.metadata}
