@@ -109,7 +109,7 @@ def render_check(name: str) -> None:
             img = cam.render(d)
             times[k].append((time.process_time() - t) / len(cams))
             ref = img if ref is None else ref
-            diff[k].append(max(float((a != b).any(-1).mean()) for a, b in zip(img, ref)))
+            diff[k].append(max(float((a != b).any(-1).mean()) for a, b in zip(img, ref, strict=True)))
     base = float(np.median(times["renderer (exact)"]))
     for k in r:
         t = float(np.median(times[k]))

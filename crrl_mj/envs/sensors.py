@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 
 from crrl_mj.assets import vehicle as car
-from crrl_mj.semantics import PALETTE, SemanticClass, class_of_name
+from crrl_mj.semantics import SemanticClass, class_of_name
 
 # collision_with codes (observation `{v}/collision_with`)
 NONE, VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2, 3
