@@ -1,13 +1,19 @@
 """Quality of the pretrained driver: Condition-A style rollouts (no recovery).
 
-Run: ``python benchmarks/bench_driver.py [--driver PATH] [--episodes 20] [--steps 500] [--workers 2]``
+Run: ``python benchmarks/bench_driver.py [--driver PATH [--encoder PATH]] [--episodes 20] [--steps 500] [--workers 2]``
+
+``--encoder`` pairs a driver with the encoder it was trained on (default: the one the driver file
+names, ``crrl_mj/artifacts/encoder.pt`` for the shipped driver); a driver from before an encoder
+was replaced needs its old encoder (e.g. ``git show <rev>:crrl_mj/artifacts/encoder.pt``).
 
 Both egos drive the frozen policy (deterministic mean action), no recovery, no terminations
 (episodes always run ``--steps`` control steps), 30 NPC cars and 10 pedestrians, fixed episode
 seeds. Per scenario it prints, for V1 and V2 pooled: mean speed (km/h), distance (m, median and
 mean), stalled % (steps below 0.5 km/h), off-road % (not on a lane or > 2 m from it),
-collisions per episode. The bar (issue 4): on ``straight`` the median distance is >= 100 m and
-off-road <= 20 %; the roundabout and T-junction may struggle (the paper's premise).
+collisions per episode. The bars: issue 4, on ``straight`` the median distance is >= 100 m and
+off-road <= 20 %; issue 13, on ``straight`` >= 120 m, on ``tjunction`` >= 100 m with off-road
+<= 5 % (and fewer collisions per episode than the driver it replaced: run both, see
+``--encoder``).
 """
 
 from __future__ import annotations
@@ -20,7 +26,8 @@ from concurrent.futures import ProcessPoolExecutor
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def run_episodes(scenario: str, seeds: list[int], driver: str, steps: int) -> list[dict[str, float]]:
+def run_episodes(scenario: str, seeds: list[int], driver: str, steps: int,
+                 encoder: str = "") -> list[dict[str, float]]:
     import numpy as np
     import torch
 
@@ -28,7 +35,7 @@ def run_episodes(scenario: str, seeds: list[int], driver: str, steps: int) -> li
     from crrl_mj.train.gym_env import DrivingGymEnv
     from crrl_mj.train.policy import DrivingPolicy
 
-    policy = DrivingPolicy.load(driver)
+    policy = DrivingPolicy.load(driver, encoder or None)
     env = DrivingGymEnv(scenario, seed=0, max_steps=steps, terminate_on=(), reward="pretrain")
     rows = []
     try:
@@ -60,6 +67,7 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--driver", default="", help="driver checkpoint (default: the shipped one)")
+    p.add_argument("--encoder", default="", help="encoder for the driver (default: the one its file names)")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--steps", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
@@ -76,13 +84,13 @@ def main() -> None:
     import multiprocessing
 
     with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(run_episodes, s, chunk, driver, args.steps) for s, chunk in jobs if chunk]
+        futures = [pool.submit(run_episodes, s, chunk, driver, args.steps, args.encoder) for s, chunk in jobs if chunk]
         rows = [r for f in futures for r in f.result()]
     wall = time.perf_counter() - t0
     df = pd.DataFrame(rows)
     if args.csv:
         df.to_csv(args.csv, index=False)
-    print(f"driver: {driver}; {args.episodes} episodes x {args.steps} steps per scenario, both egos, "
+    print(f"driver: {driver}{f' (encoder {args.encoder})' if args.encoder else ''}; {args.episodes} episodes x {args.steps} steps per scenario, both egos, "
           f"no recovery; wall {wall / 60:.1f} min with {args.workers} workers")
     print(f"{'scenario':<11} {'speed km/h':>10} {'dist med m':>10} {'dist mean':>9} {'stalled %':>9} "
           f"{'off-road %':>10} {'coll/ep':>7} {'reward':>7}")
@@ -94,6 +102,12 @@ def main() -> None:
         g = df[df.scenario == "straight"]
         ok = g.distance_m.median() >= 100 and g.off_road_pct.mean() <= 20
         print(f"bar on straight (median distance >= 100 m, off-road <= 20 %): {'met' if ok else 'NOT met'}")
+        ok = g.distance_m.median() >= 120
+        print(f"issue 13 bar on straight (median distance >= 120 m): {'met' if ok else 'NOT met'}")
+    if "tjunction" in set(df.scenario):
+        g = df[df.scenario == "tjunction"]
+        ok = g.distance_m.median() >= 100 and g.off_road_pct.mean() <= 5
+        print(f"issue 13 bar on tjunction (median distance >= 100 m, off-road <= 5 %): {'met' if ok else 'NOT met'}")
     del np
 
 

@@ -14,7 +14,12 @@ different world. An episode that gets stuck (an ego respawning on 20 consecutive
 its spawn point is occupied, or slower than 1 km/h for 20 s) or whose physics diverges is cut
 and the rest of the slot runs as a new episode (new id, env reset) in the same world.
 
-Every ``every``-th control step both egos' frames are kept. The ``.npz`` (written atomically,
+Every ``every``-th control step both egos' frames are kept. Obstacles are a few per cent of
+the pixels of such frames (issue 13), so ``obstacle_every=K`` (default 10) also keeps both egos'
+frames on every K-th step on which either ego's camera has a vehicle, pedestrian or static
+prop 5-30 m ahead in its field of view (``OBSTACLE_RANGE_M``); with the default 20
+pedestrians per world (the env's default is 10) about half of the frames show an obstacle
+at close range. The ``.npz`` (written atomically,
 never over an existing file unless ``overwrite=true``) holds, per kept frame:
 
     classes          (N, 80, 160) uint8    semantic class ids (``crrl_mj.semantics``; colours:
@@ -32,6 +37,18 @@ never over an existing file unless ``overwrite=true``) holds, per kept frame:
     world_seed       (N,) int64            ``seed`` passed to ``crrl_mj.envs.load``
     off_road         (N,) bool             the ``{v}/off_road`` flag
     collision        (N,) int8             ``{v}/collision_with`` (0 none, 1 vehicle, 2 ped., 3 static)
+    ahead_vehicle_m  (N,) float32          distance (m, ground plane, from the segmentation camera)
+                                           to the nearest vehicle (NPC or the other ego) inside the
+                                           camera's horizontal field of view and in front of it;
+                                           ``inf`` when none (see ``obstacles_in_view``)
+    ahead_pedestrian_m (N,) float32        the same for pedestrians
+    ahead_static_m   (N,) float32          the same for static props (geoms of class ``static``)
+    obstacle_frame   (N,) bool             kept only by the ``obstacle_every`` rule (below)
+    yield_action     (N, 2) float32        ``expert_action`` with the throttle capped for the
+                                           nearest NPC car or pedestrian in the lane corridor
+                                           ahead, by the follower's own car-following rule
+                                           (``yield_action``); the scripted follower yields to
+                                           the other ego only
 
 plus ``scenario_names``, ``perturbation_names`` (string arrays) and ``config`` (a JSON
 string with the command line, every key and the git revision). ``train_vae`` reads the file
@@ -79,7 +96,81 @@ FIELDS = (
     "world_seed",
     "off_road",
     "collision",
+    "ahead_vehicle_m",
+    "ahead_pedestrian_m",
+    "ahead_static_m",
+    "obstacle_frame",
+    "yield_action",
 )
+
+#: ``obstacle_every`` keeps frames with an obstacle this far (m) ahead in the camera's view.
+OBSTACLE_RANGE_M = (5.0, 30.0)
+
+
+def yield_action(
+    expert: np.ndarray,
+    xy: np.ndarray,
+    yaw: float,
+    obstacles_xy: np.ndarray,
+    *,
+    follow_distance_m: float = 12.0,
+    half_width_m: float = 2.5,
+) -> np.ndarray:
+    """``expert`` (steer, throttle) with the throttle capped for obstacles in the corridor ahead.
+
+    The ``LaneFollower``'s car-following rule (target speed ``(ahead - 6 m) * 3`` km/h for an
+    object ``ahead`` m in front, less than ``follow_distance_m`` ahead and ``half_width_m``
+    to the side of the ego's heading), applied to every obstacle in ``obstacles_xy`` (NPC cars
+    and pedestrians), not only to the other ego. The steering is the expert's.
+    """
+    from crrl_mj.envs.drivers import KMH_PER_THROTTLE
+
+    out = np.asarray(expert, np.float64).copy()
+    if len(obstacles_xy):
+        rel = np.asarray(obstacles_xy)[:, :2] - np.asarray(xy)[:2]
+        ahead = rel @ np.array([np.cos(yaw), np.sin(yaw)])
+        lateral = np.abs(rel @ np.array([-np.sin(yaw), np.cos(yaw)]))
+        near = (ahead > 0.0) & (ahead < follow_distance_m) & (lateral < half_width_m)
+        if near.any():
+            speed = max(0.0, (float(ahead[near].min()) - 6.0) * 3.0)
+            out[1] = min(out[1], float(np.clip(speed / KMH_PER_THROTTLE, 0.0, 1.0)))
+    return out
+
+
+def obstacles_in_view(
+    physics, task, camera_ids: tuple[int, ...], static_xy: np.ndarray
+) -> np.ndarray:
+    """(num cameras, 3) float: nearest vehicle, pedestrian and static prop in each view (m).
+
+    Ground-plane distance from the camera to the object's centre, for objects in front of
+    the camera and inside its horizontal field of view (MuJoCo cameras look along their -z
+    axis; ``tan(hfov / 2) = tan(fovy / 2) * width / height``); ``inf`` when there is none.
+    Vehicles are the active NPC cars and the other egos; occlusion is not modelled.
+    """
+    from crrl_mj.assets import vehicle as car
+
+    traffic = task.traffic
+    egos = physics.ego_positions()[:, :2]
+    npcs = traffic.xy[traffic.active]
+    out = np.full((len(camera_ids), 3), np.inf)
+    data, model = physics.data, physics.model
+    for k, cam in enumerate(camera_ids):
+        vehicles = np.concatenate([npcs, np.delete(egos, k, axis=0)])
+        pos = np.asarray(data.cam_xpos[cam])
+        rot = np.asarray(data.cam_xmat[cam]).reshape(3, 3)  # columns: camera axes in world
+        tan_half = np.tan(np.deg2rad(float(model.cam_fovy[cam])) / 2) * (
+            car.CAMERA_WIDTH / car.CAMERA_HEIGHT
+        )
+        for j, xy in enumerate((vehicles, traffic.ped_xy, static_xy)):
+            if not len(xy):
+                continue
+            rel = np.column_stack([xy - pos[:2], np.zeros(len(xy))])
+            local = rel @ rot  # (x right, y up, z backwards) per object
+            forward, lateral = -local[:, 2], local[:, 0]
+            seen = (forward > 0.0) & (np.abs(lateral) <= forward * tan_half)
+            if seen.any():
+                out[k, j] = float(np.hypot(rel[seen, 0], rel[seen, 1]).min())
+    return out
 
 
 @dataclass
@@ -88,12 +179,19 @@ class CollectConfig:
         default="", metadata={"help": "output .npz path (required); parent folders are created"}
     )
     episodes: int = field(
-        default=75,
+        default=45,
         metadata={"help": "episode slots (one world each), cycling through the scenarios (>= 1)"},
     )
     steps: int = field(default=1000, metadata={"help": "control steps per episode at 20 Hz (>= 1)"})
     every: int = field(
         default=15, metadata={"help": "keep both egos' frames every K-th step (>= 1)"}
+    )
+    obstacle_every: int = field(
+        default=10,
+        metadata={
+            "help": "also keep both egos' frames every K-th step on which a vehicle, pedestrian "
+            "or prop is 5-30 m ahead in either camera's view (>= 0; 0: off)"
+        },
     )
     seed: int = field(
         default=0,
@@ -114,7 +212,7 @@ class CollectConfig:
         metadata={"help": "comma-separated subset of " + ",".join(_ALL_SCENARIOS)},
     )
     npcs: int = field(default=30, metadata={"help": "NPC cars per world (>= 0)"})
-    pedestrians: int = field(default=10, metadata={"help": "pedestrians per world (>= 0)"})
+    pedestrians: int = field(default=20, metadata={"help": "pedestrians per world (>= 0)"})
     speed: float = field(
         default=20.0, metadata={"help": "scripted driver target speed, km/h (> 0)"}
     )
@@ -139,7 +237,7 @@ class CollectConfig:
         for name in ("episodes", "steps", "every"):
             if getattr(self, name) < 1:
                 raise CliError(f"{name}={getattr(self, name)} must be >= 1")
-        for name in ("npcs", "pedestrians"):
+        for name in ("npcs", "pedestrians", "obstacle_every"):
             if getattr(self, name) < 0:
                 raise CliError(f"{name}={getattr(self, name)} must be >= 0")
         if not 0.0 <= self.perturb <= 1.0:
@@ -173,7 +271,8 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
 
     import crrl_mj.envs as envs
     from crrl_mj.envs.drivers import PERTURBATION_KINDS, joint_action, pair_drivers
-    from crrl_mj.envs.sensors import SegmentationCamera
+    from crrl_mj.envs.sensors import SegmentationCamera, geom_classes
+    from crrl_mj.semantics import SemanticClass
 
     assert envs.ALL_SCENARIOS == _ALL_SCENARIOS and PERTURBATION_KINDS == _ALL_KINDS
     rows: dict[str, list] = {name: [] for name in FIELDS}
@@ -199,9 +298,8 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
                 respawn=True,
             )
             physics = env.physics
-            camera = SegmentationCamera(
-                physics.model.ptr, tuple(c.camera_id for c in physics.fleet.cars)
-            )
+            camera_ids = tuple(c.camera_id for c in physics.fleet.cars)
+            camera = SegmentationCamera(physics.model.ptr, camera_ids)
             try:
                 drivers = pair_drivers(
                     env,
@@ -212,10 +310,18 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
                 )
                 ts, episode, step, respawn_run = env.reset(), next_episode, 0, np.zeros(2, int)
                 next_episode += 1
+                static_xy = np.asarray(physics.data.geom_xpos)[
+                    geom_classes(physics.model.ptr) == SemanticClass.STATIC, :2
+                ].copy()
+                lo, hi = OBSTACLE_RANGE_M
                 for t in range(cfg.steps):
                     obs = ts.observation
                     action = joint_action(drivers, obs)
-                    if step % cfg.every == 0:
+                    regular = step % cfg.every == 0
+                    ahead = None
+                    if regular or (cfg.obstacle_every and step % cfg.obstacle_every == 0):
+                        ahead = obstacles_in_view(physics, env.task, camera_ids, static_xy)
+                    if ahead is not None and (regular or ((ahead >= lo) & (ahead <= hi)).any()):
                         images = camera.render_classes(physics.data.ptr)
                         for k, v in enumerate(("v1", "v2")):
                             d = drivers[k]
@@ -232,6 +338,22 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
                             rows["world_seed"].append(world_seed)
                             rows["off_road"].append(bool(obs[f"{v}/off_road"]))
                             rows["collision"].append(int(obs[f"{v}/collision_with"]))
+                            rows["ahead_vehicle_m"].append(ahead[k, 0])
+                            rows["ahead_pedestrian_m"].append(ahead[k, 1])
+                            rows["ahead_static_m"].append(ahead[k, 2])
+                            rows["obstacle_frame"].append(not regular)
+                            traffic = env.task.traffic
+                            rows["yield_action"].append(
+                                yield_action(
+                                    d.last_expert_action,
+                                    obs[f"{v}/position"],
+                                    float(obs[f"{v}/yaw"]),
+                                    np.concatenate(
+                                        [traffic.xy[traffic.active], traffic.ped_xy]
+                                    ),
+                                    follow_distance_m=d.follow_distance_m,
+                                )
+                            )
                     ts = env.step(action)
                     step += 1
                     bar.update(1)
@@ -281,10 +403,16 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
         "world_seed": np.int64,
         "off_road": bool,
         "collision": np.int8,
+        "ahead_vehicle_m": np.float32,
+        "ahead_pedestrian_m": np.float32,
+        "ahead_static_m": np.float32,
+        "obstacle_frame": bool,
+        "yield_action": np.float32,
     }
     data = {name: np.asarray(rows[name], dtype=dtypes[name]) for name in FIELDS}
     if len(data["classes"]) == 0:  # keeps the shapes right for an (impossible) empty run
         data["classes"] = np.zeros((0, 80, 160), np.uint8)
+        data["yield_action"] = np.zeros((0, 2), np.float32)
     data["scenario_names"] = np.array(_ALL_SCENARIOS)
     data["perturbation_names"] = np.array(PERTURBATION_KINDS)
     data["config"] = np.array(

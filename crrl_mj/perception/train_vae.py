@@ -41,6 +41,7 @@ from crrl_mj.semantics import NUM_CLASSES, PALETTE, SemanticClass
 
 PREVIEW_FILENAME = "reconstruction.png"
 LOG_FILENAME = "train_vae.json"
+TABLE_FILENAME = "per_class.md"
 
 
 @dataclass
@@ -55,8 +56,11 @@ class TrainResult:
     #: mean over classes present in the held-out frames of that class's pixel recall
     mean_class_recall: float
     per_class_recall: dict[str, float]
-    #: one dict per epoch: train_loss, train_recon, train_kl, val_loss, val_class_accuracy
-    history: list[dict[str, float]]
+    #: held-out intersection over union per class present (in the frames or the decoding)
+    per_class_iou: dict[str, float]
+    #: one dict per epoch: train_loss, train_recon, train_kl, val_loss, val_class_accuracy,
+    #: val_recall (per class), lr_end
+    history: list[dict]
     n_train: int
     n_val: int
     seconds: float
@@ -144,13 +148,95 @@ def evaluate(
     return loss_sum / max(len(frames), 1), confusion
 
 
+def per_class_metrics(confusion: np.ndarray) -> tuple[dict[str, float], dict[str, float]]:
+    """Recall and IoU per class from a (true, predicted) confusion matrix.
+
+    Recall ``TP / (TP + FN)`` for classes present in the frames; IoU ``TP / (TP + FP + FN)``
+    for classes present in the frames or the decoding. Keys are lower-case class names.
+    """
+    tp = np.diag(confusion).astype(np.float64)
+    true = confusion.sum(axis=1)
+    pred = confusion.sum(axis=0)
+    recall, iou = {}, {}
+    for c in range(NUM_CLASSES):
+        name = SemanticClass(c).name.lower()
+        if true[c] > 0:
+            recall[name] = float(tp[c] / true[c])
+        if true[c] + pred[c] > 0:
+            iou[name] = float(tp[c] / (true[c] + pred[c] - tp[c]))
+    return recall, iou
+
+
+def per_class_table(
+    confusion: np.ndarray, *, accuracy: float | None = None, title: str | None = None
+) -> str:
+    """Markdown table of every ``SemanticClass``: pixel share, recall and IoU (held-out)."""
+    recall, iou = per_class_metrics(confusion)
+    share = confusion.sum(axis=1) / max(int(confusion.sum()), 1)
+    lines = [f"**{title}**", ""] if title else []
+    lines += ["| class | pixel share | recall | IoU |", "|---|---|---|---|"]
+    for c in range(NUM_CLASSES):
+        name = SemanticClass(c).name.lower()
+        r = f"{recall[name]:.3f}" if name in recall else "n/a (absent)"
+        i = f"{iou[name]:.3f}" if name in iou else "n/a (absent)"
+        lines.append(f"| {name} | {100 * share[c]:.3f} % | {r} | {i} |")
+    if accuracy is not None:
+        lines += ["", f"Pixel accuracy {accuracy:.4f}; mean recall over the classes present "
+                  f"{np.mean(list(recall.values())):.3f}, mean IoU {np.mean(list(iou.values())):.3f}."]
+    return "\n".join(lines) + "\n"
+
+
+def preview_order(class_ids: np.ndarray, max_rows: int = 8) -> np.ndarray:
+    """Indices of up to ``max_rows`` frames for the preview: obstacles first.
+
+    A third each: the frames with the most pedestrian pixels, the most vehicle pixels, the
+    most pole + static-prop pixels (each among frames that have some), the rest filled with
+    evenly spaced frames, so the grid shows how the small classes are reconstructed.
+    """
+    n = len(class_ids)
+    counts = {
+        c: (class_ids == c).reshape(n, -1).sum(axis=1)
+        for c in (SemanticClass.PEDESTRIAN, SemanticClass.VEHICLE, SemanticClass.POLE,
+                  SemanticClass.STATIC)
+    }
+    groups = (
+        counts[SemanticClass.PEDESTRIAN],
+        counts[SemanticClass.VEHICLE],
+        counts[SemanticClass.POLE] + counts[SemanticClass.STATIC],
+    )
+    chosen: list[int] = []
+    per_group = max(1, max_rows // 4)
+    for count in groups:
+        picked = 0
+        for i in np.argsort(-count, kind="stable"):
+            if picked == per_group or count[i] == 0:
+                break
+            if int(i) not in chosen:
+                chosen.append(int(i))
+                picked += 1
+    for i in np.linspace(0, n - 1, num=min(n, max_rows)).astype(int):
+        if len(chosen) >= min(n, max_rows):
+            break
+        if int(i) not in chosen:
+            chosen.append(int(i))
+    for i in range(n):  # only for tiny sets where the spaced indices collide
+        if len(chosen) >= min(n, max_rows):
+            break
+        if i not in chosen:
+            chosen.append(i)
+    return np.asarray(chosen[:max_rows], dtype=np.int64)
+
+
 def save_preview(
     model: VAE, frames: np.ndarray, path: Path, *, max_rows: int = 8, scale: int = 2
 ) -> Path:
-    """Write a PNG with one held-out frame per row: input | reconstruction (atomically)."""
+    """Write a PNG with one held-out frame per row: input | reconstruction (atomically).
+
+    Rows: ``preview_order`` (frames with pedestrians, vehicles, poles and props first).
+    """
     import imageio.v3 as iio  # only needed here; keeps `import crrl_mj.perception` light
 
-    sample = frames[:max_rows]
+    sample = frames[preview_order(frames_to_class_ids(frames), max_rows)]
     recon = model.reconstruct(sample)
     gap = np.full((sample.shape[1], 4, 3), 255, np.uint8)
     rows = [np.concatenate([a, gap, b], axis=1) for a, b in zip(sample, recon, strict=True)]
@@ -202,8 +288,11 @@ def train_vae(
     while never drawing the thin, rare classes. ``class_weighting="sqrt_inverse"`` weights
     each pixel's cross-entropy by ``sqrt(median frequency / frequency)`` of its class
     (training-frame frequencies, rescaled to a mean weight of 1 per pixel so the loss keeps its
-    scale relative to the KL, clipped to [0.1, 10]); ``"none"`` (default) is the plain
-    per-pixel cross-entropy. The held-out metrics are always unweighted.
+    scale relative to the KL, clipped to [0.1, 10]); ``"inverse"`` uses ``median frequency /
+    frequency`` (median-frequency balancing, same rescaling and clipping); ``"none"``
+    (default) is the plain per-pixel cross-entropy. The held-out metrics are always
+    unweighted. Besides the log and preview, ``per_class.md`` gets the held-out recall and
+    IoU of every class.
     """
     check_frames(frames)
     if epochs < 1 or batch_size < 1:
@@ -240,7 +329,8 @@ def train_vae(
     weights = None
     if class_weighting != "none" and config.recon == "class":
         counts = np.bincount(all_ids[train_idx].numpy().ravel(), minlength=NUM_CLASSES)
-        weights = torch.from_numpy(class_weights_from_frequencies(counts)).to(device)
+        power = {"sqrt_inverse": 0.5, "inverse": 1.0}[class_weighting]
+        weights = torch.from_numpy(class_weights_from_frequencies(counts, power=power)).to(device)
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -293,6 +383,7 @@ def train_vae(
             model, val_frames, val_ids, beta=beta, batch_size=max(batch_size, 64), device=device
         )
         accuracy = float(np.trace(confusion) / max(confusion.sum(), 1))
+        epoch_recall, _ = per_class_metrics(confusion)
         train_loss, train_recon, train_kl = (sums / max(seen, 1)).tolist()
         history.append(
             {
@@ -302,6 +393,7 @@ def train_vae(
                 "train_kl": train_kl,
                 "val_loss": val_loss,
                 "val_class_accuracy": accuracy,
+                "val_recall": {k: round(v, 4) for k, v in epoch_recall.items()},
                 "lr_end": float(optimiser.param_groups[0]["lr"]),
             }
         )
@@ -309,12 +401,7 @@ def train_vae(
             loss=f"{train_loss:.1f}", val=f"{val_loss:.1f}", acc=f"{accuracy:.3f}"
         )
 
-    totals = confusion.sum(axis=1)
-    per_class = {
-        SemanticClass(c).name.lower(): float(confusion[c, c] / totals[c])
-        for c in range(NUM_CLASSES)
-        if totals[c] > 0
-    }
+    per_class, per_class_iou = per_class_metrics(confusion)
     mean_recall = float(np.mean(list(per_class.values())))
     model.eval()  # the returned model is for inspection / reconstruction, not more training
     seconds = time.perf_counter() - started
@@ -340,6 +427,8 @@ def train_vae(
         "epochs": epochs,
         "class_accuracy": accuracy,
         "mean_class_recall": mean_recall,
+        "per_class_recall": per_class,
+        "per_class_iou": per_class_iou,
         "n_train": len(train_idx),
         "n_val": len(val_idx),
         "input": "(N, 80, 160, 3) uint8 CityScapes colours, scaled to [0, 1], NCHW",
@@ -352,10 +441,21 @@ def train_vae(
     }
     preview_path = save_preview(model, frames[val_idx], out_dir / PREVIEW_FILENAME)
     log_path = out_dir / LOG_FILENAME
-    log = {**metadata, "per_class_recall": per_class, "history": history}
+    log = {**metadata, "confusion": confusion.tolist(), "history": history}
     tmp = log_path.with_name(f".{log_path.name}.tmp")
     tmp.write_text(json.dumps(log, indent=2) + "\n")
     os.replace(tmp, log_path)
+    table_path = out_dir / TABLE_FILENAME
+    tmp = table_path.with_name(f".{table_path.name}.tmp")
+    tmp.write_text(
+        per_class_table(
+            confusion,
+            accuracy=accuracy,
+            title=f"Held-out per-class metrics ({len(val_idx)} frames, decoding z = mu, "
+            f"epoch {epochs}, class_weighting={class_weighting})",
+        )
+    )
+    os.replace(tmp, table_path)
     # Last, so an encoder file on disk always comes with its preview and log.
     save_frozen_encoder(model.encoder, encoder_path, metadata)
     return TrainResult(
@@ -365,6 +465,7 @@ def train_vae(
         class_accuracy=accuracy,
         mean_class_recall=mean_recall,
         per_class_recall=per_class,
+        per_class_iou=per_class_iou,
         history=history,
         n_train=len(train_idx),
         n_val=len(val_idx),
@@ -374,13 +475,16 @@ def train_vae(
 
 
 #: Per-class loss weightings of ``train_vae`` (see its docstring).
-CLASS_WEIGHTINGS = ("none", "sqrt_inverse")
+CLASS_WEIGHTINGS = ("none", "sqrt_inverse", "inverse")
 
 
 def class_weights_from_frequencies(
-    counts: np.ndarray, clip: tuple[float, float] = (0.1, 10.0)
+    counts: np.ndarray, clip: tuple[float, float] = (0.1, 10.0), power: float = 0.5
 ) -> np.ndarray:
-    """Per-class cross-entropy weights ``sqrt(median / frequency)`` from pixel ``counts``.
+    """Per-class cross-entropy weights ``(median / frequency) ** power`` from pixel ``counts``.
+
+    ``power=0.5`` is ``sqrt_inverse``, ``power=1`` ``inverse`` (median-frequency balancing,
+    Eigen & Fergus 2015).
 
     The median is over the classes present; absent classes get weight 1 (they never occur
     as a target, so it does not matter). Weights are rescaled so that their pixel-weighted
@@ -394,7 +498,7 @@ def class_weights_from_frequencies(
         return np.ones(len(counts), np.float32)
     freq = counts / counts.sum()
     weights = np.ones(len(counts))
-    weights[present] = np.sqrt(np.median(freq[present]) / freq[present])
+    weights[present] = (np.median(freq[present]) / freq[present]) ** power
     weights /= float((freq * weights).sum())
     return np.clip(weights, *clip).astype(np.float32)
 
@@ -463,7 +567,8 @@ _HELP = {
     "seed": "seed for init, shuffling, noise and the held-out split",
     "lr_schedule": "cosine (linear warm-up, cosine decay to lr/100) | constant",
     "warmup_steps": "linear warm-up steps of the cosine schedule (at most 10% of all steps)",
-    "class_weighting": "none | sqrt_inverse (rare classes weigh more in the cross-entropy)",
+    "class_weighting": "none | sqrt_inverse | inverse (rare classes weigh more in the "
+    "cross-entropy: (median / frequency) ** 0.5 or ** 1)",
     "val_fraction": "held-out fraction of frames (or of episodes), in (0, 1)",
     "latent_dim": "latent size (the paper: 95)",
     "recon": "reconstruction loss: class | rgb",

@@ -5,9 +5,13 @@
 Two phases, both recorded in the run folder:
 
 1. **Behaviour-cloning warm start** (optional, ``frames=``): the actor's mean is fitted to the
-   scripted lane follower's clean actions (``expert_action``) on the frames of
+   scripted lane follower's clean actions on the frames of
    ``python -m crrl_mj.perception.collect``, seen through the frozen encoder. The data was
-   collected with perturbations, so it also shows how to steer back from off-lane states. This
+   collected with perturbations, so it also shows how to steer back from off-lane states. With
+   ``bc_target=yield_action`` the throttle of those actions is capped for NPC cars and
+   pedestrians in the lane ahead as well (the follower itself yields only to the other ego), so
+   the clone learns to slow for what its latent shows (issue 13); ``auto`` (default) picks it
+   where the file has it. This
    replaces the paper's long PPO-from-scratch run, which does not fit a 2-core CPU; PPO then
    trains on top of it with the paper's reward and hyperparameters.
 2. **PPO** on the driving task without recovery: SPEC 3 reward and terminations, both egos
@@ -36,6 +40,7 @@ import numpy as np
 from crrl_mj.cli import CliError, fresh_dir, parse_key_values, run_cli
 
 PRETRAIN_TERMINATIONS = ("collision", "lane", "stall", "overspeed")
+BC_TARGETS = ("auto", "yield_action", "expert_action")
 
 
 @dataclass
@@ -45,6 +50,11 @@ class PretrainConfig:
     frames: str = field(default="", metadata={"help": "collect .npz for the behaviour-cloning warm start ('' = none)"})
     bc_epochs: int = field(default=40, metadata={"help": "behaviour-cloning epochs (0 = skip)"})
     bc_lr: float = field(default=1e-3, metadata={"help": "behaviour-cloning learning rate"})
+    bc_target: str = field(default="auto", metadata={
+        "help": "frames-file actions to clone: yield_action (the scripted follower's, also yielding to NPC "
+                "cars and pedestrians ahead; collect files since issue 13) | expert_action (the follower's, "
+                "which yields to the other ego only; what the driver before issue 13 cloned) | auto "
+                "(yield_action where the file has it, else expert_action)"})
     iterations: int = field(default=60, metadata={"help": "PPO iterations (0 = behaviour cloning only)"})
     steps_per_iteration: int = field(default=500, metadata={"help": "steps per world per PPO iteration (= episode limit)"})
     scenarios: tuple[str, ...] = field(default=("straight", "roundabout"), metadata={"help": "one world per entry, comma-separated"})
@@ -81,6 +91,8 @@ class PretrainConfig:
         for name in ("std_start", "std_end", "lr", "bc_lr"):
             if not getattr(self, name) > 0:
                 raise CliError(f"{name}={getattr(self, name)} must be > 0")
+        if self.bc_target not in BC_TARGETS:
+            raise CliError(f"bc_target={self.bc_target!r}; valid: {', '.join(BC_TARGETS)}")
         if self.vectorization not in ("async", "sync"):
             raise CliError(f"vectorization={self.vectorization!r}; valid: async, sync")
         if self.frames and not Path(self.frames).is_file():
@@ -92,23 +104,27 @@ class PretrainConfig:
 
 
 # ---------------------------------------------------------------------- behaviour cloning
-def load_bc_dataset(path: str | Path, encoder) -> dict[str, np.ndarray]:
-    """Frames .npz (``collect`` format) -> policy observations and expert actions."""
+def load_bc_dataset(path: str | Path, encoder, target: str = "expert_action") -> dict[str, np.ndarray]:
+    """Frames .npz (``collect`` format) -> policy observations and the ``target`` actions."""
     from crrl_mj.semantics import PALETTE
 
     with np.load(path) as data:
-        missing = [k for k in ("classes", "nav", "expert_action") if k not in data.files]
+        if target == "auto":
+            target = "yield_action" if "yield_action" in data.files else "expert_action"
+        missing = [k for k in ("classes", "nav", target) if k not in data.files]
         if missing:
-            raise ValueError(f"{path}: lacks {missing} (not a crrl_mj.perception.collect file?)")
+            raise ValueError(f"{path}: lacks {missing} (not a crrl_mj.perception.collect file, or one "
+                             "collected before issue 13 for yield_action?)")
         classes = data["classes"]
         nav = data["nav"].astype(np.float32)
-        target = data["expert_action"].astype(np.float32)
+        target_name = target
+        target = data[target].astype(np.float32)
         episode = data["episode"] if "episode" in data.files else np.zeros(len(classes), int)
     obs = np.empty((len(classes), 100), np.float32)
     for start in range(0, len(classes), 512):
         chunk = PALETTE[classes[start:start + 512]]
         obs[start:start + len(chunk)] = encoder(chunk, nav[start:start + 512]).numpy()
-    return {"obs": obs, "target": target, "episode": np.asarray(episode)}
+    return {"obs": obs, "target": target, "episode": np.asarray(episode), "target_name": target_name}
 
 
 def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, lr: float, seed: int,
@@ -208,11 +224,12 @@ def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) ->
             print(f"resumed from {cfg.resume} at iteration {trainer.iteration}")
         elif cfg.frames and cfg.bc_epochs > 0:
             t0 = time.perf_counter()
-            data = load_bc_dataset(cfg.frames, encoder)
+            data = load_bc_dataset(cfg.frames, encoder, cfg.bc_target)
             bc = behaviour_clone(trainer.actor, trainer.alg.critic, data, epochs=cfg.bc_epochs, lr=cfg.bc_lr,
                                  seed=cfg.seed)
             bc["seconds"] = time.perf_counter() - t0
             bc["frames"] = cfg.frames
+            bc["target"] = data["target_name"]
             (out / "bc.json").write_text(json.dumps(bc, indent=2))
             last = bc["history"][-1]
             print(f"behaviour cloning: {bc['n_train']} frames, val mse {last['val_mse']:.4f}, "

@@ -15,7 +15,7 @@ from crrl_mj.perception import collect as collect_mod
 from crrl_mj.perception.collect import FIELDS, main
 from crrl_mj.semantics import NUM_CLASSES, PALETTE
 
-TINY = ["npcs=2", "pedestrians=0", "progress=false"]
+TINY = ["npcs=2", "pedestrians=0", "obstacle_every=0", "progress=false"]
 
 
 @pytest.fixture(scope="module")
@@ -172,3 +172,53 @@ def test_failed_write_leaves_no_file(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="No space"):
         collect_mod.write_npz_atomic(out, {"a": np.zeros(3)})
     assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------- obstacle labels (issue 13)
+
+
+def test_obstacles_in_view_sees_what_is_ahead_and_not_what_is_behind():
+    from crrl_mj.perception.collect import obstacles_in_view
+
+    env = envs.load("straight", seed=0, camera=False, num_npcs=1, num_pedestrians=1)
+    try:
+        env.reset()
+        physics, task = env.physics, env.task
+        cams = tuple(c.camera_id for c in physics.fleet.cars)
+        xy = physics.ego_positions()[0, :2]
+        yaw = float(physics.ego_yaws()[0])
+        fwd = np.array([np.cos(yaw), np.sin(yaw)])
+        left = np.array([-fwd[1], fwd[0]])
+        task.traffic.active[:] = True
+        task.traffic.xy[0] = xy + 12.0 * fwd  # 12 m ahead of the car's centre
+        task.traffic.ped_xy[0] = xy - 8.0 * fwd  # behind the car
+        static = np.array([xy + 20.0 * fwd + 3.0 * left, xy + 5.0 * fwd + 30.0 * left])
+        got = obstacles_in_view(physics, task, cams, static)[0]
+        cam_xy = np.asarray(physics.data.cam_xpos[cams[0]])[:2]
+        assert got[0] == pytest.approx(np.linalg.norm(task.traffic.xy[0] - cam_xy), abs=1e-6)
+        assert 9.5 < got[0] < 10.5  # the camera sits 2 m ahead of the centre
+        assert got[1] == np.inf  # the pedestrian behind is not in view
+        # the prop 3 m to the side at 20 m is in the 125 deg view, the one 30 m abeam is not
+        assert got[2] == pytest.approx(np.linalg.norm(static[0] - cam_xy), abs=1e-6)
+        task.traffic.ped_xy[0] = xy + 7.0 * fwd
+        assert obstacles_in_view(physics, task, cams, static)[0, 1] == pytest.approx(5.0, abs=0.3)
+    finally:
+        env.close()
+
+
+def test_obstacle_rule_adds_frames_with_obstacles_close_ahead(tmp_path):
+    out = tmp_path / "frames.npz"
+    argv = [f"out={out}", "episodes=1", "steps=40", "every=20", "obstacle_every=4",
+            "scenarios=roundabout", "npcs=30", "pedestrians=20", "progress=false"]
+    assert run_cli(main, argv) == 0
+    with np.load(out) as d:
+        extra, ahead = d["obstacle_frame"], np.column_stack(
+            [d["ahead_vehicle_m"], d["ahead_pedestrian_m"], d["ahead_static_m"]]
+        )
+        steps = d["step"]
+    assert np.all(steps[~extra] % 20 == 0) and np.all(steps[extra] % 4 == 0)
+    assert extra.sum() > 0
+    # an extra step was kept because either ego saw an obstacle 5-30 m ahead
+    close = ((ahead >= 5.0) & (ahead <= 30.0)).any(axis=1)
+    for s in np.unique(steps[extra]):
+        assert close[steps == s].any()

@@ -70,3 +70,47 @@ def test_missing_shipped_encoder_says_how_to_regenerate(monkeypatch, tmp_path):
     assert Path(info.value.filename) == tmp_path / "artifacts" / "encoder.pt"
     assert "crrl_mj.perception.collect" in str(info.value)
     assert "crrl_mj.perception.train_vae" in str(info.value)
+
+
+# ----------------------------------------------- what the latent carries (issue 13)
+
+
+@pytest.fixture(scope="module")
+def probe_sample(tmp_path_factory):
+    """~240 rendered frames of two fixed worlds the encoder was not trained on (seed 7000+)."""
+    from crrl_mj.cli import run_cli
+    from crrl_mj.perception.collect import main as collect_main
+
+    out = tmp_path_factory.mktemp("probe") / "frames.npz"
+    argv = [f"out={out}", "episodes=2", "steps=300", "every=5", "obstacle_every=0", "seed=7000",
+            "scenarios=roundabout,tjunction", "progress=false"]
+    assert run_cli(collect_main, argv) == 0
+    with np.load(out) as d:
+        return {k: d[k] for k in d.files}
+
+
+def test_shipped_latent_tells_whether_a_car_or_person_is_close_ahead(shipped, probe_sample):
+    """A linear probe on the 95-d latent predicts the simulator's 'obstacle < 15 m ahead' label.
+
+    The encoder trained without class balancing on frames without obstacles close ahead
+    (the one shipped before issue 13) scored 0.69 on this sample; this one must reach 0.8.
+    """
+    from crrl_mj.perception.probe import probe_auc, probe_labels
+    from crrl_mj.semantics import PALETTE
+
+    d = probe_sample
+    labels = probe_labels(d)
+    assert 0.2 < labels.mean() < 0.8  # both labels well represented
+    latents = shipped.encode(PALETTE[d["classes"]])
+    groups = d["episode"] * 100 + d["step"] // 60  # 5 s chunks: near-duplicates stay together
+    aucs = probe_auc(latents, labels, groups, k=4)
+    assert np.mean(aucs) >= 0.8
+
+
+def test_shipped_encoder_recorded_recall_of_the_small_classes(shipped):
+    recall = shipped.metadata["per_class_recall"]
+    iou = shipped.metadata["per_class_iou"]
+    assert set(recall) >= {"vehicle", "pedestrian", "road_line", "pole", "static"}
+    assert recall["vehicle"] >= 0.6 and recall["pedestrian"] >= 0.4
+    assert recall["road_line"] >= 0.4 and recall["pole"] >= 0.3 and recall["static"] >= 0.3
+    assert all(0.0 <= v <= 1.0 for v in iou.values())

@@ -235,3 +235,59 @@ def test_cli_rejects_bad_schedule_and_weighting(arg, message, frames_npz, tmp_pa
     assert main(argv) == 1
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------- per-class table, preview, weighting (issue 13)
+
+
+def test_per_class_metrics_from_a_known_confusion():
+    from crrl_mj.perception.train_vae import per_class_metrics
+    from crrl_mj.semantics import NUM_CLASSES, SemanticClass
+
+    conf = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
+    road, ped, sky = SemanticClass.ROAD, SemanticClass.PEDESTRIAN, SemanticClass.SKY
+    conf[road, road], conf[road, ped] = 90, 10  # 10 road pixels decoded as pedestrian
+    conf[ped, ped], conf[ped, road] = 3, 2
+    conf[sky, road] = 5  # sky never decoded as sky
+    recall, iou = per_class_metrics(conf)
+    assert recall["road"] == pytest.approx(0.9) and recall["pedestrian"] == pytest.approx(0.6)
+    assert recall["sky"] == 0.0 and "pole" not in recall  # absent classes have no recall
+    assert iou["pedestrian"] == pytest.approx(3 / (3 + 10 + 2))
+    assert iou["road"] == pytest.approx(90 / (100 + 97 - 90))
+
+
+def test_training_writes_a_per_class_table_of_every_class(short_run):
+    from crrl_mj.semantics import SemanticClass
+
+    table = (short_run.log_path.parent / "per_class.md").read_text()
+    for c in SemanticClass:
+        assert f"| {c.name.lower()} |" in table
+    assert set(short_run.per_class_iou) >= set(short_run.per_class_recall)
+    log = json.loads(short_run.log_path.read_text())
+    assert log["per_class_iou"] == pytest.approx(short_run.per_class_iou)
+    assert set(log["history"][-1]["val_recall"]) == set(short_run.per_class_recall)
+
+
+def test_preview_shows_pedestrians_and_vehicles_first():
+    from crrl_mj.perception.train_vae import preview_order
+    from crrl_mj.semantics import SemanticClass
+
+    ids = np.full((20, 80, 160), SemanticClass.ROAD, np.uint8)
+    ids[13, :5, :5] = SemanticClass.PEDESTRIAN
+    ids[4, :9, :9] = SemanticClass.PEDESTRIAN
+    ids[7, :20, :20] = SemanticClass.VEHICLE
+    ids[11, :3, :3] = SemanticClass.STATIC
+    order = list(preview_order(ids, max_rows=8))
+    assert order[:2] == [4, 13] and order[2] == 7 and 11 in order[:6]
+    assert len(order) == 8 and len(set(order)) == 8
+
+
+def test_inverse_weighting_weighs_rare_classes_more_than_sqrt_inverse():
+    from crrl_mj.perception.train_vae import class_weights_from_frequencies
+
+    counts = np.array([0, 3000, 60, 1000, 300, 800, 350, 1600, 50, 240, 26, 2500, 6])
+    sqrt_w = class_weights_from_frequencies(counts, power=0.5)
+    inv_w = class_weights_from_frequencies(counts, power=1.0)
+    rare, common = 10, 1  # pedestrian, road
+    assert inv_w[rare] / inv_w[common] > sqrt_w[rare] / sqrt_w[common] > 1.0
+    assert inv_w.max() <= 10.0 and inv_w.min() >= 0.1
