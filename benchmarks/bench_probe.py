@@ -9,7 +9,9 @@ vehicle or pedestrian within 15 m ahead in the camera's view" (labels from the s
 Prints one line per encoder (default: the shipped one): mean AUC over folds, min-max, frames,
 positive rate. The issue's bar: AUC >= 0.85.
 
-Without ``--frames`` the benchmark collects a fresh probe set first (``collect`` with
+``--heldout`` keeps only the episodes the (first) encoder held out of its VAE training (the split
+is recomputed from the seed and fraction its file records), so a training frames file can serve
+as a probe set without a new collection. Without ``--frames`` the benchmark collects a fresh probe set first (``collect`` with
 ``seed=5000``, so worlds the shipped encoder was not trained on: its frames came from world
 seeds 0-44; 9 episodes of 1,000 steps, ~2,300 frames, about 2 minutes on 2 cores) and keeps it
 at ``runs/probe_frames.npz`` for the next run.
@@ -41,6 +43,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--frames", default="", help=f"collected .npz (default: {PROBE_SET}, made if missing)")
     p.add_argument("--encoder", action="append", default=[], help="encoder file(s) (default: shipped)")
+    p.add_argument("--heldout", action="store_true",
+                   help="only the episodes the first encoder held out of its training (see above)")
     p.add_argument("--folds", type=int, default=5)
     p.add_argument("--l2", type=float, default=1e-2)
     p.add_argument("--threads", type=int, default=2)
@@ -67,12 +71,27 @@ def main() -> int:
     except KeyError as exc:
         print(f"bench_probe: error: {frames_path}: {exc.args[0]}", file=sys.stderr)
         return 1
-    groups = data["episode"]
-    frames = PALETTE[data["classes"]]
+    encoders = args.encoder or [str(shipped_encoder_path())]
+    keep = np.arange(len(labels))
+    if args.heldout:
+        from crrl_mj.perception.train_vae import split_indices
+
+        meta = FrozenEncoder.load(encoders[0]).metadata
+        tc = meta["train_config"]
+        if meta["n_train"] + meta["n_val"] != len(labels) or tc["split"] != "by group":
+            print(f"bench_probe: error: --heldout: {encoders[0]} was not trained on {frames_path} "
+                  f"({meta['n_train'] + meta['n_val']} frames, split {tc['split']})", file=sys.stderr)
+            return 1
+        _, keep = split_indices(len(labels), tc["val_fraction"], tc["seed"], data["episode"])
+        assert len(keep) == meta["n_val"]
+    labels = labels[keep]
+    groups = data["episode"][keep]
+    frames = PALETTE[data["classes"][keep]]
     print(f"probe set {frames_path}: {len(labels)} frames, {len(np.unique(groups))} episodes, "
           f"label = vehicle or pedestrian < {PROBE_RANGE_M:.0f} m ahead in view: "
-          f"{100 * labels.mean():.1f} % positive; {args.folds}-fold CV by episode, l2={args.l2}")
-    for enc_path in args.encoder or [str(shipped_encoder_path())]:
+          f"{100 * labels.mean():.1f} % positive; {args.folds}-fold CV by episode, l2={args.l2}"
+          + (f"; held-out episodes of {encoders[0]} only" if args.heldout else ""))
+    for enc_path in encoders:
         encoder = FrozenEncoder.load(enc_path)
         t0 = time.perf_counter()
         latents = encoder.encode(frames)

@@ -1,8 +1,9 @@
 """Collect segmentation frames (and driving labels) from the simulator for the VAE (SPEC 4).
 
-    python -m crrl_mj.perception.collect out=/work/data/frames.npz episodes=75 steps=1000 every=15
+    python -m crrl_mj.perception.collect out=data/frames.npz seed=0
 
-(the defaults: ~10,200 frames in ~3 minutes on a 2-core CPU, the shipped encoder's data set).
+(the defaults, the shipped encoder's data set: 11,878 frames of 45 world slots of 1,000 steps,
+9.4 minutes on a 2-core CPU that other jobs shared; see ``crrl_mj/artifacts/PROVENANCE.md``).
 
 Drives both egos of every scenario with the scripted pure-pursuit ``LaneFollower``, perturbed
 by random bursts (hard steer, stop, reverse, drift, chasing the other ego; see

@@ -38,10 +38,9 @@ ENCODER_FILENAME = "encoder.pt"
 
 #: Commands that rebuild the shipped encoder (details: ``crrl_mj/artifacts/PROVENANCE.md``).
 REGENERATE_COMMANDS = (
-    "python -m crrl_mj.perception.collect out=/work/data/frames.npz episodes=75 steps=1000 "
-    "every=15 seed=0 perturb=0.02 scenarios=straight,roundabout,tjunction",
-    "python -m crrl_mj.perception.train_vae frames=/work/data/frames.npz out=runs/vae epochs=8 "
-    "seed=0 threads=2",
+    "python -m crrl_mj.perception.collect out=data/frames.npz seed=0",
+    "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=4 "
+    "seed=0 threads=2 class_weighting=sqrt_inverse",
     "cp runs/vae/encoder.pt crrl_mj/artifacts/encoder.pt",
 )
 

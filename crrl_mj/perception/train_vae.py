@@ -259,7 +259,7 @@ def train_vae(
     seed: int = 0,
     lr_schedule: str = "cosine",
     warmup_steps: int = 200,
-    class_weighting: str = "none",
+    class_weighting: str = "sqrt_inverse",
     out_dir: str | os.PathLike[str],
     progress: bool = True,
     val_fraction: float = 0.1,
@@ -290,9 +290,10 @@ def train_vae(
     (training-frame frequencies, rescaled to a mean weight of 1 per pixel so the loss keeps its
     scale relative to the KL, clipped to [0.1, 10]); ``"inverse"`` uses ``median frequency /
     frequency`` (median-frequency balancing, same rescaling and clipping); ``"none"``
-    (default) is the plain per-pixel cross-entropy. The held-out metrics are always
-    unweighted. Besides the log and preview, ``per_class.md`` gets the held-out recall and
-    IoU of every class.
+    is the plain per-pixel cross-entropy (the default before issue 13; ``sqrt_inverse`` is the
+    default since, the shipped encoder's loss, measured effect in
+    ``crrl_mj/artifacts/PROVENANCE.md``). The held-out metrics are always unweighted. Besides
+    the log and preview, ``per_class.md`` gets the held-out recall and IoU of every class.
     """
     check_frames(frames)
     if epochs < 1 or batch_size < 1:
@@ -547,7 +548,7 @@ class CliArgs:
     seed: int = 0
     lr_schedule: str = "cosine"
     warmup_steps: int = 200
-    class_weighting: str = "none"
+    class_weighting: str = "sqrt_inverse"
     val_fraction: float = 0.1
     latent_dim: int = 95
     recon: str = "class"  # "class" (cross-entropy over classes) or "rgb" (BCE on pixels)
@@ -567,7 +568,7 @@ _HELP = {
     "seed": "seed for init, shuffling, noise and the held-out split",
     "lr_schedule": "cosine (linear warm-up, cosine decay to lr/100) | constant",
     "warmup_steps": "linear warm-up steps of the cosine schedule (at most 10% of all steps)",
-    "class_weighting": "none | sqrt_inverse | inverse (rare classes weigh more in the "
+    "class_weighting": "sqrt_inverse | inverse | none (rare classes weigh more in the "
     "cross-entropy: (median / frequency) ** 0.5 or ** 1)",
     "val_fraction": "held-out fraction of frames (or of episodes), in (0, 1)",
     "latent_dim": "latent size (the paper: 95)",
