@@ -41,10 +41,17 @@ def main() -> int:
     from crrl_mj.semantics import PALETTE
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--frames", default="", help=f"collected .npz (default: {PROBE_SET}, made if missing)")
-    p.add_argument("--encoder", action="append", default=[], help="encoder file(s) (default: shipped)")
-    p.add_argument("--heldout", action="store_true",
-                   help="only the episodes the first encoder held out of its training (see above)")
+    p.add_argument(
+        "--frames", default="", help=f"collected .npz (default: {PROBE_SET}, made if missing)"
+    )
+    p.add_argument(
+        "--encoder", action="append", default=[], help="encoder file(s) (default: shipped)"
+    )
+    p.add_argument(
+        "--heldout",
+        action="store_true",
+        help="only the episodes the first encoder held out of its training (see above)",
+    )
     p.add_argument("--folds", type=int, default=5)
     p.add_argument("--l2", type=float, default=1e-2)
     p.add_argument("--threads", type=int, default=2)
@@ -60,7 +67,10 @@ def main() -> int:
             return 1
         from crrl_mj.perception.collect import main as collect_main
 
-        print(f"collecting the probe set into {frames_path} ({' '.join(PROBE_COLLECT)}) ...", flush=True)
+        print(
+            f"collecting the probe set into {frames_path} ({' '.join(PROBE_COLLECT)}) ...",
+            flush=True,
+        )
         t0 = time.perf_counter()
         collect_main([f"out={frames_path}", *PROBE_COLLECT])
         print(f"collected in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -79,26 +89,34 @@ def main() -> int:
         meta = FrozenEncoder.load(encoders[0]).metadata
         tc = meta["train_config"]
         if meta["n_train"] + meta["n_val"] != len(labels) or tc["split"] != "by group":
-            print(f"bench_probe: error: --heldout: {encoders[0]} was not trained on {frames_path} "
-                  f"({meta['n_train'] + meta['n_val']} frames, split {tc['split']})", file=sys.stderr)
+            print(
+                f"bench_probe: error: --heldout: {encoders[0]} was not trained on {frames_path} "
+                f"({meta['n_train'] + meta['n_val']} frames, split {tc['split']})",
+                file=sys.stderr,
+            )
             return 1
         _, keep = split_indices(len(labels), tc["val_fraction"], tc["seed"], data["episode"])
         assert len(keep) == meta["n_val"]
     labels = labels[keep]
     groups = data["episode"][keep]
     frames = PALETTE[data["classes"][keep]]
-    print(f"probe set {frames_path}: {len(labels)} frames, {len(np.unique(groups))} episodes, "
-          f"label = vehicle or pedestrian < {PROBE_RANGE_M:.0f} m ahead in view: "
-          f"{100 * labels.mean():.1f} % positive; {args.folds}-fold CV by episode, l2={args.l2}"
-          + (f"; held-out episodes of {encoders[0]} only" if args.heldout else ""))
+    print(
+        f"probe set {frames_path}: {len(labels)} frames, {len(np.unique(groups))} episodes, "
+        f"label = vehicle or pedestrian < {PROBE_RANGE_M:.0f} m ahead in view: "
+        f"{100 * labels.mean():.1f} % positive; {args.folds}-fold CV by episode, l2={args.l2}"
+        + (f"; held-out episodes of {encoders[0]} only" if args.heldout else "")
+    )
     for enc_path in encoders:
         encoder = FrozenEncoder.load(enc_path)
         t0 = time.perf_counter()
         latents = encoder.encode(frames)
         aucs = probe_auc(latents, labels, groups, k=args.folds, l2=args.l2)
-        print(f"{enc_path}: AUC {np.mean(aucs):.3f} (folds {min(aucs):.3f}-{max(aucs):.3f}); "
-              f"bar >= 0.85 {'met' if np.mean(aucs) >= 0.85 else 'NOT met'} "
-              f"[{time.perf_counter() - t0:.0f} s]", flush=True)
+        print(
+            f"{enc_path}: AUC {np.mean(aucs):.3f} (folds {min(aucs):.3f}-{max(aucs):.3f}); "
+            f"bar >= 0.85 {'met' if np.mean(aucs) >= 0.85 else 'NOT met'} "
+            f"[{time.perf_counter() - t0:.0f} s]",
+            flush=True,
+        )
     return 0
 
 

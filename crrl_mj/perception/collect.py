@@ -349,9 +349,7 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
                                     d.last_expert_action,
                                     obs[f"{v}/position"],
                                     float(obs[f"{v}/yaw"]),
-                                    np.concatenate(
-                                        [traffic.xy[traffic.active], traffic.ped_xy]
-                                    ),
+                                    np.concatenate([traffic.xy[traffic.active], traffic.ped_xy]),
                                     follow_distance_m=d.follow_distance_m,
                                 )
                             )

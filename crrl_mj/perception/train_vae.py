@@ -181,8 +181,11 @@ def per_class_table(
         i = f"{iou[name]:.3f}" if name in iou else "n/a (absent)"
         lines.append(f"| {name} | {100 * share[c]:.3f} % | {r} | {i} |")
     if accuracy is not None:
-        lines += ["", f"Pixel accuracy {accuracy:.4f}; mean recall over the classes present "
-                  f"{np.mean(list(recall.values())):.3f}, mean IoU {np.mean(list(iou.values())):.3f}."]
+        lines += [
+            "",
+            f"Pixel accuracy {accuracy:.4f}; mean recall over the classes present "
+            f"{np.mean(list(recall.values())):.3f}, mean IoU {np.mean(list(iou.values())):.3f}.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -196,8 +199,12 @@ def preview_order(class_ids: np.ndarray, max_rows: int = 8) -> np.ndarray:
     n = len(class_ids)
     counts = {
         c: (class_ids == c).reshape(n, -1).sum(axis=1)
-        for c in (SemanticClass.PEDESTRIAN, SemanticClass.VEHICLE, SemanticClass.POLE,
-                  SemanticClass.STATIC)
+        for c in (
+            SemanticClass.PEDESTRIAN,
+            SemanticClass.VEHICLE,
+            SemanticClass.POLE,
+            SemanticClass.STATIC,
+        )
     }
     groups = (
         counts[SemanticClass.PEDESTRIAN],

@@ -208,12 +208,22 @@ def test_obstacles_in_view_sees_what_is_ahead_and_not_what_is_behind():
 
 def test_obstacle_rule_adds_frames_with_obstacles_close_ahead(tmp_path):
     out = tmp_path / "frames.npz"
-    argv = [f"out={out}", "episodes=1", "steps=40", "every=20", "obstacle_every=4",
-            "scenarios=roundabout", "npcs=30", "pedestrians=20", "progress=false"]
+    argv = [
+        f"out={out}",
+        "episodes=1",
+        "steps=40",
+        "every=20",
+        "obstacle_every=4",
+        "scenarios=roundabout",
+        "npcs=30",
+        "pedestrians=20",
+        "progress=false",
+    ]
     assert run_cli(main, argv) == 0
     with np.load(out) as d:
-        extra, ahead = d["obstacle_frame"], np.column_stack(
-            [d["ahead_vehicle_m"], d["ahead_pedestrian_m"], d["ahead_static_m"]]
+        extra, ahead = (
+            d["obstacle_frame"],
+            np.column_stack([d["ahead_vehicle_m"], d["ahead_pedestrian_m"], d["ahead_static_m"]]),
         )
         steps = d["step"]
     assert np.all(steps[~extra] % 20 == 0) and np.all(steps[extra] % 4 == 0)

@@ -84,8 +84,17 @@ def probe_sample(tmp_path_factory):
     from crrl_mj.perception.collect import main as collect_main
 
     out = tmp_path_factory.mktemp("probe") / "frames.npz"
-    argv = [f"out={out}", "episodes=2", "steps=300", "every=5", "obstacle_every=0", "seed=7000",
-            "scenarios=straight,tjunction", "pedestrians=10", "progress=false"]
+    argv = [
+        f"out={out}",
+        "episodes=2",
+        "steps=300",
+        "every=5",
+        "obstacle_every=0",
+        "seed=7000",
+        "scenarios=straight,tjunction",
+        "pedestrians=10",
+        "progress=false",
+    ]
     assert run_cli(collect_main, argv) == 0
     with np.load(out) as d:
         return {k: d[k] for k in d.files}
