@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -10,14 +11,23 @@ from typing import Any
 
 USAGE = """\
 usage:
-  python -m crrl_mj.causal fit LOGS... out=MODEL.pkl [option=value ...]
-  python -m crrl_mj.causal inspect MODEL.pkl [image=GRAPH.png] [force=true]
+  python -m crrl_mj.causal fit LOGS... out=MODEL.npz [option=value ...]
+  python -m crrl_mj.causal inspect MODEL.npz [image=GRAPH.png] [force=true]
+  python -m crrl_mj.causal validate LOGS... [folds=5] [plot=RELIABILITY.png] [interventions=TABLE.csv]
+  python -m crrl_mj.causal convert OLD.pkl NEW.npz --trust [--force]
 
 fit: read driving logs (.mcap through crrl_mj.telemetry.reader, or .csv/.parquet tables in
 the reader's long format), build the causal table, refine the expert DAG, fit the CPDs,
-compile the risk tables and save one model file.
+compile the risk tables and save one model file (arrays + JSON, SHA-256 checked on load).
 inspect: print node/edge counts, edge families, CPD sizes, fit metadata and example risk
 queries; optionally draw the graph to an image.
+validate: leave-episodes-out calibration of the collision risk the arbiter ranks by (Brier
+skill over the base rate, AUC, a reliability plot), action sensitivity on held-out
+recovery-speed states (risk spread over the very-slow pool, reverse vs forward, exact ties),
+and, given interventions= (the CSV of python -m crrl_mj.envs.intervention), the
+interventional table with Spearman's rho and the shuffled-model control.
+convert: rewrite a model file of the old pickle format in the current format. Reading a
+pickle can run code: only for files you trust (--trust is required).
 
 options:
 {options}
@@ -65,17 +75,26 @@ class Option:
 
 
 OPTIONS: dict[str, Option] = {
-    "out": Option(str, None, "fit: output model file (required; refuses to overwrite)", ("fit",)),
+    "out": Option(str, None, "fit: output model file (.npz; required; refuses to overwrite)", ("fit",)),
     "time_budget_s": Option(_positive_float, 60.0, "fit: wall-clock bound on structure learning, s", ("fit",)),
     "max_iter": Option(_positive_int, 200, "fit: max hill-climbing iterations", ("fit",)),
-    "refine": Option(_bool, True, "fit: refine the expert DAG by structure learning", ("fit",)),
-    "ess": Option(_positive_float, 10.0, "fit: equivalent sample size of the CPD prior", ("fit",)),
-    "prior": Option(_choice("BDeu", "marginal"), "BDeu", "fit: CPD prior, BDeu or marginal", ("fit",)),
-    "vehicle": Option(_choice("v1", "v2"), "v2", "fit: default car for risk queries", ("fit",)),
-    "kalman": Option(_bool, True, "fit: Kalman-filtered TTC (false: finite differences)", ("fit",)),
+    "refine": Option(_bool, True, "fit/validate: refine the expert DAG by structure learning", ("fit", "validate")),
+    "ess": Option(_positive_float, 10.0, "fit: equivalent sample size of the tabular CPD prior", ("fit",)),
+    "prior": Option(_choice("marginal", "BDeu"), "marginal", "fit/validate: tabular CPD prior, marginal or BDeu",
+                    ("fit", "validate")),
+    "vehicle": Option(_choice("v1", "v2"), "v2", "fit/validate: car for risk queries", ("fit", "validate")),
+    "kalman": Option(_bool, True, "fit/validate: Kalman-filtered TTC (false: finite differences)", ("fit", "validate")),
+    "folds": Option(_positive_int, 5, "validate: episode folds (leave-episodes-out)", ("validate",)),
+    "plot": Option(str, None, "validate: reliability plot image (.png)", ("validate",)),
+    "interventions": Option(str, None, "validate: CSV table of python -m crrl_mj.envs.intervention", ("validate",)),
     "image": Option(str, None, "inspect: draw the graph to this image file (.png/.svg/.pdf)", ("inspect",)),
-    "force": Option(_bool, False, "fit/inspect: allow replacing an existing output file", ("fit", "inspect")),
+    "trust": Option(_bool, False, "convert: the old file is trusted (required; reading a pickle can run code)",
+                    ("convert",)),
+    "force": Option(_bool, False, "fit/inspect/validate/convert: allow replacing an existing output file",
+                    ("fit", "inspect", "validate", "convert")),
 }
+#: Flag spellings accepted as key=true.
+FLAGS = {"--force": "force", "--trust": "trust"}
 
 
 class CliError(Exception):
@@ -95,6 +114,12 @@ def parse_args(command: str, argv: Sequence[str]) -> tuple[list[str], dict[str, 
     positional: list[str] = []
     options = {k: o.default for k, o in OPTIONS.items() if command in o.commands}
     for arg in argv:
+        if arg in FLAGS and FLAGS[arg] in options:
+            options[FLAGS[arg]] = True
+            continue
+        if arg.startswith("--"):
+            raise CliError(f"unknown flag {arg!r} for {command}; allowed: "
+                           + (", ".join(f for f, k in FLAGS.items() if k in options) or "none"))
         if "=" not in arg:
             positional.append(arg)
             continue
@@ -109,11 +134,52 @@ def parse_args(command: str, argv: Sequence[str]) -> tuple[list[str], dict[str, 
     return positional, options
 
 
-def _check_output(path: Path, force: bool) -> None:
+def _check_output(path: Path, force: bool, inputs: Sequence[str | Path] = ()) -> None:
+    """Refuse an output that is an input (whatever ``force`` says), exists without
+    ``force``, or lies in a missing or read-only folder."""
+    try:
+        resolved = path.resolve()
+        same = [str(i) for i in inputs if Path(i).resolve() == resolved]
+    except OSError:
+        same = []
+    if same:
+        raise CliError(f"output {path} is also an input file; choose another path")
     if path.exists() and not force:
         raise CliError(f"{path} exists; pass force=true to replace it")
+    if path.is_dir():
+        raise CliError(f"output {path} is a folder")
     if not path.parent.exists():
         raise CliError(f"output folder {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise CliError(f"cannot write {path}: permission denied")
+
+
+def _check_logs(logs: Sequence[str]) -> None:
+    for log_path in logs:
+        p = Path(log_path)
+        if not p.is_file():
+            raise CliError(f"no such log file: {log_path}")
+        if p.suffix.lower() not in (".mcap", ".csv", ".parquet"):
+            raise CliError(f"unsupported log type {log_path} (use .mcap, .csv or .parquet)")
+        if p.stat().st_size == 0:
+            raise CliError(f"log file {log_path} is empty")
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def _read_table(logs: Sequence[str], kalman: bool):
+    from crrl_mj.causal import preprocess
+
+    try:
+        long = preprocess.load_logs(logs)
+        return preprocess.table_from_telemetry(long, kalman=kalman)
+    except CliError:
+        raise
+    except Exception as exc:  # TelemetryFileError, ValueError, OSError, parser errors: one line
+        raise CliError(f"cannot read logs: {_one_line(exc)}") from None
 
 
 def cmd_fit(argv: Sequence[str]) -> int:
@@ -121,49 +187,61 @@ def cmd_fit(argv: Sequence[str]) -> int:
     if not logs:
         raise CliError("fit needs at least one log file")
     if not opts["out"]:
-        raise CliError("fit needs out=MODEL.pkl")
+        raise CliError("fit needs out=MODEL.npz")
     out = Path(opts["out"])
-    _check_output(out, opts["force"])
-    for log_path in logs:
-        if not Path(log_path).is_file():
-            raise CliError(f"no such log file: {log_path}")
-        if Path(log_path).suffix.lower() not in (".mcap", ".csv", ".parquet"):
-            raise CliError(f"unsupported log type {log_path} (use .mcap, .csv or .parquet)")
+    _check_logs(logs)
+    _check_output(out, opts["force"], logs)
 
-    from crrl_mj.causal import model, preprocess
+    from crrl_mj.causal import model
 
+    table = _read_table(logs, opts["kalman"])
+    if table.empty:
+        raise CliError("cannot read logs: they hold no telemetry rows")
     try:
-        long = preprocess.load_logs(logs)
-        table = preprocess.table_from_telemetry(long, kalman=opts["kalman"])
-    except (ValueError, OSError, ImportError) as exc:
-        raise CliError(f"cannot read logs: {exc}") from None
-    fitted = model.fit_risk_model(
-        table,
-        refine=opts["refine"],
-        time_budget_s=opts["time_budget_s"],
-        max_iter=opts["max_iter"],
-        equivalent_sample_size=opts["ess"],
-        prior=opts["prior"],
-        vehicle=opts["vehicle"],
-    )
+        fitted = model.fit_risk_model(
+            table,
+            refine=opts["refine"],
+            time_budget_s=opts["time_budget_s"],
+            max_iter=opts["max_iter"],
+            equivalent_sample_size=opts["ess"],
+            prior=opts["prior"],
+            vehicle=opts["vehicle"],
+        )
+    except ValueError as exc:
+        raise CliError(f"cannot fit: {_one_line(exc)}") from None
     fitted.metadata["logs"] = [str(p) for p in logs]
-    fitted.save(out, overwrite=opts["force"])
+    try:
+        fitted.save(out, overwrite=opts["force"])
+    except OSError as exc:
+        raise CliError(f"cannot write {out}: {exc.strerror or _one_line(exc)}") from None
     md = fitted.metadata
+    counts = md["outcome_counts"]
+    v = opts["vehicle"]
     print(
         f"saved {out}: {fitted.network.number_of_nodes()} nodes, "
         f"{fitted.network.number_of_edges()} edges ({len(md['edges_added'])} learned), "
-        f"{md['rows']} rows, structure {md['structure_seconds']} s"
+        f"{md['rows']} rows, {md['episodes']} episodes, {v} collisions {counts[f'{v}_collision_now']} steps, "
+        f"structure {md['structure_seconds']} s"
         f"{' (time budget hit)' if md['structure_timed_out'] else ''}, CPDs {md['cpd_seconds']} s"
     )
     return 0
 
 
 #: Example queries for ``inspect``: the worked example of the paper plus a far-away car.
+_CLEAR = {"obstacle_m": 20.0, "obstacle_closing_mps": 0.0, "obstacle_class": "none"}
 EXAMPLE_STATES = {
-    "slow, other car close": {"speed_kmh": 3.0, "distance_m": 7.0},
-    "stopped, other car close, closing": {"speed_kmh": 0.0, "distance_m": 7.0, "ttc_s": 2.5, "approaching": True},
-    "cruising, other car far": {"speed_kmh": 18.0, "distance_m": 60.0, "ttc_s": float("inf")},
-}
+    "stopped, car 1 m ahead, wall 3 m behind": {
+        "speed_kmh": 0.0, "distance_m": 6.0, "ttc_s": float("inf"), "other_motion": "stopped",
+        "front_obstacle_m": 1.0, "front_obstacle_closing_mps": 0.0, "front_obstacle_class": "vehicle",
+        "rear_obstacle_m": 3.0, "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "wall"},
+    "stopped, pedestrian 0.3 m behind, road ahead clear": {
+        "speed_kmh": 0.0, "distance_m": 30.0, "ttc_s": float("inf"), "other_motion": "crossing",
+        **{f"front_{k}": x for k, x in _CLEAR.items()},
+        "rear_obstacle_m": 0.3, "rear_obstacle_closing_mps": 0.2, "rear_obstacle_class": "pedestrian"},
+    "cruising, other car far, nothing in the way": {
+        "speed_kmh": 18.0, "distance_m": 60.0, "ttc_s": float("inf"), "other_motion": "away",
+        **{f"{side}_{k}": x for side in ("front", "rear") for k, x in _CLEAR.items()}},
+}  # fmt: skip
 EXAMPLE_CANDIDATES = ((0.0, -0.3), (-0.3, -0.3), (0.3, -0.3), (0.0, 0.4), (-0.4, 0.35), (0.4, 0.35))
 
 
@@ -213,7 +291,7 @@ def cmd_inspect(argv: Sequence[str]) -> int:
         raise CliError("inspect needs exactly one model file")
     image = Path(opts["image"]) if opts["image"] else None
     if image is not None:
-        _check_output(image, opts["force"])
+        _check_output(image, opts["force"], paths)
 
     import numpy as np
 
@@ -231,6 +309,7 @@ def cmd_inspect(argv: Sequence[str]) -> int:
     print("edge families: " + ", ".join(
         f"{fam} {'ok' if ok else 'MISSING'}" for fam, ok in summary["families_present"].items()
     ))  # fmt: skip
+    print("collision parents: " + ", ".join(summary["collision_parents"]))
     print("largest CPDs (cells): " + ", ".join(
         f"{n} {c}" for n, c in list(summary["cpd_cells"].items())[:8]
     ))  # fmt: skip
@@ -251,7 +330,66 @@ def cmd_inspect(argv: Sequence[str]) -> int:
     return 0
 
 
-COMMANDS = {"fit": cmd_fit, "inspect": cmd_inspect}
+def cmd_convert(argv: Sequence[str]) -> int:
+    paths, opts = parse_args("convert", argv)
+    if len(paths) != 2:
+        raise CliError("convert needs OLD and NEW file paths")
+    src, dst = Path(paths[0]), Path(paths[1])
+    if not src.is_file():
+        raise CliError(f"no such model file: {src}")
+    if not opts["trust"]:
+        raise CliError(f"convert reads {src} as a pickle, which can run code: pass --trust only for a file you trust")
+    _check_output(dst, opts["force"], [src])
+    from crrl_mj.causal import model
+
+    try:
+        model.convert_pickle(src, dst, trust=True, overwrite=opts["force"])
+    except (ValueError, OSError) as exc:
+        raise CliError(_one_line(exc)) from None
+    print(f"converted {src} -> {dst}")
+    try:
+        model.RiskModel.load(dst)
+    except ValueError as exc:
+        print(f"note: {_one_line(exc)}")
+    return 0
+
+
+def cmd_validate(argv: Sequence[str]) -> int:
+    logs, opts = parse_args("validate", argv)
+    if not logs:
+        raise CliError("validate needs at least one log file")
+    _check_logs(logs)
+    plot = Path(opts["plot"]) if opts["plot"] else None
+    if plot is not None:
+        _check_output(plot, opts["force"], logs)
+    inter = Path(opts["interventions"]) if opts["interventions"] else None
+    if inter is not None and not inter.is_file():
+        raise CliError(f"no such interventions table: {inter}")
+    from crrl_mj.causal import validation
+
+    table = _read_table(logs, opts["kalman"])
+    episodes = table["episode"].nunique() if "episode" in table else 0
+    if episodes < opts["folds"]:
+        raise CliError(f"validate needs at least folds={opts['folds']} episodes, the logs hold {episodes}")
+    report = validation.cross_validate(
+        table, folds=opts["folds"], vehicle=opts["vehicle"], refine=opts["refine"], prior=opts["prior"]
+    )
+    print(validation.format_report(report))
+    if plot is not None:
+        validation.reliability_plot(report, plot)
+        print(f"reliability plot: {plot}")
+    if inter is not None:
+        import pandas as pd
+
+        try:
+            rows = pd.read_csv(inter)
+            print(validation.format_interventions(validation.interventional_check(rows)))
+        except (ValueError, KeyError, OSError) as exc:
+            raise CliError(f"cannot read interventions table {inter}: {_one_line(exc)}") from None
+    return 0
+
+
+COMMANDS = {"fit": cmd_fit, "inspect": cmd_inspect, "validate": cmd_validate, "convert": cmd_convert}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

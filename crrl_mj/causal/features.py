@@ -31,6 +31,8 @@ MEASUREMENT_STD_M = 0.1
 ACCEL_STD_MPS2 = 2.0
 
 RELATIVE_POSITIONS = ("ahead", "behind", "beside")
+#: Below this speed the other car counts as "stopped" (m/s, 1 km/h).
+OTHER_STOPPED_MPS = 1.0 / 3.6
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
@@ -103,7 +105,8 @@ def pair_state(
     For the runtime arbiter, which knows both cars' exact poses and velocities: TTC here
     uses the exact relative velocity instead of the Kalman estimate. ``relative_position``
     is always V2 seen from V1 (the node is ``v2_relative_to_v1``), so pass
-    ``ego_is_v1`` to say which car is the ego. Own speed is not included (``speed_kmh``).
+    ``ego_is_v1`` to say which car is the ego. Own speed is not included (``speed_kmh``), nor
+    are the obstacle keys (``obstacle_state``).
     """
     p_e, p_o = np.asarray(ego_position, float)[:2], np.asarray(other_position, float)[:2]
     v_e, v_o = np.asarray(ego_velocity, float)[:2], np.asarray(other_velocity, float)[:2]
@@ -114,8 +117,20 @@ def pair_state(
         rel = relative_position_label(dp[0], dp[1], ego_yaw)
     else:
         rel = relative_position_label(-dp[0], -dp[1], other_yaw)
+    # the other car's motion seen from the ego (same rule as preprocess.other_motion_label)
+    speed_o = float(np.linalg.norm(v_o))
+    cos = float(-dp @ v_o) / (speed_o * distance) if speed_o > 0 and distance > 0 else 0.0
+    if speed_o < OTHER_STOPPED_MPS:
+        motion = "stopped"
+    elif cos > 0.5:
+        motion = "toward"
+    elif cos < -0.5:
+        motion = "away"
+    else:
+        motion = "crossing"
     return {
         "distance_m": distance,
+        "other_motion": motion,
         "closing_speed_mps": closing,
         "ttc_s": float(time_to_collision(distance, closing)),
         "heading_diff_rad": float(heading_difference(ego_yaw, other_yaw)),
@@ -216,3 +231,19 @@ def kalman_ttc(
         closing[i] = c
         ttc[i] = float(time_to_collision(math.hypot(fx, fy), c))
     return closing, ttc
+
+
+#: ``{v}/obstacles`` class index -> the risk model's class label.
+OBSTACLE_CLASS_LABELS = ("none", "vehicle", "pedestrian", "static", "wall")
+
+
+def obstacle_state(obstacles: Sequence[Sequence[float]]) -> dict[str, object]:
+    """Risk-model keys from a ``{v}/obstacles`` observation ((2, 3): rows front, rear;
+    columns distance_m, closing_mps, class index)."""
+    a = np.asarray(obstacles, dtype=float).reshape(2, 3)
+    out: dict[str, object] = {}
+    for row, side in zip(a, ("front", "rear"), strict=True):
+        out[f"{side}_obstacle_m"] = float(row[0])
+        out[f"{side}_obstacle_closing_mps"] = float(row[1])
+        out[f"{side}_obstacle_class"] = OBSTACLE_CLASS_LABELS[int(row[2])]
+    return out

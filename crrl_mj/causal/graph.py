@@ -36,8 +36,14 @@ SHARED_NODES = ("distance_cat", "ttc_cat", "relative_velocity_cat", "heading_dif
                 "v2_relative_to_v1", "is_approaching")  # fmt: skip
 #: Shared nodes with edges into both cars' collision and reward (the paper's list).
 SPATIAL_CAUSES = ("distance_cat", "ttc_cat", "heading_diff_cat", "v2_relative_to_v1", "is_approaching")
+#: The spatial causes kept as direct parents of collision (the constrained outcome family, see
+#: ``OUTCOME_PARENTS``); the other three reach reward only.
+COLLISION_SPATIAL_CAUSES = ("distance_cat", "ttc_cat")
 
-ACTION_SUFFIXES = ("throttle_cat", "steer_cat")
+ACTION_SUFFIXES = ("throttle_cat", "steer_cat", "direction")
+#: Deterministic nodes: failure = collision OR off-road; path_* = the front_* or rear_* node
+#: chosen by the direction of travel.
+PATH_KINDS = ("dist_cat", "closing_cat", "class")
 OUTCOME_SUFFIXES = ("collision", "off_road", "respawned", "failure", "reward_cat")
 PREV_SUFFIXES = ("throttle_prev", "steer_prev", "reward_prev")
 NEXT_SUFFIXES = ("throttle_next", "steer_next")
@@ -52,6 +58,18 @@ EDGE_FAMILIES: dict[str, list[tuple[str, str]]] = {
         ("{v}_speed_cat", "{v}_collision"),
         ("{v}_steer_cat", "{v}_collision"),
         ("{v}_speed_cat", "{v}_reward_cat"),
+    ],
+    # (ours) 1b. The obstacle in the commanded path (crrl_mj.envs.obstacles): the direction
+    # picks the front or the rear obstacle; its gap, closing speed and class, and how hard
+    # the car is driven into it (throttle magnitude and direction), reach collision.
+    "obstacle_path": [
+        *[(f"{{v}}_{side}_{kind}", f"{{v}}_path_{kind}") for side in ("front", "rear") for kind in PATH_KINDS],
+        *[("{v}_direction", f"{{v}}_path_{kind}") for kind in PATH_KINDS],
+        *[(f"{{v}}_path_{kind}", "{v}_collision") for kind in PATH_KINDS],
+        ("{v}_front_class", "{v}_front_closing_cat"),
+        ("{v}_rear_class", "{v}_rear_closing_cat"),
+        ("{v}_direction", "{v}_collision"),
+        ("{v}_throttle_cat", "{v}_collision"),
     ],
     # 2. Reward feedback and value.
     "reward_feedback": [
@@ -75,10 +93,14 @@ EDGE_FAMILIES: dict[str, list[tuple[str, str]]] = {
     ],
     # 4a. Cross-vehicle: the other car's speed, steering and acceleration reach this car's
     # collision; its collision reaches this car's next actions; its recovery this reward.
+    # The other car's speed, steering and acceleration reach this car's collision through
+    # how it moves relative to this car (``{v}_other_motion``, ours: a constrained structure
+    # with one node instead of three extra collision parents).
     "cross_vehicle": [
-        ("{o}_speed_cat", "{v}_collision"),
-        ("{o}_steer_cat", "{v}_collision"),
-        ("{o}_accel_cat", "{v}_collision"),
+        ("{o}_speed_cat", "{v}_other_motion"),
+        ("{o}_steer_cat", "{v}_other_motion"),
+        ("{o}_accel_cat", "{v}_other_motion"),
+        ("{v}_other_motion", "{v}_collision"),
         ("{o}_collision", "{v}_throttle_next"),
         ("{o}_collision", "{v}_steer_next"),
         ("{o}_recovering", "{v}_reward_cat"),
@@ -87,7 +109,7 @@ EDGE_FAMILIES: dict[str, list[tuple[str, str]]] = {
     # velocity -> TTC. distance -> TTC and relative velocity -> approaching are ours (TTC is
     # distance / closing speed, approaching is closing speed > 0.5 m/s by construction).
     "spatial": [
-        *[(s, "{v}_collision") for s in SPATIAL_CAUSES],
+        *[(s, "{v}_collision") for s in COLLISION_SPATIAL_CAUSES],
         *[(s, "{v}_reward_cat") for s in SPATIAL_CAUSES],
         ("{v}_speed_cat", "relative_velocity_cat"),
         ("relative_velocity_cat", "ttc_cat"),
@@ -98,6 +120,7 @@ EDGE_FAMILIES: dict[str, list[tuple[str, str]]] = {
     "off_road_outcome": [
         ("{v}_speed_cat", "{v}_off_road"),
         ("{v}_steer_cat", "{v}_off_road"),
+        ("{v}_direction", "{v}_off_road"),
     ],
     # (ours) failure = collision OR off_road, a deterministic definition (SPEC 5).
     "failure_definition": [
@@ -106,6 +129,14 @@ EDGE_FAMILIES: dict[str, list[tuple[str, str]]] = {
     ],
 }
 PAPER_FAMILIES = ("intra_vehicle", "reward_feedback", "recovery_failure", "cross_vehicle", "spatial")
+#: Outcome nodes whose parents are fixed by the expert families (constrained structure):
+#: structure learning never changes them.
+OUTCOME_NODES = ("collision", "off_road", "failure")
+
+
+def fixed_parent_nodes() -> list[str]:
+    """Nodes kept out of structure learning: outcomes and the deterministic path nodes."""
+    return [f"{v}_{n}" for v in VEHICLES for n in (*OUTCOME_NODES, *(f"path_{k}" for k in PATH_KINDS))]
 
 
 def _instantiate(template: tuple[str, str], v: str) -> tuple[str, str]:
@@ -161,12 +192,13 @@ def forbidden_edges(node_list: Iterable[str] | None = None) -> set[tuple[str, st
     return forbidden
 
 
-#: CPD priors. "BDeu" (default, pgmpy's): an unseen parent configuration predicts a
-#: uniform distribution, so with the paper's ~10^6 collision-parent configurations most of
-#: P(collision) sits near 0.5. "marginal": same pseudo-count mass centred on the node's
-#: marginal, so unseen configurations predict the base rate (better calibrated absolute
-#: risks; same ranking direction).
-PRIORS = ("BDeu", "marginal")
+#: CPD priors of the tabular CPDs. "marginal" (the default everywhere: ``fit_risk_model``,
+#: ``python -m crrl_mj.causal fit`` and the training pipeline): BDeu's pseudo-count mass
+#: centred on the node's marginal, so an unseen parent configuration predicts the base
+#: rate. "BDeu" (pgmpy's): an unseen configuration predicts a uniform distribution.
+#: The outcome CPDs (collision, off-road) are logistic, see ``logistic_cpd``.
+PRIORS = ("marginal", "BDeu")
+DEFAULT_PRIOR = "marginal"
 
 
 class _BudgetedHillClimb(HillClimbSearch):
@@ -286,7 +318,7 @@ def bdeu_cpd(
     states: dict[str, list],
     equivalent_sample_size: float,
     codes: dict[str, np.ndarray] | None = None,
-    prior: str = "BDeu",
+    prior: str = DEFAULT_PRIOR,
 ) -> TabularCPD:
     """BDeu-smoothed CPD, the same numbers as pgmpy's ``DiscreteBayesianEstimator``.
 
@@ -336,10 +368,175 @@ def bdeu_cpd(
     )
 
 
+#: Pairwise interactions of the logistic outcome CPDs, by generic name (``{v}_`` dropped).
+#: Main effects of every parent are always in.
+LOGISTIC_INTERACTIONS: dict[str, tuple[tuple[str, str], ...]] = {
+    "collision": (
+        ("path_dist_cat", "throttle_cat"), ("path_dist_cat", "path_closing_cat"),
+        ("path_dist_cat", "path_class"), ("path_dist_cat", "speed_cat"),
+        ("path_dist_cat", "direction"), ("path_dist_cat", "steer_cat"),
+        ("path_closing_cat", "speed_cat"), ("distance_cat", "ttc_cat"),
+        ("distance_cat", "other_motion"), ("direction", "speed_cat"),
+    ),
+    "off_road": (("speed_cat", "steer_cat"), ("direction", "speed_cat")),
+}  # fmt: skip
+#: L2 penalty of the logistic CPDs (on every weight but the intercept), in units of rows.
+LOGISTIC_L2 = 1.0
+
+
+def _generic(name: str) -> str:
+    return name[3:] if name[:3] in ("v1_", "v2_") else name
+
+
+def _logistic_design(groups, codes_by_group, cards_by_group, n):
+    """Sparse one-hot design: one column block per group (a parent or a pair of parents)."""
+    from scipy import sparse
+
+    cols, offsets, total = [], [], 0
+    for g in groups:
+        offsets.append(total)
+        cols.append(codes_by_group[g] + total)
+        total += cards_by_group[g]
+    data = np.ones(n * len(groups))
+    indices = np.stack(cols, 1).ravel() if cols else np.zeros(0, dtype=np.int64)
+    indptr = np.arange(0, n * len(groups) + 1, len(groups))
+    return sparse.csr_matrix((data, indices, indptr), shape=(n, total)), offsets, total
+
+
+def fit_logistic(x, y, l2: float = LOGISTIC_L2) -> tuple[float, np.ndarray]:
+    """L2-regularised logistic regression by L-BFGS: returns (intercept, weights)."""
+    from scipy.optimize import minimize
+
+    y = np.asarray(y, dtype=float)
+    n, d = x.shape
+    base = np.clip(y.mean() if n else 0.5, 1e-4, 1 - 1e-4)
+    theta0 = np.zeros(d + 1)
+    theta0[0] = np.log(base / (1 - base))
+
+    def loss(theta):
+        z = theta[0] + x @ theta[1:]
+        # log(1 + e^z) - y z, stable
+        ll = np.logaddexp(0.0, z) - y * z
+        p = 0.5 * (1.0 + np.tanh(0.5 * z))
+        r = p - y
+        grad = np.concatenate([[r.sum()], x.T @ r + l2 * theta[1:]])
+        return ll.sum() + 0.5 * l2 * float(theta[1:] @ theta[1:]), grad
+
+    res = minimize(loss, theta0, jac=True, method="L-BFGS-B", options={"maxiter": 2000})
+    return float(res.x[0]), res.x[1:]
+
+
+def logistic_cpd(
+    node: str,
+    parents: Iterable[str],
+    data: pd.DataFrame,
+    states: dict[str, list],
+    *,
+    pooled: Iterable[str] = (),
+    l2: float = LOGISTIC_L2,
+    codes: dict[str, np.ndarray] | None = None,
+) -> tuple[TabularCPD, dict]:
+    """Binary outcome CPD from a logistic model, compiled to a full table.
+
+    logit P(node=1 | parents) = b + sum of one weight per parent state (main effects) + one
+    weight per joint state of each pair in ``LOGISTIC_INTERACTIONS`` (L2-shrunk towards 0, so
+    a parent configuration never seen in the logs is predicted from the main effects and
+    the interactions it shares with seen ones, not from a prior). ``pooled`` names the
+    other vehicles whose rows (same generic columns) are fitted together with this one's
+    (both cars share one collision model). Returns the CPD (parents sorted, pgmpy column
+    order) and a fit summary.
+    """
+    parents = sorted(parents)
+    generic = [_generic(p) for p in parents]
+    gnode = _generic(node)
+    vehicle = node[:2]
+    groups: list[tuple[str, ...]] = [(g,) for g in generic]
+    for a, b in LOGISTIC_INTERACTIONS.get(gnode, ()):
+        if a in generic and b in generic:
+            groups.append((a, b))
+    card = {g: len(states[p]) for g, p in zip(generic, parents, strict=True)}
+    cards_by_group = {g: int(np.prod([card[m] for m in g])) for g in groups}
+
+    def actual(g: str, v: str) -> str:
+        return g if g in data.columns and f"{v}_{g}" not in data.columns else f"{v}_{g}"
+
+    codes = {} if codes is None else codes
+    xs, ys = [], []
+    for v in dict.fromkeys([vehicle, *pooled]):
+        cols = {g: actual(g, v) for g in generic}
+        target = f"{v}_{gnode}"
+        for name in (target, *cols.values()):
+            if name not in codes:
+                key = name if name in states else (f"{vehicle}_{_generic(name)}")
+                codes[name] = _codes(data[name], states[key])
+        valid = codes[target] >= 0
+        for c in cols.values():
+            valid &= codes[c] >= 0
+        per_group = {}
+        for g in groups:
+            flat = np.zeros(int(valid.sum()), dtype=np.int64)
+            for m in g:
+                flat = flat * card[m] + codes[cols[m]][valid]
+            per_group[g] = flat
+        xs.append(per_group)
+        ys.append(codes[target][valid])
+    n = sum(len(y) for y in ys)
+    merged = {g: np.concatenate([x[g] for x in xs]) for g in groups}
+    y = np.concatenate(ys) if ys else np.zeros(0)
+    x, offsets, _ = _logistic_design(groups, merged, cards_by_group, n)
+    intercept, w = fit_logistic(x, y, l2)
+    # compile: logits over the full parent grid (sorted parents, C order)
+    shape = [card[g] for g in generic]
+    logit = np.full(shape, intercept)
+    for g, off in zip(groups, offsets, strict=True):
+        block = w[off: off + cards_by_group[g]].reshape([card[m] for m in g])
+        axes = [generic.index(m) for m in g]
+        if len(axes) == 2 and axes[0] > axes[1]:
+            block = block.T
+            axes = axes[::-1]
+        view = [1] * len(shape)
+        for a in axes:
+            view[a] = shape[a]
+        logit = logit + block.reshape(view)
+    p1 = (0.5 * (1.0 + np.tanh(0.5 * logit))).ravel()
+    p1 = np.clip(p1, 1e-9, 1 - 1e-9)
+    cpd = TabularCPD(
+        node, 2, np.vstack([1.0 - p1, p1]),
+        evidence=parents or None,
+        evidence_card=[card[g] for g in generic] or None,
+        state_names={n_: list(states[n_]) for n_ in (node, *parents)},
+    )  # fmt: skip
+    info = {"rows": int(n), "positives": int(y.sum()), "weights": int(len(w)),
+            "groups": ["*".join(g) for g in groups], "l2": l2}  # fmt: skip
+    return cpd, info
+
+
+def path_cpd(vehicle: str, kind: str, states: dict[str, list]) -> TabularCPD:
+    """Deterministic P(path_X | direction, front_X, rear_X): front_X when forward, else rear_X."""
+    node = f"{vehicle}_path_{kind}"
+    parents = sorted([f"{vehicle}_direction", f"{vehicle}_front_{kind}", f"{vehicle}_rear_{kind}"])
+    labels = states[node]
+    r = len(labels)
+    dirs = states[f"{vehicle}_direction"]
+    values = np.zeros((r, len(dirs), r, r))
+    for d, name in enumerate(dirs):
+        for f in range(r):
+            for b in range(r):
+                values[f if name == "forward" else b, d, f, b] = 1.0
+    return TabularCPD(
+        node, r, values.reshape(r, -1), evidence=parents, evidence_card=[len(dirs), r, r],
+        state_names={n: list(states[n]) for n in (node, *parents)},
+    )  # fmt: skip
+
+
 def fit_cpds(
-    dag: nx.DiGraph, data: pd.DataFrame, *, equivalent_sample_size: float = 10.0, prior: str = "BDeu"
+    dag: nx.DiGraph, data: pd.DataFrame, *, equivalent_sample_size: float = 10.0,
+    prior: str = DEFAULT_PRIOR, logistic: bool = True, fit_info: dict | None = None,
 ) -> DiscreteBayesianNetwork:
-    """Smoothed CPDs over the declared states; ``*_failure`` CPDs are exact OR gates.
+    """CPDs over the declared states: ``*_failure`` exact OR gates, ``*_path_*`` exact
+    selections, collision and off-road logistic (``logistic_cpd``; both cars pooled when their
+    parent sets match; ``logistic=False`` gives smoothed tables instead), every other node a
+    smoothed table (``prior``, see ``PRIORS``).
 
     Declared states mean a bin never seen in the logs still has a (small) probability, so
     no evidence the arbiter can send is impossible under the fitted network.
@@ -350,11 +547,40 @@ def fit_cpds(
     network.add_edges_from(dag.edges)
     codes: dict[str, np.ndarray] = {}
     cpds = []
+    logistic_cache: dict[tuple[str, tuple[str, ...]], TabularCPD] = {}
     for node in dag.nodes:
         parents = list(dag.predecessors(node))
         v = node[:2]
+        suffix = _generic(node)
         if node.endswith("_failure") and set(parents) == {f"{v}_collision", f"{v}_off_road"}:
             cpds.append(failure_cpd(v))
+        elif suffix.startswith("path_") and suffix[5:] in PATH_KINDS and set(parents) == {
+            f"{v}_direction", f"{v}_front_{suffix[5:]}", f"{v}_rear_{suffix[5:]}"
+        }:
+            cpds.append(path_cpd(v, suffix[5:], states))
+        elif logistic and suffix in ("collision", "off_road") and v in VEHICLES:
+            others = [o for o in VEHICLES if o != v]
+            generic = tuple(sorted(_generic(p) for p in parents))
+            pooled = [o for o in others if f"{o}_{suffix}" in dag
+                      and tuple(sorted(_generic(p) for p in dag.predecessors(f"{o}_{suffix}"))) == generic]
+            key = (suffix, generic)
+            if key in logistic_cache and pooled:
+                # same model for both cars: relabel the fitted table
+                src = logistic_cache[key]
+                rename = {p: p.replace(src.variable[:3], f"{v}_", 1) if p[:3] in ("v1_", "v2_") else p
+                          for p in src.scope()}
+                cpds.append(TabularCPD(
+                    node, 2, src.get_values(),
+                    evidence=[rename[p] for p in src.scope()[1:]] or None,
+                    evidence_card=list(src.cardinality[1:]) or None,
+                    state_names={rename[k]: list(val) for k, val in src.state_names.items()},
+                ))  # fmt: skip
+                continue
+            cpd, info = logistic_cpd(node, parents, data, states, pooled=pooled, codes=codes)
+            logistic_cache[key] = cpd
+            if fit_info is not None:
+                fit_info[suffix] = info
+            cpds.append(cpd)
         else:
             cpds.append(bdeu_cpd(node, parents, data, states, equivalent_sample_size, codes, prior))
     network.add_cpds(*cpds)

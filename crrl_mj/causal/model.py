@@ -1,29 +1,51 @@
-"""``RiskModel``: exact, compiled P(collision | action, state) for the recovery arbiter.
+"""``RiskModel``: exact, compiled P(collision | do(action), state) for the recovery arbiter.
 
-Exact: for each car the model runs *one* pgmpy ``VariableElimination`` joint query,
-P(collision, failure, E), over the evidence variables E = the car's action nodes plus the
-state nodes the arbiter knows (``EVIDENCE_NODES``). A risk is then a ratio of two cells of
-that table, which is what VE computes for the same evidence, up to float rounding
-(``risk_ve`` is the per-query reference; tests hold them within 1e-9). A state key the
-caller leaves out is summed out of the joint table, which is again exact.
+Evidence. For the queried car ``{v}`` the compiled axes are the three action nodes
+(``{v}_steer_cat``, ``{v}_throttle_cat`` = |throttle| bins, ``{v}_direction`` = forward /
+reverse from the throttle's sign), the car's speed, the distance and TTC to the other car,
+how the other car moves (``{v}_other_motion``), and the obstacle in the *commanded path*:
+``{v}_path_dist_cat`` / ``_closing_cat`` / ``_class`` are the front obstacle for a forward
+candidate and the rear obstacle for a reverse one (``crrl_mj.envs.obstacles``). So a reverse
+and a forward candidate are scored against different obstacles.
 
-Fast: ``risk`` discretises the raw state once and indexes precomputed conditional tables
-for all candidates at once (numpy), instead of a ~1 ms pgmpy query per candidate.
+Exact and fast. The fitted network is constrained so that every parent of ``{v}_collision``
+and ``{v}_off_road`` is one of those axes and none of them descends from an outcome. Given a
+full evidence vector E the answer is then the outcome CPD's column itself:
+P(collision | E) = P(collision | pa), P(failure | E) = 1 - (1 - P(c | pa_c))(1 - P(off | pa_off))
+(collision and off-road are independent given their observed parents), which is what
+variable elimination returns (tests hold them within 1e-12). And because every parent of the
+outcome is observed, it is also P(collision | do(action), E): cutting the edges into the
+action nodes changes nothing once the outcome's parents are all given. ``risk`` indexes
+these tables for all candidates at once (~2-4 us a candidate). A state that leaves out a
+compiled key is answered by an exact per-candidate do-query instead (``risk_do``, ms).
 
-Bad evidence never raises and never yields NaN: an unknown state key, a value that is not
-a number / outside its range / not a declared state, or evidence of probability zero marks
-the candidate ``valid=False`` with risk 1.0 (the paper skips such candidates), and the
-reason is kept in ``last_error``.
+State keys outside the compiled axes (closing speed, heading difference, relative position,
+approaching, recovering) are validated and then not needed: given the compiled axes they are
+d-separated from the outcomes.
+
+Bad evidence never raises and never yields NaN: an unknown state key, a value that is not a
+number / outside its range / not a declared state marks the candidate ``valid=False`` with
+risk 1.0 (the paper skips such candidates), and the reason is kept in ``last_error``.
+
+File format (``save``/``load``): a zip archive (``.npz`` layout, readable by
+``numpy.load(allow_pickle=False)``) holding ``header.json`` (format, version, bins, graph, CPD
+descriptions, metadata, the SHA-256 of every array and of the header itself) and one ``.npy``
+per distinct CPD table. Nothing is unpickled; every digest is checked on load, so a flipped
+byte is refused. ``convert_pickle`` turns a file of the old gzip-pickle format into this one
+(only for files you trust: reading a pickle can run code).
 """
 
 from __future__ import annotations
 
 import gzip
+import hashlib
+import io
+import json
 import math
 import os
-import pickle
 import time
 import warnings
+import zipfile
 from bisect import bisect_right
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -32,6 +54,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from pgmpy.factors.discrete import TabularCPD
 from pgmpy.models import DiscreteBayesianNetwork
 
 from crrl_mj.causal import graph, preprocess
@@ -39,25 +62,61 @@ from crrl_mj.causal.preprocess import Bins
 from crrl_mj.fsutil import atomic_write
 
 FORMAT_NAME = "crrl_mj.causal.RiskModel"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: File name suffix of saved models.
+SUFFIX = ".npz"
+CONVERT_COMMAND = "python -m crrl_mj.causal convert OLD.pkl NEW.npz --trust"
 
-#: Raw state keys ``risk`` accepts -> the node they set (``{v}`` = the queried car).
-#: Numeric values are discretised with the model's stored bins. All are optional: a key
-#: that is absent (or None) is marginalised out. Any other key is an error.
+#: Raw state keys ``risk`` accepts. All optional; absent (or None) = unknown. Any other key is
+#: an error. ``COMPILED_KEYS`` are the ones the compiled tables are indexed by.
+STATE_KEYS_DOC: dict[str, str] = {
+    "speed_kmh": "own |v| * 3.6, >= 0",
+    "distance_m": "centre distance to the other car, >= 0",
+    "ttc_s": "time to collision with the other car, >= 0; inf = not closing",
+    "other_motion": "the other car seen from this one: stopped / toward / crossing / away",
+    "front_obstacle_m": "gap from the front bumper to the nearest obstacle ahead, >= 0 (20 = none)",
+    "front_obstacle_closing_mps": "closing speed on it, > 0 = the gap shrinks",
+    "front_obstacle_class": "none / vehicle / pedestrian / static / wall",
+    "rear_obstacle_m": "the same behind the car",
+    "rear_obstacle_closing_mps": "closing speed on the rear obstacle (reversing into it > 0)",
+    "rear_obstacle_class": "class of the rear obstacle",
+    "closing_speed_mps": "closing speed to the other car (not needed given ttc)",
+    "heading_diff_rad": "heading difference to the other car (not needed)",
+    "relative_position": "ahead / behind / beside, V2 seen from V1 (not needed)",
+    "approaching": "bool (not needed)",
+    "recovering": "bool: the car is in a recovery phase (not needed)",
+}
+#: State key -> node of the compiled axes (``{v}`` = the queried car).
+SIMPLE_KEYS: dict[str, str] = {
+    "speed_kmh": "{v}_speed_cat",
+    "distance_m": "distance_cat",
+    "ttc_s": "ttc_cat",
+    "other_motion": "{v}_other_motion",
+}
+#: Path-obstacle kinds: (key suffix, node kind).
+OBSTACLE_KEYS = (("obstacle_m", "dist_cat"), ("obstacle_closing_mps", "closing_cat"), ("obstacle_class", "class"))
+COMPILED_KEYS: tuple[str, ...] = (
+    *SIMPLE_KEYS, *(f"{side}_{k}" for side in ("front", "rear") for k, _ in OBSTACLE_KEYS),
+)  # fmt: skip
+#: Backwards-compatible name: the state keys and the node each sets.
 STATE_NODES: dict[str, str] = {
-    "speed_kmh": "{v}_speed_cat",  # own |v| * 3.6, >= 0
-    "distance_m": "distance_cat",  # centre distance to the other car, >= 0
-    "ttc_s": "ttc_cat",  # time to collision, >= 0; inf = not closing (no_risk)
-    "closing_speed_mps": "relative_velocity_cat",  # > 0 = getting closer
-    "heading_diff_rad": "heading_diff_cat",  # any angle; |wrapped| is used
-    "relative_position": "v2_relative_to_v1",  # "ahead" / "behind" / "beside" (V2 seen from V1)
-    "approaching": "is_approaching",  # bool
-    "recovering": "{v}_recovering",  # bool: the car is in a recovery phase
+    **SIMPLE_KEYS,
+    **{f"{side}_{k}": f"{{v}}_{side}_{n}" for side in ("front", "rear") for k, n in OBSTACLE_KEYS},
+    "closing_speed_mps": "relative_velocity_cat",
+    "heading_diff_rad": "heading_diff_cat",
+    "relative_position": "v2_relative_to_v1",
+    "approaching": "is_approaching",
+    "recovering": "{v}_recovering",
 }
 #: Tolerance on the [-1, 1] action range (float noise from blending).
 ACTION_LIMIT = 1.0 + 1e-9
 #: Up to this many candidates ``risk`` indexes in plain Python (faster than numpy there).
 _SMALL_K = 16
+_ACTION_AXES = 3  # steer, throttle, direction
+
+
+class ModelFileError(ValueError):
+    """A model file that cannot be loaded (damaged, old format, wrong version); one line."""
 
 
 @dataclass(frozen=True)
@@ -72,34 +131,58 @@ class RiskResult:
     valid: np.ndarray
 
 
-@dataclass
-class _Table:
-    """Conditional tables (flattened) for one car and one set of marginalised keys."""
-
-    collision: np.ndarray
-    failure: np.ndarray
-    valid: np.ndarray
-    strides: dict[str, int]
-
-
-def _state_bins(bins: Mapping[str, Bins]) -> dict[str, Bins]:
-    return {
-        "speed_kmh": bins["speed_cat"],
-        "distance_m": bins["distance_cat"],
-        "ttc_s": bins["ttc_cat"],
-        "closing_speed_mps": bins["relative_velocity_cat"],
-        "heading_diff_rad": bins["heading_diff_cat"],
-    }
-
-
 def _default_bins() -> dict[str, Bins]:
     return {**preprocess.VEHICLE_BINS, **preprocess.SHARED_BINS}
 
 
-class RiskModel:
-    """A fitted network plus compiled risk tables for both cars. See the module docstring."""
+def mutilated(network: DiscreteBayesianNetwork, nodes: list[str]) -> DiscreteBayesianNetwork:
+    """The network with every edge into ``nodes`` cut and their CPDs uniform (do-surgery)."""
+    out = DiscreteBayesianNetwork()
+    out.add_nodes_from(network.nodes())
+    out.add_edges_from((a, b) for a, b in network.edges() if b not in nodes)
+    cpds = []
+    for cpd in network.get_cpds():
+        if cpd.variable in nodes:
+            r = int(cpd.variable_card)
+            cpds.append(TabularCPD(cpd.variable, r, np.full((r, 1), 1.0 / r),
+                                   state_names={cpd.variable: list(cpd.state_names[cpd.variable])}))
+        else:
+            cpds.append(cpd)
+    out.add_cpds(*cpds)
+    return out
 
-    STATE_KEYS: tuple[str, ...] = tuple(STATE_NODES)
+
+def do_query(
+    network: DiscreteBayesianNetwork,
+    target: str,
+    do: Mapping[str, object],
+    evidence: Mapping[str, object] | None = None,
+    *,
+    ve: Any = None,
+) -> np.ndarray:
+    """P(target | do(do), evidence) by graph surgery + variable elimination (exact).
+
+    The intervened nodes lose their parents (``mutilated``) and are then conditioned on, i.e.
+    the truncated factorisation; when no evidence node descends from an intervened one this
+    is the back-door adjustment sum_z P(target | a, s, z) P(z | s) over the actions' parents
+    z. Unlike pgmpy 1.1.2's ``CausalInference.query`` it keeps the caller's evidence.
+    Returns the distribution in the target's state order. ``ve``: a cached
+    ``VariableElimination`` of ``mutilated(network, list(do))``.
+    """
+    from pgmpy.inference import VariableElimination
+
+    if ve is None:
+        ve = VariableElimination(mutilated(network, list(do)))
+    factor = ve.query([target], evidence={**(evidence or {}), **do}, show_progress=False)
+    want = list(network.get_cpds(target).state_names[target])
+    got = list(factor.state_names[target])
+    return np.asarray(factor.values, dtype=float)[[got.index(w) for w in want]]
+
+
+class RiskModel:
+    """A fitted network plus compiled risk tables. See the module docstring."""
+
+    STATE_KEYS: tuple[str, ...] = tuple(STATE_KEYS_DOC)
 
     def __init__(
         self,
@@ -108,7 +191,6 @@ class RiskModel:
         vehicle: str = "v2",
         bins: Mapping[str, Bins] | None = None,
         metadata: Mapping[str, Any] | None = None,
-        _joint: Mapping[str, np.ndarray] | None = None,
     ) -> None:
         if vehicle not in preprocess.VEHICLES:
             raise ValueError(f"vehicle must be one of {preprocess.VEHICLES}, got {vehicle!r}")
@@ -117,150 +199,170 @@ class RiskModel:
         self.bins: dict[str, Bins] = dict(_default_bins() if bins is None else bins)
         self.metadata: dict[str, Any] = dict(metadata or {})
         self.last_error: str | None = None
-        self._state_bins = _state_bins(self.bins)
-        self._steer_edges = np.asarray(self.bins["steer_cat"].edges)
-        self._throttle_edges = np.asarray(self.bins["throttle_cat"].edges)
-        self._ve = None
-        self._relative_labels = list(
-            network.get_cpds("v2_relative_to_v1").state_names["v2_relative_to_v1"]
-        )
-        self._joint: dict[str, np.ndarray] = {}
-        self._tables: dict[tuple[str, frozenset[str]], _Table] = {}
+        self._num_bins = {
+            "speed_kmh": self.bins["speed_cat"], "distance_m": self.bins["distance_cat"],
+            "ttc_s": self.bins["ttc_cat"],
+            "obstacle_m": self.bins["path_dist_cat"], "obstacle_closing_mps": self.bins["path_closing_cat"],
+        }  # fmt: skip
+        self._steer_edges = self.bins["steer_cat"].edges
+        self._throttle_edges = self.bins["throttle_cat"].edges
+        self._labels: dict[str, list] = {}
+        self._tables: dict[str, tuple[np.ndarray, np.ndarray, dict[str, int]]] = {}
+        self._ve: dict[str, Any] = {}
         for v in preprocess.VEHICLES:
             self._check_nodes(v)
-            self._joint[v] = (
-                np.asarray(_joint[v]) if _joint is not None and v in _joint else self._compile(v)
-            )
+        self._labels["other_motion"] = self._states(f"{self.vehicle}_other_motion")
+        self._labels["obstacle_class"] = self._states(f"{self.vehicle}_path_class")
+        self._labels["direction"] = self._states(f"{self.vehicle}_direction")
+        self._reverse_code = self._labels["direction"].index("reverse")
+        self._forward_code = self._labels["direction"].index("forward")
+        self._tables[self.vehicle] = self._compile(self.vehicle)
+
+    def _states(self, node: str) -> list:
+        return list(self.network.get_cpds(node).state_names[node])
 
     # ----------------------------------------------------------------- compile
     def evidence_nodes(self, vehicle: str | None = None) -> list[str]:
-        """Axes of the compiled table: the car's two action nodes, then one per state key."""
+        """Axes of the compiled tables: three action nodes, then the state nodes."""
         v = vehicle or self.vehicle
-        return [f"{v}_steer_cat", f"{v}_throttle_cat"] + [
-            STATE_NODES[k].format(v=v) for k in self.STATE_KEYS
-        ]
+        return [f"{v}_steer_cat", f"{v}_throttle_cat", f"{v}_direction", f"{v}_speed_cat", "distance_cat",
+                "ttc_cat", f"{v}_other_motion", f"{v}_path_dist_cat", f"{v}_path_closing_cat", f"{v}_path_class"]
 
     def _check_nodes(self, v: str) -> None:
-        needed = [f"{v}_collision", f"{v}_failure", *self.evidence_nodes(v)]
+        needed = [f"{v}_collision", f"{v}_off_road", f"{v}_failure", *self.evidence_nodes(v),
+                  *(f"{v}_{side}_{n}" for side in ("front", "rear") for _, n in OBSTACLE_KEYS)]
         missing = [n for n in needed if n not in self.network.nodes]
         if missing:
-            raise ValueError(f"network lacks nodes {missing} needed for {v}'s risk")
+            raise ValueError(f"network lacks nodes {missing} needed for {v}'s risk "
+                             "(fitted by an older crrl_mj? refit with python -m crrl_mj.causal fit)")
+        axes = set(self.evidence_nodes(v))
+        import networkx as nx
 
-    def _compile(self, v: str) -> np.ndarray:
-        """P(collision, failure, E) by one joint VE query; axes (c, f, *evidence_nodes)."""
-        from pgmpy.inference import VariableElimination
+        g = nx.DiGraph(self.network.edges())
+        for outcome in (f"{v}_collision", f"{v}_off_road"):
+            extra = set(self.network.get_parents(outcome)) - axes
+            if extra:
+                raise ValueError(f"{outcome} has parents {sorted(extra)} outside the compiled axes; "
+                                 "fit with the constrained outcome structure (graph.fixed_parent_nodes)")
+            if axes & nx.descendants(g, outcome):
+                raise ValueError(f"an evidence node descends from {outcome}")
+        failure = self.network.get_cpds(f"{v}_failure")
+        if set(failure.variables[1:]) != {f"{v}_collision", f"{v}_off_road"}:
+            raise ValueError(f"{v}_failure must be the OR of {v}_collision and {v}_off_road")
 
-        axes = [f"{v}_collision", f"{v}_failure", *self.evidence_nodes(v)]
-        factor = VariableElimination(self.network).query(
-            axes, joint=True, show_progress=False
-        )
-        order = [factor.variables.index(a) for a in axes]
-        values = np.transpose(np.asarray(factor.values, dtype=float), order)
-        # Reorder each axis to the declared state order (VE keeps the CPD's state order,
-        # which is ours, but do not rely on it).
-        for i, a in enumerate(axes):
-            got = list(factor.state_names[a])
-            want = list(self.network.get_cpds(a).state_names[a])
+    def _gather(self, node: str, v: str) -> np.ndarray:
+        """P(node=1 | parents) broadcast onto the evidence axes (shape of the axes)."""
+        cpd = self.network.get_cpds(node)
+        axes = self.evidence_nodes(v)
+        card = [len(self._states(a)) for a in axes]
+        one = list(cpd.state_names[node]).index(1)
+        values = np.asarray(cpd.values, dtype=float)[one]  # axes = cpd.variables[1:]
+        parents = list(cpd.variables[1:])
+        # reorder each parent axis to the declared state order of the evidence node
+        for i, p in enumerate(parents):
+            got, want = list(cpd.state_names[p]), self._states(p)
             if got != want:
-                values = np.take(values, [got.index(s) for s in want], axis=i)
-        return np.ascontiguousarray(values)
+                values = np.take(values, [got.index(w) for w in want], axis=i)
+        order = sorted(range(len(parents)), key=lambda i: axes.index(parents[i]))
+        values = np.transpose(values, order) if parents else values
+        shape = [card[i] if a in parents else 1 for i, a in enumerate(axes)]
+        return np.broadcast_to(values.reshape(shape), card)
 
-    def _table(self, v: str, missing: frozenset[str]) -> _Table:
-        key = (v, missing)
-        table = self._tables.get(key)
-        if table is not None:
-            return table
-        joint = self._joint[v]
-        keys = ["steer", "throttle", *self.STATE_KEYS]
-        sum_axes = tuple(2 + keys.index(k) for k in missing)
-        if sum_axes:
-            joint = joint.sum(axis=sum_axes, keepdims=True)
-        p_cE = joint.sum(axis=1)  # (c, *E)
-        p_fE = joint.sum(axis=0)  # (f, *E)
-        p_E = p_cE.sum(axis=0)
-        ok = p_E > 0.0
-        safe = np.where(ok, p_E, 1.0)
-        # Zero-probability evidence: mark invalid instead of dividing (no NaN, no warning).
-        collision = np.where(ok, p_cE[1] / safe, 1.0)
-        failure = np.where(ok, p_fE[1] / safe, 1.0)
-        shape = p_E.shape
-        strides = {k: int(np.prod(shape[i + 1 :], dtype=np.int64)) for i, k in enumerate(keys)}
-        table = _Table(collision.ravel(), failure.ravel(), ok.ravel(), strides)
-        self._tables[key] = table
-        return table
+    def _compile(self, v: str) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+        """Flattened P(collision=1 | E), P(failure=1 | E) over the evidence axes, and strides."""
+        pc = self._gather(f"{v}_collision", v)
+        po = self._gather(f"{v}_off_road", v)
+        fail_cpd = self.network.get_cpds(f"{v}_failure")
+        # failure = OR(collision, off_road) checked in _check_nodes; use the CPD's numbers
+        vals = fail_cpd.get_values()[list(fail_cpd.state_names[f"{v}_failure"]).index(1)]
+        names = fail_cpd.variables[1:]
+        sn = fail_cpd.state_names
+        grid = np.asarray(vals, dtype=float).reshape(2, 2)
+        if names[0] != f"{v}_collision":
+            grid = grid.T
+        ci, oi = (list(sn[f"{v}_collision"]).index(1), list(sn[f"{v}_off_road"]).index(1))
+        g = {(a, b): grid[ci if a else 1 - ci, oi if b else 1 - oi] for a in (0, 1) for b in (0, 1)}
+        pf = (g[1, 1] * pc * po + g[1, 0] * pc * (1 - po) + g[0, 1] * (1 - pc) * po
+              + g[0, 0] * (1 - pc) * (1 - po))  # fmt: skip
+        shape = pc.shape
+        keys = ["steer", "throttle", "direction", *SIMPLE_KEYS, "path_dist", "path_closing", "path_class"]
+        strides = {k: int(np.prod(shape[i + 1:], dtype=np.int64)) for i, k in enumerate(keys)}
+        return np.ascontiguousarray(pc).ravel().copy(), np.ascontiguousarray(pf).ravel().copy(), strides
 
     # -------------------------------------------------------------- evidence
-    def _state_codes(self, state: Mapping[str, object], v: str) -> tuple[dict[str, int], str | None]:
-        """Codes per present state key, or an error message."""
+    def _state_codes(self, state: Mapping[str, object]) -> tuple[dict[str, int], str | None]:
+        """Codes per present compiled key (other known keys validated), or an error message."""
         codes: dict[str, int] = {}
         for key, value in state.items():
-            node = STATE_NODES.get(key)
-            if node is None:
+            if key not in STATE_KEYS_DOC:
                 return codes, f"unknown state key {key!r}; expected one of {list(self.STATE_KEYS)}"
             if value is None:
                 continue
-            if key == "relative_position":
-                labels = self._relative_labels
+            kind = key.split("_", 1)[1] if key.startswith(("front_", "rear_")) else key
+            if kind in ("other_motion", "obstacle_class", "relative_position"):
+                labels = (self._labels[kind] if kind != "relative_position"
+                          else preprocess.SHARED_CATEGORICAL["v2_relative_to_v1"])
                 if not isinstance(value, str) or value not in labels:
-                    return codes, f"relative_position must be one of {list(labels)}, got {value!r}"
-                codes[key] = labels.index(value)
-            elif key in ("approaching", "recovering"):
-                if isinstance(value, (bool, np.bool_, int, np.integer)) and int(value) in (0, 1):
-                    codes[key] = int(value)
-                else:
+                    return codes, f"{key} must be one of {list(labels)}, got {value!r}"
+                if kind != "relative_position":
+                    codes[key] = labels.index(value)
+            elif kind in ("approaching", "recovering"):
+                if not (isinstance(value, (bool, np.bool_, int, np.integer)) and int(value) in (0, 1)):
                     return codes, f"{key} must be a bool, got {value!r}"
             else:
                 try:
                     x = float(value)  # type: ignore[arg-type]
                 except (TypeError, ValueError):
                     return codes, f"{key} must be a number, got {value!r}"
-                if key == "heading_diff_rad":
-                    if not math.isfinite(x):
-                        return codes, f"{key} must be finite, got {value!r}"
-                    x = abs((x + math.pi) % (2 * math.pi) - math.pi)
-                elif key == "closing_speed_mps":
+                if kind in ("heading_diff_rad", "closing_speed_mps", "obstacle_closing_mps"):
                     if not math.isfinite(x):
                         return codes, f"{key} must be finite, got {value!r}"
                 elif x != x or x < 0 or (x == math.inf and key != "ttc_s"):
                     return codes, f"{key} must be >= 0 and finite, got {value!r}"
-                codes[key] = self._state_bins[key].code(x)
+                if kind in self._num_bins:
+                    codes[key] = self._num_bins[kind].code(x)
         return codes, None
+
+    def _action_codes(self, steer: float, throttle: float) -> tuple[int, int, int]:
+        rev = throttle < -preprocess.FORWARD_THROTTLE
+        return (bisect_right(self._steer_edges, steer), bisect_right(self._throttle_edges, abs(throttle)),
+                self._reverse_code if rev else self._forward_code)
 
     def evidence(
         self, state: Mapping[str, object], action: tuple[float, float], vehicle: str | None = None
     ) -> dict[str, object]:
-        """The node evidence for one (state, action), as pgmpy takes it.
-
-        Raises ``ValueError`` for evidence ``risk`` would mark invalid.
-        """
+        """Node evidence for one (state, action), as pgmpy takes it (front and rear obstacle
+        nodes, not the derived path nodes). Raises ``ValueError`` for evidence ``risk`` would
+        mark invalid."""
         v = vehicle or self.vehicle
-        codes, error = self._state_codes(state, v)
+        codes, error = self._state_codes(state)
         if error:
             raise ValueError(error)
         steer, throttle = float(action[0]), float(action[1])
         if not (abs(steer) <= ACTION_LIMIT and abs(throttle) <= ACTION_LIMIT):
             raise ValueError(f"action {action!r} outside [-1, 1]^2")
+        s, t, d = self._action_codes(steer, throttle)
         ev: dict[str, object] = {
-            f"{v}_steer_cat": self.bins["steer_cat"].labels[self.bins["steer_cat"].code(steer)],
-            f"{v}_throttle_cat": self.bins["throttle_cat"].labels[
-                self.bins["throttle_cat"].code(abs(throttle))
-            ],
+            f"{v}_steer_cat": self._states(f"{v}_steer_cat")[s],
+            f"{v}_throttle_cat": self._states(f"{v}_throttle_cat")[t],
+            f"{v}_direction": self._labels["direction"][d],
         }
         for key, code in codes.items():
             node = STATE_NODES[key].format(v=v)
-            ev[node] = self.network.get_cpds(node).state_names[node][code]
+            ev[node] = self._states(node)[code]
         return ev
 
     # ------------------------------------------------------------------ risk
     def risk(
         self, state: Mapping[str, object], candidates: np.ndarray, vehicle: str | None = None
     ) -> RiskResult:
-        """P(collision=1 | action, state) and P(failure=1 | ...) for each candidate.
+        """P(collision=1 | do(action), state) and P(failure=1 | ...) for each candidate.
 
         ``candidates``: (K, 2) of (steer, throttle) in [-1, 1]; a single (2,) action is
-        accepted too. ``state``: raw values under ``STATE_KEYS``. A wrong candidates shape
-        is a programming error (``ValueError``); everything else is data and is reported
-        per candidate through ``valid``.
+        accepted too. ``state``: raw values under ``STATE_KEYS``. With every key of
+        ``COMPILED_KEYS`` given this is a table look-up; otherwise ``risk_do`` answers. A
+        wrong candidates shape is a programming error (``ValueError``); everything else is
+        data and is reported per candidate through ``valid``.
         """
         cand = np.asarray(candidates, dtype=float)
         if cand.ndim == 1 and cand.shape[0] == 2:
@@ -270,70 +372,89 @@ class RiskModel:
         v = vehicle or self.vehicle
         k = cand.shape[0]
         self.last_error = None
-        if v not in self._joint:
+        if v not in preprocess.VEHICLES:
             return self._invalid(k, f"unknown vehicle {v!r}")
         if not isinstance(state, Mapping):
             return self._invalid(k, f"state must be a mapping, got {type(state).__name__}")
-        codes, error = self._state_codes(state, v)
+        codes, error = self._state_codes(state)
         if error:
             return self._invalid(k, error)
-        missing = frozenset(key for key in self.STATE_KEYS if key not in codes)
-        table = self._table(v, missing)
-        strides = table.strides
-        offset = 0
-        for key, code in codes.items():
-            offset += code * strides[key]
+        if len(codes) < len(COMPILED_KEYS):
+            return self.risk_do(state, cand, v)
+        table = self._tables.get(v)
+        if table is None:
+            table = self._tables[v] = self._compile(v)
+        coll, fail, st = table
+        base = (codes["speed_kmh"] * st["speed_kmh"] + codes["distance_m"] * st["distance_m"]
+                + codes["ttc_s"] * st["ttc_s"] + codes["other_motion"] * st["other_motion"])  # fmt: skip
+        front = base + (codes["front_obstacle_m"] * st["path_dist"]
+                        + codes["front_obstacle_closing_mps"] * st["path_closing"]
+                        + codes["front_obstacle_class"] * st["path_class"])  # fmt: skip
+        rear = base + (codes["rear_obstacle_m"] * st["path_dist"]
+                       + codes["rear_obstacle_closing_mps"] * st["path_closing"]
+                       + codes["rear_obstacle_class"] * st["path_class"])  # fmt: skip
         if k <= _SMALL_K:
-            return self._risk_small(cand, offset, table)
+            return self._risk_small(cand, front, rear, table)
         steer = cand[:, 0]
-        throttle = np.abs(cand[:, 1])
-        ok = (np.abs(steer) <= ACTION_LIMIT) & (throttle <= ACTION_LIMIT)  # False for NaN
+        throttle = cand[:, 1]
+        mag = np.abs(throttle)
+        ok = (np.abs(steer) <= ACTION_LIMIT) & (mag <= ACTION_LIMIT)  # False for NaN
+        rev = throttle < -preprocess.FORWARD_THROTTLE
         idx = (
-            offset
-            + np.searchsorted(self._steer_edges, steer, side="right") * strides["steer"]
-            + np.searchsorted(self._throttle_edges, throttle, side="right") * strides["throttle"]
+            np.where(rev, rear + self._reverse_code * st["direction"], front + self._forward_code * st["direction"])
+            + np.searchsorted(self._steer_edges, steer, side="right") * st["steer"]
+            + np.searchsorted(self._throttle_edges, mag, side="right") * st["throttle"]
         )
         idx[~ok] = 0
-        valid = ok & table.valid[idx]
-        collision = np.where(valid, table.collision[idx], 1.0)
-        failure = np.where(valid, table.failure[idx], 1.0)
-        if not valid.all():
-            self._explain_invalid(bool(ok.all()))
-        return RiskResult(collision, failure, valid)
+        collision = np.where(ok, coll[idx], 1.0)
+        failure = np.where(ok, fail[idx], 1.0)
+        if not ok.all():
+            self.last_error = "action outside [-1, 1]^2 or not finite"
+        return RiskResult(collision, failure, ok)
 
-    def _risk_small(self, cand: np.ndarray, offset: int, table: _Table) -> RiskResult:
+    def _risk_small(self, cand: np.ndarray, front: int, rear: int, table) -> RiskResult:
         """Plain-Python indexing for the arbiter's few candidates: numpy's per-call
         overhead (~1 us per ufunc) would dominate at K <= 16."""
-        s_stride = table.strides["steer"]
-        t_stride = table.strides["throttle"]
-        s_edges = self.bins["steer_cat"].edges
-        t_edges = self.bins["throttle_cat"].edges
+        coll_t, fail_t, st = table
+        s_stride, t_stride, d_stride = st["steer"], st["throttle"], st["direction"]
+        s_edges, t_edges = self._steer_edges, self._throttle_edges
+        front += self._forward_code * d_stride
+        rear += self._reverse_code * d_stride
+        limit = -preprocess.FORWARD_THROTTLE
         coll, fail, val = [], [], []
-        all_ok = True
         for steer, throttle in cand.tolist():
-            throttle = abs(throttle)
-            if abs(steer) <= ACTION_LIMIT and throttle <= ACTION_LIMIT:  # False for NaN
-                i = offset + bisect_right(s_edges, steer) * s_stride + bisect_right(t_edges, throttle) * t_stride
-                if table.valid[i]:
-                    coll.append(float(table.collision[i]))
-                    fail.append(float(table.failure[i]))
-                    val.append(True)
-                    continue
+            mag = abs(throttle)
+            if abs(steer) <= ACTION_LIMIT and mag <= ACTION_LIMIT:  # False for NaN
+                i = ((rear if throttle < limit else front) + bisect_right(s_edges, steer) * s_stride
+                     + bisect_right(t_edges, mag) * t_stride)  # fmt: skip
+                coll.append(float(coll_t[i]))
+                fail.append(float(fail_t[i]))
+                val.append(True)
             else:
-                all_ok = False
-            coll.append(1.0)
-            fail.append(1.0)
-            val.append(False)
+                coll.append(1.0)
+                fail.append(1.0)
+                val.append(False)
         if not all(val):
-            self._explain_invalid(all_ok)
+            self.last_error = "action outside [-1, 1]^2 or not finite"
         return RiskResult(np.array(coll), np.array(fail), np.array(val, dtype=bool))
 
-    def _explain_invalid(self, actions_ok: bool) -> None:
-        self.last_error = (
-            "evidence has probability zero under the network"
-            if actions_ok
-            else "action outside [-1, 1]^2 or not finite"
-        )
+    def table_risk(self, table: pd.DataFrame, vehicle: str | None = None) -> np.ndarray:
+        """P(collision=1 | E) for every row of a ``preprocess`` table from its node columns
+        (the evidence of that row as logged; NaN where a node is missing). Same numbers as
+        ``risk`` on the row's raw state."""
+        v = vehicle or self.vehicle
+        if v not in self._tables:
+            self._tables[v] = self._compile(v)
+        coll, _, st = self._tables[v]
+        keys = ["steer", "throttle", "direction", *SIMPLE_KEYS, "path_dist", "path_closing", "path_class"]
+        idx = np.zeros(len(table), dtype=np.int64)
+        ok = np.ones(len(table), dtype=bool)
+        for key, node in zip(keys, self.evidence_nodes(v), strict=True):
+            lookup = {s_: i for i, s_ in enumerate(self._states(node))}
+            codes = table[node].map(lookup).to_numpy(dtype=float)
+            ok &= ~np.isnan(codes)
+            idx += np.nan_to_num(codes).astype(np.int64) * st[key]
+        return np.where(ok, coll[np.where(ok, idx, 0)], np.nan)
 
     def _invalid(self, k: int, reason: str) -> RiskResult:
         self.last_error = reason
@@ -342,37 +463,33 @@ class RiskModel:
     def risk_ve(
         self, state: Mapping[str, object], candidates: np.ndarray, vehicle: str | None = None
     ) -> RiskResult:
-        """Reference: one pgmpy ``VariableElimination`` query per candidate (slow).
-
-        Note: pgmpy prunes d-separated evidence CPDs, so for evidence of probability zero it
-        may return a finite number rather than NaN; ``risk`` checks P(evidence) > 0 itself.
-        """
+        """Reference: observational P(outcome | action, state), one pgmpy
+        ``VariableElimination`` query per candidate (slow)."""
         from pgmpy.inference import VariableElimination
 
-        if self._ve is None:
-            self._ve = VariableElimination(self.network)
-        return self._per_candidate(
-            state, candidates, vehicle, lambda node, ev, action_ev: self._ve.query(
-                [node], evidence={**ev, **action_ev}, show_progress=False
-            )
-        )
+        if "observe" not in self._ve:
+            self._ve["observe"] = VariableElimination(self.network)
+        ve = self._ve["observe"]
+        return self._per_candidate(state, candidates, vehicle, lambda node, ev, action_ev: _dist(
+            ve.query([node], evidence={**ev, **action_ev}, show_progress=False), node, self._states(node)))
 
     def risk_do(
         self, state: Mapping[str, object], candidates: np.ndarray, vehicle: str | None = None
     ) -> RiskResult:
-        """P(collision=1 | do(action), state) via pgmpy ``CausalInference`` (validation).
+        """P(outcome=1 | do(action), state) by ``do_query`` (surgery on the action nodes +
+        variable elimination, exact). Equal to ``risk`` when every compiled key is given;
+        with keys missing it adjusts for the action nodes' parents (the logged policy's
+        dependence on the state), which conditioning would not."""
+        v = vehicle or self.vehicle
+        actions = [f"{v}_steer_cat", f"{v}_throttle_cat", f"{v}_direction"]
+        key = f"do_{v}"
+        if key not in self._ve:
+            from pgmpy.inference import VariableElimination
 
-        Equal to ``risk`` when the action nodes have no parents (the expert graph); differs
-        when structure learning gave them parents that also reach the outcome.
-        """
-        from pgmpy.inference import CausalInference
-
-        ci = CausalInference(self.network)
-        return self._per_candidate(
-            state, candidates, vehicle, lambda node, ev, action_ev: ci.query(
-                [node], do=action_ev, evidence=ev or None, show_progress=False
-            )
-        )
+            self._ve[key] = VariableElimination(mutilated(self.network, actions))
+        ve = self._ve[key]
+        return self._per_candidate(state, candidates, v, lambda node, ev, action_ev: do_query(
+            self.network, node, action_ev, ev, ve=ve))
 
     def _per_candidate(self, state, candidates, vehicle, query) -> RiskResult:
         v = vehicle or self.vehicle
@@ -382,13 +499,12 @@ class RiskModel:
         for i, action in enumerate(cand):
             try:
                 ev = self.evidence(state, (action[0], action[1]), v)
-                action_ev = {n: ev.pop(n) for n in (f"{v}_steer_cat", f"{v}_throttle_cat")}
+                action_ev = {n: ev.pop(n) for n in (f"{v}_steer_cat", f"{v}_throttle_cat", f"{v}_direction")}
                 with warnings.catch_warnings():
-                    # pgmpy turns zero-probability evidence into NaN plus a RuntimeWarning.
                     warnings.simplefilter("error", RuntimeWarning)
                     for j, node in enumerate((f"{v}_collision", f"{v}_failure")):
-                        factor = query(node, ev, action_ev)
-                        p = float(factor.values[list(factor.state_names[node]).index(1)])
+                        dist = query(node, ev, action_ev)
+                        p = float(dist[self._states(node).index(1)])
                         if not math.isfinite(p):
                             raise ValueError("non-finite probability")
                         out[j, i] = p
@@ -400,57 +516,44 @@ class RiskModel:
 
     # ----------------------------------------------------------- persistence
     def save(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
-        """Write one gzip-compressed pickle atomically (temp file + ``os.replace``).
+        """Write the model file atomically (see the module docstring for the format).
 
-        Refuses to replace an existing file unless ``overwrite``. The compiled tables are
-        stored, so a loaded model gives bit-identical risks without recompiling.
+        Refuses to replace an existing file unless ``overwrite``.
         """
         path = Path(path)
         if path.exists() and not overwrite:
             raise FileExistsError(f"{path} exists (pass overwrite=True / force=true to replace it)")
-        payload = {
-            "format": FORMAT_NAME,
-            "version": FORMAT_VERSION,
-            "vehicle": self.vehicle,
-            "network": self.network,
-            "bins": self.bins,
-            "joint": self._joint,
-            "metadata": self.metadata,
-        }
+        header, arrays = _serialise(self.network, self.bins, self.metadata, self.vehicle)
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_write(path) as raw, gzip.GzipFile(fileobj=raw, mode="wb", compresslevel=1) as f:
-            # The CPDs are large but mostly identical prior cells: gzip -1 shrinks them
-            # ~100x in a fraction of a second.
-            pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
+        with atomic_write(path) as raw, zipfile.ZipFile(raw, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+            zf.writestr("header.json", json.dumps(header, sort_keys=True))
+            for name, array in arrays.items():
+                buf = io.BytesIO()
+                np.save(buf, array, allow_pickle=False)
+                zf.writestr(name, buf.getvalue())
         return path
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> RiskModel:
-        """Load a file written by ``save``. Only load files you trust (it is a pickle).
+        """Load a file written by ``save`` (no code execution; every digest checked).
 
-        Raises ``FileNotFoundError`` or ``ValueError`` (not a model file / wrong version).
+        Raises ``FileNotFoundError`` or ``ModelFileError`` (a ``ValueError``) with a one-line
+        message: damaged file, digest mismatch, the old pickle format (with the converter
+        command), wrong version.
         """
         path = Path(path)
+        if not path.is_file():
+            if path.exists():
+                raise ModelFileError(f"{path} is not a file")
+            raise FileNotFoundError(f"no such risk model file: {path}")
+        header, arrays = _read_file(path)
         try:
-            with gzip.open(path, "rb") as f:
-                payload = pickle.load(f)
-        except FileNotFoundError:
-            raise
-        except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError) as exc:
-            raise ValueError(f"{path} is not a readable risk model file ({exc})") from exc
-        if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
-            raise ValueError(f"{path} is not a risk model file")
-        if payload.get("version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{path} has format version {payload.get('version')}, this code reads {FORMAT_VERSION}"
-            )
-        return cls(
-            payload["network"],
-            vehicle=payload["vehicle"],
-            bins=payload["bins"],
-            metadata=payload["metadata"],
-            _joint=payload["joint"],
-        )
+            network = _network_from(header, arrays)
+            bins = {k: Bins(tuple(float(e) for e in b["edges"]), tuple(b["labels"]), b.get("unit", ""))
+                    for k, b in header["bins"].items()}
+            return cls(network, vehicle=header["vehicle"], bins=bins, metadata=header.get("metadata", {}))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelFileError(f"{path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
 
     # --------------------------------------------------------------- summary
     def summary(self) -> dict[str, Any]:
@@ -462,9 +565,180 @@ class RiskModel:
             "cpd_cells_total": int(sum(cpds.values())),
             "cpd_cells": dict(sorted(cpds.items(), key=lambda kv: -kv[1])),
             "families_present": graph.all_families_present(self.network.edges()),
+            "collision_parents": sorted(self.network.get_parents(f"{self.vehicle}_collision")),
             "vehicle": self.vehicle,
             "metadata": self.metadata,
         }
+
+
+def _dist(factor, node: str, states: list) -> np.ndarray:
+    got = list(factor.state_names[node])
+    return np.asarray(factor.values, dtype=float)[[got.index(s) for s in states]]
+
+
+# --------------------------------------------------------------------------- file format
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _array_digest(a: np.ndarray) -> str:
+    return _sha256(f"{a.dtype.str}{a.shape}".encode() + np.ascontiguousarray(a).tobytes())
+
+
+def _header_digest(header: Mapping[str, Any]) -> str:
+    body = {k: v for k, v in header.items() if k != "digest"}
+    return _sha256(json.dumps(body, sort_keys=True).encode())
+
+
+def _json_state(x: Any) -> Any:
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x
+
+
+def _serialise(network, bins, metadata, vehicle) -> tuple[dict, dict[str, np.ndarray]]:
+    arrays: dict[str, np.ndarray] = {}
+    cpds = []
+    for cpd in network.get_cpds():
+        values = np.ascontiguousarray(cpd.get_values(), dtype=np.float64)
+        digest = _array_digest(values)
+        name = f"cpd/{digest[:32]}.npy"
+        arrays[name] = values
+        cpds.append({
+            "variable": cpd.variable,
+            "evidence": list(cpd.variables[1:]),
+            "cardinality": [int(c) for c in cpd.cardinality],
+            "state_names": {k: [_json_state(s) for s in v] for k, v in cpd.state_names.items()},
+            "values": name,
+            "shape": list(values.shape),
+            "sha256": digest,
+        })  # fmt: skip
+    header = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "vehicle": vehicle,
+        "nodes": list(network.nodes()),
+        "edges": [list(e) for e in network.edges()],
+        "cpds": cpds,
+        "bins": {k: {"edges": [float(e) for e in b.edges], "labels": list(b.labels), "unit": b.unit}
+                 for k, b in bins.items()},
+        "metadata": json.loads(json.dumps(metadata, default=_json_default)),
+    }
+    header["digest"] = _header_digest(header)
+    return header, arrays
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, (np.integer, np.floating, np.bool_)):
+        return x.item()
+    if isinstance(x, (tuple, set)):
+        return list(x)
+    return str(x)
+
+
+def _read_file(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except OSError as exc:
+        raise ModelFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if magic[:2] == b"\x1f\x8b":
+        raise ModelFileError(
+            f"{path} is a risk model in the old pickle format, which is not loaded (a pickle can run "
+            f"code); if you trust it, convert it: python -m crrl_mj.causal convert {path} "
+            f"{path.with_suffix(SUFFIX)} --trust"
+        )
+    if magic != b"PK\x03\x04":
+        raise ModelFileError(f"{path} is not a risk model file (expected a {SUFFIX} archive)")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            header = json.loads(zf.read("header.json"))
+            if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
+                raise ModelFileError(f"{path} is not a risk model file")
+            if header.get("version") != FORMAT_VERSION:
+                raise ModelFileError(f"{path} has format version {header.get('version')}, this code reads "
+                                     f"{FORMAT_VERSION}; refit it with python -m crrl_mj.causal fit")
+            if header.get("digest") != _header_digest(header):
+                raise ModelFileError(f"{path} is damaged: header digest mismatch")
+            arrays = {}
+            for c in header["cpds"]:
+                name = c["values"]
+                if name in arrays:
+                    continue
+                a = np.load(io.BytesIO(zf.read(name)), allow_pickle=False)
+                if _array_digest(a) != c["sha256"]:
+                    raise ModelFileError(f"{path} is damaged: digest mismatch in {name}")
+                arrays[name] = a
+    except ModelFileError:
+        raise
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, KeyError, EOFError, OSError, ValueError, TypeError,
+            UnicodeDecodeError, json.JSONDecodeError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ModelFileError(f"{path} is damaged or not a risk model file ({msg})") from None
+    except Exception as exc:  # zlib.error and other decoder failures
+        raise ModelFileError(f"{path} is damaged ({type(exc).__name__}: {exc})") from None
+    return header, arrays
+
+
+def _network_from(header: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> DiscreteBayesianNetwork:
+    network = DiscreteBayesianNetwork()
+    network.add_nodes_from(header["nodes"])
+    network.add_edges_from(tuple(e) for e in header["edges"])
+    cpds = []
+    for c in header["cpds"]:
+        values = arrays[c["values"]]
+        if list(values.shape) != list(c["shape"]) or not np.isfinite(values).all():
+            raise ValueError(f"CPD of {c['variable']} has bad values")
+        card = c["cardinality"]
+        cpds.append(TabularCPD(
+            c["variable"], card[0], values, evidence=c["evidence"] or None,
+            evidence_card=card[1:] or None, state_names={k: list(v) for k, v in c["state_names"].items()},
+        ))  # fmt: skip
+    network.add_cpds(*cpds)
+    network.check_model()
+    return network
+
+
+def convert_pickle(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, trust: bool,
+                   overwrite: bool = False) -> Path:
+    """Convert a model file of the old gzip-pickle format into the current format.
+
+    Reading a pickle can run arbitrary code: only for files you trust (``trust=True`` is
+    required). The network, bins and metadata are carried over; a network fitted by an older
+    crrl_mj without the obstacle/direction nodes converts, but ``RiskModel.load`` then says
+    it needs refitting.
+    """
+    if not trust:
+        raise ValueError("converting a pickle runs the code it contains: pass trust=True (--trust) "
+                         "only for a file you trust")
+    import pickle
+
+    src, dst = Path(src), Path(dst)
+    if src.resolve() == dst.resolve():
+        raise ValueError(f"output {dst} is the input file")
+    if dst.exists() and not overwrite:
+        raise FileExistsError(f"{dst} exists (pass --force to replace it)")
+    try:
+        with gzip.open(src, "rb") as f:
+            payload = pickle.load(f)  # noqa: S301 - explicit, trusted conversion only
+    except FileNotFoundError:
+        raise
+    except Exception as exc:
+        raise ValueError(f"{src} is not an old-format risk model ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
+        raise ValueError(f"{src} is not an old-format risk model")
+    header, arrays = _serialise(payload["network"], payload.get("bins") or _default_bins(),
+                                payload.get("metadata") or {}, payload.get("vehicle", "v2"))
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(dst) as raw, zipfile.ZipFile(raw, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        zf.writestr("header.json", json.dumps(header, sort_keys=True))
+        for name, array in arrays.items():
+            buf = io.BytesIO()
+            np.save(buf, array, allow_pickle=False)
+            zf.writestr(name, buf.getvalue())
+    return dst
 
 
 def fit_risk_model(
@@ -474,28 +748,35 @@ def fit_risk_model(
     time_budget_s: float = 60.0,
     max_iter: int = 200,
     equivalent_sample_size: float = 10.0,
-    prior: str = "BDeu",
+    prior: str = graph.DEFAULT_PRIOR,
     vehicle: str = "v2",
+    logistic: bool = True,
 ) -> RiskModel:
     """Fit a ``RiskModel`` from a ``preprocess.table_from_telemetry`` table.
 
-    Expert DAG -> (optional) BIC refinement bounded by ``time_budget_s`` / ``max_iter`` ->
-    smoothed CPDs (``prior``, see ``graph.PRIORS``) -> compiled risk tables.
+    Expert DAG -> (optional) BIC refinement of the non-outcome nodes bounded by
+    ``time_budget_s`` / ``max_iter`` (outcome and path nodes keep their expert parents:
+    the constrained structure) -> CPDs (logistic outcomes, ``prior``-smoothed tables
+    elsewhere) -> compiled risk tables.
     """
     t0 = time.monotonic()
     data = preprocess.node_frame(table)
     if refine:
         dag, report = graph.refine_structure(
-            data, time_budget_s=time_budget_s, max_iter=max_iter,
-            exclude=[f"{v}_failure" for v in preprocess.VEHICLES],
+            data, time_budget_s=time_budget_s, max_iter=max_iter, exclude=graph.fixed_parent_nodes(),
         )  # fmt: skip
     else:
         dag, report = graph.expert_dag(), graph.RefineReport(rows=len(data))
     t1 = time.monotonic()
-    network = graph.fit_cpds(
-        dag, data, equivalent_sample_size=equivalent_sample_size, prior=prior
-    )
+    fit_info: dict[str, Any] = {}
+    network = graph.fit_cpds(dag, data, equivalent_sample_size=equivalent_sample_size, prior=prior,
+                             logistic=logistic, fit_info=fit_info)
     t2 = time.monotonic()
+    counts = {}
+    for v in preprocess.VEHICLES:
+        for o in ("collision_now", "off_road_now", "collision", "failure"):
+            col = table.get(f"{v}_{o}")
+            counts[f"{v}_{o}"] = int(pd.to_numeric(col, errors="coerce").fillna(0).sum()) if col is not None else 0
     metadata = {
         "rows": len(data),
         "episodes": int(table["episode"].nunique()) if "episode" in table else None,
@@ -507,6 +788,10 @@ def fit_risk_model(
         "cpd_seconds": round(t2 - t1, 3),
         "equivalent_sample_size": equivalent_sample_size,
         "prior": prior,
+        "outcome_cpds": "logistic" if logistic else "tabular",
+        "logistic_fit": fit_info,
+        "outcome_horizon_steps": preprocess.OUTCOME_HORIZON_STEPS,
+        "outcome_counts": counts,
         "created_unix": time.time(),
     }
     model = RiskModel(network, vehicle=vehicle, metadata=metadata)

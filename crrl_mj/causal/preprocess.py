@@ -102,6 +102,34 @@ RELATIVE_VELOCITY_BINS = Bins(
 HEADING_DIFF_BINS = Bins(
     (np.radians(30.0), np.radians(150.0)), ("aligned", "crossing", "opposite"), "rad"
 )
+#: Gap from the bumper to the nearest obstacle in a direction of travel, m
+#: (``crrl_mj.envs.obstacles``; 20 m = nothing seen). < 0.5 m is contact range, 2 m is what a
+#: car covers in 1 s at 7 km/h, 5 m one car length, beyond 12 m nothing is reachable within
+#: the 1 s outcome horizon at recovery speeds.
+OBSTACLE_M_BINS = Bins((0.5, 2.0, 5.0, 12.0), ("contact", "close", "near", "far", "clear"), "m")
+#: Closing speed on that obstacle, m/s (positive = the gap shrinks).
+OBSTACLE_CLOSING_BINS = Bins((0.3, 3.0), ("opening", "closing", "closing_fast"), "m/s")
+#: Obstacle classes (``crrl_mj.envs.obstacles.OBSTACLE_CLASSES``).
+OBSTACLE_CLASSES = ("none", "vehicle", "pedestrian", "static", "wall")
+#: Direction of the commanded motion: throttle below -FORWARD_THROTTLE (or the reverse
+#: gear) is reverse; everything else, including no throttle, counts as forward.
+DIRECTIONS = ("forward", "reverse")
+#: How the other car moves, seen from this one: "stopped" below 1 km/h, else by the angle
+#: between its velocity and the line from it to this car: "toward" (< 60 deg), "away"
+#: (> 120 deg) or "crossing".
+OTHER_MOTIONS = ("stopped", "toward", "crossing", "away")
+OTHER_STOPPED_MPS = features.OTHER_STOPPED_MPS
+#: Outcome horizon: ``{v}_collision`` / ``{v}_off_road`` / ``{v}_failure`` mean "within the
+#: next H control steps" (t+1 .. t+H, 20 steps = 1 s, cut at a respawn), the question the
+#: arbiter asks of a candidate it holds for several steps. The same-step flags stay in
+#: ``{v}_collision_now`` / ``{v}_off_road_now`` (raw columns, not nodes).
+OUTCOME_HORIZON_STEPS = 20
+#: Raw obstacle columns of the telemetry and the value assumed when a log lacks them.
+OBSTACLE_DEFAULTS: dict[str, object] = {
+    "front_obstacle_m": 20.0, "front_obstacle_closing_mps": 0.0, "front_obstacle_class": "none",
+    "rear_obstacle_m": 20.0, "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "none",
+}  # fmt: skip
+
 #: is_turn / is_brake / is_forward indicator thresholds.
 TURN_STEER_ABS = 0.05
 BRAKE_ON = 0.1
@@ -122,6 +150,19 @@ VEHICLE_BINS: dict[str, Bins] = {
     "steer_next": STEER_BINS,
     "throttle_prev": THROTTLE_BINS,
     "steer_prev": STEER_BINS,
+}
+VEHICLE_BINS.update({
+    "front_dist_cat": OBSTACLE_M_BINS, "rear_dist_cat": OBSTACLE_M_BINS, "path_dist_cat": OBSTACLE_M_BINS,
+    "front_closing_cat": OBSTACLE_CLOSING_BINS, "rear_closing_cat": OBSTACLE_CLOSING_BINS,
+    "path_closing_cat": OBSTACLE_CLOSING_BINS,
+})  # fmt: skip
+#: Per-vehicle categorical nodes that are not binned numbers.
+VEHICLE_CATEGORICAL: dict[str, tuple[str, ...]] = {
+    "direction": DIRECTIONS,
+    "front_class": OBSTACLE_CLASSES,
+    "rear_class": OBSTACLE_CLASSES,
+    "path_class": OBSTACLE_CLASSES,
+    "other_motion": OTHER_MOTIONS,
 }
 VEHICLE_BINARY = ("collision", "off_road", "respawned", "recovering", "failure")
 #: Bins of the shared (inter-vehicle) nodes.
@@ -154,6 +195,8 @@ def node_states() -> dict[str, list]:
     for v in VEHICLES:
         for suffix, bins in VEHICLE_BINS.items():
             states[f"{v}_{suffix}"] = list(bins.labels)
+        for suffix, labels in VEHICLE_CATEGORICAL.items():
+            states[f"{v}_{suffix}"] = list(labels)
         for suffix in VEHICLE_BINARY:
             states[f"{v}_{suffix}"] = list(BINARY_STATES)
     for name, bins in SHARED_BINS.items():
@@ -194,6 +237,58 @@ def state_value_proxy(reward: np.ndarray, episode: np.ndarray, gamma: float = VA
     return out
 
 
+def future_any(flags: np.ndarray, episode: np.ndarray, respawned_flag: np.ndarray,
+               horizon: int = OUTCOME_HORIZON_STEPS) -> np.ndarray:
+    """1 where ``flags`` is set in any of the next ``horizon`` rows of the same life.
+
+    Rows are one vehicle's steps sorted by (episode, step). A life ends at the row before a
+    ``respawned_flag`` row (the first step after a reset) or at the episode's end; NaN
+    flags count as 0. Returns int64.
+    """
+    f = np.nan_to_num(np.asarray(flags, dtype=float)) > 0
+    n = len(f)
+    out = np.zeros(n, dtype=np.int64)
+    # index of the last row of each row's life
+    life_end = np.empty(n, dtype=np.int64)
+    end = n - 1
+    for i in range(n - 1, -1, -1):
+        if i < n - 1 and (episode[i + 1] != episode[i] or respawned_flag[i + 1]):
+            end = i
+        life_end[i] = end
+    csum = np.concatenate([[0], np.cumsum(f)])
+    lo = np.minimum(np.arange(n) + 1, life_end + 1)
+    hi = np.minimum(np.arange(n) + 1 + horizon, life_end + 1)
+    out[:] = (csum[hi] - csum[lo]) > 0
+    return out
+
+
+def other_motion_label(dp: np.ndarray, v_other: np.ndarray) -> np.ndarray:
+    """``OTHER_MOTIONS`` label of the other car; ``dp`` = other minus this car, (..., 2)."""
+    dp = np.asarray(dp, dtype=float)
+    v = np.asarray(v_other, dtype=float)
+    speed = np.linalg.norm(v, axis=-1)
+    dist = np.linalg.norm(dp, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.sum(-dp * v, axis=-1) / (speed * dist)  # velocity towards this car
+    out = np.full(speed.shape, "crossing", dtype=object)
+    out[cos > 0.5] = "toward"
+    out[cos < -0.5] = "away"
+    out[speed < OTHER_STOPPED_MPS] = "stopped"
+    out[~np.isfinite(speed) | ~np.isfinite(dist)] = None
+    return out
+
+
+def direction_label(throttle: np.ndarray, reverse: np.ndarray | None = None) -> np.ndarray:
+    """"reverse" where throttle < -FORWARD_THROTTLE (or the reverse flag), else "forward"."""
+    t = np.asarray(throttle, dtype=float)
+    rev = t < -FORWARD_THROTTLE
+    if reverse is not None:
+        rev = rev | (np.asarray(reverse, dtype=bool) & (t < 0))
+    out = np.where(rev, "reverse", "forward").astype(object)
+    out[np.isnan(t)] = None
+    return out
+
+
 def vehicle_stream(df: pd.DataFrame, vehicle: str) -> pd.DataFrame:
     """Per-vehicle derived columns (unprefixed), sorted by (episode, step)."""
     d = df[df["vehicle"] == vehicle].copy()
@@ -221,13 +316,18 @@ def vehicle_stream(df: pd.DataFrame, vehicle: str) -> pd.DataFrame:
     out["is_turn"] = (np.abs(steer) > TURN_STEER_ABS).astype(np.int64)
     out["is_brake"] = (d["brake"].fillna(0.0).to_numpy() > BRAKE_ON).astype(np.int64)
 
-    collision = _binary(d["collision"])
-    off_road = _binary(d["off_road"])
+    collision_now = _binary(d["collision"])
+    off_road_now = _binary(d["off_road"])
+    respawned_flag = _binary(d["respawned"])
+    out["collision_now"] = collision_now
+    out["off_road_now"] = off_road_now
+    ep_arr = ep.to_numpy()
+    collision = future_any(collision_now, ep_arr, respawned_flag)
+    off_road = future_any(off_road_now, ep_arr, respawned_flag)
     out["collision"] = collision
     out["off_road"] = off_road
     out["failure"] = collision | off_road
     out["recovering"] = _binary(d["recovering"])
-    respawned_flag = _binary(d["respawned"])
     # The telemetry flags the *first step after* a reset; the node means "this step ends in
     # a reset", so collision -> respawned points forward in time.
     nxt = pd.Series(respawned_flag).shift(-1).fillna(0).astype(np.int64).to_numpy()
@@ -249,6 +349,27 @@ def vehicle_stream(df: pd.DataFrame, vehicle: str) -> pd.DataFrame:
         out["state_value_raw"] = pd.to_numeric(d["value"], errors="coerce").astype(float)
     else:
         out["state_value_raw"] = state_value_proxy(out["reward"].to_numpy(), ep.to_numpy())
+
+    # Obstacles ahead / behind (crrl_mj.envs.obstacles) and the one in the commanded path.
+    for col, default in OBSTACLE_DEFAULTS.items():
+        if col not in d.columns:
+            d[col] = default
+    direction = direction_label(throttle, reverse)
+    out["direction"] = direction
+    forward = direction == "forward"
+    for side in ("front", "rear"):
+        dist = pd.to_numeric(d[f"{side}_obstacle_m"], errors="coerce").astype(float).to_numpy()
+        closing = pd.to_numeric(d[f"{side}_obstacle_closing_mps"], errors="coerce").astype(float).to_numpy()
+        cls = d[f"{side}_obstacle_class"].to_numpy(dtype=object)
+        cls = np.where(pd.Series(cls).isin(OBSTACLE_CLASSES).to_numpy(), cls, None)
+        out[f"{side}_obstacle_m"] = dist
+        out[f"{side}_obstacle_closing_mps"] = closing
+        out[f"{side}_dist_cat"] = OBSTACLE_M_BINS.discretise(dist)
+        out[f"{side}_closing_cat"] = OBSTACLE_CLOSING_BINS.discretise(closing)
+        out[f"{side}_class"] = cls
+    for kind in ("dist_cat", "closing_cat", "class"):
+        out[f"path_{kind}"] = np.where(forward, out[f"front_{kind}"], out[f"rear_{kind}"])
+        out.loc[pd.isna(direction), f"path_{kind}"] = None
 
     out["throttle_cat"] = THROTTLE_BINS.discretise(np.abs(throttle))
     out["steer_cat"] = STEER_BINS.discretise(steer)
@@ -320,6 +441,18 @@ def table_from_telemetry(df: pd.DataFrame, *, kalman: bool = True) -> pd.DataFra
     wide["relative_velocity_cat"] = RELATIVE_VELOCITY_BINS.discretise(closing)
     wide["heading_diff_cat"] = HEADING_DIFF_BINS.discretise(wide["heading_diff_rad"].to_numpy())
     wide["is_approaching"] = pd.Series(approaching).map({0.0: 0, 1.0: 1}).astype(object)
+    # The other car's motion seen from each car (velocities where logged, else positions'
+    # finite differences).
+    for v, o, sign in (("v1", "v2", 1.0), ("v2", "v1", -1.0)):
+        if f"{o}_velocity_x" in wide.columns:
+            vo = wide[[f"{o}_velocity_x", f"{o}_velocity_y"]].to_numpy(dtype=float)
+        else:
+            vo = np.stack([
+                wide.groupby("episode")[f"{o}_position_{a}"].diff().to_numpy(dtype=float) / features.DT_S
+                for a in ("x", "y")
+            ], -1)  # fmt: skip
+        dp = sign * np.stack([dx, dy], -1)  # other minus this car
+        wide[f"{v}_other_motion"] = other_motion_label(dp, vo)
 
     # Binary node columns as objects of Python ints (NaN where the car is missing), so
     # they match the declared states [0, 1] exactly.

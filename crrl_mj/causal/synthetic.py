@@ -61,6 +61,24 @@ def synthetic_telemetry(
         y = y + u * np.sin(yaw) * DT_S
         dist = np.hypot(x[:, 1] - x[:, 0], y[:, 1] - y[:, 0])
         speed_kmh = np.abs(u) * 3.6
+        # the other car as the obstacle ahead / behind (within a +-30 deg cone)
+        obstacles = {}
+        for c in range(2):
+            o = 1 - c
+            ddx, ddy = x[:, o] - x[:, c], y[:, o] - y[:, c]
+            fwd = np.cos(yaw[:, c]) * ddx + np.sin(yaw[:, c]) * ddy
+            bearing = np.abs(np.arctan2(-np.sin(yaw[:, c]) * ddx + np.cos(yaw[:, c]) * ddy, fwd))
+            gap = np.maximum(dist - 4.5, 0.0)
+            rel_v = (u[:, c] * np.cos(yaw[:, c]) - u[:, o] * np.cos(yaw[:, o])) * np.sign(ddx + 1e-9)
+            ahead, behind = bearing < np.radians(30), bearing > np.radians(150)
+            obstacles[c] = {
+                "front_obstacle_m": np.where(ahead & (gap < 20), gap, 20.0),
+                "front_obstacle_closing_mps": np.where(ahead & (gap < 20), rel_v, 0.0),
+                "front_obstacle_class": np.where(ahead & (gap < 20), "vehicle", "none"),
+                "rear_obstacle_m": np.where(behind & (gap < 20), gap, 20.0),
+                "rear_obstacle_closing_mps": np.where(behind & (gap < 20), -rel_v, 0.0),
+                "rear_obstacle_class": np.where(behind & (gap < 20), "vehicle", "none"),
+            }
         p_col = collision_probability(dist[:, None], steer)
         collision = rng.random((E, 2)) < p_col
         off_road = rng.random((E, 2)) < 0.002 + 0.03 * ((np.abs(steer) > 0.2) & (speed_kmh > 5))
@@ -91,6 +109,7 @@ def synthetic_telemetry(
                     "reward": reward[:, c],
                     "respawned": np.full(E, t == 0),
                     "recovering": recovering[:, c],
+                    **obstacles[c],
                 }
             )
     df = pd.concat([pd.DataFrame(r) for r in rows], ignore_index=True)

@@ -101,3 +101,272 @@ def interventional_table(
                 }
             )
     return pd.DataFrame(rows)
+
+
+# --------------------------------------------------------------------------- calibration
+#: Very-slow recovery pool (``crrl_mj.train.recovery.RecoveryConfig.very_slow_pool``).
+VERY_SLOW_POOL = np.array([[0.0, -0.3], [-0.3, -0.3], [0.3, -0.3], [0.0, 0.4], [-0.4, 0.35], [0.4, 0.35]])
+#: Held-out "recovery states": below this speed the arbiter uses the very-slow pool.
+RECOVERY_SPEED_KMH = 1.0
+#: Rows this close to an episode start are the car waiting at its spawn, not a recovery.
+SKIP_START_STEPS = 20
+#: How many candidates the arbiter scores per decision (``RecoveryConfig.candidates_per_query``).
+CANDIDATES_PER_QUERY = 3
+
+
+def brier_skill(p: np.ndarray, y: np.ndarray, base_rate: float) -> float:
+    """1 - Brier(p) / Brier(base rate): > 0 beats always predicting the base rate."""
+    p, y = np.asarray(p, float), np.asarray(y, float)
+    ref = np.mean((base_rate - y) ** 2)
+    return float(1.0 - np.mean((p - y) ** 2) / ref) if ref > 0 else float("nan")
+
+
+def auc(p: np.ndarray, y: np.ndarray) -> float:
+    """Area under the ROC curve (Mann-Whitney, ties counted half)."""
+    from scipy.stats import rankdata
+
+    p, y = np.asarray(p, float), np.asarray(y, bool)
+    n1, n0 = int(y.sum()), int((~y).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    ranks = rankdata(p)
+    return float((ranks[y].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def runtime_state(row: Mapping[str, object] | pd.Series, vehicle: str = "v2") -> dict[str, object]:
+    """The arbiter's raw state (``RiskModel.STATE_KEYS``) rebuilt from one table row."""
+    s: dict[str, object] = {
+        "speed_kmh": float(row[f"{vehicle}_speed_kmh"]),
+        "distance_m": float(row["distance_m"]),
+        "ttc_s": float(row["ttc_s"]),
+        "other_motion": row[f"{vehicle}_other_motion"],
+    }
+    for side in ("front", "rear"):
+        s[f"{side}_obstacle_m"] = float(row[f"{vehicle}_{side}_obstacle_m"])
+        s[f"{side}_obstacle_closing_mps"] = float(row[f"{vehicle}_{side}_obstacle_closing_mps"])
+        s[f"{side}_obstacle_class"] = row[f"{vehicle}_{side}_class"]
+    return s
+
+
+def _state_columns(vehicle: str) -> list[str]:
+    return [f"{vehicle}_speed_kmh", "distance_m", "ttc_s", f"{vehicle}_other_motion",
+            *(f"{vehicle}_{side}_{c}" for side in ("front", "rear")
+              for c in ("obstacle_m", "obstacle_closing_mps", "class"))]  # fmt: skip
+
+
+def recovery_states(table: pd.DataFrame, vehicle: str = "v2") -> pd.DataFrame:
+    """Rows where the arbiter would use the very-slow pool: the car below
+    ``RECOVERY_SPEED_KMH``, not at an episode's start, every state column present."""
+    cols = _state_columns(vehicle)
+    rows = table[(table[f"{vehicle}_speed_kmh"] < RECOVERY_SPEED_KMH) & (table["step"] >= SKIP_START_STEPS)]
+    rows = rows.dropna(subset=cols)
+    return rows[np.isfinite(rows["distance_m"].to_numpy(float))]
+
+
+def action_sensitivity(model: RiskModel, states: pd.DataFrame, vehicle: str = "v2",
+                       pool: np.ndarray = VERY_SLOW_POOL) -> dict[str, object]:
+    """Risk spread over the pool, reverse vs forward, and exact ties among the arbiter's
+    decisions (it scores ``CANDIDATES_PER_QUERY`` consecutive pool entries per decision and
+    picks the lowest risk) on the given states."""
+    spreads, differ, ties, decisions = [], 0, 0, 0
+    reverse = pool[:, 1] < 0
+    for _, row in states.iterrows():
+        r = model.risk(runtime_state(row, vehicle), pool).collision
+        spreads.append(float(r.max() - r.min()))
+        if reverse.any() and (~reverse).any():
+            differ += abs(float(r[reverse].min()) - float(r[~reverse].min())) > 1e-9
+        for start in range(0, len(pool), CANDIDATES_PER_QUERY):
+            sub = r[start:start + CANDIDATES_PER_QUERY]
+            decisions += 1
+            ties += int(np.sum(sub == sub.min()) > 1)
+    n = len(spreads)
+    return {
+        "states": n,
+        "median_spread": float(np.median(spreads)) if n else float("nan"),
+        "mean_spread": float(np.mean(spreads)) if n else float("nan"),
+        "reverse_forward_differ": differ / n if n else float("nan"),
+        "decisions": decisions,
+        "tie_fraction": ties / decisions if decisions else float("nan"),
+    }
+
+
+def cross_validate(table: pd.DataFrame, *, folds: int = 5, vehicle: str = "v2", refine: bool = False,
+                   prior: str = "marginal", seed: int = 0, fit_kwargs: Mapping[str, object] | None = None
+                   ) -> dict[str, object]:
+    """Leave-episodes-out evaluation: episodes split into ``folds`` groups; each group is
+    predicted by a model fitted on the others. Returns pooled held-out predictions
+    (``p``, ``y``), Brier skill over the training folds' base rate, AUC, per-fold figures and
+    ``action_sensitivity`` on the held-out recovery states."""
+    from crrl_mj.causal.model import fit_risk_model
+
+    episodes = np.array(sorted(pd.unique(table["episode"])))
+    rng = np.random.default_rng(seed)
+    rng.shuffle(episodes)
+    groups = np.array_split(episodes, folds)
+    target = f"{vehicle}_collision"
+    ps, ys, bases, per_fold, held_states = [], [], [], [], []
+    sens_rows = []
+    for k, held in enumerate(groups):
+        test_mask = table["episode"].isin(held).to_numpy()
+        train, test = table[~test_mask], table[test_mask]
+        model = fit_risk_model(train, refine=refine, prior=prior, vehicle=vehicle, **dict(fit_kwargs or {}))
+        y_train = pd.to_numeric(train[target], errors="coerce")
+        base = float(y_train.mean())
+        p = model.table_risk(test, vehicle)
+        y = pd.to_numeric(test[target], errors="coerce").to_numpy(float)
+        ok = np.isfinite(p) & np.isfinite(y)
+        ps.append(p[ok])
+        ys.append(y[ok])
+        bases.append(np.full(int(ok.sum()), base))
+        per_fold.append({"fold": k, "episodes": len(held), "rows": int(ok.sum()), "positives": int(y[ok].sum()),
+                         "brier_skill": brier_skill(p[ok], y[ok], base), "auc": auc(p[ok], y[ok])})
+        rec = recovery_states(test, vehicle)
+        held_states.append(len(rec))
+        if len(rec):
+            s = action_sensitivity(model, rec, vehicle)
+            sens_rows.append(s)
+    p, y, base = np.concatenate(ps), np.concatenate(ys), np.concatenate(bases)
+    ref = np.mean((base - y) ** 2)
+    skill = float(1.0 - np.mean((p - y) ** 2) / ref) if ref > 0 else float("nan")
+    n_states = sum(s["states"] for s in sens_rows)
+
+    def pooled(key: str) -> float:
+        w = [s["states"] for s in sens_rows]
+        return float(np.average([s[key] for s in sens_rows], weights=w)) if n_states else float("nan")
+
+    decisions = sum(s["decisions"] for s in sens_rows)
+    return {
+        "vehicle": vehicle, "folds": folds, "episodes": len(episodes), "rows": len(y),
+        "positives": int(y.sum()), "base_rate": float(y.mean()), "brier_skill": skill, "auc": auc(p, y),
+        "per_fold": per_fold, "p": p, "y": y,
+        "recovery_states": n_states,
+        # medians cannot be pooled from folds: recompute from the pooled spreads' folds
+        "median_spread": float(np.median([s["median_spread"] for s in sens_rows])) if sens_rows else float("nan"),
+        "reverse_forward_differ": pooled("reverse_forward_differ"),
+        "tie_fraction": (sum(s["tie_fraction"] * s["decisions"] for s in sens_rows) / decisions
+                         if decisions else float("nan")),
+        "decisions": decisions,
+    }  # fmt: skip
+
+
+def reliability_table(p: np.ndarray, y: np.ndarray, bins: int = 10) -> pd.DataFrame:
+    """Equal-count bins of predicted risk: mean prediction vs observed frequency."""
+    order = np.argsort(p, kind="stable")
+    rows = []
+    for chunk in np.array_split(order, bins):
+        if len(chunk):
+            rows.append({"n": len(chunk), "mean_predicted": float(p[chunk].mean()),
+                         "observed": float(y[chunk].mean())})
+    return pd.DataFrame(rows)
+
+
+def reliability_plot(report: Mapping[str, object], path) -> None:
+    """Reliability diagram of the held-out predictions (matplotlib Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rel = reliability_table(np.asarray(report["p"]), np.asarray(report["y"]))
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.plot([0, 1], [0, 1], "--", color="#888888", label="perfect calibration")
+    ax.plot(rel["mean_predicted"], rel["observed"], "o-", label="held-out episodes")
+    ax.set_xlabel(f"predicted P({report['vehicle']} collision within 1 s)")
+    ax.set_ylabel("observed frequency")
+    ax.set_title(f"Brier skill {report['brier_skill']:.3f}, AUC {report['auc']:.3f}")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def format_report(report: Mapping[str, object]) -> str:
+    lines = [
+        f"leave-episodes-out calibration of P({report['vehicle']}_collision within 1 s | do(action), state): "
+        f"{report['folds']} folds over {report['episodes']} episodes, {report['rows']} held-out rows, "
+        f"{report['positives']} positive (base rate {report['base_rate']:.4f})",
+        f"  Brier skill {report['brier_skill']:.3f} (criterion >= 0.2), AUC {report['auc']:.3f} (criterion >= 0.8)",
+    ]
+    for f in report["per_fold"]:  # type: ignore[union-attr]
+        lines.append(f"    fold {f['fold']}: {f['rows']} rows, {f['positives']} positive, "
+                     f"Brier skill {f['brier_skill']:.3f}, AUC {f['auc']:.3f}")
+    rel = reliability_table(np.asarray(report["p"]), np.asarray(report["y"]))
+    lines.append("  reliability (equal-count bins): " + ", ".join(
+        f"{r.mean_predicted:.3f}->{r.observed:.3f}" for r in rel.itertuples()))
+    lines += [
+        f"action sensitivity on {report['recovery_states']} held-out recovery states (speed < "
+        f"{RECOVERY_SPEED_KMH} km/h, very-slow pool):",
+        f"  median risk spread {report['median_spread']:.3f} (criterion >= 0.05), reverse and forward differ in "
+        f"{100 * report['reverse_forward_differ']:.1f} % (criterion >= 50 %), exact ties in "
+        f"{100 * report['tie_fraction']:.1f} % of {report['decisions']} arbiter decisions (criterion <= 20 %)",
+    ]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------ interventional check
+#: Spearman's rho the model must reach against the simulator (and the shuffled control miss).
+SPEARMAN_CRITERION = 0.6
+MIN_CELLS = 20
+
+
+def interventional_check(rows: pd.DataFrame) -> dict[str, object]:
+    """Spearman's rho between the model's and the simulator's collision rates over the
+    (state, action) cells of ``python -m crrl_mj.envs.intervention``, for the model
+    (``p_model``) and the shuffled control (``p_shuffled``)."""
+    from scipy.stats import spearmanr
+
+    need = {"p_model", "p_shuffled", "measured_rate", "rollouts"}
+    missing = need - set(rows.columns)
+    if missing:
+        raise KeyError(f"columns {sorted(missing)} missing")
+    cells = len(rows)
+
+    def rho(col: str) -> float:
+        if cells < 3 or rows[col].nunique() < 2 or rows["measured_rate"].nunique() < 2:
+            return float("nan")
+        return float(spearmanr(rows[col], rows["measured_rate"]).statistic)
+
+    r_model, r_shuffled = rho("p_model"), rho("p_shuffled")
+    enough = cells >= MIN_CELLS and int(rows["rollouts"].min()) >= 30
+    return {
+        "rows": rows, "cells": cells, "min_rollouts": int(rows["rollouts"].min()) if cells else 0,
+        "spearman_model": r_model, "spearman_shuffled": r_shuffled,
+        "model_passes": bool(enough and r_model >= SPEARMAN_CRITERION),
+        "shuffled_passes": bool(enough and r_shuffled >= SPEARMAN_CRITERION),
+    }  # fmt: skip
+
+
+def format_interventions(check: Mapping[str, object]) -> str:
+    rows: pd.DataFrame = check["rows"]  # type: ignore[assignment]
+    cols = [c for c in ("scenario", "state_id", "steer", "throttle", "p_model", "p_shuffled", "rollouts",
+                        "collisions", "measured_rate", "ci_low", "ci_high") if c in rows.columns]
+    return "\n".join([
+        "interventional table (model vs forced rollouts from restored simulator states):",
+        rows[cols].to_string(index=False, float_format=lambda x: f"{x:.3f}"),
+        f"  {check['cells']} cells, >= {check['min_rollouts']} rollouts each; Spearman model vs simulator "
+        f"{check['spearman_model']:.3f} ({'PASS' if check['model_passes'] else 'FAIL'}, criterion >= "
+        f"{SPEARMAN_CRITERION} over >= {MIN_CELLS} cells); shuffled control {check['spearman_shuffled']:.3f} "
+        f"({'passes: the check cannot tell' if check['shuffled_passes'] else 'fails, as it must'})",
+    ])  # fmt: skip
+
+
+def shuffled_model(model: RiskModel, seed: int = 0) -> RiskModel:
+    """Control: the same network with the columns of every outcome CPD (collision, off-road)
+    randomly permuted across parent configurations (the same marginal numbers attached to
+    the wrong states)."""
+    from pgmpy.factors.discrete import TabularCPD
+    from pgmpy.models import DiscreteBayesianNetwork
+
+    rng = np.random.default_rng(seed)
+    net = DiscreteBayesianNetwork()
+    net.add_nodes_from(model.network.nodes())
+    net.add_edges_from(model.network.edges())
+    cpds = []
+    for cpd in model.network.get_cpds():
+        if cpd.variable[3:] in ("collision", "off_road") and len(cpd.variables) > 1:
+            values = cpd.get_values()[:, rng.permutation(cpd.get_values().shape[1])]
+            cpd = TabularCPD(cpd.variable, int(cpd.variable_card), values, evidence=list(cpd.variables[1:]),
+                             evidence_card=list(cpd.cardinality[1:]), state_names=cpd.state_names)
+        cpds.append(cpd)
+    net.add_cpds(*cpds)
+    return RiskModel(net, vehicle=model.vehicle, bins=model.bins, metadata={"shuffled_control_of": model.metadata})

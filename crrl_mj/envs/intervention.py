@@ -1,16 +1,28 @@
-"""Interventional validation in the simulator: force an action from a matched state.
+"""Interventional validation in the simulator: force each candidate from restored states.
 
-``python -m crrl_mj.envs.intervention model=model.pkl logs=run/rollout.mcap [states=8 rollouts=10
-out=interventions.csv]`` draws states from the logs, rebuilds each one on the ``straight`` road
-(V2 at the state's speed; V1 placed at the logged distance, relative position and heading
-difference), forces each candidate action on V2 for ``horizon`` steps (V1 keeps its heading at
-the same speed) and compares the measured collision rate with the model's
-P(collision | do(action), state). The causal package stays simulator-free: this module is the
-``simulate`` callback of ``crrl_mj.causal.validation.interventional_table``.
+``python -m crrl_mj.envs.intervention model=model.npz [tasks=straight,roundabout,tjunction
+states=3 rollouts=30 horizon=20 seed=0 out=interventions.csv]``
+
+For every scenario in ``tasks`` (with its default traffic: NPC cars and pedestrians) the
+scripted lane followers drive with perturbation bursts until V2 is in a recovery state (below
+1 km/h, the very-slow pool's range, away from the episode start, an obstacle within 8 m
+ahead or behind); the whole simulator state there is saved (MuJoCo qpos/qvel/act/ctrl/
+mocap, the blended controls, traffic, task counters, both drivers). For each candidate of
+the very-slow pool and each of ``rollouts`` rollouts the state is restored, V2's pose is
+jittered slightly (+-0.2 m, +-2 deg) and the candidate is forced on V2 for ``horizon`` steps
+(with N(0, 0.05) noise per step) while V1 keeps driving; a rollout counts as a collision when
+V2 touches anything in steps 1..horizon, the outcome the model predicts (``{v}_collision``
+= a collision within the next 20 steps). The model is queried once per state with the same
+runtime state the arbiter builds (``crrl_mj.train.gym_env``: ``pair_state`` +
+``obstacle_state`` + speed). The table holds the model's P(collision | do(a), s), a shuffled
+control model's (``crrl_mj.causal.validation.shuffled_model``), and the measured rate with
+its Wilson interval; ``python -m crrl_mj.causal validate LOGS interventions=TABLE.csv``
+computes Spearman's rho for both.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,87 +30,233 @@ import numpy as np
 
 from crrl_mj.cli import CliError, parse_key_values, run_cli
 
+#: The very-slow recovery pool (``RecoveryConfig.very_slow_pool``).
 ACTIONS = ((0.0, -0.3), (-0.3, -0.3), (0.3, -0.3), (0.0, 0.4), (-0.4, 0.35), (0.4, 0.35))
+RECOVERY_SPEED_KMH = 1.0
+NEAR_OBSTACLE_M = 8.0
+ACTION_NOISE = 0.05
 
 
-class ForcedActionSimulator:
-    """Callable ``(state, action, n) -> collision flags`` over fresh episodes of ``straight``."""
+def _state_of(obj) -> dict:
+    """Copies of an object's mutable simulation state: arrays, generators, plain scalars."""
+    out = {}
+    for key, value in vars(obj).items():
+        if isinstance(value, np.ndarray):
+            out[key] = value.copy()
+        elif isinstance(value, np.random.Generator):
+            out[key] = copy.deepcopy(value)
+        elif isinstance(value, (int, float, bool, str, np.number)) or value is None:
+            out[key] = value
+    return out
 
-    def __init__(self, *, seed: int = 0, horizon: int = 20):
+
+def _set_state(obj, state: dict) -> None:
+    for key, value in state.items():
+        setattr(obj, key, value.copy() if isinstance(value, np.ndarray) else copy.deepcopy(value))
+
+
+def _risk_state(obs, k: int) -> dict[str, object]:
+    """The arbiter's runtime state for ego ``k`` (as ``DrivingGymEnv._risk_state``)."""
+    from crrl_mj.causal.features import obstacle_state, pair_state
+
+    me, other = ("v1", "v2")[k], ("v1", "v2")[1 - k]
+    state = pair_state(obs[f"{me}/position"], obs[f"{me}/velocity"], float(obs[f"{me}/yaw"]),
+                       obs[f"{other}/position"], obs[f"{other}/velocity"], float(obs[f"{other}/yaw"]),
+                       ego_is_v1=(k == 0))
+    state["speed_kmh"] = float(obs[f"{me}/speed_kmh"])
+    state["recovering"] = True
+    state.update(obstacle_state(obs[f"{me}/obstacles"]))
+    return state
+
+
+class RestoredStateSimulator:
+    """One scenario with traffic: find recovery states, save them, replay forced actions."""
+
+    def __init__(self, task: str, *, seed: int = 0, horizon: int = 20, perturb: float = 0.03):
         import crrl_mj.envs as envs
+        from crrl_mj.envs.drivers import pair_drivers
 
-        self.env = envs.load("straight", seed=seed, camera=False, num_npcs=0, num_pedestrians=0,
-                             terminate_on=(), spawn_jitter=False, max_steps=10_000)
-        self.rng = np.random.default_rng(seed)
+        self.task = task
+        self.env = envs.load(task, seed=seed, camera=False, terminate_on=(), respawn=False, max_steps=100_000)
+        self.drivers = pair_drivers(self.env, perturb_prob=perturb, seed=seed)
+        self.rng = np.random.default_rng(seed + 7)
         self.horizon = horizon
+        self._obs = self.env.reset().observation
+        self._steps = 0
 
-    def _place(self, k: int, x: float, y: float, yaw: float, speed_kmh: float) -> None:
+    # ---- state save / restore -------------------------------------------------------------
+    def snapshot(self) -> dict:
+        p, t = self.env.physics, self.env.task
+        d = p.data
+        return {
+            "qpos": d.qpos.copy(), "qvel": d.qvel.copy(), "act": d.act.copy(), "ctrl": d.ctrl.copy(),
+            "qacc_warmstart": d.qacc_warmstart.copy(), "time": float(d.time),
+            "mocap_pos": d.mocap_pos.copy(), "mocap_quat": d.mocap_quat.copy(),
+            "applied": p.fleet.applied.copy(), "brake": p.fleet.brake.copy(),
+            "traffic": _state_of(t.traffic), "stalled": t.stalled_steps.copy(), "steps": t.steps,
+            "obstacle_sensor": _state_of(t._obstacle_sensor),
+            "drivers": [_state_of(dr) for dr in self.drivers], "obs": self._obs,
+        }  # fmt: skip
+
+    def restore(self, snap: dict) -> None:
+        p, t = self.env.physics, self.env.task
+        d = p.data
+        for key in ("qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat"):
+            getattr(d, key)[:] = snap[key]
+        d.time = snap["time"]
+        p.fleet.applied = snap["applied"].copy()
+        p.fleet.brake = snap["brake"].copy()
+        _set_state(t.traffic, snap["traffic"])
+        t.stalled_steps = snap["stalled"].copy()
+        t.steps = snap["steps"]
+        _set_state(t._obstacle_sensor, snap["obstacle_sensor"])
+        for dr, st in zip(self.drivers, snap["drivers"], strict=True):
+            _set_state(dr, st)
+        p.forward()
+
+    # ---- finding states -----------------------------------------------------------------
+    def _drive(self) -> None:
+        from crrl_mj.envs.drivers import joint_action
+
+        ts = self.env.step(joint_action(self.drivers, self._obs))
+        self._obs = ts.observation
+        self._steps += 1
+        if ts.last():
+            self._obs = self.env.reset().observation
+            self._steps = 0
+
+    def find_states(self, n: int, *, max_steps: int = 6000, spacing: int = 60) -> list[dict]:
+        """Up to ``n`` saved recovery states of V2, at least ``spacing`` steps apart."""
+        found, last = [], -spacing
+        for _ in range(max_steps):
+            self._drive()
+            o = self._obs
+            near = float(np.min(np.asarray(o["v2/obstacles"])[:, 0])) < NEAR_OBSTACLE_M
+            if (o["v2/speed_kmh"] < RECOVERY_SPEED_KMH and self._steps >= 20 and near
+                    and self._steps - last >= spacing):
+                found.append(self.snapshot())
+                last = self._steps
+                if len(found) >= n:
+                    break
+        return found
+
+    # ---- forced rollouts ----------------------------------------------------------------
+    def rollouts(self, snap: dict, action: tuple[float, float], n: int) -> np.ndarray:
+        from crrl_mj.envs.drivers import joint_action
+
         p = self.env.physics
-        c = p.fleet.cars[k]
-        p.data.qpos[c.qpos_adr:c.qpos_adr + 7] = [x, y, 0.543, np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-        v = speed_kmh / 3.6
-        p.data.qvel[c.qvel_adr:c.qvel_adr + 3] = [v * np.cos(yaw), v * np.sin(yaw), 0.0]
-        throttle = np.clip(speed_kmh / 24.0, 0.0, 1.0)
-        p.fleet.applied[k] = [0.0, throttle]
-
-    def __call__(self, state, action, n):
-        out = []
-        for _ in range(int(n)):
-            self.env.reset()
-            d = float(state.get("distance_m", 10.0)) * self.rng.uniform(0.9, 1.1)
-            rel = state.get("relative_position", "ahead")
-            hd = float(state.get("heading_diff_rad", 0.0))
-            speed = float(state.get("speed_kmh", 5.0))
-            # V2 at x = 0 in the eastbound lane heading +x; V1 placed so that V2 is
-            # `relative_position` of V1 ("ahead": V2 ahead of V1, so V1 sits behind V2)
-            bearing = {"ahead": np.pi, "behind": 0.0, "beside": np.pi / 2}.get(str(rel), np.pi)
-            self._place(1, 0.0, -1.75, 0.0, speed)
-            self._place(0, d * np.cos(bearing), -1.75 + d * np.sin(bearing), hd, speed)
-            self.env.physics.forward()
-            hit = False
+        car = p.fleet.cars[1]
+        out = np.zeros(n, dtype=bool)
+        for r in range(n):
+            self.restore(snap)
+            # jitter V2's pose a little (rollouts from a neighbourhood of the state)
+            qa = car.qpos_adr
+            yaw = 2 * np.arctan2(p.data.qpos[qa + 6], p.data.qpos[qa + 3]) + np.radians(self.rng.uniform(-2, 2))
+            p.data.qpos[qa:qa + 2] += self.rng.uniform(-0.2, 0.2, 2)
+            p.data.qpos[qa + 3:qa + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+            p.forward()
+            obs = snap["obs"]
             for _ in range(self.horizon):
-                ts = self.env.step(np.array([[0.0, self.env.physics.fleet.applied[0, 1]], action]))
-                hit |= bool(ts.observation["v2/collision_impulse"] > 0)
-            out.append(hit)
-        return np.array(out)
+                a = joint_action(self.drivers, obs)
+                a[1] = np.clip(np.asarray(action) + self.rng.normal(0.0, ACTION_NOISE, 2), -1.0, 1.0)
+                ts = self.env.step(a)
+                obs = ts.observation
+                if obs["v2/collision_impulse"] > 0:
+                    out[r] = True
+                    break
+        return out
+
+    def close(self) -> None:
+        self.env.close()
 
 
 @dataclass
 class InterventionConfig:
-    model: str = field(default="", metadata={"help": "fitted causal model (.pkl)"})
-    logs: str = field(default="", metadata={"help": "MCAP/CSV log to draw matched states from"})
-    states: int = field(default=8, metadata={"help": "number of states drawn from the logs"})
-    rollouts: int = field(default=10, metadata={"help": "forced rollouts per (state, action)"})
-    horizon: int = field(default=20, metadata={"help": "steps the action is forced (20 = 1 s)"})
+    model: str = field(default="", metadata={"help": "fitted causal model (.npz)"})
+    tasks: str = field(default="straight,roundabout,tjunction", metadata={"help": "comma-separated scenarios"})
+    states: int = field(default=3, metadata={"help": "restored recovery states per scenario"})
+    rollouts: int = field(default=30, metadata={"help": "forced rollouts per (state, action) cell"})
+    horizon: int = field(default=20, metadata={"help": "steps the action is forced (20 = 1 s, the model's horizon)"})
     seed: int = field(default=0, metadata={"help": "seed"})
     out: str = field(default="interventions.csv", metadata={"help": "CSV table written here (not overwritten)"})
+    logs: str = field(default="", metadata={"help": "replaced: states are restored from the simulator (use tasks=)"})
 
     def __post_init__(self) -> None:
-        for name in ("model", "logs"):
-            if not getattr(self, name) or not Path(getattr(self, name)).exists():
-                raise CliError(f"{name}={getattr(self, name)!r}: file not found")
+        from crrl_mj.envs import ALL_SCENARIOS
+
+        if self.logs:
+            raise CliError("logs= is no longer used: states are restored from the simulator of each scenario; "
+                           "use tasks=straight,roundabout,tjunction")
+        if not self.model or not Path(self.model).is_file():
+            raise CliError(f"model={self.model!r}: file not found")
+        bad = [t for t in self.tasks.split(",") if t not in ALL_SCENARIOS]
+        if bad or not self.tasks:
+            raise CliError(f"tasks={self.tasks!r}: each must be one of {', '.join(ALL_SCENARIOS)}")
         for name in ("states", "rollouts", "horizon"):
             if getattr(self, name) < 1:
                 raise CliError(f"{name}={getattr(self, name)} must be >= 1")
-        if Path(self.out).exists():
+        out = Path(self.out)
+        if out.exists():
             raise CliError(f"out={self.out!r} exists; choose another path")
+        if out.resolve() == Path(self.model).resolve():
+            raise CliError(f"out={self.out!r} is the model file")
+        if not out.parent.exists():
+            raise CliError(f"out={self.out!r}: folder {out.parent} does not exist")
+
+
+def run(cfg: InterventionConfig, *, progress=print):
+    """The interventional table as a DataFrame (see the module docstring)."""
+    import pandas as pd
+
+    from crrl_mj.causal.model import RiskModel
+    from crrl_mj.causal.validation import shuffled_model, wilson_interval
+
+    try:
+        model = RiskModel.load(cfg.model)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    control = shuffled_model(model, seed=cfg.seed)
+    actions = np.array(ACTIONS)
+    rows, state_id = [], 0
+    for task in cfg.tasks.split(","):
+        sim = RestoredStateSimulator(task, seed=cfg.seed, horizon=cfg.horizon)
+        try:
+            snaps = sim.find_states(cfg.states)
+            progress(f"{task}: {len(snaps)} recovery states")
+            for snap in snaps:
+                state = _risk_state(snap["obs"], 1)
+                p_model = model.risk(state, actions).collision
+                p_shuf = control.risk(state, actions).collision
+                for j, action in enumerate(actions):
+                    hits = sim.rollouts(snap, tuple(action), cfg.rollouts)
+                    k, n = int(hits.sum()), len(hits)
+                    lo, hi = wilson_interval(k, n)
+                    rows.append({
+                        "scenario": task, "state_id": state_id, "steer": float(action[0]), "throttle": float(action[1]),
+                        "speed_kmh": state["speed_kmh"], "front_obstacle_m": state["front_obstacle_m"],
+                        "front_obstacle_class": state["front_obstacle_class"],
+                        "rear_obstacle_m": state["rear_obstacle_m"], "rear_obstacle_class": state["rear_obstacle_class"],
+                        "distance_m": state["distance_m"],
+                        "p_model": float(p_model[j]), "p_shuffled": float(p_shuf[j]),
+                        "rollouts": n, "collisions": k, "measured_rate": k / n, "ci_low": lo, "ci_high": hi,
+                    })  # fmt: skip
+                progress(f"  state {state_id}: model {np.round(p_model, 3).tolist()} sim "
+                         f"{[r['measured_rate'] for r in rows[-len(actions):]]}")
+                state_id += 1
+        finally:
+            sim.close()
+    return pd.DataFrame(rows)
 
 
 def main(argv: list[str]) -> int:
     cfg = parse_key_values(argv, InterventionConfig, prog="python -m crrl_mj.envs.intervention", doc=__doc__)
-    from crrl_mj.causal import preprocess
-    from crrl_mj.causal.model import RiskModel
-    from crrl_mj.causal.validation import interventional_table, sample_states
+    from crrl_mj.causal.validation import format_interventions, interventional_check
 
-    model = RiskModel.load(cfg.model)
-    table = preprocess.table_from_telemetry(preprocess.load_logs([cfg.logs]))
-    states = sample_states(table, cfg.states, seed=cfg.seed)
-    if not states:
-        raise CliError(f"logs={cfg.logs!r} hold no complete two-vehicle rows to draw states from")
-    sim = ForcedActionSimulator(seed=cfg.seed, horizon=cfg.horizon)
-    result = interventional_table(model, states, list(ACTIONS), sim, rollouts=cfg.rollouts)
-    result.to_csv(cfg.out, index=False)
-    print(result.to_string())
+    table = run(cfg)
+    if table.empty:
+        raise CliError("no recovery states found in the scenarios; nothing to validate")
+    table.to_csv(cfg.out, index=False)
+    print(format_interventions(interventional_check(table)))
     print(f"wrote {cfg.out}")
     return 0
 

@@ -112,6 +112,10 @@ class DrivingTask(base.Task):
                                       ("collision_with", (), np.int32), ("off_road", (), bool),
                                       ("stalled_steps", (), np.int32), ("respawned", (), bool)):
                 spec[f"{v}/{key}"] = specs.Array(shape, dtype, f"{v}/{key}")
+        # ---- obstacle features (crrl_mj.envs.obstacles): rows front/rear, columns
+        # (distance_m, closing_mps, class index into OBSTACLE_CLASSES) ----
+        for v in EGO_NAMES:
+            spec[f"{v}/obstacles"] = specs.Array((2, 3), np.float64, f"{v}/obstacles")
         spec["physics_diverged"] = specs.Array((), bool, "physics_diverged")
         return spec
 
@@ -263,6 +267,17 @@ class DrivingTask(base.Task):
             obs[f"{v}/off_road"] = np.bool_(off_road[k])
             obs[f"{v}/stalled_steps"] = np.int32(self.stalled_steps[k])
             obs[f"{v}/respawned"] = np.bool_(self.respawned[k])
+        # ---- obstacle features (crrl_mj.envs.obstacles; evidence of the causal risk model) ----
+        sensor = getattr(self, "_obstacle_sensor", None)
+        if sensor is None:
+            from crrl_mj.envs.obstacles import ObstacleSensor
+
+            sensor = self._obstacle_sensor = ObstacleSensor(physics.model.ptr, fleet)
+        if self.steps == 0:  # a reset: no mocap velocities from the previous episode
+            sensor.reset()
+        obstacles = sensor.measure(physics, CONTROL_TIMESTEP_S)
+        for k, v in enumerate(EGO_NAMES):
+            obs[f"{v}/obstacles"] = obstacles[k]
         obs["physics_diverged"] = np.bool_(self.diverged)
         self._last_obs = obs
         return obs

@@ -24,6 +24,9 @@ RUN_METADATA_REQUIRED = ("scenario", "seed", "step_limit")
 COLLISION_WITH_NAMES: tuple[str, ...] = ("none", "vehicle", "pedestrian", "static")
 """``{v}/collision_with`` observation code -> telemetry string, by index."""
 
+OBSTACLE_CLASS_NAMES: tuple[str, ...] = ("none", "vehicle", "pedestrian", "static", "wall")
+"""Class index of ``{v}/obstacles`` (``crrl_mj.envs.obstacles.OBSTACLE_CLASSES``) -> telemetry string."""
+
 _VEHICLE_RE = re.compile(r"^[A-Za-z0-9_]+$")
 
 
@@ -113,6 +116,12 @@ TELEMETRY_SCHEMA: dict[str, Any] = {
             "description": "[steer, throttle] the policy asked for; null on the reset step",
         },
         "physics_diverged": _BOOL,
+        # nearest obstacle in the ego's path ahead / behind (crrl_mj.envs.obstacles)
+        **{f"{d}_obstacle_{k}": t for d in ("front", "rear") for k, t in (
+            ("m", {**_NUM_OR_NULL, "description": f"gap from the {d} bumper to the nearest obstacle, m (20 = none)"}),
+            ("closing_mps", {**_NUM_OR_NULL, "description": "positive when the gap shrinks, m/s"}),
+            ("class", {"type": "string", "enum": list(OBSTACLE_CLASS_NAMES)}),
+        )},
     },
     "required": ["episode", "step", "vehicle"],
 }

@@ -46,6 +46,10 @@ def _scalar(value: Any) -> float | None:
     return None if value is None else float(value)
 
 
+def _finite(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
 def _vector(value: Any) -> list[float] | None:
     return None if value is None else np.asarray(value, dtype=np.float64).ravel().tolist()
 
@@ -275,6 +279,12 @@ class TelemetryWrapper(dm_env.Environment):
                 "action": None if actions is None else actions[i][:2],
                 "physics_diverged": diverged,
             }
+            obstacles = get(prefix + "obstacles")
+            if obstacles is not None:  # nearest obstacle ahead / behind (crrl_mj.envs.obstacles)
+                for row, side in zip(np.asarray(obstacles, dtype=np.float64).reshape(2, 3), ("front", "rear")):
+                    record[f"{side}_obstacle_m"] = _finite(row[0])
+                    record[f"{side}_obstacle_closing_mps"] = _finite(row[1])
+                    record[f"{side}_obstacle_class"] = schemas.OBSTACLE_CLASS_NAMES[int(row[2])]
             annotation = self._annotations.pop(vehicle, None)
             if annotation:
                 record.update(annotation)

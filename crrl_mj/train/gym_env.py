@@ -37,7 +37,7 @@ import numpy as np
 
 import crrl_mj  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is imported)
 from crrl_mj.assets import vehicle as car
-from crrl_mj.causal.features import pair_state
+from crrl_mj.causal.features import obstacle_state, pair_state
 from crrl_mj.envs import ALL_SCENARIOS, load
 from crrl_mj.envs.drivers import LaneFollower
 from crrl_mj.envs.task import EGO_NAMES, TERMINATIONS
@@ -375,6 +375,8 @@ class DrivingGymEnv(gym.Env):
                            obs[f"{other}/position"], obs[f"{other}/velocity"], float(obs[f"{other}/yaw"]),
                            ego_is_v1=(k == 0))
         state["speed_kmh"] = float(obs[f"{me}/speed_kmh"])
+        if f"{me}/obstacles" in obs:  # nearest obstacle ahead / behind (crrl_mj.envs.obstacles)
+            state.update(obstacle_state(obs[f"{me}/obstacles"]))
         # the risk model is only asked while a recovery runs
         state["recovering"] = True
         return state

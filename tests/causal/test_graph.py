@@ -20,7 +20,11 @@ def test_expert_dag_has_every_edge_family_for_both_cars_and_is_acyclic():
         assert (f"{v}_throttle_cat", f"{v}_accel_cat") in edges
         assert (f"{v}_reward_prev", f"{v}_reward_cat") in edges
         assert (f"{v}_collision", f"{v}_respawned") in edges
-        assert (f"{o}_accel_cat", f"{v}_collision") in edges
+        assert (f"{o}_accel_cat", f"{v}_other_motion") in edges
+        assert (f"{v}_other_motion", f"{v}_collision") in edges
+        assert (f"{v}_direction", f"{v}_path_dist_cat") in edges
+        assert (f"{v}_rear_dist_cat", f"{v}_path_dist_cat") in edges
+        assert (f"{v}_path_dist_cat", f"{v}_collision") in edges
         assert (f"{o}_recovering", f"{v}_reward_cat") in edges
         assert ("ttc_cat", f"{v}_collision") in edges
         assert (f"{v}_speed_cat", "relative_velocity_cat") in edges
@@ -59,7 +63,7 @@ def test_fitted_cpds_sum_to_one_and_no_declared_state_is_impossible(fitted):
     for cpd in fitted.network.get_cpds():
         values = cpd.get_values()
         np.testing.assert_allclose(values.sum(axis=0), 1.0, atol=1e-12)
-        if not cpd.variable.endswith("_failure"):  # the OR gate is deterministic on purpose
+        if not cpd.variable.endswith("_failure") and "_path_" not in cpd.variable:  # deterministic on purpose
             assert (values > 0).all(), cpd.variable
         assert cpd.state_names[cpd.variable] == preprocess.node_states()[cpd.variable]
 
@@ -70,7 +74,7 @@ def test_numpy_bdeu_matches_pgmpy_estimator(table):
          ("distance_cat", "v2_collision"), ("v2_throttle_cat", "v2_speed_cat")]
     )  # fmt: skip
     data = preprocess.node_frame(table, list(sub.nodes))
-    ours = graph.fit_cpds(sub, data, equivalent_sample_size=7.0)
+    ours = graph.fit_cpds(sub, data, equivalent_sample_size=7.0, logistic=False)
     ref = graph.pgmpy_fit_cpds(sub, data, equivalent_sample_size=7.0)
     for node in sub.nodes:
         a, b = ours.get_cpds(node), ref.get_cpds(node)
@@ -83,7 +87,7 @@ def test_marginal_prior_predicts_base_rate_for_unseen_configurations(table):
     sub = nx.DiGraph([("v2_steer_cat", "v2_collision"), ("distance_cat", "v2_collision")])
     data = preprocess.node_frame(table, list(sub.nodes)).copy()
     data.loc[data["distance_cat"] == "critical", "distance_cat"] = "close"  # never "critical"
-    cpd = graph.fit_cpds(sub, data, prior="marginal").get_cpds("v2_collision")
+    cpd = graph.fit_cpds(sub, data, prior="marginal", logistic=False).get_cpds("v2_collision")
     base = (data["v2_collision"].dropna() == 1).mean()
     p = cpd.to_factor().get_value(v2_collision=1, v2_steer_cat="straight", distance_cat="critical")
     assert p == pytest.approx(base, abs=0.01)

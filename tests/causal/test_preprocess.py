@@ -35,7 +35,10 @@ def test_nan_is_missing_not_a_bin():
 
 def test_every_cat_node_has_declared_states():
     states = pp.node_states()
-    assert len(states) == 38
+    assert len(states) == 60
+    assert states["v2_direction"] == ["forward", "reverse"]
+    assert states["v2_path_class"] == ["none", "vehicle", "pedestrian", "static", "wall"]
+    assert states["v1_front_dist_cat"] == ["contact", "close", "near", "far", "clear"]
     assert states["v1_speed_cat"] == ["stopped", "slow", "medium", "fast"]
     assert states["ttc_cat"] == ["imminent", "urgent", "warning", "safe", "no_risk"]
     assert states["v2_collision"] == [0, 1]
@@ -71,7 +74,11 @@ def test_indicators_failure_prev_next_and_accel():
     assert list(t["v1_is_forward"]) == [1, 0, 0, 1]
     assert list(t["v1_is_turn"]) == [0, 1, 0, 1]
     assert list(t["v1_is_brake"]) == [0, 0, 1, 0]
-    assert list(t["v1_failure"]) == [0, 1, 1, 0]
+    # outcomes look ahead (steps t+1 .. t+20); the same-step flags stay in *_now
+    assert list(t["v1_collision_now"]) == [0, 1, 0, 0]
+    assert list(t["v1_collision"]) == [1, 0, 0, 0]
+    assert list(t["v1_failure"]) == [1, 1, 0, 0]
+    assert list(t["v1_direction"]) == ["forward", "reverse", "forward", "forward"]
     assert list(t["v1_steer_prev"]) == ["straight", "straight", "hard_left", "straight"]
     assert list(t["v1_throttle_next"]) == ["medium", "no_throttle", "high", "high"]
     # 10 km/h -> 0 in one 50 ms step is -55 m/s^2; 0 -> 0.5 km/h is +2.8 m/s^2.
@@ -101,3 +108,40 @@ def test_load_logs_makes_episodes_unique_across_files(tmp_path, telemetry):
     assert long["episode"].nunique() == 4
     with pytest.raises(FileNotFoundError):
         pp.load_logs([tmp_path / "missing.csv"])
+
+
+def test_outcome_horizon_stops_at_a_respawn_and_the_episode_end():
+    episode = np.zeros(30, dtype=int)
+    episode[25:] = 1
+    flags = np.zeros(30)
+    flags[10] = 1  # a collision at step 10 of the first life
+    respawned = np.zeros(30, dtype=bool)
+    respawned[11] = True  # the car was reset after it
+    out = pp.future_any(flags, episode, respawned, horizon=5)
+    assert list(np.flatnonzero(out)) == [5, 6, 7, 8, 9]
+    flags[:] = 0
+    flags[26] = 1  # in episode 1: episode 0's last rows must not see it
+    out = pp.future_any(flags, episode, np.zeros(30, dtype=bool), horizon=5)
+    assert list(np.flatnonzero(out)) == [25]
+
+
+def test_path_obstacle_is_the_front_one_forward_and_the_rear_one_in_reverse():
+    rows = []
+    for s, thr in enumerate([0.3, -0.3]):
+        for v in ("v1", "v2"):
+            rows.append({"episode": 0, "step": s, "vehicle": v, "throttle": thr, "front_obstacle_m": 1.0,
+                         "front_obstacle_closing_mps": 0.0, "front_obstacle_class": "static",
+                         "rear_obstacle_m": 9.0, "rear_obstacle_closing_mps": 4.0, "rear_obstacle_class": "pedestrian"})
+    t = pp.table_from_telemetry(_long(rows))
+    assert list(t["v2_path_dist_cat"]) == ["close", "far"]
+    assert list(t["v2_path_class"]) == ["static", "pedestrian"]
+    assert list(t["v2_path_closing_cat"]) == ["opening", "closing_fast"]
+    # logs without obstacle columns: nothing seen
+    t2 = pp.table_from_telemetry(_long([{"episode": 0, "step": 0, "vehicle": v} for v in ("v1", "v2")]))
+    assert t2.loc[0, "v1_front_class"] == "none" and t2.loc[0, "v1_front_dist_cat"] == "clear"
+
+
+def test_other_motion_labels():
+    dp = np.array([[10.0, 0.0]] * 4)  # the other car 10 m along +x
+    v = np.array([[-5.0, 0.0], [5.0, 0.0], [0.0, 5.0], [0.1, 0.0]])
+    assert list(pp.other_motion_label(dp, v)) == ["toward", "away", "crossing", "stopped"]

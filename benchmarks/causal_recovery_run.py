@@ -1,0 +1,120 @@
+"""Recovery logs for the risk model, and live figures of the risk-ranked arbiter.
+
+    python benchmarks/causal_recovery_run.py collect out=DIR [episodes=40 steps=500 seed=0 perturb=0.03]
+    python benchmarks/causal_recovery_run.py live model=MODEL.npz [episodes=4 steps=500 seed=1000]
+
+``collect``: the training pipeline's collect configuration (``crrl_mj.train.pipeline``: both egos
+in ``DrivingGymEnv`` with heuristic recovery, no terminations, traffic on) with the scripted lane
+followers (perturbation bursts) in place of the pretrained policy and no cameras, so it runs on
+2 CPU cores: one MCAP per scenario under ``DIR``. Unlike ``python -m crrl_mj.envs.rollout``
+(episodes end at the first failure) these logs hold what happens *after* a collision: the car
+stuck against an obstacle and the recovery manoeuvres, the states the arbiter ranks actions in.
+
+``live``: V2 runs the causal risk-ranked arbiter with the given model (V1 heuristic), scripted
+drivers, every scenario; every risk query is recorded. Prints the share of arbiter decisions
+whose lowest risk is an exact tie, and on the decisions made with the very-slow pool the
+median risk spread over the whole pool and how often reverse and forward candidates differ.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+warnings.filterwarnings("ignore", category=FutureWarning)
+
+SCENARIOS = ("straight", "roundabout", "tjunction")
+
+
+class RecordingModel:
+    """Wraps a RiskModel; records every query the arbiter makes."""
+
+    def __init__(self, model):
+        self.model = model
+        self.queries: list[tuple[dict, np.ndarray, np.ndarray]] = []
+
+    def risk(self, state, candidates):
+        result = self.model.risk(state, candidates)
+        self.queries.append((dict(state), np.array(candidates), np.array(result.collision)))
+        return result
+
+
+def _env(scenario: str, seed: int, steps: int, perturb: float, **kw):
+    from crrl_mj.train.gym_env import DrivingGymEnv
+
+    return DrivingGymEnv(scenario, seed=seed, max_steps=steps, drivers="scripted", camera=False,
+                         terminate_on=(), perturb_prob=perturb, reward="pretrain", **kw)
+
+
+def collect(opts: dict[str, str]) -> None:
+    out = Path(opts["out"])
+    if out.exists():
+        raise SystemExit(f"error: out={out} exists")
+    out.mkdir(parents=True)
+    episodes, steps = int(opts.get("episodes", 40)), int(opts.get("steps", 500))
+    seed, perturb = int(opts.get("seed", 0)), float(opts.get("perturb", 0.03))
+    for i, scenario in enumerate(SCENARIOS):
+        t0 = time.perf_counter()
+        env = _env(scenario, seed + 100 * i, steps, perturb, recovery="heuristic", telemetry=out / f"{scenario}.mcap")
+        try:
+            for ep in range(episodes):
+                env.reset(seed=seed + 100 * i + ep)
+                for _ in range(steps):
+                    _, _, term, trunc, _ = env.step(np.zeros((2, 2)))
+                    if term or trunc:
+                        break
+        finally:
+            env.close()
+        print(f"{scenario}: {episodes} episodes in {time.perf_counter() - t0:.0f} s -> {out / f'{scenario}.mcap'}")
+
+
+def live(opts: dict[str, str]) -> None:
+    from crrl_mj.causal import RiskModel
+    from crrl_mj.causal.validation import VERY_SLOW_POOL
+
+    model = RiskModel.load(opts["model"])
+    episodes, steps = int(opts.get("episodes", 4)), int(opts.get("steps", 500))
+    seed, perturb = int(opts.get("seed", 1000)), float(opts.get("perturb", 0.03))
+    rec = RecordingModel(model)
+    for i, scenario in enumerate(SCENARIOS):
+        env = _env(scenario, seed + 100 * i, steps, perturb, recovery=("heuristic", "causal"), risk_model=rec)
+        try:
+            for ep in range(episodes):
+                env.reset(seed=seed + 100 * i + ep)
+                for _ in range(steps):
+                    env.step(np.zeros((2, 2)))
+        finally:
+            env.close()
+    decisions = [(s, c, r) for s, c, r in rec.queries if len(c) > 1]
+    ties = sum(int(np.sum(r == r.min()) > 1) for _, _, r in decisions)
+    slow = [s for s, c, _ in decisions if s.get("speed_kmh", 99.0) < 1.0]
+    reverse = VERY_SLOW_POOL[:, 1] < 0
+    spreads, differ = [], 0
+    for s in slow:
+        r = model.risk(s, VERY_SLOW_POOL).collision
+        spreads.append(float(r.max() - r.min()))
+        differ += abs(float(r[reverse].min()) - float(r[~reverse].min())) > 1e-9
+    print(f"live run: {episodes} episodes x {len(SCENARIOS)} scenarios, {len(rec.queries)} risk queries, "
+          f"{len(decisions)} risk-ranked decisions")
+    print(f"  exact ties for the lowest risk: {ties} of {len(decisions)} = "
+          f"{100 * ties / max(len(decisions), 1):.1f} % (criterion <= 20 %)")
+    if slow:
+        print(f"  {len(slow)} decisions with the very-slow pool: median risk spread over the pool "
+              f"{np.median(spreads):.3f} (criterion >= 0.05); reverse and forward differ in "
+              f"{100 * differ / len(slow):.1f} % (criterion >= 50 %)")
+
+
+def main(argv: list[str]) -> None:
+    if not argv or argv[0] not in ("collect", "live"):
+        print(__doc__)
+        raise SystemExit(1)
+    opts = dict(a.split("=", 1) for a in argv[1:])
+    {"collect": collect, "live": live}[argv[0]](opts)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,124 @@
+"""Nearest obstacle in each ego's path, ahead and behind (evidence for the causal risk model).
+
+For every ego and both directions of travel (front = along the heading, rear = against it) a
+fan of ``mj_ray`` rays is cast horizontally at bumper height from the bumper: three parallel
+rays (centre and both corners, so the whole car width is covered) plus two rays angled by
+``FAN_DEG`` from the centre (obstacles a turning car reaches). The shortest hit is the
+obstacle in that direction's path:
+
+- ``distance_m``: gap from the bumper to the hit surface (``RANGE_M`` when nothing is hit);
+- ``closing_mps``: (v_ego - v_obstacle) projected on the ray direction, positive when the gap
+  shrinks (0 when nothing is hit); NPC cars and pedestrians are mocap bodies, so their
+  velocity is the finite difference of their mocap positions between two calls;
+- ``class``: ``OBSTACLE_CLASSES`` index: 0 none, 1 vehicle (NPC or the other ego),
+  2 pedestrian, 3 static (poles, trees, bins, islands), 4 wall (buildings).
+
+The ray origin is at the bumper and only the collidable geom groups (0, 1, 3) are tested,
+so the car never sees itself, road meshes or decoration. A straight ray fan ignores the
+path's curvature; the two angled rays are the cheap approximation of a turning path.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from crrl_mj.assets import vehicle as car
+from crrl_mj.envs.sensors import geom_classes
+from crrl_mj.semantics import SemanticClass
+
+OBSTACLE_CLASSES = ("none", "vehicle", "pedestrian", "static", "wall")
+NONE, VEHICLE, PEDESTRIAN, STATIC, WALL = range(5)
+#: Rays see this far (m); a miss reports this distance.
+RANGE_M = 20.0
+#: Ray height above the ground (m): above kerbs and sidewalks, below every car roof.
+RAY_HEIGHT_M = 0.5
+#: Angle of the two outer rays of the fan from the centre ray (deg).
+FAN_DEG = 20.0
+#: Collidable groups only: 0 (world primitives, NPCs, pedestrians) and 3 (car collision geoms).
+_GEOMGROUP = np.array([1, 1, 0, 1, 0, 0], dtype=np.uint8)
+DIRECTIONS = ("front", "rear")
+
+
+def _class_table(model: mujoco.MjModel) -> np.ndarray:
+    classes = geom_classes(model)
+    out = np.full(model.ngeom, STATIC, dtype=np.int64)
+    out[classes == SemanticClass.VEHICLE] = VEHICLE
+    out[classes == SemanticClass.PEDESTRIAN] = PEDESTRIAN
+    out[classes == SemanticClass.BUILDING] = WALL
+    return out
+
+
+class ObstacleSensor:
+    """``measure(physics)`` -> (n_egos, 2, 3) array: [ego, front/rear, (distance_m, closing_mps,
+    class)]. One instance per environment; call ``reset()`` at every episode start."""
+
+    def __init__(self, model: mujoco.MjModel, fleet) -> None:
+        self.fleet = fleet
+        self._class = _class_table(model)
+        self._geom_body = np.asarray(model.geom_bodyid).copy()
+        self._body_mocap = np.asarray(model.body_mocapid).copy()
+        # which ego (if any) each body belongs to, for the other ego's velocity
+        self._body_ego = np.full(model.nbody, -1, dtype=np.int64)
+        for k, c in enumerate(fleet.cars):
+            self._body_ego[self._geom_body[c.geom_ids]] = k
+        half = car.LENGTH_M / 2 + 0.05
+        lat = car.WIDTH_M / 2 - 0.15
+        # per ray: (along offset sign applied later, lateral offset, angle)
+        a = np.radians(FAN_DEG)
+        self._rays = [(half, 0.0, 0.0), (half, lat, 0.0), (half, -lat, 0.0), (half, 0.0, a), (half, 0.0, -a)]
+        self._prev_mocap: np.ndarray | None = None
+        self._mocap_vel = np.zeros((model.nmocap, 3))
+        self._geomid = np.zeros(1, dtype=np.int32)
+
+    def reset(self) -> None:
+        self._prev_mocap = None
+        self._mocap_vel[:] = 0.0
+
+    def _update_mocap_velocity(self, data, dt: float) -> None:
+        pos = np.asarray(data.mocap_pos)
+        if self._prev_mocap is not None and len(pos):
+            v = (pos - self._prev_mocap) / dt
+            # a parked or re-placed mocap body jumps: not a velocity
+            v[np.linalg.norm(v, axis=1) > 30.0] = 0.0
+            self._mocap_vel = v
+        self._prev_mocap = pos.copy()
+
+    def measure(self, physics, dt: float = 0.05) -> np.ndarray:
+        m, d = physics.model.ptr, physics.data.ptr
+        self._update_mocap_velocity(d, dt)
+        fleet = self.fleet
+        pos = fleet.position(d)
+        yaw = fleet.yaw(d)
+        vel = fleet.velocity(d)
+        n = len(fleet.cars)
+        out = np.zeros((n, 2, 3))
+        gid = self._geomid
+        for k in range(n):
+            c, s = np.cos(yaw[k]), np.sin(yaw[k])
+            body = fleet.cars[k].body_id
+            for j, sign in enumerate((1.0, -1.0)):
+                best, best_geom, best_dir = RANGE_M, -1, None
+                for along, lateral, angle in self._rays:
+                    ox = pos[k, 0] + sign * along * c - lateral * s
+                    oy = pos[k, 1] + sign * along * s + lateral * c
+                    h = yaw[k] + (0.0 if sign > 0 else np.pi) + angle
+                    direction = np.array([np.cos(h), np.sin(h), 0.0])
+                    dist = mujoco.mj_ray(m, d, np.array([ox, oy, RAY_HEIGHT_M]), direction,
+                                         _GEOMGROUP, 1, body, gid)
+                    if 0.0 <= dist < best:
+                        best, best_geom, best_dir = dist, int(gid[0]), direction
+                if best_geom < 0:
+                    out[k, j] = (RANGE_M, 0.0, NONE)
+                    continue
+                b = self._geom_body[best_geom]
+                other = self._body_ego[b]
+                if other >= 0:
+                    v_obs = vel[other]
+                elif self._body_mocap[b] >= 0:
+                    v_obs = self._mocap_vel[self._body_mocap[b]]
+                else:
+                    v_obs = np.zeros(3)
+                closing = float(np.dot(vel[k] - v_obs, best_dir))
+                out[k, j] = (best, closing, self._class[best_geom])
+        return out
