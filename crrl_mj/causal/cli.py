@@ -78,7 +78,8 @@ OPTIONS: dict[str, Option] = {
     "out": Option(str, None, "fit: output model file (.npz; required; refuses to overwrite)", ("fit",)),
     "time_budget_s": Option(_positive_float, 60.0, "fit: wall-clock bound on structure learning, s", ("fit",)),
     "max_iter": Option(_positive_int, 200, "fit: max hill-climbing iterations", ("fit",)),
-    "refine": Option(_bool, True, "fit/validate: refine the expert DAG by structure learning", ("fit", "validate")),
+    "refine": Option(_bool, True, "fit: refine the expert DAG by structure learning (never changes the "
+                     "outcome CPDs; validate fits without it)", ("fit",)),
     "ess": Option(_positive_float, 10.0, "fit: equivalent sample size of the tabular CPD prior", ("fit",)),
     "prior": Option(_choice("marginal", "BDeu"), "marginal", "fit/validate: tabular CPD prior, marginal or BDeu",
                     ("fit", "validate")),
@@ -152,6 +153,14 @@ def _check_output(path: Path, force: bool, inputs: Sequence[str | Path] = ()) ->
         raise CliError(f"output folder {path.parent} does not exist")
     if not os.access(path.parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise CliError(f"cannot write {path}: permission denied")
+    # the real test (read-only mounts, /proc, root on a read-only folder): create a file there
+    import tempfile
+
+    try:
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=".probe"):
+            pass
+    except OSError as exc:
+        raise CliError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def _check_logs(logs: Sequence[str]) -> None:
@@ -191,10 +200,9 @@ def cmd_fit(argv: Sequence[str]) -> int:
     out = Path(opts["out"])
     _check_logs(logs)
     _check_output(out, opts["force"], logs)
-
+    table = _read_table(logs, opts["kalman"])
     from crrl_mj.causal import model
 
-    table = _read_table(logs, opts["kalman"])
     if table.empty:
         raise CliError("cannot read logs: they hold no telemetry rows")
     try:
@@ -372,7 +380,7 @@ def cmd_validate(argv: Sequence[str]) -> int:
     if episodes < opts["folds"]:
         raise CliError(f"validate needs at least folds={opts['folds']} episodes, the logs hold {episodes}")
     report = validation.cross_validate(
-        table, folds=opts["folds"], vehicle=opts["vehicle"], refine=opts["refine"], prior=opts["prior"]
+        table, folds=opts["folds"], vehicle=opts["vehicle"], refine=False, prior=opts["prior"]
     )
     print(validation.format_report(report))
     if plot is not None:
@@ -399,6 +407,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(_usage())
         return 0 if argv else 1
     command, rest = argv[0], argv[1:]
+    import warnings
+
+    # warnings (e.g. a cut-short MCAP the reader recovers from) as one line each
+    warnings.showwarning = lambda message, category, *a, **k: print(f"warning: {message}", file=sys.stderr)
     if any(a in ("-h", "--help") for a in rest):
         print(_usage())
         return 0

@@ -523,14 +523,7 @@ class RiskModel:
         path = Path(path)
         if path.exists() and not overwrite:
             raise FileExistsError(f"{path} exists (pass overwrite=True / force=true to replace it)")
-        header, arrays = _serialise(self.network, self.bins, self.metadata, self.vehicle)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_write(path) as raw, zipfile.ZipFile(raw, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
-            zf.writestr("header.json", json.dumps(header, sort_keys=True))
-            for name, array in arrays.items():
-                buf = io.BytesIO()
-                np.save(buf, array, allow_pickle=False)
-                zf.writestr(name, buf.getvalue())
+        _write_archive(path, *_serialise(self.network, self.bins, self.metadata, self.vehicle))
         return path
 
     @classmethod
@@ -638,12 +631,33 @@ def _json_default(x: Any) -> Any:
     return str(x)
 
 
+#: The archive's comment is the hex SHA-256 of every byte before it (all members, the
+#: central directory and the end record), so any flipped byte anywhere is caught.
+_DIGEST_LEN = 64
+
+
+def _write_archive(path: Path, header: dict, arrays: Mapping[str, np.ndarray]) -> None:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        zf.writestr("header.json", json.dumps(header, sort_keys=True))
+        for name, array in arrays.items():
+            member = io.BytesIO()
+            np.save(member, array, allow_pickle=False)
+            zf.writestr(name, member.getvalue())
+        zf.comment = b"0" * _DIGEST_LEN
+    data = bytearray(buf.getvalue())
+    data[-_DIGEST_LEN:] = _sha256(bytes(data[:-_DIGEST_LEN])).encode()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as raw:
+        raw.write(bytes(data))
+
+
 def _read_file(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
     try:
-        with open(path, "rb") as f:
-            magic = f.read(4)
+        data = path.read_bytes()
     except OSError as exc:
         raise ModelFileError(f"cannot read {path}: {exc.strerror or exc}") from None
+    magic = data[:4]
     if magic[:2] == b"\x1f\x8b":
         raise ModelFileError(
             f"{path} is a risk model in the old pickle format, which is not loaded (a pickle can run "
@@ -652,8 +666,10 @@ def _read_file(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
         )
     if magic != b"PK\x03\x04":
         raise ModelFileError(f"{path} is not a risk model file (expected a {SUFFIX} archive)")
+    if len(data) <= _DIGEST_LEN or _sha256(data[:-_DIGEST_LEN]).encode() != data[-_DIGEST_LEN:]:
+        raise ModelFileError(f"{path} is damaged or not a risk model file: file digest mismatch")
     try:
-        with zipfile.ZipFile(path) as zf:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
             header = json.loads(zf.read("header.json"))
             if not isinstance(header, dict) or header.get("format") != FORMAT_NAME:
                 raise ModelFileError(f"{path} is not a risk model file")
@@ -731,13 +747,7 @@ def convert_pickle(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, 
         raise ValueError(f"{src} is not an old-format risk model")
     header, arrays = _serialise(payload["network"], payload.get("bins") or _default_bins(),
                                 payload.get("metadata") or {}, payload.get("vehicle", "v2"))
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(dst) as raw, zipfile.ZipFile(raw, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
-        zf.writestr("header.json", json.dumps(header, sort_keys=True))
-        for name, array in arrays.items():
-            buf = io.BytesIO()
-            np.save(buf, array, allow_pickle=False)
-            zf.writestr(name, buf.getvalue())
+    _write_archive(dst, header, arrays)
     return dst
 
 

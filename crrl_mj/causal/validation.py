@@ -33,31 +33,14 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 def sample_states(
     table: pd.DataFrame, n: int, *, vehicle: str = "v2", seed: int = 0
 ) -> list[dict[str, object]]:
-    """``n`` raw states (``RiskModel.STATE_KEYS``) drawn from complete rows of a table
-    made by ``preprocess.table_from_telemetry``."""
-    cols = {
-        "speed_kmh": f"{vehicle}_speed_kmh",
-        "distance_m": "distance_m",
-        "ttc_s": "ttc_s",
-        "closing_speed_mps": "closing_speed_mps",
-        "heading_diff_rad": "heading_diff_rad",
-        "relative_position": "v2_relative_to_v1",
-        "approaching": "is_approaching",
-        "recovering": f"{vehicle}_recovering",
-    }
-    rows = table[list(cols.values())].dropna()
+    """``n`` raw runtime states (the keys ``runtime_state`` builds) drawn from complete rows
+    of a table made by ``preprocess.table_from_telemetry``."""
+    rows = table.dropna(subset=_state_columns(vehicle))
+    rows = rows[np.isfinite(rows["distance_m"].to_numpy(float))]
     if rows.empty:
         return []
     picked = rows.sample(n=min(n, len(rows)), random_state=seed)
-    out = []
-    for _, r in picked.iterrows():
-        s: dict[str, object] = {k: r[c] for k, c in cols.items()}
-        s["approaching"] = bool(s["approaching"])
-        s["recovering"] = bool(s["recovering"])
-        for k in ("speed_kmh", "distance_m", "ttc_s", "closing_speed_mps", "heading_diff_rad"):
-            s[k] = float(s[k])  # type: ignore[arg-type]
-        out.append(s)
-    return out
+    return [runtime_state(r, vehicle) for _, r in picked.iterrows()]
 
 
 def interventional_table(
@@ -78,8 +61,8 @@ def interventional_table(
     actions = np.atleast_2d(np.asarray(actions, dtype=float))
     rows = []
     for i, state in enumerate(states):
-        do = model.risk_do(state, actions, vehicle)
-        cond = model.risk(state, actions, vehicle)
+        do = model.risk(state, actions, vehicle)  # P(collision | do(a), s), see RiskModel
+        cond = model.risk_ve(state, actions, vehicle)
         for j, (steer, throttle) in enumerate(actions):
             outcomes = np.asarray(simulate(state, (float(steer), float(throttle)), rollouts), bool)
             hits, n = int(outcomes.sum()), int(outcomes.size)

@@ -7,7 +7,7 @@ Called by ``python -m crrl_mj.train`` (Hydra front end in ``__main__.py``) with 
 |---|---|---|
 | ``artifacts`` | uses the shipped ``crrl_mj/artifacts/{encoder,driver}.pt`` (or ``encoder=``/``pretrained=``); regenerates them into ``artifacts/`` when missing or ``regenerate=true`` | the files exist |
 | ``collect`` | ``logs/world_*.mcap``: both egos drive the pretrained policy (V2 with exploration noise and heuristic recovery) | ``logs/COMPLETE`` exists |
-| ``fit`` | ``causal_model.pkl`` (+ ``causal_model.json`` summary) | the file exists |
+| ``fit`` | ``causal_model.npz`` (+ ``causal_model.json`` summary) | the file exists |
 | ``train`` | ``checkpoints/`` (atomic, ``last.pt``), ``train_logs/session_*/world_*.mcap`` (with recovery events), ``tensorboard/``, ``episodes.json``, ``training_curve.png``, ``summary.md`` | resumes from ``checkpoints/last.pt`` |
 
 ``resume=<run folder>`` continues a run in place; otherwise a fresh folder is made (an existing
@@ -40,7 +40,7 @@ class Pipeline:
         self.times: dict[str, float] = {}
         self.encoder_path: Path | None = None
         self.driver_path: Path | None = None
-        self.model_path = self.run_dir / "causal_model.pkl"
+        self.model_path = self.run_dir / "causal_model.npz"
         self.exit_code = 0
         self.summary: dict[str, Any] = {}
 

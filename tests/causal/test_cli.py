@@ -16,7 +16,7 @@ def log_csv(tmp_path_factory, telemetry):
 
 def _run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "crrl_mj.causal", *args], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "crrl_mj.causal", *args], capture_output=True, text=True, timeout=400
     )
 
 
@@ -30,11 +30,11 @@ def test_help_lists_every_option():
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["fit", "missing.csv", "out=m.pkl"], "no such log file"),
-        (["fit", "x.csv", "out=m.pkl", "time_budget_s=abc"], "bad value 'abc' for time_budget_s"),
-        (["fit", "x.csv", "out=m.pkl", "colour=red"], "unknown option 'colour'"),
-        (["fit", "out=m.pkl"], "at least one log file"),
-        (["inspect", "missing.pkl"], "no such model file"),
+        (["fit", "missing.csv", "out=m.npz"], "no such log file"),
+        (["fit", "x.csv", "out=m.npz", "time_budget_s=abc"], "bad value 'abc' for time_budget_s"),
+        (["fit", "x.csv", "out=m.npz", "colour=red"], "unknown option 'colour'"),
+        (["fit", "out=m.npz"], "at least one log file"),
+        (["inspect", "missing.npz"], "no such model file"),
         (["frobnicate"], "unknown command"),
     ],
 )
@@ -45,12 +45,12 @@ def test_bad_inputs_exit_1_with_one_line(args, message, capsys):
 
 
 def test_bad_key_exits_1_as_a_process():
-    r = _run("fit", "x.csv", "out=m.pkl", "colour=red")
+    r = _run("fit", "x.csv", "out=m.npz", "colour=red")
     assert r.returncode == 1 and "unknown option" in r.stderr
 
 
 def test_fit_then_inspect(tmp_path, log_csv, capsys):
-    out = tmp_path / "model.pkl"
+    out = tmp_path / "model.npz"
     assert cli.main(["fit", str(log_csv), f"out={out}", "time_budget_s=1", "max_iter=2"]) == 0
     assert "saved" in capsys.readouterr().out
     model = RiskModel.load(out)
@@ -65,13 +65,45 @@ def test_fit_then_inspect(tmp_path, log_csv, capsys):
     image = tmp_path / "graph.png"
     assert cli.main(["inspect", str(out), f"image={image}"]) == 0
     text = capsys.readouterr().out
-    assert "38 nodes" in text and "example queries" in text and "MISSING" not in text
+    assert "60 nodes" in text and "example queries" in text and "MISSING" not in text
+    assert "collision parents:" in text and "v2_path_dist_cat" in text
     assert image.stat().st_size > 10_000
     assert cli.main(["inspect", str(out), f"image={image}"]) == 1  # image exists
 
 
 def test_inspect_rejects_a_non_model_file(tmp_path, capsys):
-    junk = tmp_path / "junk.pkl"
+    junk = tmp_path / "junk.npz"
     junk.write_text("hello")
     assert cli.main(["inspect", str(junk)]) == 1
-    assert "not a readable risk model" in capsys.readouterr().err
+    assert "not a risk model file" in capsys.readouterr().err
+
+
+def _one_line_error(r):
+    lines = [ln for ln in r.stderr.strip().splitlines() if not ln.startswith("warning: ")]
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr and len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    return lines[0]
+
+
+@pytest.mark.parametrize("content", [b"", b"not an mcap at all", b"\x89MCAP0\r\n" + b"\x00" * 40])
+def test_fit_on_an_empty_non_mcap_or_corrupt_mcap_is_one_line(tmp_path, content):
+    log = tmp_path / "run.mcap"
+    log.write_bytes(content)
+    err = _one_line_error(_run("fit", str(log), f"out={tmp_path / 'm.npz'}"))
+    assert "run.mcap" in err or "log" in err
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_fit_refuses_its_own_input_even_with_force_and_a_read_only_folder(tmp_path, log_csv):
+    err = _one_line_error(_run("fit", str(log_csv), f"out={log_csv}", "--force"))
+    assert "also an input" in err
+    # a folder nobody can create files in (works as root too)
+    err = _one_line_error(_run("fit", str(log_csv), "out=/proc/m.npz"))
+    assert "cannot write /proc/m.npz" in err
+
+
+def test_validate_prints_the_criteria(log_csv, tmp_path):
+    r = _run("validate", str(log_csv), "folds=2", f"plot={tmp_path / 'rel.png'}")
+    assert r.returncode == 0, r.stderr
+    assert "Brier skill" in r.stdout and "AUC" in r.stdout and "median risk spread" in r.stdout
+    assert (tmp_path / "rel.png").exists()

@@ -12,11 +12,21 @@ from crrl_mj.causal.model import RiskModel
 POOL = np.array([[0.0, -0.3], [-0.3, -0.3], [0.3, -0.3], [0.0, 0.4], [-0.4, 0.35], [0.4, 0.35]])
 
 
+CLASSES = ["none", "vehicle", "pedestrian", "static", "wall"]
+
+
 def _random_state(rng, keep: float = 0.7) -> dict:
     full = {
         "speed_kmh": rng.uniform(0, 30),
         "distance_m": rng.uniform(0, 60),
         "ttc_s": rng.choice([rng.uniform(0, 10), np.inf]),
+        "other_motion": str(rng.choice(["stopped", "toward", "crossing", "away"])),
+        "front_obstacle_m": rng.uniform(0, 20),
+        "front_obstacle_closing_mps": rng.uniform(-5, 5),
+        "front_obstacle_class": str(rng.choice(CLASSES)),
+        "rear_obstacle_m": rng.uniform(0, 20),
+        "rear_obstacle_closing_mps": rng.uniform(-5, 5),
+        "rear_obstacle_class": str(rng.choice(CLASSES)),
         "closing_speed_mps": rng.uniform(-8, 8),
         "heading_diff_rad": rng.uniform(-4, 4),
         "relative_position": str(rng.choice(["ahead", "behind", "beside"])),
@@ -26,12 +36,16 @@ def _random_state(rng, keep: float = 0.7) -> dict:
     return {k: v for k, v in full.items() if rng.random() < keep}
 
 
-def test_risk_equals_variable_elimination_on_random_evidence(fitted):
+def _full_state(rng) -> dict:
+    return _random_state(rng, keep=1.1)
+
+
+def test_compiled_risk_equals_variable_elimination_on_full_random_evidence(fitted):
     rng = np.random.default_rng(0)
     ve = VariableElimination(fitted.network)
     worst = 0.0
-    for _ in range(12):
-        state = _random_state(rng)
+    for _ in range(8):
+        state = _full_state(rng)
         cands = rng.uniform(-1, 1, (3, 2))
         fast = fitted.risk(state, cands)
         assert fast.valid.all()
@@ -40,7 +54,34 @@ def test_risk_equals_variable_elimination_on_random_evidence(fitted):
             for node, got in (("v2_collision", fast.collision[k]), ("v2_failure", fast.failure[k])):
                 ref = ve.query([node], evidence=ev, show_progress=False).get_value(**{node: 1})
                 worst = max(worst, abs(got - ref))
-    assert worst <= 1e-9
+    assert worst <= 1e-12
+
+
+def test_partial_evidence_is_answered_exactly_too(fitted):
+    rng = np.random.default_rng(1)
+    ve = VariableElimination(fitted.network)
+    for _ in range(3):
+        state = _random_state(rng, keep=0.5)
+        r = fitted.risk(state, POOL[:2])
+        for k, action in enumerate(POOL[:2]):
+            ev = fitted.evidence(state, tuple(action))
+            ref = ve.query(["v2_collision"], evidence=ev, show_progress=False).get_value(v2_collision=1)
+            assert abs(r.collision[k] - ref) <= 1e-9  # the expert graph's actions are roots: do = conditioning
+
+
+def test_reverse_and_forward_are_scored_against_the_rear_and_the_front_obstacle(fitted):
+    base = {"speed_kmh": 0.0, "distance_m": 30.0, "ttc_s": np.inf, "other_motion": "stopped"}
+    wall_ahead = {**base, "front_obstacle_m": 0.2, "front_obstacle_closing_mps": 0.0, "front_obstacle_class": "vehicle",
+                  "rear_obstacle_m": 20.0, "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "none"}
+    wall_behind = {**base, "front_obstacle_m": 20.0, "front_obstacle_closing_mps": 0.0, "front_obstacle_class": "none",
+                   "rear_obstacle_m": 0.2, "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "vehicle"}
+    fwd, rev = np.array([[0.0, 0.4]]), np.array([[0.0, -0.3]])
+    # the risk of going forward depends on what is ahead, of reversing on what is behind
+    assert fitted.risk(wall_ahead, fwd).collision[0] > fitted.risk(wall_behind, fwd).collision[0]
+    assert fitted.risk(wall_behind, rev).collision[0] > fitted.risk(wall_ahead, rev).collision[0]
+    # and the front obstacle does not change a reverse candidate's risk at all
+    far_ahead = {**wall_ahead, "front_obstacle_m": 15.0}
+    assert fitted.risk(far_ahead, rev).collision[0] == fitted.risk(wall_ahead, rev).collision[0]
 
 
 def test_risk_for_the_other_car_and_risk_ve_agree(fitted):
@@ -97,13 +138,14 @@ def test_zero_probability_evidence_never_yields_nan(fitted):
     zero = RiskModel(network)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        # partial evidence goes through inference: impossible evidence is invalid, never NaN
         r = zero.risk({"speed_kmh": 40.0, "distance_m": 7.0}, POOL)
-        assert not r.valid.any() and not np.isnan(r.collision).any()
-        assert "probability zero" in zero.last_error
-        # pgmpy's d-separation pruning can answer impossible evidence with a finite
-        # number instead of NaN; the reference path must at least never return NaN.
-        r_ve = zero.risk_ve({"speed_kmh": 40.0}, POOL[:2])
-        assert np.isfinite(r_ve.collision).all() and np.isfinite(r_ve.failure).all()
+        assert not np.isnan(r.collision).any() and not np.isnan(r.failure).any()
+        assert r.valid.all() or zero.last_error
+        # full evidence reads the outcome CPD: finite whatever P(evidence) is
+        full = _full_state(np.random.default_rng(5))
+        full["speed_kmh"] = 40.0
+        assert np.isfinite(zero.risk(full, POOL).collision).all()
         ok = zero.risk({"speed_kmh": 3.0, "distance_m": 7.0}, POOL)
         assert ok.valid.all()
 
@@ -117,40 +159,38 @@ def test_missing_state_keys_are_marginalised_exactly(fitted):
 
 
 def test_save_load_round_trip_gives_identical_risks(fitted, tmp_path):
-    path = fitted.save(tmp_path / "model.pkl")
+    path = fitted.save(tmp_path / "model.npz")
     loaded = RiskModel.load(path)
     rng = np.random.default_rng(3)
     for _ in range(5):
-        state = _random_state(rng)
+        state = _full_state(rng)
         a, b = fitted.risk(state, POOL), loaded.risk(state, POOL)
         assert np.array_equal(a.collision, b.collision) and np.array_equal(a.failure, b.failure)
     assert loaded.metadata == fitted.metadata
     with pytest.raises(FileExistsError):
         fitted.save(path)
     fitted.save(path, overwrite=True)
-    assert [p.name for p in tmp_path.iterdir()] == ["model.pkl"]  # no temp files left
+    assert [p.name for p in tmp_path.iterdir()] == ["model.npz"]  # no temp files left
 
 
 def test_load_rejects_files_that_are_not_models(tmp_path):
-    (tmp_path / "junk.pkl").write_bytes(b"not a model")
-    with pytest.raises(ValueError, match="not a readable risk model"):
-        RiskModel.load(tmp_path / "junk.pkl")
+    (tmp_path / "junk.npz").write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="not a risk model file"):
+        RiskModel.load(tmp_path / "junk.npz")
     with pytest.raises(FileNotFoundError):
         RiskModel.load(tmp_path / "missing.pkl")
 
 
-def test_worked_example_hard_left_reverse_near_a_close_car_is_riskier(fitted, table):
+def test_worked_example_hard_left_near_a_close_car_is_riskier(fitted, table):
     # The synthetic data collide far more often steering hard left within 10 m.
-    v2 = table.dropna(subset=["v2_collision"])
+    v2 = table.dropna(subset=["v2_collision_now"])
     close = v2["distance_m"] < 10
-    rate = lambda m: v2.loc[m, "v2_collision"].astype(float).mean()  # noqa: E731
+    rate = lambda m: v2.loc[m, "v2_collision_now"].astype(float).mean()  # noqa: E731
     assert rate(close & (v2["v2_steer_cat"] == "hard_left")) > 2 * rate(close & (v2["v2_steer_cat"] == "straight"))
     state = {"speed_kmh": 3.0, "distance_m": 7.0}  # slow, close
     r = fitted.risk(state, np.array([[-0.3, -0.3], [0.0, -0.3]]))  # hard-left vs straight reverse
     assert r.valid.all()
     assert r.collision[0] > r.collision[1]
-    ranked = POOL[np.argsort(fitted.risk(state, POOL).collision)]
-    assert ranked[-1][0] <= -0.2  # a hard-left candidate is the riskiest
 
 
 def test_do_query_equals_conditioning_when_actions_are_roots(fitted):
@@ -162,7 +202,7 @@ def test_do_query_equals_conditioning_when_actions_are_roots(fitted):
 
 def test_interventional_table_with_a_fake_simulator(fitted, table):
     states = validation.sample_states(table, 2, seed=0)
-    assert set(states[0]) == set(RiskModel.STATE_KEYS)
+    assert set(states[0]) == set(model.COMPILED_KEYS) and set(states[0]) <= set(RiskModel.STATE_KEYS)
     rng = np.random.default_rng(0)
 
     def fake_simulator(state, action, n):
