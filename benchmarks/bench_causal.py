@@ -1,8 +1,10 @@
 """Risk-query latency (compiled vs pgmpy VE) and fit time on ~100k synthetic rows.
 
-    python benchmarks/bench_causal.py [rows=100000] [time_budget_s=60]
+    python benchmarks/bench_causal.py [rows=100000] [time_budget_s=60] [model=MODEL.npz]
 
-Targets (issue 5): <= 10 us per candidate for ``RiskModel.risk``; fit < 60 s on 100k rows.
+Targets (issues 5, 12): <= 10 us per candidate for ``RiskModel.risk`` with the arbiter's full
+runtime state, exactly equal to variable elimination; fit < 60 s on 100k rows. ``model=``
+times a fitted model file instead of fitting one on synthetic rows.
 """
 
 from __future__ import annotations
@@ -18,9 +20,11 @@ warnings.filterwarnings("ignore", category=FutureWarning)
 from crrl_mj.causal import model, preprocess, synthetic  # noqa: E402
 
 POOL = np.array([[0.0, -0.3], [-0.3, -0.3], [0.3, -0.3], [0.0, 0.4], [-0.4, 0.35], [0.4, 0.35]])
-STATE = {"speed_kmh": 3.0, "distance_m": 7.0, "ttc_s": 2.5, "closing_speed_mps": 2.0,
-         "heading_diff_rad": 3.0, "relative_position": "ahead", "approaching": True,
-         "recovering": True}  # fmt: skip
+#: What DrivingGymEnv._risk_state hands the arbiter (pair_state + obstacle_state + speed).
+STATE = {"speed_kmh": 0.3, "distance_m": 7.0, "ttc_s": 2.5, "closing_speed_mps": 2.0, "other_motion": "toward",
+         "heading_diff_rad": 3.0, "relative_position": "ahead", "approaching": True, "recovering": True,
+         "front_obstacle_m": 1.2, "front_obstacle_closing_mps": 0.4, "front_obstacle_class": "vehicle",
+         "rear_obstacle_m": 6.0, "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "static"}  # fmt: skip
 
 
 def main(argv: list[str]) -> None:
@@ -30,20 +34,27 @@ def main(argv: list[str]) -> None:
     steps = 250
     episodes = max(1, rows // (2 * steps))
 
-    t0 = time.perf_counter()
-    long = synthetic.synthetic_telemetry(episodes, steps, seed=0)
-    t1 = time.perf_counter()
-    table = preprocess.table_from_telemetry(long)
-    t2 = time.perf_counter()
-    fitted = model.fit_risk_model(table, refine=True, time_budget_s=budget)
-    t3 = time.perf_counter()
-    md = fitted.metadata
-    print(f"telemetry rows: {len(long)} ({episodes} episodes), joined steps: {len(table)}")
-    print(f"generate {t1 - t0:.2f} s | preprocess (incl. Kalman TTC) {t2 - t1:.2f} s | "
-          f"fit {t3 - t2:.2f} s = structure {md['structure_seconds']} s "
-          f"(timed out: {md['structure_timed_out']}, +{len(md['edges_added'])} edges) + "
-          f"CPDs {md['cpd_seconds']} s + compile {md['compile_seconds']} s")  # fmt: skip
-    print(f"total causal pipeline (preprocess + fit): {t3 - t1:.2f} s")
+    if "model" in opts:
+        t0 = time.perf_counter()
+        fitted = model.RiskModel.load(opts["model"])
+        print(f"loaded {opts['model']} in {time.perf_counter() - t0:.2f} s "
+              f"({fitted.network.number_of_nodes()} nodes, collision CPD "
+              f"{fitted.network.get_cpds(f'{fitted.vehicle}_collision').get_values().shape[1]} columns)")
+    else:
+        t0 = time.perf_counter()
+        long = synthetic.synthetic_telemetry(episodes, steps, seed=0)
+        t1 = time.perf_counter()
+        table = preprocess.table_from_telemetry(long)
+        t2 = time.perf_counter()
+        fitted = model.fit_risk_model(table, refine=True, time_budget_s=budget)
+        t3 = time.perf_counter()
+        md = fitted.metadata
+        print(f"telemetry rows: {len(long)} ({episodes} episodes), joined steps: {len(table)}")
+        print(f"generate {t1 - t0:.2f} s | preprocess (incl. Kalman TTC) {t2 - t1:.2f} s | "
+              f"fit {t3 - t2:.2f} s = structure {md['structure_seconds']} s "
+              f"(timed out: {md['structure_timed_out']}, +{len(md['edges_added'])} edges) + "
+              f"CPDs {md['cpd_seconds']} s + compile {md['compile_seconds']} s")  # fmt: skip
+        print(f"total causal pipeline (preprocess + fit): {t3 - t1:.2f} s")
 
     for k in (1, 3, 6):
         cands = POOL[:k]
@@ -66,11 +77,16 @@ def main(argv: list[str]) -> None:
         fitted.risk_ve(STATE, POOL[:1])
     # risk_ve issues two queries (collision and failure) per candidate.
     print(f"pgmpy VariableElimination: {(time.perf_counter() - start) / n / 2 * 1e3:.2f} ms/query")
+    fitted.risk_do(STATE, POOL[:1])
     start = time.perf_counter()
     fitted.risk_do({"speed_kmh": 3.0, "distance_m": 7.0}, POOL[:1])
-    print(f"pgmpy CausalInference do-query: {(time.perf_counter() - start) / 2 * 1e3:.1f} ms/query")
-    diff = np.abs(fitted.risk(STATE, POOL).collision - fitted.risk_ve(STATE, POOL).collision).max()
-    print(f"max |compiled - VE| on the pool: {diff:.2e}")
+    print(f"do-query (surgery + VE, partial state): {(time.perf_counter() - start) / 2 * 1e3:.1f} ms/query")
+    fast = fitted.risk(STATE, POOL)
+    diff = max(np.abs(fast.collision - fitted.risk_ve(STATE, POOL).collision).max(),
+               np.abs(fast.failure - fitted.risk_ve(STATE, POOL).failure).max())
+    print(f"max |compiled - VE| on the pool (collision and failure): {diff:.2e}")
+    diff_do = np.abs(fast.collision - fitted.risk_do(STATE, POOL).collision).max()
+    print(f"max |compiled - do-query| on the pool: {diff_do:.2e}")
 
 
 if __name__ == "__main__":

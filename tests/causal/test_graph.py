@@ -74,7 +74,7 @@ def test_numpy_bdeu_matches_pgmpy_estimator(table):
          ("distance_cat", "v2_collision"), ("v2_throttle_cat", "v2_speed_cat")]
     )  # fmt: skip
     data = preprocess.node_frame(table, list(sub.nodes))
-    ours = graph.fit_cpds(sub, data, equivalent_sample_size=7.0, logistic=False)
+    ours = graph.fit_cpds(sub, data, equivalent_sample_size=7.0, logistic=False, prior="BDeu")
     ref = graph.pgmpy_fit_cpds(sub, data, equivalent_sample_size=7.0)
     for node in sub.nodes:
         a, b = ours.get_cpds(node), ref.get_cpds(node)

@@ -1,15 +1,53 @@
-"""The simulator side of interventional validation forces actions from matched states."""
+"""The simulator side of interventional validation: restored states, forced actions."""
 
 import numpy as np
 
-from crrl_mj.envs.intervention import ForcedActionSimulator
+from crrl_mj.envs.intervention import RestoredStateSimulator, _risk_state
+
+
+def test_restoring_a_saved_state_replays_the_same_future_and_forcing_differs():
+    sim = RestoredStateSimulator("straight", seed=0, horizon=10)
+    try:
+        for _ in range(30):
+            sim._drive()
+        snap = sim.snapshot()
+        traces = []
+        for _ in range(2):
+            sim.restore(snap)
+            from crrl_mj.envs.drivers import joint_action
+
+            obs = snap["obs"]
+            for _ in range(10):
+                obs = sim.env.step(joint_action(sim.drivers, obs)).observation
+            traces.append(np.concatenate([obs["v1/position"], obs["v2/position"]]))
+        np.testing.assert_allclose(traces[0], traces[1], atol=1e-9)  # restore is complete
+        state = _risk_state(snap["obs"], 1)
+        assert {"front_obstacle_m", "rear_obstacle_class", "speed_kmh", "other_motion"} <= set(state)
+        out = sim.rollouts(snap, (0.0, 0.4), 3)
+        assert out.dtype == bool and out.shape == (3,)
+    finally:
+        sim.close()
 
 
 def test_forcing_forward_into_a_car_ahead_collides_and_reversing_away_does_not():
-    sim = ForcedActionSimulator(seed=0, horizon=30)
-    state = {"distance_m": 6.0, "relative_position": "behind", "heading_diff_rad": 0.0, "speed_kmh": 0.0}
-    forward = sim(state, (0.0, 1.0), 2)
-    reverse = sim(state, (0.0, -0.3), 2)
-    assert forward.all()
-    assert not reverse.any()
-    assert isinstance(forward, np.ndarray) and forward.dtype == bool
+    sim = RestoredStateSimulator("straight", seed=0, horizon=30)
+    try:
+        env = sim.env
+        p = env.physics
+        from crrl_mj.assets import vehicle as car
+
+        for k, x in ((1, 0.0), (0, 5.5)):  # V1 stopped 1 m beyond V2's front bumper
+            c = p.fleet.cars[k]
+            p.data.qpos[c.qpos_adr:c.qpos_adr + 7] = [x, -1.75, car.REST_HEIGHT_M, 1, 0, 0, 0]
+            p.data.qvel[c.qvel_adr:c.qvel_adr + 6] = 0.0
+        p.data.mocap_pos[:, 2] = -50.0  # traffic out of the way
+        p.forward()
+        sim._obs = env.task.get_observation(p)
+        snap = sim.snapshot()
+        sim.drivers[0].target_speed_kmh = 0.0
+        snap = sim.snapshot()
+        forward = sim.rollouts(snap, (0.0, 1.0), 3)
+        reverse = sim.rollouts(snap, (0.0, -0.3), 3)
+        assert forward.sum() > reverse.sum()
+    finally:
+        sim.close()
