@@ -119,11 +119,16 @@ DIRECTIONS = ("forward", "reverse")
 #: (> 120 deg) or "crossing".
 OTHER_MOTIONS = ("stopped", "toward", "crossing", "away")
 OTHER_STOPPED_MPS = features.OTHER_STOPPED_MPS
-#: Outcome horizon: ``{v}_collision`` / ``{v}_off_road`` / ``{v}_failure`` mean "within the
-#: next H control steps" (t+1 .. t+H, 20 steps = 1 s, cut at a respawn), the question the
-#: arbiter asks of a candidate it holds for several steps. The same-step flags stay in
+#: Outcome horizon: ``{v}_collision`` / ``{v}_off_road`` / ``{v}_failure`` are about the next H
+#: control steps (20 steps = 1 s, cut at a respawn), the question the arbiter asks of a
+#: candidate it holds for several steps. The same-step flags stay in
 #: ``{v}_collision_now`` / ``{v}_off_road_now`` (raw columns, not nodes).
 OUTCOME_HORIZON_STEPS = 20
+#: ... and "within" means in contact (off the road) in the last OUTCOME_TAIL_STEPS steps of
+#: that window (t+16 .. t+20): after holding a candidate for 1 s, is the car still or newly
+#: failing? (``future_any``). A car that touched an obstacle and reversed away scores 0; one
+#: that keeps pushing into it scores 1.
+OUTCOME_TAIL_STEPS = 5
 #: Raw obstacle columns of the telemetry and the value assumed when a log lacks them.
 OBSTACLE_DEFAULTS: dict[str, object] = {
     "front_obstacle_m": 20.0, "front_obstacle_closing_mps": 0.0, "front_obstacle_class": "none",
@@ -238,17 +243,20 @@ def state_value_proxy(reward: np.ndarray, episode: np.ndarray, gamma: float = VA
 
 
 def future_any(flags: np.ndarray, episode: np.ndarray, respawned_flag: np.ndarray,
-               horizon: int = OUTCOME_HORIZON_STEPS) -> np.ndarray:
-    """1 where ``flags`` is set in any of the next ``horizon`` rows of the same life.
+               horizon: int = OUTCOME_HORIZON_STEPS, tail: int | None = None) -> np.ndarray:
+    """Outcome labels over a look-ahead window, per row of one vehicle's steps sorted by
+    (episode, step). Returns int64.
 
-    Rows are one vehicle's steps sorted by (episode, step). A life ends at the row before a
-    ``respawned_flag`` row (the first step after a reset) or at the episode's end; NaN
-    flags count as 0. Returns int64.
+    ``tail=None``: 1 where ``flags`` is set in any of the next ``horizon`` rows (t+1 .. t+H) of
+    the same life. ``tail=k``: 1 where it is set in the last ``k`` rows of that window
+    (t+H-k+1 .. t+H): "still / newly failing after holding the action for H steps", which
+    separates an action that ends a contact from one that keeps pushing into the obstacle.
+    A life ends at the row before a ``respawned_flag`` row or at the episode's end; when the
+    window runs past a life that ended on a flagged row (an episode cut at its first
+    failure), the failure is taken to persist. NaN flags count as 0.
     """
     f = np.nan_to_num(np.asarray(flags, dtype=float)) > 0
     n = len(f)
-    out = np.zeros(n, dtype=np.int64)
-    # index of the last row of each row's life
     life_end = np.empty(n, dtype=np.int64)
     end = n - 1
     for i in range(n - 1, -1, -1):
@@ -256,10 +264,18 @@ def future_any(flags: np.ndarray, episode: np.ndarray, respawned_flag: np.ndarra
             end = i
         life_end[i] = end
     csum = np.concatenate([[0], np.cumsum(f)])
-    lo = np.minimum(np.arange(n) + 1, life_end + 1)
-    hi = np.minimum(np.arange(n) + 1 + horizon, life_end + 1)
-    out[:] = (csum[hi] - csum[lo]) > 0
-    return out
+    idx = np.arange(n)
+    win_hi = idx + horizon  # last row of the window (inclusive)
+    cut = win_hi > life_end
+    if tail is None:
+        lo = np.minimum(idx + 1, life_end + 1)
+    else:
+        lo = np.minimum(idx + horizon - tail + 1, life_end + 1)
+        # a window cut by a life that ended failing: any failure after t counts
+        ended_failing = f[life_end]
+        lo = np.where(cut & ended_failing, np.minimum(idx + 1, life_end + 1), lo)
+    hi = np.minimum(win_hi + 1, life_end + 1)
+    return ((csum[hi] - csum[np.minimum(lo, hi)]) > 0).astype(np.int64)
 
 
 def other_motion_label(dp: np.ndarray, v_other: np.ndarray) -> np.ndarray:
@@ -322,8 +338,8 @@ def vehicle_stream(df: pd.DataFrame, vehicle: str) -> pd.DataFrame:
     out["collision_now"] = collision_now
     out["off_road_now"] = off_road_now
     ep_arr = ep.to_numpy()
-    collision = future_any(collision_now, ep_arr, respawned_flag)
-    off_road = future_any(off_road_now, ep_arr, respawned_flag)
+    collision = future_any(collision_now, ep_arr, respawned_flag, tail=OUTCOME_TAIL_STEPS)
+    off_road = future_any(off_road_now, ep_arr, respawned_flag, tail=OUTCOME_TAIL_STEPS)
     out["collision"] = collision
     out["off_road"] = off_road
     out["failure"] = collision | off_road

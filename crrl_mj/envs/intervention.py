@@ -11,8 +11,9 @@ mocap, the blended controls, traffic, task counters, both drivers). For each can
 the very-slow pool and each of ``rollouts`` rollouts the state is restored, V2's pose is
 jittered slightly (+-0.2 m, +-2 deg) and the candidate is forced on V2 for ``horizon`` steps
 (with N(0, 0.05) noise per step) while V1 keeps driving; a rollout counts as a collision when
-V2 touches anything in steps 1..horizon, the outcome the model predicts (``{v}_collision``
-= a collision within the next 20 steps). The model is queried once per state with the same
+V2 is in contact with anything in the last 5 steps of the horizon, the outcome the model
+predicts (``{v}_collision``: still or newly in contact after holding the action for 1 s,
+``crrl_mj.causal.preprocess.future_any``). Each state comes from a new episode. The model is queried once per state with the same
 runtime state the arbiter builds (``crrl_mj.train.gym_env``: ``pair_state`` +
 ``obstacle_state`` + speed). The table holds the model's P(collision | do(a), s), a shuffled
 control model's (``crrl_mj.causal.validation.shuffled_model``), and the measured rate with
@@ -81,6 +82,9 @@ class RestoredStateSimulator:
         self.drivers = pair_drivers(self.env, perturb_prob=perturb, seed=seed)
         self.rng = np.random.default_rng(seed + 7)
         self.horizon = horizon
+        from crrl_mj.causal.preprocess import OUTCOME_TAIL_STEPS
+
+        self.tail = min(OUTCOME_TAIL_STEPS, horizon)
         self._obs = self.env.reset().observation
         self._steps = 0
 
@@ -135,9 +139,12 @@ class RestoredStateSimulator:
             if (o["v2/speed_kmh"] < RECOVERY_SPEED_KMH and self._steps >= 20 and near
                     and self._steps - last >= spacing):
                 found.append(self.snapshot())
-                last = self._steps
                 if len(found) >= n:
                     break
+                # the next state from a new episode (a stuck car would give the same one again)
+                self._obs = self.env.reset().observation
+                self._steps = 0
+                last = -spacing
         return found
 
     # ---- forced rollouts ----------------------------------------------------------------
@@ -156,12 +163,13 @@ class RestoredStateSimulator:
             p.data.qpos[qa + 3:qa + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
             p.forward()
             obs = snap["obs"]
-            for _ in range(self.horizon):
+            for step in range(1, self.horizon + 1):
                 a = joint_action(self.drivers, obs)
                 a[1] = np.clip(np.asarray(action) + self.rng.normal(0.0, ACTION_NOISE, 2), -1.0, 1.0)
                 ts = self.env.step(a)
                 obs = ts.observation
-                if obs["v2/collision_impulse"] > 0:
+                # the model's outcome: in contact in the last OUTCOME_TAIL_STEPS of the horizon
+                if step > self.horizon - self.tail and obs["v2/collision_impulse"] > 0:
                     out[r] = True
                     break
         return out

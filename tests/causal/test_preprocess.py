@@ -74,10 +74,9 @@ def test_indicators_failure_prev_next_and_accel():
     assert list(t["v1_is_forward"]) == [1, 0, 0, 1]
     assert list(t["v1_is_turn"]) == [0, 1, 0, 1]
     assert list(t["v1_is_brake"]) == [0, 0, 1, 0]
-    # outcomes look ahead (steps t+1 .. t+20); the same-step flags stay in *_now
+    # outcomes look ahead (the last 5 of steps t+1 .. t+20); the same-step flags stay in *_now
     assert list(t["v1_collision_now"]) == [0, 1, 0, 0]
-    assert list(t["v1_collision"]) == [1, 0, 0, 0]
-    assert list(t["v1_failure"]) == [1, 1, 0, 0]
+    assert list(t["v1_collision"]) == [0, 0, 0, 0]  # the contact at step 1 ended before t+16
     assert list(t["v1_direction"]) == ["forward", "reverse", "forward", "forward"]
     assert list(t["v1_steer_prev"]) == ["straight", "straight", "hard_left", "straight"]
     assert list(t["v1_throttle_next"]) == ["medium", "no_throttle", "high", "high"]
@@ -123,6 +122,18 @@ def test_outcome_horizon_stops_at_a_respawn_and_the_episode_end():
     flags[26] = 1  # in episode 1: episode 0's last rows must not see it
     out = pp.future_any(flags, episode, np.zeros(30, dtype=bool), horizon=5)
     assert list(np.flatnonzero(out)) == [25]
+    # tail: only contact at the end of the window counts ...
+    flags[:] = 0
+    flags[3:6] = 1  # a contact over steps 3-5 that ends
+    out = pp.future_any(flags, episode, np.zeros(30, dtype=bool), horizon=10, tail=3)
+    assert list(np.flatnonzero(out)) == []  # every window (t+8 .. t+10) starts after it ended
+    out = pp.future_any(flags, episode, np.zeros(30, dtype=bool), horizon=4, tail=2)
+    assert list(np.flatnonzero(out)) == [0, 1, 2]
+    # ... unless the life ended failing (an episode cut at its first collision)
+    flags[:] = 0
+    flags[24] = 1
+    out = pp.future_any(flags, episode, np.zeros(30, dtype=bool), horizon=10, tail=3)
+    assert list(np.flatnonzero(out)) == list(range(14, 24))
 
 
 def test_path_obstacle_is_the_front_one_forward_and_the_rear_one_in_reverse():
