@@ -216,6 +216,7 @@ class RiskModel:
         self._labels["direction"] = self._states(f"{self.vehicle}_direction")
         self._reverse_code = self._labels["direction"].index("reverse")
         self._forward_code = self._labels["direction"].index("forward")
+        self._key_spec = self._build_key_spec()
         self._tables[self.vehicle] = self._compile(self.vehicle)
 
     def _states(self, node: str) -> list:
@@ -290,37 +291,71 @@ class RiskModel:
         return np.ascontiguousarray(pc).ravel().copy(), np.ascontiguousarray(pf).ravel().copy(), strides
 
     # -------------------------------------------------------------- evidence
+    def _build_key_spec(self) -> dict[str, tuple[int, Any]]:
+        """Per state key: (kind, argument) for the validation / binning hot path.
+
+        kinds: 0 number >= 0 binned (inf allowed for ttc_s), 1 finite number binned,
+        2 label -> code, 3 finite number (not compiled), 4 bool (not compiled), 5 label (not compiled).
+        """
+        spec: dict[str, tuple[int, Any]] = {}
+        for key in STATE_KEYS_DOC:
+            kind = key.split("_", 1)[1] if key.startswith(("front_", "rear_")) else key
+            if kind in ("other_motion", "obstacle_class"):
+                spec[key] = (2, {lab: i for i, lab in enumerate(self._labels[kind])})
+            elif kind == "relative_position":
+                spec[key] = (5, set(preprocess.SHARED_CATEGORICAL["v2_relative_to_v1"]))
+            elif kind in ("approaching", "recovering"):
+                spec[key] = (4, None)
+            elif kind == "obstacle_closing_mps":
+                spec[key] = (1, self._num_bins[kind].edges)
+            elif kind in ("heading_diff_rad", "closing_speed_mps"):
+                spec[key] = (3, None)
+            else:
+                spec[key] = (0, self._num_bins[kind].edges)
+        return spec
+
     def _state_codes(self, state: Mapping[str, object]) -> tuple[dict[str, int], str | None]:
         """Codes per present compiled key (other known keys validated), or an error message."""
         codes: dict[str, int] = {}
+        spec = self._key_spec
         for key, value in state.items():
-            if key not in STATE_KEYS_DOC:
+            entry = spec.get(key)
+            if entry is None:
                 return codes, f"unknown state key {key!r}; expected one of {list(self.STATE_KEYS)}"
             if value is None:
                 continue
-            kind = key.split("_", 1)[1] if key.startswith(("front_", "rear_")) else key
-            if kind in ("other_motion", "obstacle_class", "relative_position"):
-                labels = (self._labels[kind] if kind != "relative_position"
-                          else preprocess.SHARED_CATEGORICAL["v2_relative_to_v1"])
-                if not isinstance(value, str) or value not in labels:
-                    return codes, f"{key} must be one of {list(labels)}, got {value!r}"
-                if kind != "relative_position":
-                    codes[key] = labels.index(value)
-            elif kind in ("approaching", "recovering"):
+            kind, arg = entry
+            if kind == 2 or kind == 5:
+                if kind == 2:
+                    code = arg.get(value) if isinstance(value, str) else None
+                    if code is None:
+                        return codes, f"{key} must be one of {list(arg)}, got {value!r}"
+                    codes[key] = code
+                elif not (isinstance(value, str) and value in arg):
+                    return codes, f"{key} must be one of {sorted(arg)}, got {value!r}"
+                continue
+            if kind == 4:
                 if not (isinstance(value, (bool, np.bool_, int, np.integer)) and int(value) in (0, 1)):
                     return codes, f"{key} must be a bool, got {value!r}"
+                continue
+            if type(value) is float:
+                x = value
+            elif isinstance(value, (bool, np.bool_, str)):
+                return codes, f"{key} must be a number, got {value!r}"
             else:
                 try:
                     x = float(value)  # type: ignore[arg-type]
                 except (TypeError, ValueError):
                     return codes, f"{key} must be a number, got {value!r}"
-                if kind in ("heading_diff_rad", "closing_speed_mps", "obstacle_closing_mps"):
-                    if not math.isfinite(x):
-                        return codes, f"{key} must be finite, got {value!r}"
-                elif x != x or x < 0 or (x == math.inf and key != "ttc_s"):
+            if kind == 0:
+                if not x >= 0.0 or (x == math.inf and key != "ttc_s"):  # False for NaN
                     return codes, f"{key} must be >= 0 and finite, got {value!r}"
-                if kind in self._num_bins:
-                    codes[key] = self._num_bins[kind].code(x)
+                codes[key] = bisect_right(arg, x)
+            else:
+                if not math.isfinite(x):
+                    return codes, f"{key} must be finite, got {value!r}"
+                if kind == 1:
+                    codes[key] = bisect_right(arg, x)
         return codes, None
 
     def _action_codes(self, steer: float, throttle: float) -> tuple[int, int, int]:
@@ -374,7 +409,7 @@ class RiskModel:
         self.last_error = None
         if v not in preprocess.VEHICLES:
             return self._invalid(k, f"unknown vehicle {v!r}")
-        if not isinstance(state, Mapping):
+        if type(state) is not dict and not isinstance(state, Mapping):
             return self._invalid(k, f"state must be a mapping, got {type(state).__name__}")
         codes, error = self._state_codes(state)
         if error:
