@@ -1,6 +1,6 @@
 """End-to-end training throughput, per-stage breakdown and peak memory (issues 4, 6, 14).
 
-Run: ``python benchmarks/bench_train.py [--worlds 2] [--iterations 3] [--steps 100] [--model M.pkl]
+Run: ``python benchmarks/bench_train.py [--worlds 2] [--iterations 3] [--steps 100] [--model M.npz]
 [--paths fast,int8,exact] [--quick] [--encoder-error]``
 
 Measures the causal-training loop as ``python -m crrl_mj.train`` runs it: ``--worlds`` worker
@@ -328,7 +328,7 @@ def main() -> None:
     p.add_argument("--worlds", type=int, default=2)
     p.add_argument("--iterations", type=int, default=3)
     p.add_argument("--steps", type=int, default=100, help="steps per world per iteration")
-    p.add_argument("--model", default="", help="fitted causal model (.pkl) for risk-ranked recovery")
+    p.add_argument("--model", default="", help="fitted causal model (.npz) for risk-ranked recovery")
     p.add_argument("--paths", default="fast", help=f"comma-separated inference paths from {list(PATHS)}")
     p.add_argument("--repeats", type=int, default=1, help="interleaved end-to-end runs per path")
     p.add_argument("--breakdown-steps", type=int, default=300)

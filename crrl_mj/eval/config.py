@@ -77,7 +77,7 @@ class EvalConfig:
     risk_model: str | None = field(
         default=None,
         metadata=_help(
-            "fitted crrl_mj.causal RiskModel (.pkl); required by condition D. When given, every "
+            "fitted crrl_mj.causal RiskModel (.npz); required by condition D. When given, every "
             "condition's env gets it, so the causal reward's shaping term is computed alike"
         ),
     )
@@ -254,10 +254,10 @@ def help_text() -> str:
         "examples:",
         "  python -m crrl_mj.eval conditions=[A,B] episodes=5",
         "  python -m crrl_mj.eval causal_trained=runs/train/tjunction/checkpoints/last.pt \\",
-        "      risk_model=runs/train/tjunction/causal_model.pkl scenarios=[tjunction]",
+        "      risk_model=runs/train/tjunction/causal_model.npz scenarios=[tjunction]",
         "  python -m crrl_mj.eval 'causal_trained=\"runs/train/{scenario}/checkpoints/last.pt\"' \\",
-        "      'risk_model=\"runs/train/{scenario}/causal_model.pkl\"'",
-        "  python -m crrl_mj.eval pretrained=my_driver.pt causal_trained=v2.pt risk_model=m.pkl "
+        "      'risk_model=\"runs/train/{scenario}/causal_model.npz\"'",
+        "  python -m crrl_mj.eval pretrained=my_driver.pt causal_trained=v2.pt risk_model=m.npz "
         "out=runs/eval_mine",
         "",
         "Lists use Hydra syntax: key=[a,b]. Hydra flags: --cfg job (print the config), "

@@ -19,7 +19,7 @@ Trains CRRL on one scenario: uses the shipped VAE encoder and pretrained driver 
 them), collects two-vehicle logs, fits the causal Bayesian network, then trains V2 with the
 recovery arbiter and the causal reward while V1 replays the frozen pretrained policy.
 Outputs go to a fresh folder <out>/<task> (printed at the end): config.json, logs/,
-causal_model.pkl, checkpoints/, train_logs/ (MCAP), tensorboard/, training_curve.png, summary.md.
+causal_model.npz, checkpoints/, train_logs/ (MCAP), tensorboard/, training_curve.png, summary.md.
 
 """
 

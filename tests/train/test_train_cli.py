@@ -86,7 +86,7 @@ def test_short_end_to_end_train(encoder_file, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     run = out / "straight"
     assert str(run) in proc.stdout
-    for name in ("config.json", "causal_model.pkl", "checkpoints/last.pt", "training_curve.png", "summary.md",
+    for name in ("config.json", "causal_model.npz", "checkpoints/last.pt", "training_curve.png", "summary.md",
                  "episodes.json"):
         assert (run / name).is_file(), name
     from crrl_mj.telemetry import reader
