@@ -149,18 +149,96 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(lines) if lines else type(exc).__name__
 
 
+#: Written (exclusively, ``O_CREAT | O_EXCL``) into every run folder :func:`fresh_dir` makes:
+#: whoever creates it owns the folder. JSON: host, pid, time and the scheduler job identity.
+CLAIM_FILE = ".crrl_run.json"
+
+#: Environment variables naming the scheduler job a process belongs to, first match wins. A
+#: requeued SLURM job keeps its job id (and an array task its array job id + task id), so a
+#: requeued job can find the folder it claimed before (:func:`claimed_dirs`). ``CRRL_JOB_ID``
+#: is for other schedulers: set it to anything that stays the same across a job's restarts.
+JOB_ID_VARS = (("SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID"), ("SLURM_JOB_ID",), ("CRRL_JOB_ID",),
+               ("SUBMITIT_LOCAL_JOB_ID",))
+
+
+def job_identity(environ=None) -> str:
+    """The scheduler job this process runs in (``""`` outside one); see :data:`JOB_ID_VARS`."""
+    import os
+
+    env = os.environ if environ is None else environ
+    for names in JOB_ID_VARS:
+        if all(env.get(n) for n in names):
+            return ":".join(f"{n}={env[n]}" for n in names)
+    return ""
+
+
+def _claim(q: Path) -> bool:
+    """Make ``q`` (or take it if it exists and is empty) and own it by creating
+    :data:`CLAIM_FILE` exclusively; False when it exists with anything in it or another
+    process won the claim."""
+    import json
+    import os
+    import socket
+    import time
+
+    try:
+        os.mkdir(q)
+    except FileExistsError:
+        if not q.is_dir():
+            return False
+        try:
+            if os.listdir(q):
+                return False
+        except OSError:
+            return False
+    try:
+        fd = os.open(q / CLAIM_FILE, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:  # another process claimed it between our listdir and open
+        return False
+    with os.fdopen(fd, "w") as f:
+        json.dump({"host": socket.gethostname(), "pid": os.getpid(), "time": time.time(),
+                   "job": job_identity()}, f)
+    return True
+
+
 def fresh_dir(path: str | Path) -> Path:
-    """``path`` if it does not exist yet, else ``path_1``, ``path_2``, ...: never overwrite a run."""
+    """``path`` if it does not exist yet (or is an empty folder), else ``path_1``, ``path_2``,
+    ...: never overwrite a run, and never share one.
+
+    Safe under concurrency: a folder belongs to the process that creates its
+    :data:`CLAIM_FILE` (``os.open`` with ``O_EXCL``, atomic on local and NFSv3+ file systems),
+    so processes started together (a SLURM array, a Hydra multirun) get distinct folders.
+    """
     p = Path(path)
-    if not p.exists() or (p.is_dir() and not any(p.iterdir())):
-        p.mkdir(parents=True, exist_ok=True)
-        return p
-    k = 1
-    while Path(f"{p}_{k}").exists():
+    p.parent.mkdir(parents=True, exist_ok=True)
+    k = 0
+    while True:
+        q = p if k == 0 else Path(f"{p}_{k}")
+        if _claim(q):
+            return q
         k += 1
-    q = Path(f"{p}_{k}")
-    q.mkdir(parents=True)
-    return q
+
+
+def claimed_dirs(path: str | Path, identity: str) -> list[Path]:
+    """The folders ``path``, ``path_<k>`` that :func:`fresh_dir` made for job ``identity``
+    (empty for ``identity == ""``: outside a scheduler job nothing is resumed by itself)."""
+    import json
+
+    if not identity:
+        return []
+    p = Path(path)
+    candidates = [p] + sorted(p.parent.glob(p.name + "_*"), key=lambda q: q.name) if p.parent.is_dir() else []
+    out = []
+    for q in candidates:
+        if q != p and not q.name[len(p.name) + 1:].isdigit():
+            continue
+        try:
+            claim = json.loads((q / CLAIM_FILE).read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(claim, dict) and claim.get("job") == identity:
+            out.append(q)
+    return out
 
 
 def run_cli(main, argv: list[str] | None = None) -> int:

@@ -6,6 +6,12 @@ config ``crrl_mj.train.config.TrainConfig``, groups ``task`` and ``preset``), co
 Hydra's compose API so that a bad value is one line on stderr and exit code 1 before anything
 is written. SIGINT / SIGTERM finish the running iteration, save, close the MCAP files and exit
 130 / 143; ``resume=<run folder>`` continues.
+
+Run folders are ``<out>/<task>/seed_<seed>`` (``_1``, ``_2``, ... when taken), claimed
+atomically (:func:`crrl_mj.cli.fresh_dir`), so processes started together never share one. A
+job that a scheduler requeues (SLURM: same job id, or ``CRRL_JOB_ID``) finds the folder it
+claimed before and continues it by itself when the config is the same (:func:`run_folder`).
+``-m`` / ``--multirun`` sweeps through Hydra's launchers: :mod:`crrl_mj.sweep`.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ USAGE = """usage: python -m crrl_mj.train [task=straight|roundabout|tjunction] [
 Trains CRRL on one scenario: uses the shipped VAE encoder and pretrained driver (or regenerates
 them), collects two-vehicle logs, fits the causal Bayesian network, then trains V2 with the
 recovery arbiter and the causal reward while V1 replays the frozen pretrained policy.
-Outputs go to a fresh folder <out>/<task> (printed at the end): config.json, logs/,
+Outputs go to a fresh folder <out>/<task>/seed_<seed> (printed at the end): config.json, logs/,
 causal_model.pkl, checkpoints/, train_logs/ (MCAP), tensorboard/, training_curve.png, summary.md.
 
 """
@@ -118,10 +124,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
 
-    from crrl_mj.cli import fresh_dir
+    try:
+        run_dir = run_folder(cfg)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return run_in(cfg, run_dir)
+
+
+def run_in(cfg, run_dir: Path) -> int:
+    """Run the pipeline of a composed config in ``run_dir``; the exit code."""
     from crrl_mj.train.pipeline import Pipeline
 
-    run_dir = Path(cfg.resume) if cfg.resume else fresh_dir(Path(cfg.out) / cfg.task.name)
     print(f"[crrl_mj.train] run folder: {run_dir}", flush=True)
     try:
         code = Pipeline(cfg, run_dir, progress=cfg.progress).run()
@@ -130,6 +144,49 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(f"[crrl_mj.train] outputs in {run_dir} (summary: {run_dir / 'summary.md'})")
     return code
+
+
+#: Options that may differ between a job's first start and its requeued start.
+_IGNORED_ON_REQUEUE = ("resume", "progress")
+
+
+def _same_config(folder: Path, cfg) -> bool:
+    import json
+    from dataclasses import asdict
+
+    path = folder / "config.json"
+    if not path.exists():
+        return True  # claimed, nothing written yet: the job died right after starting
+    try:
+        saved = json.loads(path.read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    mine = json.loads(json.dumps(asdict(cfg), default=list))
+    return all(saved.get(k) == v for k, v in mine.items() if k not in _IGNORED_ON_REQUEUE)
+
+
+def run_folder(cfg) -> Path:
+    """The folder a composed config runs in.
+
+    ``resume=`` names it; otherwise, inside a scheduler job (:func:`crrl_mj.cli.job_identity`),
+    a folder this same job claimed before with the same config is continued (a requeued job
+    resumes by itself; ``ValueError`` when its ``checkpoints/last.pt`` is unreadable); otherwise
+    a fresh ``<out>/<task>/seed_<seed>`` is claimed atomically.
+    """
+    from crrl_mj.cli import claimed_dirs, fresh_dir, job_identity
+
+    if cfg.resume:
+        return Path(cfg.resume)
+    base = Path(cfg.out) / cfg.task.name / f"seed_{cfg.seed}"
+    identity = job_identity()
+    for folder in claimed_dirs(base, identity):
+        if _same_config(folder, cfg):
+            from crrl_mj.train.trainer import check_resume_folder
+
+            check_resume_folder(folder)
+            print(f"[crrl_mj.train] job {identity} restarted: continuing its run folder {folder}", flush=True)
+            return folder
+    return fresh_dir(base)
 
 
 if __name__ == "__main__":

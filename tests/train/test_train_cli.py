@@ -84,7 +84,7 @@ def test_short_end_to_end_train(encoder_file, tmp_path):
            "progress=false"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    run = out / "straight"
+    run = out / "straight" / "seed_0"
     assert str(run) in proc.stdout
     for name in ("config.json", "causal_model.pkl", "checkpoints/last.pt", "training_curve.png", "summary.md",
                  "episodes.json"):

@@ -83,7 +83,7 @@ def test_signal_finishes_the_iteration_saves_and_closes_mcap(signum, code, encod
     cmd = [sys.executable, "-m", "crrl_mj.train", "task=straight", "preset=smoke", "episodes=200", "worlds=2",
            "vectorization=async", f"out={out}", f"encoder={encoder_file}", f"pretrained={driver}", "progress=false"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    run = out / "straight"
+    run = out / "straight" / "seed_0"
     deadline = time.time() + 300
     while not (run / "checkpoints" / "last.pt").is_file():  # training is under way
         assert proc.poll() is None, proc.stdout.read()[-3000:]

@@ -1,0 +1,105 @@
+"""Run folders under concurrency: processes started together never share a folder, the seed is
+in the folder name, a requeued scheduler job continues the folder it claimed by itself."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+from crrl_mj.cli import CLAIM_FILE, claimed_dirs, fresh_dir, job_identity
+
+
+def _race(base: str, barrier, queue) -> None:
+    barrier.wait()
+    queue.put(str(fresh_dir(base)))
+
+
+def test_concurrent_starts_never_share_a_folder(tmp_path):
+    """Eight processes released together on the same path (a SLURM array's tasks) each get
+    their own folder: the old check let all of them into an existing empty folder."""
+    base = tmp_path / "runs" / "tjunction" / "seed_0"
+    base.mkdir(parents=True)  # the case that broke: an empty folder already there
+    ctx = mp.get_context("fork")
+    n = 8
+    barrier, queue = ctx.Barrier(n), ctx.Queue()
+    procs = [ctx.Process(target=_race, args=(str(base), barrier, queue)) for _ in range(n)]
+    for p in procs:
+        p.start()
+    got = [queue.get(timeout=60) for _ in range(n)]
+    for p in procs:
+        p.join(timeout=60)
+    assert len(set(got)) == n
+    assert set(got) == {str(base)} | {f"{base}_{k}" for k in range(1, n)}
+    for folder in got:  # each holds exactly one claim, naming a different process
+        assert sorted(p.name for p in Path(folder).iterdir()) == [CLAIM_FILE]
+    pids = {json.loads((Path(f) / CLAIM_FILE).read_text())["pid"] for f in got}
+    assert len(pids) == n
+
+
+def test_fresh_dir_skips_folders_with_content_and_claimed_ones(tmp_path):
+    mine = tmp_path / "x"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("a user's file")
+    assert fresh_dir(mine) == tmp_path / "x_1"
+    assert fresh_dir(mine) == tmp_path / "x_2"
+    assert (mine / "notes.txt").read_text() == "a user's file"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert fresh_dir(empty) == empty  # an empty folder someone made for the run is used
+
+
+def test_job_identity_from_the_scheduler_environment():
+    assert job_identity({}) == ""
+    assert job_identity({"SLURM_JOB_ID": "77"}) == "SLURM_JOB_ID=77"
+    array = {"SLURM_JOB_ID": "78", "SLURM_ARRAY_JOB_ID": "70", "SLURM_ARRAY_TASK_ID": "3"}
+    assert job_identity(array) == "SLURM_ARRAY_JOB_ID=70:SLURM_ARRAY_TASK_ID=3"
+    assert job_identity({"CRRL_JOB_ID": "my-batch-7"}) == "CRRL_JOB_ID=my-batch-7"
+
+
+def _compose(*args):
+    from crrl_mj.train.__main__ import compose
+
+    return compose(["task=straight", "preset=smoke", *args])
+
+
+def _started(folder: Path, cfg) -> None:
+    """What the pipeline writes first into a run folder."""
+    (folder / "config.json").write_text(json.dumps({"config": asdict(cfg)}, default=list))
+
+
+def test_seed_in_the_folder_name_and_a_requeued_job_continues_its_own_folder(tmp_path, monkeypatch):
+    from crrl_mj.train.__main__ import run_folder
+
+    for var in ("SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID", "CRRL_JOB_ID", "SUBMITIT_LOCAL_JOB_ID"):
+        monkeypatch.delenv(var, raising=False)
+    cfg = _compose(f"out={tmp_path}", "seed=3")
+    monkeypatch.setenv("SLURM_JOB_ID", "4242")
+    first = run_folder(cfg)
+    assert first == tmp_path / "straight" / "seed_3"
+    _started(first, cfg)
+    assert run_folder(cfg) == first  # requeued: same job id, same config -> same folder
+    assert claimed_dirs(tmp_path / "straight" / "seed_3", "SLURM_JOB_ID=4242") == [first]
+    other = _compose(f"out={tmp_path}", "seed=3", "lr=0.0003")
+    assert run_folder(other) == tmp_path / "straight" / "seed_3_1"  # another config: fresh
+    monkeypatch.setenv("SLURM_JOB_ID", "4243")
+    assert run_folder(cfg) == tmp_path / "straight" / "seed_3_2"  # another job: fresh
+    monkeypatch.delenv("SLURM_JOB_ID")
+    assert run_folder(cfg) == tmp_path / "straight" / "seed_3_3"  # no scheduler: always fresh
+
+
+def test_a_requeued_job_with_a_damaged_checkpoint_is_refused_not_restarted(tmp_path, monkeypatch):
+    from crrl_mj.train.__main__ import main, run_folder
+
+    monkeypatch.setenv("SLURM_JOB_ID", "99")
+    cfg = _compose(f"out={tmp_path}")
+    folder = run_folder(cfg)
+    _started(folder, cfg)
+    (folder / "checkpoints").mkdir()
+    (folder / "checkpoints" / "last.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot resume"):
+        run_folder(cfg)
+    assert main(["task=straight", "preset=smoke", f"out={tmp_path}"]) == 1
