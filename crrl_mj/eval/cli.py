@@ -3,9 +3,14 @@
 The overrides are composed and checked first (Hydra's structured-config schema for unknown
 keys and types, :func:`crrl_mj.eval.config.validate` for ranges and files). A bad option
 prints one ``error: ...`` line on stderr and exits 1 before anything is written. A good one
-runs through ``hydra.main`` (so ``--cfg job``, ``--info`` and ``--hydra-help`` work;
-``--multirun`` is refused), with Hydra kept out of the working directory: no chdir, no
-``outputs/``, no ``.hydra/``, no log files. Ctrl-C stops the workers and exits 130.
+runs through ``hydra.main`` (so ``--cfg job``, ``--info`` and ``--hydra-help`` work), with
+Hydra kept out of the working directory: no chdir, no ``outputs/``, no ``.hydra/``, no log
+files. Ctrl-C stops the workers and exits 130.
+
+``-m`` / ``--multirun`` sweeps (``-m seed=0,1 episodes=5,10 [hydra/launcher=joblib]``) with
+every job composed and validated first; each job's run folder is its Hydra job folder
+``<out>/multirun/<date_time>/<job number>`` (unless the job sets ``out=``), and
+``sweep_summary.md`` lists them (:mod:`crrl_mj.sweep`).
 """
 
 from __future__ import annotations
@@ -159,6 +164,18 @@ def _hydra_app():
     return app
 
 
+def multirun_job(dict_cfg) -> int:
+    """Hydra task function of one job of an ``-m`` sweep (:func:`crrl_mj.sweep.eval_job`)."""
+    from .. import sweep
+
+    try:
+        cfg = validate(to_config(dict_cfg))
+    except CliError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return sweep.eval_job(cfg)
+
+
 def run(cfg: EvalConfig) -> int:
     """Run the evaluation of a validated config; prints where the report is."""
     from .errors import EvalError
@@ -185,11 +202,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(help_text())
         return 0
     if any(a.split("=", 1)[0] in _MULTIRUN_FLAGS for a in args):
-        # Hydra's sweeper would write multirun.yaml into the working directory; one
-        # evaluation already covers every condition and scenario, so run once per setting.
-        print("error: --multirun is not supported; run python -m crrl_mj.eval once per setting",
-              file=sys.stderr)
-        return 1
+        from .. import sweep
+
+        try:
+            return sweep.run_multirun(args, prog=PROG, config_module=CONFIG_MODULE,
+                                      task_function=multirun_job, validate_one=compose)
+        except CliError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     if not hydra_flags:
         try:
             compose(args)

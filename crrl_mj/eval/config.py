@@ -110,6 +110,16 @@ class EvalConfig:
         default=False, metadata=_help("also log V1/V2 segmentation frames to the MCAP files")
     )
     progress: bool = field(default=True, metadata=_help("show a tqdm progress bar over episodes"))
+    seeds: list[int] | None = field(
+        default=None,
+        metadata=_help(
+            "training seeds, a list such as [0,1,2]: {seed} in the model paths stands for each, "
+            "every seed's checkpoints play the same episodes, and multiseed.md adds per-seed "
+            "results, their aggregate (interquartile mean with stratified bootstrap CIs) and a "
+            "Wilcoxon signed-rank test over seed-paired episodes "
+            "('causal_trained=\"runs/train/{scenario}/seed_{seed}/checkpoints/last.pt\"')"
+        ),
+    )
 
 
 OPTION_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(EvalConfig))
@@ -134,6 +144,45 @@ models trained per scenario (``python -m crrl_mj.train task=...`` writes one run
 def scenario_path(path: str | None, scenario: str) -> str | None:
     """``path`` with :data:`SCENARIO_PLACEHOLDER` replaced by ``scenario`` (None stays None)."""
     return None if path is None else str(path).replace(SCENARIO_PLACEHOLDER, scenario)
+
+
+SEED_PLACEHOLDER = "{seed}"
+"""In the model paths: replaced by each training seed of ``seeds=[...]`` (``python -m
+crrl_mj.train`` writes ``<out>/<task>/seed_<seed>``)."""
+
+MODEL_KEYS = ("pretrained", "causal_trained", "risk_model")
+
+
+def seed_path(path: str | None, seed: int | None) -> str | None:
+    """``path`` with :data:`SEED_PLACEHOLDER` replaced by ``seed`` (None stays None; a
+    ``seed`` of None leaves the path as it is)."""
+    if path is None or seed is None:
+        return path
+    return str(path).replace(SEED_PLACEHOLDER, str(int(seed)))
+
+
+def seeded(cfg: "EvalConfig", seed: int | None) -> "EvalConfig":
+    """``cfg`` with the model paths of training seed ``seed`` (``seeds`` cleared)."""
+    return dataclasses.replace(cfg, seeds=None, **{k: seed_path(getattr(cfg, k), seed) for k in MODEL_KEYS})
+
+
+def _check_seeds(cfg: "EvalConfig") -> None:
+    with_seed = [k for k in MODEL_KEYS if getattr(cfg, k) and SEED_PLACEHOLDER in str(getattr(cfg, k))]
+    if cfg.seeds is None:
+        if with_seed:
+            raise CliError(f"{with_seed[0]}={getattr(cfg, with_seed[0])}: has {SEED_PLACEHOLDER}; "
+                           f"give the training seeds, e.g. seeds=[0,1,2]")
+        return
+    if not cfg.seeds:
+        raise CliError("seeds is empty; give training seeds such as seeds=[0,1,2] (or leave seeds out)")
+    cfg.seeds = [check_value("seeds", s, int, min=0, max=SEED_MAX) for s in cfg.seeds]
+    duplicated = sorted({s for s in cfg.seeds if cfg.seeds.count(s) > 1})
+    if duplicated:
+        raise CliError(f"seeds: {duplicated} given more than once")
+    if not with_seed:
+        raise CliError(f"seeds={cfg.seeds}: no model path has {SEED_PLACEHOLDER}, so every seed would "
+                       f"evaluate the same models; write it in causal_trained/risk_model, e.g. "
+                       f"causal_trained=runs/train/tjunction/seed_{{seed}}/checkpoints/last.pt")
 
 
 def _check_file(key: str, path: str | None, needed_by: str, scenarios: list[str]) -> None:
@@ -177,6 +226,14 @@ def validate(cfg: EvalConfig) -> EvalConfig:
     # V1 drives the pretrained policy in every condition, so it is always needed.
     if cfg.pretrained is None:
         cfg.pretrained = str(default_pretrained_path())
+    _check_seeds(cfg)
+    for seed in cfg.seeds or [None]:
+        _check_models(seeded(cfg, seed))
+    return cfg
+
+
+def _check_models(cfg: "EvalConfig") -> None:
+    """The model files of one training seed (paths without ``{seed}``) exist and are safe."""
     _check_file("pretrained", cfg.pretrained, "every condition (V1 drives it)", cfg.scenarios)
     causal = [c for c in cfg.conditions if CONDITIONS[c].policy == "causal_trained"]
     if causal:
@@ -191,7 +248,6 @@ def validate(cfg: EvalConfig) -> EvalConfig:
     if cfg.causal_trained and not causal:  # not used, but a typo should not go unnoticed
         _check_file("causal_trained", cfg.causal_trained, "", cfg.scenarios)
     _refuse_unsafe_checkpoints(cfg)
-    return cfg
 
 
 def _refuse_unsafe_checkpoints(cfg: EvalConfig) -> None:
@@ -253,10 +309,14 @@ def help_text() -> str:
         "",
         "examples:",
         "  python -m crrl_mj.eval conditions=[A,B] episodes=5",
-        "  python -m crrl_mj.eval causal_trained=runs/train/tjunction/checkpoints/last.pt \\",
-        "      risk_model=runs/train/tjunction/causal_model.pkl scenarios=[tjunction]",
-        "  python -m crrl_mj.eval 'causal_trained=\"runs/train/{scenario}/checkpoints/last.pt\"' \\",
-        "      'risk_model=\"runs/train/{scenario}/causal_model.pkl\"'",
+        "  python -m crrl_mj.eval causal_trained=runs/train/tjunction/seed_0/checkpoints/last.pt \\",
+        "      risk_model=runs/train/tjunction/seed_0/causal_model.pkl scenarios=[tjunction]",
+        "  python -m crrl_mj.eval 'causal_trained=\"runs/train/{scenario}/seed_0/checkpoints/last.pt\"' \\",
+        "      'risk_model=\"runs/train/{scenario}/seed_0/causal_model.pkl\"'",
+        "  python -m crrl_mj.eval seeds=[0,1,2] \\",
+        "      'causal_trained=\"runs/train/{scenario}/seed_{seed}/checkpoints/last.pt\"' \\",
+        "      'risk_model=\"runs/train/{scenario}/seed_{seed}/causal_model.pkl\"'",
+        "  python -m crrl_mj.eval -m conditions=[A,B] seed=0,1 hydra/launcher=joblib   # a sweep",
         "  python -m crrl_mj.eval pretrained=my_driver.pt causal_trained=v2.pt risk_model=m.pkl "
         "out=runs/eval_mine",
         "",

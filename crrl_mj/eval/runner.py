@@ -40,7 +40,7 @@ import pandas as pd
 from crrl_mj.cli import fresh_dir
 
 from .conditions import CONDITIONS, V1_RECOVERY
-from .config import EvalConfig, scenario_path
+from .config import EvalConfig, scenario_path, seeded
 from .errors import EvalError
 from .metrics import episode_metrics
 
@@ -70,10 +70,13 @@ class EpisodeTask:
     recovery_timeout: int
     reward: str
     log_images: bool
+    train_seed: int | None = None
+    """The training seed whose models this task plays (``seeds=[...]``); None without seeds."""
 
     @property
     def label(self) -> str:
-        return f"{self.condition}/{self.scenario}" + (f" part {self.part}" if self.part else "")
+        seed = "" if self.train_seed is None else f" seed {self.train_seed}"
+        return f"{self.condition}/{self.scenario}{seed}" + (f" part {self.part}" if self.part else "")
 
     def metadata(self) -> dict[str, Any]:
         """Extra MCAP run metadata: what this file is within the evaluation."""
@@ -83,7 +86,7 @@ class EpisodeTask:
                 "episode_ids": list(self.episode_ids), "episode_seeds": list(self.episode_seeds),
                 "policies": list(self.policies), "recovery": list(self.recovery),
                 "risk_model": self.risk_model, "recovery_timeout": self.recovery_timeout,
-                "reward": self.reward,
+                "reward": self.reward, "train_seed": self.train_seed,
             }),
         }
 
@@ -109,10 +112,19 @@ def episode_seeds(seed: int, scenario: str, episodes: int) -> list[int]:
 
 
 def plan_tasks(cfg: EvalConfig, run_dir: str | Path) -> list[EpisodeTask]:
-    """The worker tasks of a validated config, MCAP files under ``run_dir/mcap``."""
-    mcap_dir = Path(run_dir) / "mcap"
-    chunk = cfg.episodes_per_task or cfg.episodes
+    """The worker tasks of a validated config, MCAP files under ``run_dir/mcap`` (with
+    ``seeds=[...]``: ``run_dir/mcap/seed_<s>`` for each training seed, every seed playing the
+    same episode seeds, so episodes are paired across conditions *and* training seeds)."""
+    if not cfg.seeds:
+        return _plan(cfg, Path(run_dir) / "mcap", [], None)
     tasks: list[EpisodeTask] = []
+    for train_seed in cfg.seeds:
+        _plan(seeded(cfg, train_seed), Path(run_dir) / "mcap" / f"seed_{train_seed}", tasks, train_seed)
+    return tasks
+
+
+def _plan(cfg: EvalConfig, mcap_dir: Path, tasks: list[EpisodeTask], train_seed: int | None) -> list[EpisodeTask]:
+    chunk = cfg.episodes_per_task or cfg.episodes
     for scenario in cfg.scenarios:
         seeds = episode_seeds(cfg.seed, scenario, cfg.episodes)
         pretrained = scenario_path(cfg.pretrained, scenario)
@@ -143,6 +155,7 @@ def plan_tasks(cfg: EvalConfig, run_dir: str | Path) -> list[EpisodeTask]:
                     recovery_timeout=int(cfg.recovery_timeout),
                     reward=cfg.reward,
                     log_images=bool(cfg.log_images),
+                    train_seed=train_seed,
                 ))
     return tasks
 
@@ -245,6 +258,8 @@ def _task_metrics(task: EpisodeTask, run_s: float, steps: int) -> pd.DataFrame:
     metrics.insert(0, "scenario", task.scenario)
     metrics.insert(0, "condition", task.condition)
     metrics.insert(3, "seed", [task.episode_seeds[i] for i in metrics["local_episode"]])
+    if task.train_seed is not None:
+        metrics.insert(2, "train_seed", int(task.train_seed))
     metrics["mcap"] = task.mcap_path
     metrics.attrs["run_s"] = run_s
     metrics.attrs["steps"] = steps
@@ -391,6 +406,8 @@ def run_evaluation(
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(config)))
     tasks = plan_tasks(cfg, run_dir)
     (run_dir / "mcap").mkdir(exist_ok=True)
+    for parent in sorted({Path(t.mcap_path).parent for t in tasks}):
+        parent.mkdir(parents=True, exist_ok=True)
 
     start = time.perf_counter()
     results = execute_tasks(tasks, cfg.workers, env_factory=env_factory,
@@ -400,8 +417,8 @@ def run_evaluation(
 
     episodes = pd.concat([r["metrics"] for r in results], ignore_index=True)
     episodes["mcap"] = [os.path.relpath(p, run_dir) for p in episodes["mcap"]]
-    episodes = episodes.sort_values(["condition", "scenario", "episode", "vehicle"],
-                                    kind="stable").reset_index(drop=True)
+    order = ["condition", "scenario", *(["train_seed"] if cfg.seeds else []), "episode", "vehicle"]
+    episodes = episodes.sort_values(order, kind="stable").reset_index(drop=True)
     episodes.to_csv(run_dir / "episodes.csv", index=False)
 
     n_episodes = sum(len(t.episode_ids) for t in tasks)
@@ -418,6 +435,10 @@ def run_evaluation(
     }
     report = build_report(run_dir, episodes, config=config, versions_used=versions_used,
                           timing=timing, holm_family=cfg.holm_family)
+    if cfg.seeds:
+        from .seeds_report import build_multiseed_report
+
+        build_multiseed_report(run_dir, episodes, config=config, conditions=cfg.conditions)
     timing["total_wall_s"] = time.perf_counter() - total_start
     (run_dir / "timing.json").write_text(json.dumps(timing, indent=2))
     return EvalResult(run_dir, report.report_path, episodes, timing)

@@ -27,6 +27,10 @@ recovery arbiter and the causal reward while V1 replays the frozen pretrained po
 Outputs go to a fresh folder <out>/<task>/seed_<seed> (printed at the end): config.json, logs/,
 causal_model.pkl, checkpoints/, train_logs/ (MCAP), tensorboard/, training_curve.png, summary.md.
 
+Sweeps (Hydra multirun): python -m crrl_mj.train -m task=straight,tjunction seed=0,1 [hydra/launcher=joblib|
+submitit_local|submitit_slurm|ray]; the paper's grid: -m grid=paper. Each job gets its own seeded run
+folder; <out>/multirun/<date_time>/sweep_summary.md lists them (README, "Running on a cluster").
+
 """
 
 
@@ -48,24 +52,40 @@ def _one_line(exc: BaseException) -> str:
     return out
 
 
+CONFIG_MODULE = "crrl_mj.train.conf"
+
+
+def register_schema() -> None:
+    from hydra.core.config_store import ConfigStore
+
+    from crrl_mj.train.config import TrainConfig
+
+    ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+
+
 def compose(argv: list[str]):
     """Hydra-compose ``argv`` overrides into a validated :class:`TrainConfig` object."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_module
-    from hydra.core.config_store import ConfigStore
     from hydra.core.global_hydra import GlobalHydra
-    from omegaconf import OmegaConf
 
-    from crrl_mj.train.config import TrainConfig, check_keys, validate
-
-    cs = ConfigStore.instance()
-    cs.store(name="train_schema", node=TrainConfig)
+    register_schema()
     bad = [a for a in argv if "=" not in a]
     if bad:
-        raise ValueError(f"argument {bad[0]!r} is not key=value; try --help")
+        raise ValueError(f"argument {bad[0]!r} is not key=value; try --help (sweeps: add -m)")
     GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="crrl_mj.train.conf", version_base="1.3"):
+    with initialize_config_module(config_module=CONFIG_MODULE, version_base="1.3"):
         cfg = hydra_compose(config_name="config", overrides=list(argv))
+    return finish(cfg, argv)
+
+
+def finish(cfg, argv: list[str]):
+    """A composed DictConfig (no ``hydra`` node) -> a validated :class:`TrainConfig`;
+    ``argv`` are the overrides it was composed with (``resume=`` reapplies only those)."""
+    from omegaconf import OmegaConf
+
+    from crrl_mj.train.config import check_keys, validate
+
     check_keys(OmegaConf.to_container(cfg, resolve=False))
     obj = OmegaConf.to_object(cfg)
     _check_seed(obj.seed)
@@ -111,6 +131,10 @@ def main(argv: list[str] | None = None) -> int:
 
         print(USAGE + help_text())
         return 0
+    from crrl_mj.sweep import is_multirun
+
+    if is_multirun(argv):
+        return multirun(argv)
     try:
         from hydra.errors import HydraException
         from omegaconf.errors import OmegaConfBaseException
@@ -130,6 +154,31 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     return run_in(cfg, run_dir)
+
+
+def _checked_compose(overrides: list[str]):
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        return compose(overrides)
+    except (HydraException, OmegaConfBaseException, ValueError) as exc:
+        raise ValueError(_one_line(exc)) from None
+
+
+def multirun(argv: list[str]) -> int:
+    """``-m``: every job composed and checked first, then Hydra's sweeper and launcher
+    (:mod:`crrl_mj.sweep`); 1 if any job failed."""
+    from crrl_mj.cli import CliError
+    from crrl_mj.sweep import run_multirun, train_job
+
+    register_schema()
+    try:
+        return run_multirun(argv, prog="python -m crrl_mj.train", config_module=CONFIG_MODULE,
+                            task_function=train_job, validate_one=_checked_compose)
+    except CliError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
 
 
 def run_in(cfg, run_dir: Path) -> int:

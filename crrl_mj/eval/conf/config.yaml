@@ -14,3 +14,11 @@ hydra:
   output_subdir: null
   job:
     chdir: false
+  # -m / --multirun (crrl_mj.sweep): each job's run folder is its job folder
+  # <out>/multirun/<date_time>/<job number>, next to job.json; sweep_summary.md at the end.
+  sweep:
+    dir: ${out}/multirun/${now:%Y-%m-%d_%H-%M-%S-%f}
+    subdir: ${hydra.job.num}
+  callbacks:
+    sweep_summary:
+      _target_: crrl_mj.sweep.SweepSummary

@@ -1,0 +1,175 @@
+"""The training-seed part of an evaluation (``seeds=[...]``): ``multiseed.md`` and its tables.
+
+With several training seeds, :func:`crrl_mj.eval.runner.run_evaluation` plays every seed's
+models on the same episode seeds and calls :func:`build_multiseed_report`, which writes (V2's
+metrics, the evaluated vehicle):
+
+- ``tables/multiseed_per_seed.{md,csv}``: per condition, training seed and scenario, the mean of
+  each core metric over that seed's episodes;
+- ``tables/multiseed_aggregate.{md,csv}``: per condition and metric, the interquartile mean and
+  the mean over the seed x scenario score matrix with stratified bootstrap 95 % intervals
+  (:func:`crrl_mj.eval.multiseed.aggregate`, rliable's recipe);
+- ``tables/multiseed_paired.{md,csv}``: per comparison (B vs A, C vs B, D vs C, D vs A) and
+  metric, the two-sided Wilcoxon signed-rank test over episodes paired on (training seed,
+  scenario, episode) next to the independent-samples Mann-Whitney U on the same episodes, with
+  Holm-adjusted Wilcoxon p-values over the table;
+- ``multiseed.md`` with all three and the models of every seed (path + digest), and a short
+  "Training seeds" section appended to ``report.md`` pointing at it.
+
+The episode-level tables of ``report.md`` pool the episodes of every seed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .conditions import COMPARISON_PURPOSE, COMPARISONS
+from .config import MODEL_KEYS, SCENARIO_PLACEHOLDER, scenario_path, seed_path
+from .metrics import CORE_METRICS
+from .multiseed import DEFAULT_REPS, aggregate, paired_wilcoxon
+from .stats import holm, mann_whitney
+from .tables import Table, fmt, to_markdown
+
+SEED_COL = "train_seed"
+PAIR_KEYS = (SEED_COL, "scenario", "episode")
+
+
+def _v2(episodes: pd.DataFrame, vehicle: str) -> pd.DataFrame:
+    ev = episodes[episodes["vehicle"] == vehicle] if "vehicle" in episodes else episodes
+    if SEED_COL not in ev.columns:
+        raise ValueError(f"episodes have no {SEED_COL!r} column (evaluate with seeds=[...])")
+    return ev
+
+
+def per_seed_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS) -> Table:
+    data = (ev.groupby(["condition", SEED_COL, "scenario"], sort=True)
+            .agg(episodes=("episode", "size"), **{m: (m, "mean") for m in metrics}).reset_index())
+    display = data.copy()
+    for m in metrics:
+        display[m] = [fmt(v) for v in data[m]]
+    return Table("multiseed_per_seed", "Per training seed: mean over each seed's episodes", data, display,
+                 ["one row per condition, training seed and scenario (V2)"])
+
+
+def aggregate_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS, *, reps: int = DEFAULT_REPS,
+                    boot_seed: int = 0) -> Table:
+    data = pd.concat([aggregate(ev, m, seed_col=SEED_COL, reps=reps, seed=boot_seed) for m in metrics],
+                     ignore_index=True)
+    display = pd.DataFrame({
+        "condition": data["condition"], "metric": data["metric"], "seeds": data["n_seeds"],
+        "scenarios": data["n_scenarios"],
+        "IQM [95% CI]": [f"{fmt(a)} [{fmt(lo)}, {fmt(hi)}]" for a, lo, hi in zip(data["iqm"], data["iqm_low"], data["iqm_high"])],
+        "mean [95% CI]": [f"{fmt(a)} [{fmt(lo)}, {fmt(hi)}]" for a, lo, hi in zip(data["mean"], data["mean_low"], data["mean_high"])],
+    })
+    return Table("multiseed_aggregate", "Aggregate over training seeds: IQM and mean, stratified bootstrap CIs",
+                 data, display,
+                 [f"score matrix: training seeds x scenarios, each cell the mean over that seed's episodes; "
+                  f"{reps} bootstrap replicates resampling seeds within each scenario (percentile 95 % CI)"])
+
+
+def paired_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS,
+                 comparisons: Sequence[tuple[str, str]] = COMPARISONS) -> Table:
+    present = set(ev["condition"])
+    rows: list[dict[str, Any]] = []
+    for a, b in comparisons:
+        if a not in present or b not in present:
+            continue
+        first, second = ev[ev["condition"] == a], ev[ev["condition"] == b]
+        for m in metrics:
+            try:
+                w, p_w, n = paired_wilcoxon(first, second, m, keys=PAIR_KEYS)
+            except ValueError as exc:  # unpaired episodes: reported, not silently tested
+                w, p_w, n = float("nan"), float("nan"), 0
+                note = str(exc)
+            else:
+                note = ""
+            u, p_u = mann_whitney(first[m], second[m])
+            rows.append({"comparison": f"{a} vs {b}", "purpose": COMPARISON_PURPOSE.get((a, b), ""), "metric": m,
+                         "pairs": n, "mean_first": float(first[m].mean()),
+                         "mean_second": float(second[m].mean()),
+                         "mean_diff": float(first[m].mean() - second[m].mean()),
+                         "wilcoxon_W": w, "wilcoxon_p": p_w, "mannwhitney_U": u, "mannwhitney_p": p_u,
+                         "note": note})
+    data = pd.DataFrame(rows)
+    if data.empty:
+        data = pd.DataFrame(columns=["comparison", "purpose", "metric", "pairs", "mean_first", "mean_second",
+                                     "mean_diff", "wilcoxon_W", "wilcoxon_p", "wilcoxon_p_holm",
+                                     "mannwhitney_U", "mannwhitney_p", "note"])
+    else:
+        data.insert(data.columns.get_loc("wilcoxon_p") + 1, "wilcoxon_p_holm", holm(data["wilcoxon_p"].to_numpy()))
+    display = pd.DataFrame({
+        "comparison": data["comparison"], "metric": data["metric"], "pairs": data["pairs"],
+        "first": [fmt(v) for v in data["mean_first"]], "second": [fmt(v) for v in data["mean_second"]],
+        "Wilcoxon W": [fmt(v, 1) for v in data["wilcoxon_W"]], "Wilcoxon p": [_p(v) for v in data["wilcoxon_p"]],
+        "Wilcoxon p (Holm)": [_p(v) for v in data["wilcoxon_p_holm"]],
+        "Mann-Whitney p": [_p(v) for v in data["mannwhitney_p"]],
+    })
+    return Table("multiseed_paired", "Paired test over seed-paired episodes (Wilcoxon) next to Mann-Whitney U",
+                 data, display,
+                 ["pairs: the same (training seed, scenario, episode seed) under both conditions; two-sided "
+                  "tests; Holm over every Wilcoxon test of this table"])
+
+
+def _p(value) -> str:
+    if value is None or not np.isfinite(value):
+        return "n/a"
+    return f"{value:.2g}" if value < 0.001 else f"{value:.3f}"
+
+
+def _models(config: Mapping[str, Any], seeds: Sequence[int], scenarios: Sequence[str]) -> pd.DataFrame:
+    from .report import file_digest
+
+    rows = []
+    for seed in seeds:
+        for role in MODEL_KEYS:
+            path = seed_path(config.get(role), seed)
+            if not path:
+                continue
+            for scenario in scenarios if SCENARIO_PLACEHOLDER in path else [None]:
+                resolved = scenario_path(path, scenario) if scenario else path
+                rows.append({"seed": seed, "role": role + (f" ({scenario})" if scenario else ""),
+                             "path": resolved, "digest": file_digest(resolved)})
+    return pd.DataFrame(rows)
+
+
+def build_multiseed_report(run_dir: str | Path, episodes: pd.DataFrame, *, config: Mapping[str, Any],
+                           conditions: Sequence[str] | None = None, vehicle: str = "v2",
+                           reps: int = DEFAULT_REPS, boot_seed: int = 0) -> Path:
+    """Write the multi-seed tables and ``multiseed.md`` into ``run_dir``; its path."""
+    run_dir = Path(run_dir)
+    ev = _v2(episodes, vehicle)
+    if conditions:
+        ev = ev[ev["condition"].isin(conditions)]
+    seeds = sorted(int(s) for s in ev[SEED_COL].unique())
+    scenarios = list(dict.fromkeys(ev["scenario"]))
+    tables = [per_seed_table(ev), aggregate_table(ev, reps=reps, boot_seed=boot_seed), paired_table(ev)]
+    (run_dir / "tables").mkdir(parents=True, exist_ok=True)
+    for table in tables:
+        table.write(run_dir / "tables")
+    lines = ["# CRRL evaluation over training seeds", "",
+             f"Training seeds {', '.join(map(str, seeds))}; scenarios {', '.join(scenarios)}; conditions "
+             f"{', '.join(sorted(set(ev['condition'])))}. Every seed's models played the same episode seeds, so "
+             "episodes are paired across conditions and seeds. Metrics are V2's.", ""]
+    for table in tables:
+        lines += [table.markdown("##"), f"Files: `tables/{table.name}.md`, `tables/{table.name}.csv`", ""]
+    models = _models(config, seeds, scenarios)
+    if not models.empty:
+        lines += ["## Models per seed", "", to_markdown(models), ""]
+    path = run_dir / "multiseed.md"
+    path.write_text("\n".join(lines))
+    report = run_dir / "report.md"
+    if report.is_file():
+        with report.open("a") as f:
+            f.write("\n## Training seeds\n\n"
+                    f"{len(seeds)} training seeds ({', '.join(map(str, seeds))}); the tables above pool their "
+                    "episodes. Per-seed results, the aggregate (IQM, stratified bootstrap CIs) and the paired "
+                    "Wilcoxon tests: `multiseed.md`.\n\n" + tables[1].markdown("###"))
+    return path
+
+
+__all__ = ["aggregate_table", "build_multiseed_report", "paired_table", "per_seed_table"]

@@ -1,0 +1,126 @@
+"""Evaluation over several training seeds: ``{seed}`` in the model paths, ``seeds=[...]``,
+per-seed results, the aggregate with bootstrap intervals and the seed-paired Wilcoxon test —
+checked against hand-computed answers, then end to end on the fake env."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from eval_fakes import load_fake_policy, make_fake_env, write_fake_checkpoints
+
+from crrl_mj.cli import CliError
+from crrl_mj.eval.config import EvalConfig, validate
+from crrl_mj.eval.metrics import CORE_METRICS
+from crrl_mj.eval.runner import plan_tasks, run_evaluation
+from crrl_mj.eval.seeds_report import build_multiseed_report
+
+SCENARIOS = ("straight", "tjunction")
+
+
+def _hand_made() -> pd.DataFrame:
+    """B and C, training seeds 0 and 1, two scenarios, four episodes each; C's reward is B's
+    + 2 on every paired episode, and seed 1 is 10 better than seed 0."""
+    rows = []
+    for condition, shift in (("B", 0.0), ("C", 2.0)):
+        for seed in (0, 1):
+            for s_idx, scenario in enumerate(SCENARIOS):
+                for episode in range(4):
+                    base = 10.0 * seed + 100.0 * s_idx + episode
+                    row = {"condition": condition, "scenario": scenario, "train_seed": seed, "episode": episode,
+                           "seed": 1000 + episode, "vehicle": "v2"}
+                    row.update({m: base for m in CORE_METRICS})
+                    row["reward"] = base + shift
+                    rows.append(row)
+                    rows.append({**row, "vehicle": "v1", "reward": -999.0})  # never counted
+    return pd.DataFrame(rows)
+
+
+def test_two_seeds_aggregate_correctly_on_hand_made_inputs(tmp_path):
+    episodes = _hand_made()
+    (tmp_path / "report.md").write_text("# report\n")
+    path = build_multiseed_report(tmp_path, episodes, config={"causal_trained": "m/seed_{seed}.pt"}, reps=500)
+    per_seed = pd.read_csv(tmp_path / "tables" / "multiseed_per_seed.csv")
+    row = per_seed[(per_seed.condition == "C") & (per_seed.train_seed == 1) & (per_seed.scenario == "tjunction")]
+    assert row["episodes"].item() == 4
+    assert row["reward"].item() == pytest.approx(10 + 100 + 1.5 + 2)  # mean of 0..3 + offsets + shift
+    agg = pd.read_csv(tmp_path / "tables" / "multiseed_aggregate.csv")
+    c = agg[(agg.condition == "C") & (agg.metric == "reward")].iloc[0]
+    cells = [1.5 + 2, 101.5 + 2, 11.5 + 2, 111.5 + 2]  # seed x scenario means
+    assert c["n_seeds"] == 2 and c["n_scenarios"] == 2
+    assert c["mean"] == pytest.approx(np.mean(cells))
+    assert c["iqm"] == pytest.approx(np.mean(sorted(cells)[1:3]))
+    assert c["mean_low"] <= c["mean"] <= c["mean_high"]
+    # the bootstrap resamples seeds within a scenario only: the mean stays within the
+    # average of the per-scenario extremes
+    assert c["mean_low"] >= np.mean([3.5, 103.5]) - 1e-9 and c["mean_high"] <= np.mean([13.5, 113.5]) + 1e-9
+    paired = pd.read_csv(tmp_path / "tables" / "multiseed_paired.csv")
+    cb = paired[(paired.comparison == "C vs B") & (paired.metric == "reward")].iloc[0]
+    assert cb["pairs"] == 16  # 2 seeds x 2 scenarios x 4 episodes
+    assert cb["mean_diff"] == pytest.approx(2.0)
+    assert cb["wilcoxon_p"] < 0.001  # every pair +2: the paired test sees it ...
+    assert cb["mannwhitney_p"] > 0.05  # ... the unpaired one, swamped by the seed/scenario spread, does not
+    same = paired[(paired.comparison == "C vs B") & (paired.metric == "distance_m")].iloc[0]
+    assert same["wilcoxon_p"] == 1.0 and same["mean_diff"] == 0.0
+    text = path.read_text()
+    assert "Training seeds 0, 1" in text and "m/seed_0.pt" in text and "m/seed_1.pt" in text
+    assert "## Training seeds" in (tmp_path / "report.md").read_text()
+
+
+def _seeded_models(tmp_path: Path, seeds=(0, 1)) -> dict[str, str]:
+    for s in seeds:
+        files = write_fake_checkpoints(tmp_path / "models" / f"seed_{s}")
+        causal = json.loads(Path(files["causal_trained"]).read_text())
+        causal["throttle"] = 0.4 + 0.2 * s  # each seed's model drives differently
+        Path(files["causal_trained"]).write_text(json.dumps(causal))
+    base = tmp_path / "models" / "seed_{seed}"
+    return {"pretrained": str(tmp_path / "models" / "seed_0" / "pretrained.pt"),
+            "causal_trained": str(base / "causal.pt"), "risk_model": str(base / "risk.pkl")}
+
+
+def test_seed_options_are_checked_before_anything_is_written(tmp_path):
+    models = _seeded_models(tmp_path)
+    base = EvalConfig(episodes=1, max_steps=5, workers=0, progress=False, out=str(tmp_path / "run"))
+    with pytest.raises(CliError, match=r"has \{seed\}; give the training seeds"):
+        validate(replace(base, **models))
+    plain = write_fake_checkpoints(tmp_path / "plain")
+    with pytest.raises(CliError, match=r"no model path has \{seed\}"):
+        validate(replace(base, seeds=[0, 1], **plain))
+    with pytest.raises(CliError, match=r"seed_2/causal.pt: no such file"):
+        validate(replace(base, seeds=[0, 2], **models))
+    with pytest.raises(CliError, match="more than once"):
+        validate(replace(base, seeds=[1, 1], **models))
+    with pytest.raises(CliError, match="seeds=-1"):
+        validate(replace(base, seeds=[-1], **models))
+    assert not (tmp_path / "run").exists()
+
+
+def test_eval_over_two_training_seeds_end_to_end(tmp_path):
+    models = _seeded_models(tmp_path)
+    cfg = validate(EvalConfig(conditions=["B", "C"], scenarios=["straight"], episodes=2, max_steps=40, workers=0,
+                              progress=False, out=str(tmp_path / "run"), seeds=[0, 1], **models))
+    tasks = plan_tasks(cfg, tmp_path / "run")
+    by = {(t.condition, t.train_seed): t for t in tasks}
+    assert len(tasks) == 4
+    assert by[("C", 1)].policies[1].endswith("seed_1/causal.pt") and by[("C", 0)].policies[1].endswith("seed_0/causal.pt")
+    assert by[("C", 0)].episode_seeds == by[("C", 1)].episode_seeds == by[("B", 1)].episode_seeds
+    result = run_evaluation(cfg, env_factory=make_fake_env, policy_loader=load_fake_policy,
+                            versions_used={"python": "test"})
+    run = result.run_dir
+    episodes = pd.read_csv(run / "episodes.csv")
+    assert sorted(episodes["train_seed"].unique()) == [0, 1]
+    assert len(list((run / "mcap" / "seed_1").glob("*.mcap"))) == 2
+    v2 = episodes[episodes.vehicle == "v2"]
+    c0 = v2[(v2.condition == "C") & (v2.train_seed == 0)]["distance_m"].mean()
+    c1 = v2[(v2.condition == "C") & (v2.train_seed == 1)]["distance_m"].mean()
+    assert c1 != pytest.approx(c0)  # each seed's own model was played
+    per_seed = pd.read_csv(run / "tables" / "multiseed_per_seed.csv")
+    got = per_seed[(per_seed.condition == "C") & (per_seed.train_seed == 1)]["distance_m"].item()
+    assert got == pytest.approx(c1)
+    paired = pd.read_csv(run / "tables" / "multiseed_paired.csv")
+    assert set(paired["comparison"]) == {"C vs B"} and (paired["pairs"] == 4).all()
+    assert (run / "multiseed.md").is_file() and "## Training seeds" in (run / "report.md").read_text()
