@@ -40,6 +40,22 @@ def iqm(values: np.ndarray | Sequence[float]) -> float:
     return float(sps.trim_mean(x, 0.25))
 
 
+def mean_score(values: np.ndarray | Sequence[float]) -> float:
+    """The plain mean of the finite ``values`` (NaN when none)."""
+    x = np.asarray(values, dtype=np.float64).ravel()
+    x = x[np.isfinite(x)]
+    return float(x.mean()) if x.size else float("nan")
+
+
+def _batched(statistic: Callable[[np.ndarray], float], samples: np.ndarray) -> np.ndarray | None:
+    """``statistic`` of every replicate at once, for :func:`iqm` / :func:`mean_score` on finite
+    scores (the same numbers as the per-replicate loop, ~100x faster); None otherwise."""
+    if statistic not in (iqm, mean_score) or not np.isfinite(samples).all():
+        return None
+    flat = samples.reshape(samples.shape[0], -1)
+    return sps.trim_mean(flat, 0.25, axis=1) if statistic is iqm else flat.mean(axis=1)
+
+
 @dataclass(frozen=True)
 class Interval:
     """A point estimate with a percentile bootstrap interval."""
@@ -72,7 +88,9 @@ def stratified_bootstrap(scores: np.ndarray, statistic: Callable[[np.ndarray], f
     rows = rng.integers(0, n_seeds, size=(reps, n_seeds, n_tasks))
     cols = np.broadcast_to(np.arange(n_tasks), rows.shape)
     samples = matrix[rows, cols]  # (reps, n_seeds, n_tasks)
-    values = np.array([statistic(sample) for sample in samples])
+    values = _batched(statistic, samples)
+    if values is None:
+        values = np.array([statistic(sample) for sample in samples])
     alpha = (1.0 - confidence) / 2.0
     low, high = np.nanquantile(values, [alpha, 1.0 - alpha]) if np.isfinite(values).any() else (np.nan, np.nan)
     return Interval(float(statistic(matrix)), float(low), float(high), n_seeds)
@@ -102,7 +120,7 @@ def aggregate(episodes: pd.DataFrame, metric: str, *, condition_col: str = "cond
     for condition, group in episodes.groupby(condition_col, sort=True):
         matrix = score_matrix(group, metric, seed_col=seed_col, scenario_col=scenario_col).to_numpy()
         iq = stratified_bootstrap(matrix, iqm, reps=reps, confidence=confidence, seed=seed)
-        mean = stratified_bootstrap(matrix, lambda m: float(np.mean(m)), reps=reps, confidence=confidence, seed=seed)
+        mean = stratified_bootstrap(matrix, mean_score, reps=reps, confidence=confidence, seed=seed)
         rows.append({condition_col: condition, "metric": metric, "n_seeds": iq.n_seeds,
                      "n_scenarios": matrix.shape[1], "iqm": iq.estimate, "iqm_low": iq.low, "iqm_high": iq.high,
                      "mean": mean.estimate, "mean_low": mean.low, "mean_high": mean.high})
@@ -142,4 +160,4 @@ def paired_wilcoxon(first: pd.DataFrame, second: pd.DataFrame, metric: str, *,
     return float(result.statistic), float(result.pvalue), int(a.size)
 
 
-__all__ = ["Interval", "aggregate", "iqm", "paired_wilcoxon", "score_matrix", "stratified_bootstrap"]
+__all__ = ["Interval", "aggregate", "iqm", "mean_score", "paired_wilcoxon", "score_matrix", "stratified_bootstrap"]

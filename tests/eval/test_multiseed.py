@@ -66,3 +66,12 @@ def test_paired_wilcoxon_detects_a_consistent_shift_and_refuses_unpaired_data():
     assert p_same == 1.0
     with pytest.raises(ValueError, match="no partner"):
         paired_wilcoxon(first, second.iloc[1:], "reward")
+
+
+def test_batched_bootstrap_gives_the_same_interval_as_the_per_replicate_loop():
+    rng = np.random.default_rng(3)
+    scores = rng.normal(0.0, 1.0, size=(4, 3))
+    fast = stratified_bootstrap(scores, iqm, reps=300, seed=5)
+    slow = stratified_bootstrap(scores, lambda m: iqm(m), reps=300, seed=5)  # not batched: a new function
+    assert fast.low == pytest.approx(slow.low) and fast.high == pytest.approx(slow.high)
+    assert fast.estimate == pytest.approx(slow.estimate)
