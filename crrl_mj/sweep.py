@@ -219,16 +219,15 @@ def _train_figures(run_dir: Path) -> dict[str, float]:
 
 def eval_job(cfg) -> int:
     """One ``python -m crrl_mj.eval`` job of a multirun: its run folder is the job's Hydra
-    folder ``<sweep dir>/<job number>`` unless ``out=`` is one of the job's overrides."""
+    folder ``<out>/multirun/<date_time>/<job number>`` (``out=`` places the sweep)."""
     import dataclasses
 
     from crrl_mj.eval.errors import EvalError
     from crrl_mj.eval.runner import run_evaluation
 
     start = time.time()
-    folder, _, overrides = job_context()
-    if not any(o.split("=", 1)[0].lstrip("+") == "out" for o in overrides):
-        cfg = dataclasses.replace(cfg, out=str(folder))
+    folder, _, _ = job_context()
+    cfg = dataclasses.replace(cfg, out=str(folder))
     record: dict[str, Any] = {"command": "crrl_mj.eval", "run_dir": None}
     try:
         result = run_evaluation(cfg)

@@ -101,3 +101,21 @@ def test_two_job_local_multirun_gives_two_seeded_run_folders_and_a_summary(tmp_p
                                                             str(out / "straight" / "seed_1")]
     assert (sweep_dir / sweep.SUMMARY_MD).is_file() and str(sweep_dir / sweep.SUMMARY_MD) in proc.stdout
     assert not (tmp_path / "outputs").exists() and not (tmp_path / "multirun").exists()
+
+
+@pytest.mark.slow
+def test_eval_multirun_writes_one_run_folder_per_job_inside_the_sweep(tmp_path):
+    out = tmp_path / "eval"
+    cmd = [sys.executable, "-m", "crrl_mj.eval", "-m", "conditions=[A]", "scenarios=[straight]", "episodes=1",
+           "max_steps=10", "workers=0", "seed=0,1", "progress=false", f"out={out}"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (sweep_dir,) = (out / "multirun").iterdir()
+    summary = json.loads((sweep_dir / sweep.SUMMARY_JSON).read_text())
+    assert summary["n_jobs"] == 2 and summary["n_failed"] == 0
+    for job in summary["jobs"]:
+        run = sweep_dir / str(job["job"])
+        assert job["run_dir"] == str(run) and (run / "report.md").is_file() and (run / "job.json").is_file()
+    seeds = [(sweep_dir / str(j)).joinpath("config.yaml").read_text() for j in (0, 1)]
+    assert "seed: 0" in seeds[0] and "seed: 1" in seeds[1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval"]  # nothing else written

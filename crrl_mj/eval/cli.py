@@ -9,7 +9,7 @@ files. Ctrl-C stops the workers and exits 130.
 
 ``-m`` / ``--multirun`` sweeps (``-m seed=0,1 episodes=5,10 [hydra/launcher=joblib]``) with
 every job composed and validated first; each job's run folder is its Hydra job folder
-``<out>/multirun/<date_time>/<job number>`` (unless the job sets ``out=``), and
+``<out>/multirun/<date_time>/<job number>``, and
 ``sweep_summary.md`` lists them (:mod:`crrl_mj.sweep`).
 """
 

@@ -173,15 +173,20 @@ class DrivingVecEnv(VecEnv):
                 meta.setdefault("world", w)
                 kw["telemetry_metadata"] = meta
             fns.append(kw)
-        if vectorization == "async" and self.num_worlds > 1:
-            self.vec = AsyncVectorEnv([functools.partial(_make_world, kw, True) for kw in fns], shared_memory=True,
-                                      context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)
-        else:
-            self.vec = SyncVectorEnv([functools.partial(_make_world, kw) for kw in fns],
-                                     autoreset_mode=AutoresetMode.SAME_STEP)
+        self._closed = True  # until the worlds exist
+        self.vec = self._make_vec(fns, vectorization)
         self._closed = False
         raw, _ = self.vec.reset(seed=self._seeds(0))
         self._obs_all = self._encode(raw)
+
+    def _make_vec(self, world_kwargs: list[dict[str, Any]], vectorization: str):
+        """The vector env over the worlds' ``DrivingGymEnv`` kwargs (overridden by
+        :class:`crrl_mj.train.ray_vecenv.RayDrivingVecEnv`)."""
+        if vectorization == "async" and self.num_worlds > 1:
+            return AsyncVectorEnv([functools.partial(_make_world, kw, True) for kw in world_kwargs], shared_memory=True,
+                                  context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)
+        return SyncVectorEnv([functools.partial(_make_world, kw) for kw in world_kwargs],
+                             autoreset_mode=AutoresetMode.SAME_STEP)
 
     # ------------------------------------------------------------------ rsl-rl API
     def get_observations(self) -> TensorDict:
