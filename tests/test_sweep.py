@@ -10,7 +10,6 @@ import sys
 import pytest
 
 from crrl_mj import sweep
-from crrl_mj.cli import CliError
 
 
 def _train_jobs(*argv):

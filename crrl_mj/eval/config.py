@@ -161,12 +161,12 @@ def seed_path(path: str | None, seed: int | None) -> str | None:
     return str(path).replace(SEED_PLACEHOLDER, str(int(seed)))
 
 
-def seeded(cfg: "EvalConfig", seed: int | None) -> "EvalConfig":
+def seeded(cfg: EvalConfig, seed: int | None) -> EvalConfig:
     """``cfg`` with the model paths of training seed ``seed`` (``seeds`` cleared)."""
     return dataclasses.replace(cfg, seeds=None, **{k: seed_path(getattr(cfg, k), seed) for k in MODEL_KEYS})
 
 
-def _check_seeds(cfg: "EvalConfig") -> None:
+def _check_seeds(cfg: EvalConfig) -> None:
     with_seed = [k for k in MODEL_KEYS if getattr(cfg, k) and SEED_PLACEHOLDER in str(getattr(cfg, k))]
     if cfg.seeds is None:
         if with_seed:
@@ -232,7 +232,7 @@ def validate(cfg: EvalConfig) -> EvalConfig:
     return cfg
 
 
-def _check_models(cfg: "EvalConfig") -> None:
+def _check_models(cfg: EvalConfig) -> None:
     """The model files of one training seed (paths without ``{seed}``) exist and are safe."""
     _check_file("pretrained", cfg.pretrained, "every condition (V1 drives it)", cfg.scenarios)
     causal = [c for c in cfg.conditions if CONDITIONS[c].policy == "causal_trained"]

@@ -63,8 +63,8 @@ def aggregate_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS, *, 
     display = pd.DataFrame({
         "condition": data["condition"], "metric": data["metric"], "seeds": data["n_seeds"],
         "scenarios": data["n_scenarios"],
-        "IQM [95% CI]": [f"{fmt(a)} [{fmt(lo)}, {fmt(hi)}]" for a, lo, hi in zip(data["iqm"], data["iqm_low"], data["iqm_high"])],
-        "mean [95% CI]": [f"{fmt(a)} [{fmt(lo)}, {fmt(hi)}]" for a, lo, hi in zip(data["mean"], data["mean_low"], data["mean_high"])],
+        "IQM [95% CI]": [f"{fmt(a)} [{fmt(lo)}, {fmt(hi)}]" for a, lo, hi in zip(data["iqm"], data["iqm_low"], data["iqm_high"], strict=True)],
+        "mean [95% CI]": [f"{fmt(a)} [{fmt(lo)}, {fmt(hi)}]" for a, lo, hi in zip(data["mean"], data["mean_low"], data["mean_high"], strict=True)],
     })
     return Table("multiseed_aggregate", "Aggregate over training seeds: IQM and mean, stratified bootstrap CIs",
                  data, display,
