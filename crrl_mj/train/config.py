@@ -52,7 +52,7 @@ class TrainConfig:
     npcs: int = field(default=30, metadata={"help": "NPC cars per world"})
     pedestrians: int = field(default=10, metadata={"help": "pedestrians per world"})
     log_images: bool = field(default=False, metadata={"help": "log segmentation frames (every 5th step) to MCAP"})
-    vectorization: str = field(default="async", metadata={"help": "async (processes) | sync (in-process)"})
+    vectorization: str = field(default="async", metadata={"help": "async (processes) | sync (in-process) | ray (Ray actors, one per world; RAY_ADDRESS)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
 
 
@@ -75,8 +75,13 @@ def validate(cfg: TrainConfig) -> None:
         raise ValueError(f"selector={cfg.selector!r}; valid: {', '.join(SELECTORS)}")
     if cfg.causal_prior not in PRIORS:
         raise ValueError(f"causal_prior={cfg.causal_prior!r}; valid: {', '.join(PRIORS)}")
-    if cfg.vectorization not in ("async", "sync"):
-        raise ValueError(f"vectorization={cfg.vectorization!r}; valid: async, sync")
+    if cfg.vectorization not in ("async", "sync", "ray"):
+        raise ValueError(f"vectorization={cfg.vectorization!r}; valid: async, sync, ray")
+    if cfg.vectorization == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ValueError("vectorization=ray needs ray: pip install 'crrl_mj[cluster]' (or pip install ray==2.60.0)") from None
     bad = [s for s in cfg.stages if s not in STAGE_NAMES]
     if bad or not cfg.stages:
         raise ValueError(f"stages={list(cfg.stages)}: valid stages are {', '.join(STAGE_NAMES)}")

@@ -17,7 +17,8 @@ need from the environment goes through the actor's ``runtime_env``: ``MUJOCO_GL`
 ``cpus_per_actor`` CPUs (default 1; with Ray's default of 0 every actor could land on one
 node). MCAP paths must be on storage the actors' nodes share.
 
-Ray is optional (``pip install 'crrl_mj[cluster]'`` or ``ray==2.60.0``); without it,
+``python -m crrl_mj.train vectorization=ray`` trains this way (one actor per world; connect to
+a cluster with ``RAY_ADDRESS``). Ray is optional (``pip install 'crrl_mj[cluster]'`` or ``ray==2.60.0``); without it,
 constructing :class:`RayDrivingVecEnv` is one ``ImportError`` line naming the extra.
 """
 
@@ -213,8 +214,7 @@ class RayDrivingVecEnv(DrivingVecEnv):
         kwargs.pop("encode_in_workers", None)
         self._ray_options = {"worlds_per_actor": int(worlds_per_actor), "cpus_per_actor": float(cpus_per_actor),
                              "env_vars": env_vars}
-        # "sync" here only selects encoding in the driver; _make_vec builds the actors
-        super().__init__(*args, vectorization="sync", encode_in_workers=False, **kwargs)
+        super().__init__(*args, vectorization="ray", encode_in_workers=False, **kwargs)
 
     def _make_vec(self, world_kwargs, vectorization):
         return RayWorlds(world_kwargs, **self._ray_options)

@@ -44,7 +44,7 @@ from crrl_mj.envs.task import EGO_NAMES
 from crrl_mj.train.gym_env import DrivingGymEnv
 from crrl_mj.train.policy import OBS_GROUP, DrivingPolicy, ObservationEncoder
 
-VECTORIZATIONS = ("async", "sync")
+VECTORIZATIONS = ("async", "sync", "ray")
 
 
 def episode_seed(seed: int, iteration: int, world: int) -> int:
@@ -95,7 +95,9 @@ class DrivingVecEnv(VecEnv):
         env_kwargs: more :class:`DrivingGymEnv` arguments (recovery, reward, terminate_on,
             risk_model path, num_npcs, ...), the same for every world.
         telemetry_dir: write ``world_{i}_{scenario}.mcap`` there (None: no MCAP).
-        vectorization: ``"async"`` (processes) or ``"sync"`` (in-process).
+        vectorization: ``"async"`` (processes), ``"sync"`` (in-process) or ``"ray"`` (Ray
+            actors, one per world; :class:`crrl_mj.train.ray_vecenv.RayDrivingVecEnv` for
+            more worlds per actor).
         encode_in_workers: with ``"async"``, each world process encodes its own two frames
             (default; rendering and encoding of different worlds overlap, ~2x the steps/s
             of encoding in the main process, which then only runs the MLPs). Needs an
@@ -180,8 +182,12 @@ class DrivingVecEnv(VecEnv):
         self._obs_all = self._encode(raw)
 
     def _make_vec(self, world_kwargs: list[dict[str, Any]], vectorization: str):
-        """The vector env over the worlds' ``DrivingGymEnv`` kwargs (overridden by
-        :class:`crrl_mj.train.ray_vecenv.RayDrivingVecEnv`)."""
+        """The vector env over the worlds' ``DrivingGymEnv`` kwargs; ``"ray"``: one Ray actor per
+        world (:mod:`crrl_mj.train.ray_vecenv`, frames encoded here)."""
+        if vectorization == "ray":
+            from crrl_mj.train.ray_vecenv import RayWorlds
+
+            return RayWorlds(world_kwargs)
         if vectorization == "async" and self.num_worlds > 1:
             return AsyncVectorEnv([functools.partial(_make_world, kw, True) for kw in world_kwargs], shared_memory=True,
                                   context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)

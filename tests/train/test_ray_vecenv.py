@@ -79,3 +79,13 @@ def test_actor_environment_passes_rendering_and_thread_settings():
     assert env["MUJOCO_GL"] == "egl" and env["MUJOCO_EGL_DEVICE_ID"] == "1" and env["PYTHONPATH"] == "/src"
     assert env["LP_NUM_THREADS"] == env["OMP_NUM_THREADS"] == "1" and "HOME" not in env
     assert actor_env_vars({"MUJOCO_GL": "osmesa"})["MUJOCO_GL"] == "osmesa"
+
+
+def test_train_cli_refuses_vectorization_ray_without_ray_naming_the_extra(monkeypatch, capsys, tmp_path):
+    from crrl_mj.train.__main__ import main
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert main(["task=straight", "preset=smoke", "vectorization=ray", f"out={tmp_path}"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "vectorization=ray" in err and "crrl_mj[cluster]" in err
+    assert list(tmp_path.iterdir()) == []
