@@ -123,10 +123,18 @@ class RayWorlds:
         ray = _ray()
         if worlds_per_actor < 1:
             raise ValueError(f"worlds_per_actor={worlds_per_actor} must be >= 1")
-        if not ray.is_initialized():
-            ray.init()  # RAY_ADDRESS or a local cluster; callers may ray.init(...) themselves first
         self.num_envs = len(world_kwargs)
         n_actors = math.ceil(self.num_envs / worlds_per_actor)
+        need = n_actors * float(cpus_per_actor)
+        if not ray.is_initialized():  # callers may ray.init(...) themselves first
+            if os.environ.get("RAY_ADDRESS"):
+                ray.init()
+            else:  # a local instance: room for every actor, as the async env has a process per world
+                ray.init(num_cpus=max(os.cpu_count() or 1, math.ceil(need)), include_dashboard=False)
+        have = float(ray.cluster_resources().get("CPU", 0.0))
+        if have < need:  # the actors would wait for CPUs forever
+            raise ValueError(f"{n_actors} world actors x {cpus_per_actor:g} CPUs need {need:g} CPUs; the Ray "
+                             f"cluster has {have:g} (fewer worlds, more worlds_per_actor, or a smaller cpus_per_actor)")
         blocks = [world_kwargs[i * worlds_per_actor:(i + 1) * worlds_per_actor] for i in range(n_actors)]
         self.sizes = [len(b) for b in blocks]
         self.bounds = np.cumsum([0, *self.sizes])

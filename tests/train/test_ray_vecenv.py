@@ -89,3 +89,16 @@ def test_train_cli_refuses_vectorization_ray_without_ray_naming_the_extra(monkey
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "vectorization=ray" in err and "crrl_mj[cluster]" in err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_more_actors_than_the_cluster_has_cpus_is_refused_not_a_hang():
+    ray = pytest.importorskip("ray")
+    from crrl_mj.train.ray_vecenv import RayWorlds
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        with pytest.raises(ValueError, match="3 world actors x 1 CPUs need 3 CPUs; the Ray cluster has 2"):
+            RayWorlds([{"scenario": "straight"}] * 3)
+    finally:
+        ray.shutdown()
