@@ -85,6 +85,8 @@ class DrivingTask(base.Task):
         self.steps = 0
         self.failed = np.zeros(n, dtype=bool)
         self.respawned = np.zeros(n, dtype=bool)
+        self.respawn_requests = np.zeros(n, dtype=bool)
+        self.respawns = np.zeros(n, dtype=np.int64)  # per episode, requested + failure respawns
         self.diverged = False
         self._last_obs: OrderedDict | None = None
         self._spawn = {}
@@ -144,6 +146,8 @@ class DrivingTask(base.Task):
         self.steps = 0
         self.failed[:] = False
         self.respawned[:] = True
+        self.respawn_requests[:] = False
+        self.respawns[:] = 0
         self.diverged = False
         self._lane = None
         self._lane_fresh = False
@@ -174,14 +178,28 @@ class DrivingTask(base.Task):
             half = t.ped_yaw / 2
             d.mocap_quat[self._ped_mocap] = np.column_stack([np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)])
 
+    def request_respawn(self, k: int) -> None:
+        """Put ego ``k`` back at this episode's spawn pose at the start of the next step
+        (before its action is applied; the step's ``respawned`` flag is then true). Used by
+        the training env's respawn rules (README "Recovery rules"); the episode goes on."""
+        self.respawn_requests[int(k)] = True
+
     def before_step(self, action, physics: DrivingPhysics) -> None:
         action = validate_action(action)
+        self.respawned[:] = False
+        if self.respawn_requests.any():
+            for k in np.flatnonzero(self.respawn_requests):
+                self._place_ego(physics, int(k))  # also zeroes the car's smoothed command
+                self.stalled_steps[k] = 0
+                self.respawned[k] = True
+                self.respawns[k] += 1
+            self.respawn_requests[:] = False
+            physics.forward()
         physics.fleet.command(action)
         physics.fleet.actuate(physics.data)
         self.traffic.step(CONTROL_TIMESTEP_S, physics.ego_positions()[:, :2])
         self._write_traffic(physics)
         physics.collisions.clear()
-        self.respawned[:] = False
 
     def after_step(self, physics: DrivingPhysics) -> None:
         self.steps += 1
@@ -212,6 +230,7 @@ class DrivingTask(base.Task):
                 self._place_ego(physics, int(k))
                 self.stalled_steps[k] = 0
                 self.respawned[k] = True
+                self.respawns[k] += 1
             physics.forward()
             self._lane_fresh = False
 

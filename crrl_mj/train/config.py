@@ -33,6 +33,9 @@ class TrainConfig:
     lr: float = field(default=1e-4, metadata={"help": "PPO learning rate (paper: 1e-4)"})
     action_std: float = field(default=0.6, metadata={"help": "fixed Gaussian action std in causal training (paper: 0.6)"})
     mini_batches: int = field(default=4, metadata={"help": "PPO mini-batches per epoch (7 epochs per update)"})
+    gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda of causal training; 1.0 = Monte Carlo returns (paper preset)"})
+    reward_scale: float = field(default=0.1, metadata={"help": "factor on the rewards PPO learns from (critic targets ~+-15 instead of ~+-150); logs keep env units"})
+    value_clip: bool = field(default=False, metadata={"help": "rsl-rl's clipped value loss (+-0.2 per update) in causal training"})
     selector: str = field(default="causal", metadata={"help": "recovery selection while training: causal (risk-ranked) | heuristic (cycling)"})
     collect_episodes: int = field(default=6, metadata={"help": "episodes of logs for the causal model"})
     collect_noise: float = field(default=0.3, metadata={"help": "std of the exploration noise on V2 while collecting"})
@@ -66,7 +69,9 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("npcs", "pedestrians", "regen_episodes", "regen_vae_epochs", "regen_ppo_iterations"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"{name}={getattr(cfg, name)} must be >= 0")
-    for name in ("lr", "action_std", "fit_time_budget_s"):
+    if not 0.0 <= cfg.gae_lambda <= 1.0:
+        raise ValueError(f"gae_lambda={cfg.gae_lambda} must be in [0, 1]")
+    for name in ("lr", "action_std", "fit_time_budget_s", "reward_scale"):
         if not getattr(cfg, name) > 0:
             raise ValueError(f"{name}={getattr(cfg, name)} must be > 0")
     if cfg.collect_noise < 0:
@@ -104,6 +109,7 @@ def validate(cfg: TrainConfig) -> None:
 
 #: Options that must keep the value a run started with when it is resumed (exact resume).
 FIXED_ON_RESUME = ("task", "worlds", "max_steps", "seed", "lr", "action_std", "mini_batches", "selector",
+                   "gae_lambda", "reward_scale", "value_clip",
                    "encoder", "pretrained", "npcs", "pedestrians", "causal_prior", "collect_noise")
 
 

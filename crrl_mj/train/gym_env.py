@@ -41,7 +41,13 @@ from crrl_mj.causal.features import pair_state
 from crrl_mj.envs import ALL_SCENARIOS, load
 from crrl_mj.envs.drivers import LaneFollower
 from crrl_mj.envs.task import EGO_NAMES, TERMINATIONS
-from crrl_mj.train.recovery import RecoveryArbiter, RecoveryConfig, VehicleState, make_selector
+from crrl_mj.train.recovery import (
+    RecoveryArbiter,
+    RecoveryConfig,
+    StretchTracker,
+    VehicleState,
+    make_selector,
+)
 from crrl_mj.train.reward import CausalRewardConfig, causal_reward
 
 RECOVERY_MODES = ("none", "heuristic", "causal")
@@ -66,17 +72,26 @@ def _collided(obs: Mapping[str, Any], vehicle: str) -> bool:
 
 
 class _RewardOverride(dm_env.Environment):
-    """Sits under the telemetry wrapper and swaps in the causal reward, so MCAP logs it."""
+    """Sits under the telemetry wrapper and swaps in the causal reward, so MCAP logs it.
 
-    def __init__(self, env: dm_env.Environment, config: CausalRewardConfig) -> None:
+    The collision term is charged on contact *onsets* (``CausalRewardConfig.
+    charge_collision_once``): its own :class:`StretchTracker` per ego, fed the same contact
+    flags and gap as the arbiter's, so reward, arbiter and counters agree on one collision.
+    """
+
+    def __init__(self, env: dm_env.Environment, config: CausalRewardConfig,
+                 contact_gap_steps: int = 1) -> None:
         self._env = env
         self.config = config
+        self.contacts = [StretchTracker(contact_gap_steps) for _ in EGO_NAMES]
         self.recovering = np.zeros(len(EGO_NAMES), dtype=bool)
         self.failure_risk: list[float | None] = [None] * len(EGO_NAMES)
         self.terms: list[dict[str, float]] = [{} for _ in EGO_NAMES]
         self.telemetry: Any = None  # set when a TelemetryWrapper sits above: it logs the terms
 
     def reset(self) -> dm_env.TimeStep:
+        for tracker in self.contacts:
+            tracker.reset()
         return self._env.reset()
 
     def step(self, action) -> dm_env.TimeStep:
@@ -87,7 +102,12 @@ class _RewardOverride(dm_env.Environment):
         rewards = np.zeros(len(EGO_NAMES))
         diverged = bool(obs.get("physics_diverged", False))
         for k, v in enumerate(EGO_NAMES):
-            r = causal_reward(float(obs[f"{v}/speed_kmh"]), _collided(obs, v), bool(self.recovering[k]),
+            contact = _collided(obs, v)
+            if bool(obs.get(f"{v}/respawned", False)):
+                self.contacts[k].end()
+            onset = self.contacts[k].update(contact)
+            charged = onset if self.config.charge_collision_once else contact
+            r = causal_reward(float(obs[f"{v}/speed_kmh"]), charged, bool(self.recovering[k]),
                               self.failure_risk[k], self.config)
             rewards[k] = 0.0 if diverged else r.total
             self.terms[k] = dict(r.terms)
@@ -191,7 +211,12 @@ class DrivingGymEnv(gym.Env):
                    num_npcs=num_npcs, num_pedestrians=num_pedestrians,
                    terminate_on=tuple(terminate_on), spawn_jitter=spawn_jitter)
         self._base = env
-        self._override = _RewardOverride(env, reward_config or CausalRewardConfig()) if reward == "causal" else None
+        gap = self.recovery_config.contact_gap_steps
+        self._override = (_RewardOverride(env, reward_config or CausalRewardConfig(), gap)
+                          if reward == "causal" else None)
+        # the env's own contact stretches (counters and the contact respawn rule), every ego
+        self._contacts = [StretchTracker(gap) for _ in EGO_NAMES]
+        self._respawn_reason: list[str | None] = [None] * len(EGO_NAMES)
         inner = self._override or env
         self.telemetry = None
         if telemetry is not None:
@@ -281,6 +306,9 @@ class DrivingGymEnv(gym.Env):
             if f is not None:
                 f.reset()
         ts = self._env.reset()
+        for tracker in self._contacts:
+            tracker.reset()
+        self._respawn_reason = [None] * len(EGO_NAMES)
         self._episodes += 1
         self._steps = 0
         self._stats = self._new_stats()
@@ -304,9 +332,16 @@ class DrivingGymEnv(gym.Env):
         recovering = np.zeros(2, dtype=bool)
         failure_risk: list[float | None] = [None, None]
         for k, arb in enumerate(self.arbiters):
+            v = EGO_NAMES[k]
+            if self._respawn_reason[k] is not None:
+                # respawned before this action: the arbiter's pre-respawn state is stale
+                if arb is not None:
+                    end = arb.on_respawn()
+                    if end is not None and self.telemetry is not None:
+                        self.telemetry.log_recovery_event(v, end)
+                continue
             if arb is None:
                 continue
-            v = EGO_NAMES[k]
             state = VehicleState.from_observation(obs, v, self._risk_state(obs, k) if self.risk_model is not None else None)
             out = arb.step(state, requested[k])
             executed[k] = out.action
@@ -315,6 +350,20 @@ class DrivingGymEnv(gym.Env):
             if self.telemetry is not None:
                 for event in out.events:
                     self.telemetry.log_recovery_event(v, event)
+            if out.respawn:
+                self._respawn(k, "failed_recovery")
+                arb.on_respawn()
+        for k, reason in enumerate(self._respawn_reason):
+            if reason is not None:
+                self._base.task.request_respawn(k)
+                if self.telemetry is not None:
+                    self.telemetry.log_recovery_event(EGO_NAMES[k], {
+                        "event": "respawn", "trigger": None, "reason": reason,
+                        "contact_steps": int(self._contacts[k].length), "outcome": None})
+                self._contacts[k].end()
+                self._stats["respawns"][k] += 1
+                self._stats["respawn_" + reason][k] += 1
+        self._respawn_reason = [None] * len(EGO_NAMES)
         if self.telemetry is not None:
             for k, v in enumerate(EGO_NAMES):
                 self.telemetry.annotate(v, {"recovering": bool(recovering[k]), "action": requested[k].tolist()})
@@ -329,7 +378,12 @@ class DrivingGymEnv(gym.Env):
         diverged = bool(o.get("physics_diverged", False))
         terminated = bool(ts.last() and ts.discount == 0.0)
         truncated = bool(ts.last() and not terminated)
-        self._update_stats(o, rewards, recovering)
+        self._update_stats(o, rewards, recovering, executed)
+        limit = self.recovery_config.respawn_contact_steps
+        if limit > 0 and not ts.last():
+            for k, tracker in enumerate(self._contacts):
+                if tracker.active and tracker.length >= limit:
+                    self._respawn(k, "contact_steps")
         info: dict[str, Any] = {
             "rewards": rewards,
             "executed": executed.astype(np.float32),
@@ -342,6 +396,11 @@ class DrivingGymEnv(gym.Env):
         if ts.last():
             info["episode"] = self.episode_summary()
         return self._observation(o), float(rewards[1]), terminated, truncated, info
+
+    def _respawn(self, k: int, reason: str) -> None:
+        """Respawn ego ``k`` at the start of the next step (README "Recovery rules")."""
+        if self._respawn_reason[k] is None:
+            self._respawn_reason[k] = reason
 
     def close(self) -> None:
         if self._env is not None:
@@ -383,10 +442,14 @@ class DrivingGymEnv(gym.Env):
     def _new_stats() -> dict[str, np.ndarray]:
         z = lambda dtype=np.float64: np.zeros(len(EGO_NAMES), dtype=dtype)  # noqa: E731
         return {"reward": z(), "distance_m": z(), "speed_sum": z(), "collisions": z(np.int64),
+                "contact_steps": z(np.int64), "longest_contact": z(np.int64), "respawns": z(np.int64),
+                "respawn_failed_recovery": z(np.int64), "respawn_contact_steps": z(np.int64),
+                "reverse_steps": z(np.int64),
                 "off_road_steps": z(np.int64), "stalled_steps": z(np.int64), "recovery_steps": z(np.int64),
                 "last_xy": None}
 
-    def _update_stats(self, o: Mapping[str, Any], rewards: np.ndarray, recovering: np.ndarray) -> None:
+    def _update_stats(self, o: Mapping[str, Any], rewards: np.ndarray, recovering: np.ndarray,
+                      executed: np.ndarray | None = None) -> None:
         s = self._stats
         xy = np.stack([np.asarray(o[f"{v}/position"])[:2] for v in EGO_NAMES])
         if s["last_xy"] is not None:
@@ -396,7 +459,13 @@ class DrivingGymEnv(gym.Env):
         speed = np.array([o[f"{v}/speed_kmh"] for v in EGO_NAMES])
         s["reward"] += rewards
         s["speed_sum"] += speed
-        s["collisions"] += np.array([_collided(o, v) for v in EGO_NAMES])
+        contact = [_collided(o, v) for v in EGO_NAMES]
+        for k, tracker in enumerate(self._contacts):
+            s["collisions"][k] += tracker.update(contact[k])  # onsets: one per contact stretch
+        s["contact_steps"] += np.array(contact)
+        s["longest_contact"] = np.maximum(s["longest_contact"], [t.length for t in self._contacts])
+        if executed is not None:
+            s["reverse_steps"] += recovering & (np.asarray(executed)[:, 1] < 0.0)
         s["off_road_steps"] += np.array([bool(o[f"{v}/off_road"]) for v in EGO_NAMES])
         s["stalled_steps"] += speed < self.recovery_config.stall_speed_kmh
         s["recovery_steps"] += recovering
@@ -410,7 +479,12 @@ class DrivingGymEnv(gym.Env):
             out[f"reward_{v}"] = float(s["reward"][k])
             out[f"distance_m_{v}"] = float(s["distance_m"][k])
             out[f"mean_speed_kmh_{v}"] = float(s["speed_sum"][k] / n)
-            out[f"collisions_{v}"] = float(s["collisions"][k])
+            out[f"collisions_{v}"] = float(s["collisions"][k])  # events (contact onsets)
+            out[f"contact_steps_{v}"] = float(s["contact_steps"][k])
+            out[f"longest_contact_{v}"] = float(s["longest_contact"][k])
+            out[f"respawns_{v}"] = float(s["respawns"][k])
+            out[f"respawns_failed_recovery_{v}"] = float(s["respawn_failed_recovery"][k])
+            out[f"respawns_contact_steps_{v}"] = float(s["respawn_contact_steps"][k])
             out[f"off_road_pct_{v}"] = 100.0 * float(s["off_road_steps"][k]) / n
             out[f"stalled_pct_{v}"] = 100.0 * float(s["stalled_steps"][k]) / n
             arb = self.arbiters[k]
@@ -420,4 +494,12 @@ class DrivingGymEnv(gym.Env):
                 out[f"recovery_successes_{v}"] = float(st.successes)
                 out[f"recovery_success_rate_{v}"] = float(st.success_rate)
                 out[f"recovery_steps_{v}"] = float(s["recovery_steps"][k])
+                out[f"recovery_timeouts_{v}"] = float(st.timeouts)
+                out[f"recovery_reverse_steps_{v}"] = float(s["reverse_steps"][k])
+                durations = st.durations
+                out[f"recovery_one_step_{v}"] = float(sum(1 for d in durations if d <= 1))
+                out[f"recovery_median_duration_{v}"] = float(np.median(durations)) if durations else float("nan")
+                for trig, ds in st.trigger_durations.items():
+                    out[f"recoveries_{trig}_{v}"] = float(st.triggers[trig])
+                    out[f"recovery_duration_sum_{trig}_{v}"] = float(sum(ds))
         return out

@@ -215,14 +215,15 @@ class Pipeline:
         v1 = DrivingPolicy.load(self.driver_path, encoder)
         iterations = math.ceil(cfg.episodes / cfg.worlds)
         train_cfg = default_train_cfg(stage="causal", num_steps_per_env=cfg.max_steps, num_mini_batches=cfg.mini_batches,
-                                      learning_rate=cfg.lr, init_std=cfg.action_std)
+                                      learning_rate=cfg.lr, init_std=cfg.action_std, lam=cfg.gae_lambda,
+                                      clipped_value_loss=cfg.value_clip)
         session = _fresh_session(self.run_dir / "train_logs")
         env = DrivingVecEnv([cfg.task.name] * cfg.worlds, learners=("v2",), encoder=encoder, other_policy=v1,
                             seed=cfg.seed, max_steps=cfg.max_steps, rollout_steps=cfg.max_steps,
                             env_kwargs=self._env_kwargs(recovery=("none", cfg.selector), risk=True),
                             telemetry_dir=session, vectorization=cfg.vectorization)
         try:
-            trainer = Trainer(env, train_cfg, self.run_dir, seed=cfg.seed,
+            trainer = Trainer(env, train_cfg, self.run_dir, seed=cfg.seed, reward_scale=cfg.reward_scale,
                               metadata={"stage": "causal", "task": cfg.task.name, "config": asdict(cfg),
                                         "pretrained": str(self.driver_path), "causal_model": str(self.model_path)})
             last = self.run_dir / "checkpoints" / "last.pt"
@@ -277,10 +278,16 @@ class Pipeline:
             for name, key in (("episode reward, first 50 (mean)", "reward_first"),
                               ("episode reward, last 50 (mean)", "reward_last"),
                               ("distance per episode, last 50 (m)", "distance_last"),
-                              ("collisions per episode, last 50", "collisions_last")):
+                              ("collisions (events: contact onsets) per episode, last 50", "collisions_last"),
+                              ("contact steps per episode, last 50", "contact_steps_last"),
+                              ("longest continuous contact, whole run (steps)", "longest_contact_max"),
+                              ("respawns per episode, last 50", "respawns_last")):
                 lines.append(f"| {name} | {tr[key + '_v1']:.2f} | {tr[key + '_v2']:.2f} |")
             lines += [f"| recoveries per episode, last 50 | - | {tr['recoveries_last']:.2f} |",
                       f"| recovery success rate, last 50 | - | {tr['success_last']:.2f} |",
+                      f"| recovery timeouts per episode, last 50 | - | {tr['timeouts_last']:.2f} |",
+                      f"| reverse recovery steps per episode, last 50 | - | {tr['reverse_last']:.2f} |",
+                      f"| value explained variance, mean of the last 20 iterations | - | {tr['value_ev_last20']:.3f} |",
                       "", f"episodes: {tr['episodes']}, iterations: {tr['iterations']}",
                       f"checkpoint: `{tr['checkpoint']}`", f"MCAP logs: `{tr['telemetry']}`"]
             if (self.run_dir / "training_curve.png").is_file():
@@ -312,6 +319,14 @@ def _train_summary(episodes: list[dict[str, Any]], history: list[dict[str, float
         out[f"reward_last_{v}"] = mean(last, f"reward_{v}")
         out[f"distance_last_{v}"] = mean(last, f"distance_m_{v}")
         out[f"collisions_last_{v}"] = mean(last, f"collisions_{v}")
+        out[f"contact_steps_last_{v}"] = mean(last, f"contact_steps_{v}")
+        out[f"respawns_last_{v}"] = mean(last, f"respawns_{v}")
+        out[f"longest_contact_max_{v}"] = max((e.get(f"longest_contact_{v}", 0.0) for e in episodes), default=float("nan"))
     out["recoveries_last"] = mean(last, "recoveries_v2")
     out["success_last"] = mean(last, "recovery_success_rate_v2")
+    out["timeouts_last"] = mean(last, "recovery_timeouts_v2")
+    out["reverse_last"] = mean(last, "recovery_reverse_steps_v2")
+    ev = [h["value_explained_variance"] for h in history[-20:] if "value_explained_variance" in h]
+    ev = [x for x in ev if np.isfinite(x)]
+    out["value_ev_last20"] = float(np.mean(ev)) if ev else float("nan")
     return out

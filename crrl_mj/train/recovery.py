@@ -36,6 +36,8 @@ __all__ = [
     "RiskModelLike",
     "RiskResultLike",
     "Selection",
+    "StretchTracker",
+    "TRIGGER_MODES",
     "Trigger",
     "VehicleState",
     "candidate_pool",
@@ -78,9 +80,52 @@ class RiskModelLike(Protocol):
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RecoveryConfig:
-    """Every number of the recovery module, defaults from the paper / SPEC section 6.
+    """Every number and rule of the recovery module (SPEC section 6, README "Recovery rules").
 
-    Speeds are km/h, durations are control steps (20 Hz).
+    Speeds are km/h, durations are control steps (20 Hz). The defaults are the *working*
+    variant; :meth:`paper_literal` gives the paper's rules read word for word, which degenerate
+    in this simulator (measured on the default run at 41f5a76: 90 % of recoveries lasted one
+    step, reverse was never engaged, an ego stayed pinned in contact for 357 steps).
+
+    Rules of the default variant and why:
+
+    - **Collisions are events.** A contact *stretch* is a run of contact steps in which gaps
+      of fewer than ``contact_gap_steps`` contact-free steps are bridged (a car grinding along
+      a wall flickers in and out of contact). Its first step is the collision *onset*: the
+      collision trigger fires once per stretch, the causal reward charges -20 once per stretch,
+      and counters report onsets ("collisions") and contact steps separately. Off-road stretches
+      are delimited the same way and trigger once each (``trigger_mode="event"``).
+    - **Success means the trigger cleared.** A recovery succeeds when speed > 5 km/h *and* its
+      trigger has cleared: the contact stretch ended (collision), the car is back within 2 m
+      of its lane (off-road; the same 2 m that defines off-road), or the car moves (stall:
+      the speed test itself). Paper-literal: speed alone (``success_requires_clear=False``).
+    - **Respawn** (the paper's graph has collision -> respawned). An ego is put back at its
+      episode spawn pose when (a) a collision or off-road recovery timed out with its trigger
+      still active (``respawn_after_failed_recovery``), or (b) it has been in one contact
+      stretch for ``respawn_contact_steps`` steps, with or without recovery (the frozen V1
+      has none; it also covers the caps being spent). (b) bounds continuous contact to 40
+      steps (2 s). Every respawn is a
+      ``/{v}/recovery`` event ``"respawn"``, a telemetry row with ``respawned`` true, and
+      counted per episode.
+    - **Hold.** Each selected candidate is executed for ``recovery_hold`` consecutive steps
+      (default 40, 2 s) before the selector picks again; ``recovery_hold=1`` is the paper's
+      per-step cycling. Why 40: the env smooths commands 0.9/0.1, so a car pushing with
+      throttle 0.7 needs ~12 steps of a -0.3 command before the applied throttle turns
+      negative (0.7 * 0.9^n = 0.3 * (1 - 0.9^n) at n = 11.4), and reverse -0.3 tops out at
+      4.5 km/h; any shorter hold averages reverse and forward away. Measured on the wall scene
+      of tests/train/test_recovery_arbiter.py (stalled nose-first against a building, PPO
+      pushing 0.7; heuristic and a reverse-preferring risk model gave the same figures):
+      hold 12 backs off 0.31 m then times out; 30: 0.62 m, success after 52 steps; 40: 1.2 m,
+      success after 64 steps; 50: 1.87 m, 76 steps. 40 is the shortest hold that backs off
+      >= 1 m. Risk-ranked selection holds its choice the same way (the risk model is queried
+      once per hold).
+    - **Timeout** ``timeout_steps`` = 90 recovery actions (4.5 s, paper: 30): a back-off
+      needs ~40 steps reversing plus ~20 forward to pass the 5 km/h success speed (reverse
+      alone never does, it tops out at 4.5 km/h), 64 steps on the wall scene; 30 cannot fit it.
+    - **Caps** count recoveries started (all triggers) and successful ones per episode. A
+      reached cap stops *collision and off-road* triggers only; stall detection is never
+      switched off (``caps_apply_to_stall=False``): its 50-slow-step window already spaces
+      stall attempts at least 2.5 s apart. With caps spent, a contact stretch ends by respawn.
     """
 
     # Triggers
@@ -137,15 +182,36 @@ class RecoveryConfig:
 
     # Termination and caps
     success_speed_kmh: float = 5.0
-    """A recovery succeeds once speed exceeds this (paper: 5.0 km/h)."""
-    timeout_steps: int = 30
-    """A recovery ends as a timeout after this many recovery actions (paper: 30)."""
+    """A recovery succeeds once speed exceeds this (paper: 5.0 km/h) and its trigger cleared."""
+    success_requires_clear: bool = True
+    """Success also needs the trigger cleared (contact stretch over / back within 2 m of the
+    lane / moving). Paper-literal: False (speed alone, which ends a recovery in contact)."""
+    timeout_steps: int = 90
+    """A recovery ends as a timeout after this many recovery actions (paper: 30; see the class
+    docstring for why 90)."""
     max_successful_recoveries: int = 5
     """After this many successes in an episode no new recovery starts (paper: 5)."""
     max_recoveries: int = 10
     """Cap on recoveries started per episode, successful or not, against endless
     trigger/timeout loops (paper: "a limit", no number; V2 in training ranged 0-10 recoveries
     per episode, so 10 is our choice)."""
+
+    caps_apply_to_stall: bool = False
+    """Paper-literal True: a spent cap also stops stall recoveries for the rest of the episode."""
+
+    # Event semantics, hold, respawn
+    trigger_mode: str = "event"
+    """``"event"``: one recovery per contact / off-road stretch; ``"per_step"`` (paper-literal):
+    every contact / off-road step may start a recovery when none is running."""
+    contact_gap_steps: int = 5
+    """Contact-free steps that end a contact (or off-road) stretch; shorter gaps are bridged
+    (0.25 s). 1 = every contact-free step ends it."""
+    recovery_hold: int = 40
+    """Steps each selected candidate is held; 1 = the paper's per-step cycling."""
+    respawn_after_failed_recovery: bool = True
+    """Respawn an ego whose collision / off-road recovery timed out with the trigger active."""
+    respawn_contact_steps: int = 40
+    """Respawn an ego after this many steps of one contact stretch (0 = never)."""
 
     query_failure_risk: bool = True
     """With a risk model, also query P(failure | s, a_executed) for every recovery action and
@@ -159,7 +225,14 @@ class RecoveryConfig:
             raise ValueError("stall_reset_speed_kmh must be >= stall_speed_kmh")
         if not self.pool_slow_kmh <= self.pool_moving_kmh:
             raise ValueError("pool_slow_kmh must be <= pool_moving_kmh")
-        for name in ("stall_steps", "timeout_steps", "candidates_per_query"):
+        if self.trigger_mode not in TRIGGER_MODES:
+            raise ValueError(
+                f"trigger_mode must be one of {', '.join(TRIGGER_MODES)}, got {self.trigger_mode!r}"
+            )
+        if self.respawn_contact_steps < 0:
+            raise ValueError(f"respawn_contact_steps must be >= 0, got {self.respawn_contact_steps}")
+        for name in ("stall_steps", "timeout_steps", "candidates_per_query", "contact_gap_steps",
+                     "recovery_hold"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("max_successful_recoveries", "max_recoveries"):
@@ -171,6 +244,83 @@ class RecoveryConfig:
                 raise ValueError(f"{name} must be a non-empty sequence of (steer, throttle)")
             if not np.all(np.isfinite(pool)) or np.any(np.abs(pool) > 1.0):
                 raise ValueError(f"{name} entries must be finite and within [-1, 1]")
+
+
+    @classmethod
+    def paper_literal(cls, **overrides: Any) -> RecoveryConfig:
+        """The paper's rules word for word: per-step triggers and cycling, success on speed
+        alone, 30-step timeout, caps that also stop stall detection, no respawn."""
+        values: dict[str, Any] = {
+            "trigger_mode": "per_step",
+            "success_requires_clear": False,
+            "timeout_steps": 30,
+            "caps_apply_to_stall": True,
+            "contact_gap_steps": 1,
+            "recovery_hold": 1,
+            "respawn_after_failed_recovery": False,
+            "respawn_contact_steps": 0,
+        }
+        values.update(overrides)
+        return cls(**values)
+
+
+TRIGGER_MODES = ("event", "per_step")
+
+
+class StretchTracker:
+    """Runs of a per-step flag (contact, off-road) as events, with a gap tolerance.
+
+    ``update(flag)`` once per control step. A stretch starts on a flagged step while none is
+    active (``onset`` is then True for that step) and ends after ``gap_steps`` consecutive
+    unflagged steps; shorter gaps belong to the stretch. ``length`` counts the steps of the
+    active stretch from its onset (bridged gaps included), ``index`` numbers the stretches of
+    the episode from 1. Pure Python, shared by the arbiter, the causal reward and the env's
+    counters so they agree on what one collision is.
+    """
+
+    __slots__ = ("gap_steps", "active", "onset", "length", "free", "index", "longest")
+
+    def __init__(self, gap_steps: int = 1) -> None:
+        if gap_steps < 1:
+            raise ValueError(f"gap_steps must be >= 1, got {gap_steps}")
+        self.gap_steps = int(gap_steps)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (new episode, or the ego was respawned)."""
+        self.active = False
+        self.onset = False
+        self.length = 0
+        self.free = 0
+        self.index = 0
+        self.longest = 0
+
+    def end(self) -> None:
+        """End the active stretch now (respawn), keeping ``index`` and ``longest``."""
+        self.active = False
+        self.onset = False
+        self.length = 0
+        self.free = 0
+
+    def update(self, flag: bool) -> bool:
+        """Feed this step's flag; returns whether it is a stretch onset."""
+        self.onset = False
+        if flag:
+            if not self.active:
+                self.active = True
+                self.onset = True
+                self.index += 1
+                self.length = 0
+            self.free = 0
+            self.length += 1
+        elif self.active:
+            self.free += 1
+            if self.free >= self.gap_steps:
+                self.end()
+            else:
+                self.length += 1
+        self.longest = max(self.longest, self.length)
+        return self.onset
 
 
 def _frozen_pool(pool: Sequence[Action]) -> np.ndarray:
@@ -430,6 +580,14 @@ class EpisodeRecoveryStats:
     triggers: dict[str, int] = field(default_factory=lambda: dict.fromkeys(Trigger.ALL, 0))
     fallbacks: int = 0
     """Risk-ranked steps where every query failed and the first candidate was used."""
+    reverse_actions: int = 0
+    """Recovery actions whose executed throttle was negative (reverse)."""
+    respawns_requested: int = 0
+    """Recoveries that timed out with their trigger still active and asked for a respawn."""
+    trigger_durations: dict[str, list[int]] = field(
+        default_factory=lambda: {name: [] for name in Trigger.ALL}
+    )
+    """Durations of the finished recoveries, per trigger."""
 
     @property
     def success_rate(self) -> float:
@@ -452,6 +610,9 @@ class EpisodeRecoveryStats:
             "success_rate": self.success_rate,
             "mean_duration": self.mean_duration,
             "fallbacks": self.fallbacks,
+            "reverse_actions": self.reverse_actions,
+            "respawns_requested": self.respawns_requested,
+            "one_step_recoveries": sum(1 for d in self.durations if d <= 1),
             **{f"trigger_{name}": count for name, count in self.triggers.items()},
         }
 
@@ -472,6 +633,9 @@ class ArbiterOutput:
     events: tuple[dict[str, Any], ...] = ()
     failure_risk: float | None = None
     trigger: str | None = None
+    respawn: bool = False
+    """A recovery just timed out with its trigger still active and
+    ``respawn_after_failed_recovery`` is on: the caller should respawn the ego now."""
 
 
 def _as_list(action: np.ndarray | Sequence[float]) -> list[float]:
@@ -479,18 +643,19 @@ def _as_list(action: np.ndarray | Sequence[float]) -> list[float]:
 
 
 class RecoveryArbiter:
-    """Per-vehicle recovery state machine.
+    """Per-vehicle recovery state machine (rules: :class:`RecoveryConfig`, README "Recovery rules").
 
-    Per step (``step``): update the stall counter; if a recovery is running, end it on
-    success (speed > 5 km/h) or timeout (30 actions); if none is running and the caps allow,
-    start one on collision / off-road / stall; while recovering, pick a candidate from the
-    speed-dependent pool (re-built each step from the current speed, so a car that starts to
-    move leaves the reverse-heavy pool) and blend it with PPO (forward) or apply it directly
-    (reverse). Otherwise the PPO action is returned unchanged.
+    Per step (``step``): update the stall counter and the contact / off-road stretch trackers;
+    if a recovery is running, end it on success (speed > 5 km/h and, by default, its trigger
+    cleared) or timeout; if none is running and the caps allow, start one on collision /
+    off-road (once per stretch by default) or stall; while recovering, execute the held
+    candidate or, every ``recovery_hold`` steps, select a new one from the speed-dependent
+    pool, and blend it with PPO (forward) or apply it directly (reverse). Otherwise the PPO
+    action is returned unchanged.
 
     The stall counter keeps counting during a recovery but is cleared when a recovery starts:
     a stall re-triggers only after another ``stall_steps`` slow steps, which gives PPO a
-    window to act between attempts (collision and off-road may re-trigger at once).
+    window to act between attempts.
     """
 
     def __init__(
@@ -505,6 +670,8 @@ class RecoveryArbiter:
             raise ValueError(f"selector {self.selector.name!r} needs a risk_model")
         self.risk_model = risk_model
         self._pools = _PoolTable(self.config)
+        self.contact = StretchTracker(self.config.contact_gap_steps)
+        self.off_road = StretchTracker(self.config.contact_gap_steps)
         self.episode = -1
         self.recovering = False
         self.reset()
@@ -516,11 +683,7 @@ class RecoveryArbiter:
         Args:
             episode: index written into events; default: previous index + 1.
         """
-        interrupted = None
-        if self.recovering:
-            self.stats.interrupted += 1
-            self.stats.durations.append(self.recovery_steps)
-            interrupted = self._event("end", outcome=None)
+        interrupted = self._interrupt()
         self.episode = self.episode + 1 if episode is None else int(episode)
         self.step_index = 0
         self.stall_counter = 0
@@ -529,11 +692,40 @@ class RecoveryArbiter:
         self.recovery_steps = 0
         self.stats = EpisodeRecoveryStats()
         self.selector.reset()
+        self.contact.reset()
+        self.off_road.reset()
+        self._triggered = {Trigger.COLLISION: 0, Trigger.OFF_ROAD: 0}
+        self._held: np.ndarray | None = None
+        self._hold_left = 0
         return interrupted
+
+    def _interrupt(self, reason: str | None = None) -> dict[str, Any] | None:
+        if not self.recovering:
+            return None
+        self.stats.interrupted += 1
+        self.stats.durations.append(self.recovery_steps)
+        event = self._event("end", outcome=None)
+        if reason is not None:
+            event["reason"] = reason
+        self.recovering = False
+        self.recovery_trigger = None
+        self._held, self._hold_left = None, 0
+        return event
+
+    def on_respawn(self) -> dict[str, Any] | None:
+        """The ego was put back at its spawn: end a running recovery (an "end" event with
+        outcome null and ``reason: "respawn"``, returned), forget the stretches and the stall
+        counter. The caps and the episode's counters stay."""
+        event = self._interrupt("respawn")
+        self.contact.end()
+        self.off_road.end()
+        self.stall_counter = 0
+        return event
 
     @property
     def can_start_recovery(self) -> bool:
-        """False once either per-episode cap is reached."""
+        """False once either per-episode cap is reached (stall may still start one unless
+        ``caps_apply_to_stall``)."""
         return (
             self.stats.successes < self.config.max_successful_recoveries
             and self.stats.recoveries < self.config.max_recoveries
@@ -543,16 +735,40 @@ class RecoveryArbiter:
     def detect_trigger(self, state: VehicleState) -> str | None:
         """The first firing trigger (collision, off-road, stalled) for ``state``, else None.
 
-        Reads the stall counter as already updated for this step.
+        Reads the stall counter and the stretch trackers as already updated for this step.
+        In ``"event"`` mode a contact / off-road stretch fires only once; spent caps silence
+        collision and off-road (and stall only with ``caps_apply_to_stall``).
         """
         config = self.config
-        if config.trigger_on_collision and state.collision:
-            return Trigger.COLLISION
-        if config.trigger_on_off_road and state.off_road:
-            return Trigger.OFF_ROAD
+        capped = not self.can_start_recovery
+        if not capped:
+            if config.trigger_mode == "event":
+                if (config.trigger_on_collision and self.contact.active
+                        and self._triggered[Trigger.COLLISION] != self.contact.index):
+                    return Trigger.COLLISION
+                if (config.trigger_on_off_road and self.off_road.active
+                        and self._triggered[Trigger.OFF_ROAD] != self.off_road.index):
+                    return Trigger.OFF_ROAD
+            else:
+                if config.trigger_on_collision and state.collision:
+                    return Trigger.COLLISION
+                if config.trigger_on_off_road and state.off_road:
+                    return Trigger.OFF_ROAD
+        if capped and config.caps_apply_to_stall:
+            return None
         if config.trigger_on_stall and self.stall_counter > config.stall_steps:
             return Trigger.STALLED
         return None
+
+    def trigger_cleared(self, state: VehicleState, trigger: str | None = None) -> bool:
+        """Whether the running recovery's trigger no longer holds: contact stretch over
+        (collision), within 2 m of the lane (off-road), or faster than the success speed."""
+        trigger = trigger or self.recovery_trigger
+        if trigger == Trigger.COLLISION:
+            return not self.contact.active
+        if trigger == Trigger.OFF_ROAD:
+            return not self.off_road.active
+        return state.speed_kmh > self.config.success_speed_kmh
 
     def _update_stall_counter(self, speed_kmh: float) -> None:
         if speed_kmh < self.config.stall_speed_kmh:
@@ -577,20 +793,27 @@ class RecoveryArbiter:
         """
         if not isinstance(state, VehicleState):
             state = VehicleState.from_mapping(state)
+        config = self.config
         speed = state.speed_kmh
         events: list[dict[str, Any]] = []
         self._update_stall_counter(speed)
+        self.contact.update(state.collision)
+        self.off_road.update(state.off_road)
+        respawn = False
 
         if self.recovering:
             outcome = None
-            if speed > self.config.success_speed_kmh:
+            cleared = self.trigger_cleared(state)
+            if speed > config.success_speed_kmh and (cleared or not config.success_requires_clear):
                 outcome = "success"
-            elif self.recovery_steps >= self.config.timeout_steps:
+            elif self.recovery_steps >= config.timeout_steps:
                 outcome = "timeout"
+                respawn = (config.respawn_after_failed_recovery and not cleared
+                           and self.recovery_trigger in (Trigger.COLLISION, Trigger.OFF_ROAD))
             if outcome is not None:
-                events.append(self._finish(outcome))
+                events.append(self._finish(outcome, respawn=respawn))
 
-        if not self.recovering and self.can_start_recovery:
+        if not self.recovering and not respawn:
             trigger = self.detect_trigger(state)
             if trigger is not None:
                 events.append(self._start(trigger, self._pools.pool(speed)))
@@ -598,33 +821,42 @@ class RecoveryArbiter:
         if not self.recovering:
             self.step_index += 1
             action = ppo_action if isinstance(ppo_action, np.ndarray) else np.asarray(ppo_action)
-            return ArbiterOutput(action=action, recovering=False, events=tuple(events))
+            return ArbiterOutput(action=action, recovering=False, events=tuple(events),
+                                 respawn=respawn)
 
         pool = self._pools.pool(speed)
-        selection = self.selector.select(pool, state, self.risk_model)
-        chosen = pool[selection.index]
+        held = self._held is not None and self._hold_left > 0
+        if held:
+            chosen = self._held
+            selection = Selection(index=-1)
+            self._hold_left -= 1
+        else:
+            selection = self.selector.select(pool, state, self.risk_model)
+            chosen = pool[selection.index]
+            self._held, self._hold_left = chosen, config.recovery_hold - 1
         executed = self._execute(chosen, ppo_action)
         self.recovery_steps += 1
         self.stats.recovery_actions += 1
         self.stats.fallbacks += int(selection.fallback)
+        self.stats.reverse_actions += int(executed[1] < 0.0)
 
         failure_risk = None
-        if self.config.query_failure_risk and self.risk_model is not None:
+        if config.query_failure_risk and self.risk_model is not None:
             failure_risk = _query(
                 self.risk_model, state.risk_state, executed.reshape(1, 2), "failure"
             )[0]
 
-        events.append(
-            self._event(
-                "action",
-                pool=pool,
-                candidates=list(selection.scored),
-                risks=list(selection.risks),
-                chosen=chosen,
-                executed=executed,
-                fallback=selection.fallback,
-            )
+        event = self._event(
+            "action",
+            pool=pool,
+            candidates=list(selection.scored),
+            risks=list(selection.risks),
+            chosen=chosen,
+            executed=executed,
+            fallback=selection.fallback,
         )
+        event["held"] = held
+        events.append(event)
         self.step_index += 1
         return ArbiterOutput(
             action=executed,
@@ -649,19 +881,29 @@ class RecoveryArbiter:
         self.recovery_trigger = trigger
         self.recovery_steps = 0
         self.stall_counter = 0
+        self._held, self._hold_left = None, 0
+        if trigger == Trigger.COLLISION:
+            self._triggered[trigger] = self.contact.index
+        elif trigger == Trigger.OFF_ROAD:
+            self._triggered[trigger] = self.off_road.index
         self.stats.recoveries += 1
         self.stats.triggers[trigger] += 1
         return self._event("start", pool=pool)
 
-    def _finish(self, outcome: str) -> dict[str, Any]:
+    def _finish(self, outcome: str, *, respawn: bool = False) -> dict[str, Any]:
         if outcome == "success":
             self.stats.successes += 1
         else:
             self.stats.timeouts += 1
         self.stats.durations.append(self.recovery_steps)
+        if self.recovery_trigger in self.stats.trigger_durations:
+            self.stats.trigger_durations[self.recovery_trigger].append(self.recovery_steps)
         event = self._event("end", outcome=outcome)
+        event["respawn"] = bool(respawn)
+        self.stats.respawns_requested += int(respawn)
         self.recovering = False
         self.recovery_trigger = None
+        self._held, self._hold_left = None, 0
         return event
 
     def _event(

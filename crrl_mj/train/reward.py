@@ -4,7 +4,12 @@
 
 - velocity tiers on speed (km/h): > 15: 1.5, > 10: 1.0, > 5: 0.5, > 2: 0.2, < 0.5: -0.3
   (stalled), otherwise (0.5 <= v <= 2) 0 - the paper's table has no tier there;
-- collision: -20 on a step with a collision event;
+- collision: -20 on a step with a collision event. By default the event is the *onset* of
+  a contact stretch (``charge_collision_once``; README "Recovery rules"): an ego that stays in
+  contact pays once, not once per contact step (which made episode reward a contact counter,
+  R^2 = 0.999 at 41f5a76). The caller decides what it passes as ``collision``:
+  :class:`crrl_mj.train.gym_env.DrivingGymEnv` passes the onset, or every contact step with
+  ``charge_collision_once=False`` (paper-literal reading);
 - recovery progress: +1.0 on a recovery step with v > 3 km/h;
 - causal shaping: (1 - P(failure | s, a)) * 0.5 on a recovery step with v > 1 km/h, when the
   risk model answered. No shaping outside recovery (the model is not even queried there).
@@ -40,6 +45,9 @@ class CausalRewardConfig:
     stalled_reward: float = -0.3
     """Reward for v < ``stalled_speed_kmh``."""
     collision_penalty: float = -20.0
+    charge_collision_once: bool = True
+    """Charge the penalty on the onset of a contact stretch only (default); False charges it
+    on every contact step."""
     recovery_progress_speed_kmh: float = 3.0
     recovery_progress_bonus: float = 1.0
     causal_speed_kmh: float = 1.0

@@ -40,20 +40,28 @@ CHECKPOINT_FORMAT = "crrl_mj.checkpoint"
 
 
 def default_train_cfg(*, stage: str = "causal", num_steps_per_env: int = 500, num_mini_batches: int = 4,
-                      learning_rate: float = 1e-4, init_std: float = 0.6) -> dict[str, Any]:
+                      learning_rate: float = 1e-4, init_std: float = 0.6, lam: float = 0.95,
+                      clipped_value_loss: bool | None = None) -> dict[str, Any]:
     """rsl-rl 5.x config with the paper's PPO table (SPEC 6).
 
     Actor/critic MLP 500-300-100 tanh, lr 1e-4 fixed schedule, gamma 0.99, clip 0.2, entropy
-    0.01, value coefficient 0.5, 7 epochs. ``stage`` only picks the algorithm class:
-    pretraining is plain PPO, causal training stores executed actions.
+    0.01, value coefficient 0.5, 7 epochs. ``stage`` picks the algorithm class (pretraining is
+    plain PPO, causal training stores executed actions) and the value loss: rsl-rl's clipped
+    value loss bounds each update's value change to +-``clip_param`` (0.2) around the
+    rollout's values, in reward units; against causal-training returns of +-100 the critic
+    could not follow (at 41f5a76 it spanned +-18, RMSE ~74), so causal training uses the plain
+    squared error (``clipped_value_loss`` overrides). ``lam``: GAE lambda (1.0 = Monte Carlo
+    returns, the paper's; ``preset=paper``).
     """
+    if clipped_value_loss is None:
+        clipped_value_loss = stage != "causal"
     return {
         "algorithm": {
             "class_name": "crrl_mj.train.ppo:ExecutedActionPPO" if stage == "causal" else "PPO",
             "learning_rate": float(learning_rate),
             "schedule": "fixed",
             "gamma": 0.99,
-            "lam": 0.95,
+            "lam": float(lam),
             "clip_param": 0.2,
             "entropy_coef": 0.01,
             "value_loss_coef": 0.5,
@@ -61,7 +69,7 @@ def default_train_cfg(*, stage: str = "causal", num_steps_per_env: int = 500, nu
             "num_mini_batches": int(num_mini_batches),
             "max_grad_norm": 1.0,
             "desired_kl": 0.01,
-            "use_clipped_value_loss": True,
+            "use_clipped_value_loss": bool(clipped_value_loss),
         },
         "actor": {
             "class_name": "MLPModel",
@@ -112,7 +120,8 @@ class Trainer:
 
     def __init__(self, env, train_cfg: dict[str, Any], run_dir: str | Path | None, *, seed: int = 0,
                  std_schedule: Callable[[int], float] | None = None, critic_warmup: int = 0,
-                 tensorboard: bool = True, metadata: dict[str, Any] | None = None) -> None:
+                 tensorboard: bool = True, metadata: dict[str, Any] | None = None,
+                 reward_scale: float = 1.0) -> None:
         if env.rollout_steps != train_cfg["num_steps_per_env"]:
             raise ValueError("env.rollout_steps must equal num_steps_per_env (iterations start at episode boundaries)")
         self.seed = int(seed)
@@ -125,6 +134,9 @@ class Trainer:
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.std_schedule = std_schedule
         self.critic_warmup = int(critic_warmup)
+        if not (reward_scale > 0 and np.isfinite(reward_scale)):
+            raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale}")
+        self.reward_scale = float(reward_scale)
         self.metadata = dict(metadata or {})
         self.iteration = 0
         self.episodes: list[dict[str, Any]] = []
@@ -168,12 +180,16 @@ class Trainer:
                 obs, rewards, dones, extras = env.step(actions)
                 if self.train_cfg.get("check_for_nan", True):
                     check_finite(obs, rewards)
-                alg.process_env_step(obs, rewards, dones, extras)
+                # PPO learns from scaled rewards (critic targets of a size it can fit);
+                # every logged reward stays in the env's units
+                scaled = rewards * self.reward_scale if self.reward_scale != 1.0 else rewards
+                alg.process_env_step(obs, scaled, dones, extras)
                 reward_sum += float(rewards.sum())
                 overridden += float(getattr(alg, "overridden_fraction", 0.0))
                 for e in extras.get("episodes", ()):
                     episodes.append(dict(e, iteration=self.iteration))
             alg.compute_returns(obs)
+            explained_variance = value_explained_variance(alg.storage.values, alg.storage.returns)
         collect_s = time.perf_counter() - t0
         held = copy.deepcopy(self.actor.state_dict()) if self.iteration < self.critic_warmup else None
         loss = alg.update()
@@ -192,6 +208,7 @@ class Trainer:
             "env_steps_per_s": steps * env.num_worlds / max(collect_s, 1e-9),
             "action_std": float(self.actor.output_std.mean()) if hasattr(self.actor, "distribution") else 0.0,
             "recovery_action_share": overridden / steps,
+            "value_explained_variance": explained_variance,
             **{f"loss/{k}": float(v) for k, v in loss.items()},
         }
         for key in {k for e in episodes for k, v in e.items() if isinstance(v, float)}:
@@ -285,6 +302,18 @@ class Trainer:
         tmp.write_text(json.dumps(obj, indent=2, default=str))
         os.replace(tmp, path)
         return path
+
+
+def value_explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    """``1 - Var(returns - values) / Var(returns)`` over a rollout: how much of the return
+    targets the critic's rollout-time predictions explain (1 perfect, 0 no better than a
+    constant, negative worse). NaN when the returns are constant."""
+    v = values.detach().reshape(-1).double()
+    r = returns.detach().reshape(-1).double()
+    var = float(r.var(unbiased=False))
+    if not var > 0.0:
+        return float("nan")
+    return 1.0 - float((r - v).var(unbiased=False)) / var
 
 
 def check_finite(obs, rewards: torch.Tensor) -> None:

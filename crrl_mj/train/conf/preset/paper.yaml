@@ -3,3 +3,5 @@
 episodes: 2000
 collect_episodes: 40
 worlds: 2
+# Monte Carlo returns, as the paper trains (GAE lambda 1).
+gae_lambda: 1.0
