@@ -31,6 +31,12 @@ OFF_ROAD_DISTANCE_M = 2.0
 # An ego faster than this is a physics blow-up (the car tops out at 60 km/h on full drive):
 # observed after hard contacts, a few steps before MuJoCo itself reports instability.
 MAX_PLAUSIBLE_SPEED_KMH = 150.0
+# Respawns on request (training env's respawn rules): the spawn pose, or the first pose along
+# the spawn's lane at these shifts (m) with no car within RESPAWN_CLEARANCE_M and no pedestrian
+# within 3 m. Respawning into another car makes MuJoCo push the overlap apart violently (seen:
+# 86 km/h in one step); when every pose is blocked the respawn waits for the next step.
+RESPAWN_CLEARANCE_M = 7.0
+RESPAWN_SHIFTS_M = (0.0, -10.0, 10.0, -20.0, 20.0, -30.0, 30.0)
 
 
 def speed_factor(v_kmh: np.ndarray) -> np.ndarray:
@@ -184,17 +190,56 @@ class DrivingTask(base.Task):
         the training env's respawn rules (README "Recovery rules"); the episode goes on."""
         self.respawn_requests[int(k)] = True
 
+    def _clear_respawn_pose(self, physics: DrivingPhysics, k: int) -> tuple[float, float, float] | None:
+        """The spawn pose of ego ``k`` or a pose along its lane clear of other cars and
+        pedestrians (see ``RESPAWN_SHIFTS_M``); None when all are blocked."""
+        x, y, yaw = self._spawn[k]
+        ego_xy = physics.ego_positions()[:, :2]
+        cars = [ego_xy[j] for j in range(len(EGO_NAMES)) if j != k]
+        t = self.traffic
+        if t.num_npcs:
+            cars += list(t.xy[t.active])
+        cars_xy = np.asarray(cars, dtype=float).reshape(-1, 2)
+        peds_xy = np.asarray(t.ped_xy, dtype=float).reshape(-1, 2)
+        lane = self.world.lanes.query(np.array([[x, y]]), np.array([yaw]))
+        lane_id, waypoint = int(np.ravel(lane.lane_id)[0]), int(np.ravel(lane.waypoint)[0])
+        table = t.table
+        s0 = (waypoint - table.offset[lane_id]) * table.spacing[lane_id]
+        for shift in RESPAWN_SHIFTS_M:
+            if shift == 0.0:
+                pose = (x, y, yaw)
+            else:
+                s = s0 + shift
+                if not 0.0 <= s <= table.length[lane_id]:
+                    continue
+                xy, h = table.pose(np.array([lane_id]), np.array([s]))
+                pose = (float(xy[0, 0]), float(xy[0, 1]), float(h[0]))
+            p = np.array(pose[:2])
+            if (np.all(np.linalg.norm(cars_xy - p, axis=1) > RESPAWN_CLEARANCE_M)
+                    and np.all(np.linalg.norm(peds_xy - p, axis=1) > 3.0)):
+                return pose
+        return None
+
     def before_step(self, action, physics: DrivingPhysics) -> None:
         action = validate_action(action)
         self.respawned[:] = False
         if self.respawn_requests.any():
+            placed = False
             for k in np.flatnonzero(self.respawn_requests):
+                pose = self._clear_respawn_pose(physics, int(k))
+                if pose is None:
+                    continue  # blocked: stays requested, tried again next step
+                spawn = self._spawn[int(k)]
+                self._spawn[int(k)] = pose
                 self._place_ego(physics, int(k))  # also zeroes the car's smoothed command
+                self._spawn[int(k)] = spawn
                 self.stalled_steps[k] = 0
                 self.respawned[k] = True
                 self.respawns[k] += 1
-            self.respawn_requests[:] = False
-            physics.forward()
+                self.respawn_requests[k] = False
+                placed = True
+            if placed:
+                physics.forward()
         physics.fleet.command(action)
         physics.fleet.actuate(physics.data)
         self.traffic.step(CONTROL_TIMESTEP_S, physics.ego_positions()[:, :2])

@@ -23,6 +23,9 @@ of the executed actions; step 0 is the reset and only gives the start position):
 ``collisions``             collision events: steps whose ``collision`` is true and the previous
                            step's is not (a contact lasting several steps counts once)
 ``collision_steps``        steps with ``collision`` true
+``longest_contact``        longest run of consecutive steps with ``collision`` true
+``respawns``               steps flagged ``respawned`` after the reset (an ego put back at its
+                           spawn by the respawn rules, README "Recovery rules")
 ``recoveries``             recovery ``start`` events
 ``successful_recoveries``  ``end`` events with outcome ``success`` (speed > 5 km/h)
 ``timeouts``               ``end`` events with outcome ``timeout``
@@ -30,6 +33,7 @@ of the executed actions; step 0 is the reset and only gives the start position):
 ``success_rate_pct``       100 x successful / started recoveries; NaN without recoveries
 ``recovery_actions``       recovery ``action`` events (control steps under recovery)
 ``recovering_steps``       telemetry steps flagged ``recovering`` (cross-check of the above)
+``reverse_actions``        recovery ``action`` events whose executed throttle is negative
 ``mean_recovery_duration`` mean ``duration_steps`` of the finished (success or timeout)
                            recoveries, steps; NaN when none finished
 ``zero_recovery``          no recovery started in the episode
@@ -75,6 +79,8 @@ METRICS: dict[str, Metric] = {
         Metric("mean_speed_kmh", "Velocity", "km/h"),
         Metric("collisions", "Collisions", lower_is_better=True),
         Metric("collision_steps", "Collision steps", lower_is_better=True),
+        Metric("longest_contact", "Longest contact", "steps", lower_is_better=True),
+        Metric("respawns", "Respawns", lower_is_better=True),
         Metric("recoveries", "Recoveries/episode"),
         Metric("successful_recoveries", "Successful recoveries"),
         Metric("timeouts", "Timed-out recoveries"),
@@ -82,6 +88,7 @@ METRICS: dict[str, Metric] = {
         Metric("success_rate_pct", "Success rate", "%"),
         Metric("recovery_actions", "Recovery actions"),
         Metric("recovering_steps", "Recovering steps"),
+        Metric("reverse_actions", "Reverse recovery actions"),
         Metric("mean_recovery_duration", "Avg recovery duration", "steps", lower_is_better=True),
         Metric("zero_recovery", "Zero-recovery episode"),
     )
@@ -120,9 +127,26 @@ def _telemetry_metrics(table: pd.DataFrame) -> pd.DataFrame:
             "mean_speed_kmh": float(finite_speed.mean()) if len(finite_speed) else float("nan"),
             "collisions": int(np.count_nonzero(onsets)),
             "collision_steps": int(np.count_nonzero(collision)),
+            "longest_contact": _longest_run(collision),
+            "respawns": int(np.count_nonzero(_bool_column(steps, "respawned"))),
             "recovering_steps": int(np.count_nonzero(_bool_column(steps, "recovering"))),
         })
     return pd.DataFrame(rows)
+
+
+def _longest_run(flags: np.ndarray) -> int:
+    """Longest run of consecutive True values."""
+    longest = run = 0
+    for flag in np.asarray(flags, dtype=bool).tolist():
+        run = run + 1 if flag else 0
+        longest = max(longest, run)
+    return longest
+
+
+def _executed_throttle(value: object) -> float:
+    if isinstance(value, (list, tuple)) and len(value) == 2 and value[1] is not None:
+        return float(value[1])
+    return float("nan")
 
 
 def _numeric(frame: pd.DataFrame, name: str) -> np.ndarray:
@@ -158,7 +182,7 @@ def _path_length(group: pd.DataFrame) -> float:
 def _recovery_metrics(events: pd.DataFrame) -> pd.DataFrame:
     """Recovery counts per (episode, vehicle) from a :func:`recovery_events` frame."""
     columns = ["episode", "vehicle", "recoveries", "successful_recoveries", "timeouts",
-               "interrupted", "recovery_actions", "mean_recovery_duration"]
+               "interrupted", "recovery_actions", "reverse_actions", "mean_recovery_duration"]
     if events.empty:
         return pd.DataFrame(columns=columns)
     rows = []
@@ -178,9 +202,17 @@ def _recovery_metrics(events: pd.DataFrame) -> pd.DataFrame:
             # an "end" without outcome, or a start never ended (the file ended first)
             "interrupted": max(starts - len(finished), 0),
             "recovery_actions": int((kind == "action").sum()),
+            "reverse_actions": _reverse_count(group[kind == "action"]),
             "mean_recovery_duration": float(durations.mean()) if len(durations) else float("nan"),
         })
     return pd.DataFrame(rows, columns=columns)
+
+
+def _reverse_count(actions: pd.DataFrame) -> int:
+    if "executed" not in actions:
+        return 0
+    throttle = np.array([_executed_throttle(v) for v in actions["executed"]], dtype=float)
+    return int(np.count_nonzero(throttle < 0.0))
 
 
 def episode_metrics(
@@ -209,7 +241,7 @@ def episode_metrics(
     recovery = _recovery_metrics(events)
     merged = driving.merge(recovery, on=["episode", "vehicle"], how="left")
     for name in ("recoveries", "successful_recoveries", "timeouts", "interrupted",
-                 "recovery_actions"):
+                 "recovery_actions", "reverse_actions"):
         merged[name] = merged[name].fillna(0).astype(int)
     merged["mean_recovery_duration"] = merged["mean_recovery_duration"].astype(float)
     merged["success_rate_pct"] = np.where(
@@ -219,3 +251,139 @@ def episode_metrics(
     )
     merged["zero_recovery"] = merged["recoveries"] == 0
     return merged[list(METRIC_COLUMNS)].sort_values(["episode", "vehicle"]).reset_index(drop=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Recovery diagnostics over a set of runs (training or evaluation logs)
+# --------------------------------------------------------------------------------------------
+TRIGGERS: tuple[str, ...] = ("collision", "off_road", "stalled")
+DURATION_BINS: tuple[int, ...] = (1, 2, 5, 10, 20, 30, 45, 60, 90, 10**9)
+"""Upper bounds (inclusive) of the duration histogram bins, steps: 1, 2, 3-5, 6-10, ..."""
+
+
+def _r_squared(x: np.ndarray, y: np.ndarray) -> float:
+    """R^2 of the least-squares line y ~ x (squared Pearson correlation); NaN if degenerate."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ok = np.isfinite(x) & np.isfinite(y)
+    x, y = x[ok], y[ok]
+    if len(x) < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan")
+    return float(np.corrcoef(x, y)[0, 1] ** 2)
+
+
+def duration_histogram(durations: Iterable[int]) -> dict[str, int]:
+    """Counts per :data:`DURATION_BINS` bin, labelled ``"1"``, ``"2"``, ``"3-5"``, ...,
+    ``">90"``."""
+    counts: dict[str, int] = {}
+    lower = 1
+    values = np.asarray(list(durations), dtype=float)
+    for upper in DURATION_BINS:
+        label = (f">{lower - 1}" if upper >= 10**9 else
+                 str(upper) if upper == lower else f"{lower}-{upper}")
+        counts[label] = int(np.count_nonzero((values >= lower) & (values <= upper)))
+        lower = upper + 1
+    return counts
+
+
+def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
+                         vehicles: Iterable[str] = ("v1", "v2")) -> dict:
+    """What the recovery module did in a set of MCAP logs, per recovery and per episode.
+
+    Returns a JSON-ready dict: ``recoveries`` (finished + interrupted), ``durations`` per
+    trigger (finished recoveries: success or timeout; ``interrupted`` ones apart),
+    ``histogram`` per trigger (:func:`duration_histogram`), ``one_step_share`` (finished
+    recoveries that lasted <= 1 step), ``median_duration``, ``success_share`` /
+    ``timeout_share`` / ``interrupted_share`` of started recoveries, ``reverse_action_share``
+    (recovery actions with negative executed throttle) and ``recoveries_with_reverse_share``,
+    ``respawns`` by reason (``/{v}/recovery`` "respawn" events) and ``respawned_rows``
+    (telemetry), per vehicle ``longest_contact`` (consecutive contact steps), ``collisions``
+    (onsets) and ``contact_steps`` totals, and ``reward_vs_contact_r2``: R^2 of episode reward
+    against contact steps over the episodes, per vehicle (with the per-episode pairs in
+    ``episodes``).
+    """
+    from crrl_mj.telemetry import episode_table, recovery_events
+
+    wanted = {str(v) for v in vehicles}
+    finished: dict[str, list[int]] = {t: [] for t in TRIGGERS}
+    interrupted, reverse_actions, actions, with_reverse = 0, 0, 0, 0
+    outcomes = {"success": 0, "timeout": 0, "interrupted": 0}
+    respawns: dict[str, int] = {}
+    per_episode: list[dict] = []
+    per_vehicle: dict[str, dict[str, float]] = {}
+    for index, path in enumerate(paths):
+        events = recovery_events(path)
+        events = events[events["vehicle"].isin(wanted)] if not events.empty else events
+        if not events.empty:
+            for _, group in events.groupby(["episode", "vehicle"], sort=True):
+                running: dict | None = None
+                for row in group.to_dict("records"):
+                    kind = row.get("event")
+                    if kind == "start":
+                        running = {"trigger": row.get("trigger"), "reverse": False}
+                    elif kind == "action":
+                        actions += 1
+                        if _executed_throttle(row.get("executed")) < 0.0:
+                            reverse_actions += 1
+                            if running is not None:
+                                running["reverse"] = True
+                    elif kind == "end":
+                        outcome = row.get("outcome")
+                        trigger = row.get("trigger") or (running or {}).get("trigger")
+                        if outcome in ("success", "timeout"):
+                            outcomes[outcome] += 1
+                            if trigger in finished:
+                                finished[trigger].append(int(row.get("duration_steps") or 0))
+                        else:
+                            outcomes["interrupted"] += 1
+                            interrupted += 1
+                        with_reverse += int(bool((running or {}).get("reverse")))
+                        running = None
+                    elif kind == "respawn":
+                        reason = str(row.get("reason"))
+                        respawns[reason] = respawns.get(reason, 0) + 1
+                if running is not None:  # the file ended first
+                    outcomes["interrupted"] += 1
+                    with_reverse += int(running["reverse"])
+        table = episode_table(path)
+        table = table[table["vehicle"].isin(wanted)]
+        for (episode, vehicle), group in table.groupby(["episode", "vehicle"], sort=True):
+            steps = group[group["step"] >= 1].sort_values("step", kind="stable")
+            contact = _bool_column(steps, "collision")
+            onsets = contact & ~np.concatenate(([False], contact[:-1]))
+            row = {"file": index, "episode": int(episode), "vehicle": str(vehicle),
+                   "reward": float(np.nansum(_numeric(steps, "reward"))),
+                   "contact_steps": int(contact.sum()), "collisions": int(onsets.sum()),
+                   "longest_contact": _longest_run(contact),
+                   "respawned_rows": int(_bool_column(steps, "respawned").sum())}
+            per_episode.append(row)
+            v = per_vehicle.setdefault(str(vehicle), {"episodes": 0, "longest_contact": 0,
+                                                      "contact_steps": 0, "collisions": 0,
+                                                      "respawned_rows": 0})
+            v["episodes"] += 1
+            v["longest_contact"] = max(v["longest_contact"], row["longest_contact"])
+            for key in ("contact_steps", "collisions", "respawned_rows"):
+                v[key] += row[key]
+    for vehicle, v in per_vehicle.items():
+        rows = [e for e in per_episode if e["vehicle"] == vehicle]
+        v["reward_vs_contact_r2"] = _r_squared(np.array([e["contact_steps"] for e in rows]),
+                                               np.array([e["reward"] for e in rows]))
+    all_durations = [d for ds in finished.values() for d in ds]
+    started = sum(outcomes.values())
+    share = (lambda n: n / started if started else float("nan"))  # noqa: E731
+    return {
+        "recoveries": started,
+        "durations": finished,
+        "histogram": {t: duration_histogram(ds) for t, ds in finished.items()},
+        "one_step_share": (sum(1 for d in all_durations if d <= 1) / len(all_durations)
+                           if all_durations else float("nan")),
+        "median_duration": float(np.median(all_durations)) if all_durations else float("nan"),
+        "success_share": share(outcomes["success"]),
+        "timeout_share": share(outcomes["timeout"]),
+        "interrupted_share": share(outcomes["interrupted"]),
+        "reverse_action_share": reverse_actions / actions if actions else float("nan"),
+        "recoveries_with_reverse_share": share(with_reverse),
+        "recovery_actions": actions,
+        "respawns": respawns,
+        "vehicles": per_vehicle,
+        "episodes": per_episode,
+    }

@@ -339,6 +339,7 @@ class DrivingGymEnv(gym.Env):
                     end = arb.on_respawn()
                     if end is not None and self.telemetry is not None:
                         self.telemetry.log_recovery_event(v, end)
+                self._base.task.request_respawn(k)  # again, if a blocked spawn delayed it
                 continue
             if arb is None:
                 continue
@@ -352,18 +353,8 @@ class DrivingGymEnv(gym.Env):
                     self.telemetry.log_recovery_event(v, event)
             if out.respawn:
                 self._respawn(k, "failed_recovery")
-                arb.on_respawn()
-        for k, reason in enumerate(self._respawn_reason):
-            if reason is not None:
                 self._base.task.request_respawn(k)
-                if self.telemetry is not None:
-                    self.telemetry.log_recovery_event(EGO_NAMES[k], {
-                        "event": "respawn", "trigger": None, "reason": reason,
-                        "contact_steps": int(self._contacts[k].length), "outcome": None})
-                self._contacts[k].end()
-                self._stats["respawns"][k] += 1
-                self._stats["respawn_" + reason][k] += 1
-        self._respawn_reason = [None] * len(EGO_NAMES)
+                arb.on_respawn()
         if self.telemetry is not None:
             for k, v in enumerate(EGO_NAMES):
                 self.telemetry.annotate(v, {"recovering": bool(recovering[k]), "action": requested[k].tolist()})
@@ -378,6 +369,18 @@ class DrivingGymEnv(gym.Env):
         diverged = bool(o.get("physics_diverged", False))
         terminated = bool(ts.last() and ts.discount == 0.0)
         truncated = bool(ts.last() and not terminated)
+        for k, reason in enumerate(self._respawn_reason):
+            if reason is not None and bool(o[f"{EGO_NAMES[k]}/respawned"]):
+                # it happened this step (a blocked spawn delays it): log and count it now
+                if self.telemetry is not None:
+                    self.telemetry.log_recovery_event(EGO_NAMES[k], {
+                        "event": "respawn", "trigger": None, "reason": reason, "outcome": None,
+                        "contact_steps": int(self._contacts[k].length),
+                        "position": [float(x) for x in np.asarray(o[f"{EGO_NAMES[k]}/position"])[:2]]})
+                self._contacts[k].end()
+                self._stats["respawns"][k] += 1
+                self._stats["respawn_" + reason][k] += 1
+                self._respawn_reason[k] = None
         self._update_stats(o, rewards, recovering, executed)
         limit = self.recovery_config.respawn_contact_steps
         if limit > 0 and not ts.last():

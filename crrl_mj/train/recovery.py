@@ -273,8 +273,8 @@ class StretchTracker:
     ``update(flag)`` once per control step. A stretch starts on a flagged step while none is
     active (``onset`` is then True for that step) and ends after ``gap_steps`` consecutive
     unflagged steps; shorter gaps belong to the stretch. ``length`` counts the steps of the
-    active stretch from its onset (bridged gaps included), ``index`` numbers the stretches of
-    the episode from 1. Pure Python, shared by the arbiter, the causal reward and the env's
+    active stretch from its onset to its latest flagged step (bridged gaps included),
+    ``longest`` the longest so far, ``index`` numbers the stretches of the episode from 1. Pure Python, shared by the arbiter, the causal reward and the env's
     counters so they agree on what one collision is.
     """
 
@@ -311,15 +311,14 @@ class StretchTracker:
                 self.onset = True
                 self.index += 1
                 self.length = 0
+                self.free = 0
+            self.length += self.free + 1  # a bridged gap belongs to the stretch
             self.free = 0
-            self.length += 1
+            self.longest = max(self.longest, self.length)
         elif self.active:
             self.free += 1
             if self.free >= self.gap_steps:
                 self.end()
-            else:
-                self.length += 1
-        self.longest = max(self.longest, self.length)
         return self.onset
 
 

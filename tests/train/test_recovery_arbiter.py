@@ -1,4 +1,9 @@
-"""Behaviour of the recovery arbiter: triggers, pools, selection, execution, termination."""
+"""Behaviour of the recovery arbiter: triggers, pools, selection, execution, termination.
+
+Selection mechanics are tested with ``recovery_hold=1`` (the paper's per-step cycling) so each
+step shows one selection; the default rules (events, hold, clearing, respawn, caps) have their
+own tests below, and ``RecoveryConfig.paper_literal()`` keeps the paper's rules testable.
+"""
 
 from __future__ import annotations
 
@@ -17,6 +22,7 @@ from crrl_mj.train.recovery import (
     RecoveryArbiter,
     RecoveryConfig,
     RiskModelLike,
+    StretchTracker,
     Trigger,
     VehicleState,
     candidate_pool,
@@ -24,6 +30,8 @@ from crrl_mj.train.recovery import (
 )
 
 CONFIG = RecoveryConfig()
+PER_STEP = RecoveryConfig(recovery_hold=1)
+PAPER = RecoveryConfig.paper_literal()
 PPO_ACTION = np.array([0.5, 1.0])
 
 
@@ -192,7 +200,7 @@ def test_pool_follows_current_speed_during_recovery() -> None:
 
 # ---------------------------------------------------------------------------------- selection
 def test_heuristic_cycling_is_round_robin_and_persists_across_recoveries() -> None:
-    config = RecoveryConfig(timeout_steps=4)
+    config = RecoveryConfig.paper_literal(timeout_steps=4)
     arbiter = RecoveryArbiter(config, HeuristicCycling())
     pool = candidate_pool(0.0)
     chosen = [start_recovery(arbiter).events[-1]["chosen"]]
@@ -224,7 +232,7 @@ def test_risk_ranked_picks_argmin_of_scored_subset_and_cycles_subsets() -> None:
     pool = candidate_pool(0.0)
     risks = dict(zip(map(tuple, pool), [0.5, 0.2, 0.4, 0.9, 0.1, 0.05], strict=True))
     model = TableRisk(risks)
-    arbiter = RecoveryArbiter(selector=CausalRiskRanked(3), risk_model=model)
+    arbiter = RecoveryArbiter(PER_STEP, selector=CausalRiskRanked(3), risk_model=model)
     first = start_recovery(arbiter).events[-1]
     assert first["candidates"] == [0, 1, 2]
     assert first["risks"] == [0.5, 0.2, 0.4]
@@ -241,7 +249,7 @@ def test_risk_ranked_picks_argmin_of_scored_subset_and_cycles_subsets() -> None:
 def test_risk_ranked_wraps_when_pool_is_not_a_multiple_of_three() -> None:
     slow_pool = candidate_pool(3.0)
     model = TableRisk(dict.fromkeys(map(tuple, slow_pool), 0.5))
-    arbiter = RecoveryArbiter(selector=CausalRiskRanked(3), risk_model=model)
+    arbiter = RecoveryArbiter(PER_STEP, selector=CausalRiskRanked(3), risk_model=model)
     start_recovery(arbiter, speed_kmh=3.0)
     second = arbiter.step(VehicleState(speed_kmh=3.0), PPO_ACTION).events[-1]
     assert second["candidates"] == [3, 0, 1]
@@ -261,7 +269,7 @@ def test_risk_ranked_skips_invalid_candidates() -> None:
 def test_risk_ranked_all_invalid_falls_back_to_first_candidate() -> None:
     pool = candidate_pool(0.0)
     model = TableRisk({tuple(pool[0]): 0.1})  # only candidate 0 is known
-    arbiter = RecoveryArbiter(selector=CausalRiskRanked(3), risk_model=model)
+    arbiter = RecoveryArbiter(PER_STEP, selector=CausalRiskRanked(3), risk_model=model)
     start_recovery(arbiter)
     event = arbiter.step(stopped(), PPO_ACTION).events[-1]  # scores 3, 4, 5: all invalid
     assert event["candidates"] == [3, 4, 5] and event["risks"] == [None, None, None]
@@ -314,8 +322,7 @@ def test_make_selector_by_name() -> None:
 # ---------------------------------------------------------------------------------- execution
 def test_forward_actions_blend_80_20_with_ppo() -> None:
     pool = candidate_pool(0.0)
-    config = RecoveryConfig()
-    arbiter = RecoveryArbiter(config)
+    arbiter = RecoveryArbiter(PER_STEP)
     start_recovery(arbiter)  # k=0 reverse
     for _ in range(2):
         arbiter.step(stopped(), PPO_ACTION)  # k=1, 2 reverse
@@ -335,7 +342,7 @@ def test_forward_blend_clips_out_of_box_ppo_samples() -> None:
 
 
 def test_reverse_actions_pass_through_unblended() -> None:
-    arbiter = RecoveryArbiter()
+    arbiter = RecoveryArbiter(PER_STEP)
     for k in range(3):  # the first three very-slow candidates are reverse
         out = start_recovery(arbiter) if k == 0 else arbiter.step(stopped(), PPO_ACTION)
         np.testing.assert_array_equal(out.action, candidate_pool(0.0)[k])
@@ -354,8 +361,8 @@ def test_failure_risk_of_executed_action_is_reported() -> None:
 
 
 # -------------------------------------------------------------------------------- termination
-def test_success_above_5kmh_returns_control_to_ppo() -> None:
-    arbiter = RecoveryArbiter()
+def test_paper_literal_success_above_5kmh_returns_control_to_ppo() -> None:
+    arbiter = RecoveryArbiter(PAPER)
     start_recovery(arbiter)
     arbiter.step(VehicleState(speed_kmh=5.0), PPO_ACTION)  # not *above* 5
     out = arbiter.step(VehicleState(speed_kmh=5.1), PPO_ACTION)
@@ -367,8 +374,8 @@ def test_success_above_5kmh_returns_control_to_ppo() -> None:
     assert arbiter.stats.successes == 1 and arbiter.stats.durations == [2]
 
 
-def test_timeout_after_30_recovery_actions() -> None:
-    arbiter = RecoveryArbiter()
+def test_paper_literal_timeout_after_30_recovery_actions() -> None:
+    arbiter = RecoveryArbiter(PAPER)
     outs = [start_recovery(arbiter)]
     outs += [arbiter.step(stopped(), PPO_ACTION) for _ in range(30)]
     assert all(o.recovering for o in outs[:30]) and not outs[30].recovering
@@ -378,7 +385,7 @@ def test_timeout_after_30_recovery_actions() -> None:
 
 
 def test_ppo_may_retrigger_after_a_recovery() -> None:
-    arbiter = RecoveryArbiter()
+    arbiter = RecoveryArbiter(PAPER)
     start_recovery(arbiter)
     arbiter.step(VehicleState(speed_kmh=8.0), PPO_ACTION)
     out = arbiter.step(VehicleState(speed_kmh=8.0, off_road=True), PPO_ACTION)
@@ -400,8 +407,8 @@ def test_stall_retriggers_only_after_another_full_stall_window() -> None:
     assert steps_until_retrigger == 51  # counter cleared at the start, counts during recovery
 
 
-def test_success_cap_of_five_per_episode() -> None:
-    arbiter = RecoveryArbiter()
+def test_paper_literal_success_cap_of_five_per_episode() -> None:
+    arbiter = RecoveryArbiter(PAPER)
     for _ in range(CONFIG.max_successful_recoveries):
         start_recovery(arbiter)
         assert not arbiter.step(VehicleState(speed_kmh=9.0), PPO_ACTION).recovering
@@ -413,7 +420,7 @@ def test_success_cap_of_five_per_episode() -> None:
 
 
 def test_total_recovery_cap_per_episode() -> None:
-    config = RecoveryConfig(timeout_steps=1, max_recoveries=3)
+    config = RecoveryConfig.paper_literal(timeout_steps=1, max_recoveries=3)
     arbiter = RecoveryArbiter(config)
     starts = 0
     for _ in range(50):
@@ -434,7 +441,7 @@ def test_reset_reports_an_interrupted_recovery_and_clears_counters() -> None:
 
 
 def test_events_follow_the_telemetry_contract() -> None:
-    arbiter = RecoveryArbiter()
+    arbiter = RecoveryArbiter(PAPER)
     events = list(start_recovery(arbiter).events)
     events += arbiter.step(VehicleState(speed_kmh=6.0), PPO_ACTION).events
     required = {
@@ -457,7 +464,7 @@ def test_events_follow_the_telemetry_contract() -> None:
 
 
 def test_stats_summary() -> None:
-    arbiter = RecoveryArbiter()
+    arbiter = RecoveryArbiter(PAPER)
     start_recovery(arbiter)
     arbiter.step(VehicleState(speed_kmh=6.0), PPO_ACTION)
     summary = arbiter.stats.as_dict()
@@ -488,3 +495,316 @@ def test_arbiter_and_reward_import_without_torch_or_mujoco() -> None:
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+# ------------------------------------------------------------------- default rules (events)
+def test_stretch_tracker_bridges_short_gaps_and_counts_one_onset_per_stretch() -> None:
+    tracker = StretchTracker(gap_steps=3)
+    flags = [1, 1, 0, 0, 1, 1, 0, 0, 0, 1, 0]
+    onsets = [tracker.update(bool(f)) for f in flags]
+    # the 2-step gap is bridged (one stretch of 6 steps), the 3-step gap ends it
+    assert onsets == [True, False, False, False, False, False, False, False, False, True, False]
+    assert tracker.index == 2 and tracker.longest == 6 and tracker.active
+    tracker.end()
+    assert not tracker.active and tracker.index == 2 and tracker.longest == 6
+    with pytest.raises(ValueError):
+        StretchTracker(0)
+
+
+def test_one_contact_stretch_is_one_trigger_and_a_failed_recovery_asks_for_respawn() -> None:
+    arbiter = RecoveryArbiter()
+    starts, outs = 0, []
+    for _ in range(CONFIG.timeout_steps + 1):  # pinned: contact and 0 km/h every step
+        out = arbiter.step(stopped(collision=True), PPO_ACTION)
+        starts += sum(e["event"] == "start" for e in out.events)
+        outs.append(out)
+    assert starts == 1 and arbiter.stats.recoveries == 1
+    assert all(o.recovering for o in outs[:-1]) and not outs[-1].recovering
+    (end,) = outs[-1].events
+    assert end["outcome"] == "timeout" and end["respawn"] is True and outs[-1].respawn
+    assert end["duration_steps"] == CONFIG.timeout_steps
+    # without the respawn the same stretch never triggers again (stall still may, later)
+    more = [arbiter.step(stopped(collision=True), PPO_ACTION) for _ in range(CONFIG.stall_steps)]
+    assert not any(e["event"] == "start" and e["trigger"] == Trigger.COLLISION
+                   for o in more for e in o.events)
+
+
+def test_paper_literal_contact_retriggers_every_step_after_one_step_successes() -> None:
+    arbiter = RecoveryArbiter(PAPER)
+    durations = []
+    for _ in range(12):  # grinding along at 8 km/h in contact: the issue's 1-step "successes"
+        for e in arbiter.step(VehicleState(speed_kmh=8.0, collision=True), PPO_ACTION).events:
+            if e["event"] == "end":
+                durations.append(e["duration_steps"])
+    assert durations == [1] * 5 and not arbiter.can_start_recovery
+
+
+def test_collision_success_needs_the_contact_stretch_over_and_speed() -> None:
+    arbiter = RecoveryArbiter()
+    start_recovery(arbiter, speed_kmh=0.0)
+    for _ in range(10):  # fast but still in contact: not a success
+        assert arbiter.step(VehicleState(speed_kmh=8.0, collision=True), PPO_ACTION).recovering
+    outcomes = []
+    for _ in range(CONFIG.contact_gap_steps):
+        out = arbiter.step(VehicleState(speed_kmh=8.0), PPO_ACTION)
+        outcomes.append(out.recovering)
+    # the stretch ends on the gap's last contact-free step: success there, not before
+    assert outcomes == [True] * (CONFIG.contact_gap_steps - 1) + [False]
+    assert arbiter.stats.successes == 1
+    assert arbiter.stats.durations == [11 + CONFIG.contact_gap_steps - 1]
+    # free of contact but slow is not a success either
+    arbiter = RecoveryArbiter()
+    start_recovery(arbiter)
+    for _ in range(20):
+        assert arbiter.step(VehicleState(speed_kmh=3.0), PPO_ACTION).recovering
+
+
+def test_off_road_success_needs_the_lane_back_within_2m() -> None:
+    arbiter = RecoveryArbiter()
+    assert arbiter.step(VehicleState(speed_kmh=10.0, off_road=True), PPO_ACTION).trigger == "off_road"
+    for _ in range(20):  # still more than 2 m from the lane, however fast
+        assert arbiter.step(VehicleState(speed_kmh=10.0, off_road=True), PPO_ACTION).recovering
+    outs = [arbiter.step(VehicleState(speed_kmh=10.0), PPO_ACTION) for _ in range(CONFIG.contact_gap_steps)]
+    assert not outs[-1].recovering and outs[-1].events[0]["outcome"] == "success"
+
+
+def test_stall_recovery_succeeds_when_moving() -> None:
+    arbiter = RecoveryArbiter()
+    for _ in range(CONFIG.stall_steps + 1):
+        out = arbiter.step(stopped(), PPO_ACTION)
+    assert out.trigger == Trigger.STALLED
+    assert arbiter.step(VehicleState(speed_kmh=4.0), PPO_ACTION).recovering
+    out = arbiter.step(VehicleState(speed_kmh=5.5), PPO_ACTION)
+    assert not out.recovering and out.events[0]["outcome"] == "success" and not out.respawn
+
+
+def test_default_hold_executes_each_candidate_for_recovery_hold_steps() -> None:
+    pool = candidate_pool(0.0)
+    arbiter = RecoveryArbiter(RecoveryConfig(timeout_steps=200))
+    chosen = [start_recovery(arbiter).events[-1]["chosen"]]
+    chosen += [arbiter.step(stopped(), PPO_ACTION).events[-1]["chosen"] for _ in range(99)]
+    hold = CONFIG.recovery_hold
+    expected = [pool[k // hold].tolist() for k in range(100)]
+    assert chosen == expected
+    # risk-ranked holds too: the collision risk is asked once per hold
+    model = TableRisk(dict.fromkeys(map(tuple, pool), 0.5))
+    arbiter = RecoveryArbiter(RecoveryConfig(timeout_steps=200, query_failure_risk=False),
+                              CausalRiskRanked(3), model)
+    events = [start_recovery(arbiter).events[-1]]
+    events += [arbiter.step(stopped(), PPO_ACTION).events[-1] for _ in range(2 * hold - 1)]
+    assert len(model.calls) == 2
+    assert {tuple(e["chosen"]) for e in events[:hold]} == {tuple(pool[0])}
+    assert [e["held"] for e in events[:2]] == [False, True]
+
+
+def test_caps_never_switch_stall_detection_off() -> None:
+    arbiter = RecoveryArbiter(RecoveryConfig(max_recoveries=2))
+    for _ in range(2):  # two collision recoveries, each ended by success
+        arbiter.step(stopped(collision=True), PPO_ACTION)
+        for _ in range(CONFIG.contact_gap_steps):
+            arbiter.step(VehicleState(speed_kmh=9.0), PPO_ACTION)
+    assert arbiter.stats.recoveries == 2 and arbiter.stats.successes == 2
+    assert not arbiter.can_start_recovery
+    assert not arbiter.step(stopped(collision=True), PPO_ACTION).recovering  # capped
+    outs = [arbiter.step(stopped(), PPO_ACTION) for _ in range(CONFIG.stall_steps + 1)]
+    assert outs[-1].recovering and outs[-1].trigger == Trigger.STALLED
+    # paper-literal: a spent cap silences the stall trigger for the rest of the episode
+    arbiter = RecoveryArbiter(RecoveryConfig.paper_literal(max_recoveries=0))
+    assert not any(arbiter.step(stopped(), PPO_ACTION).recovering for _ in range(300))
+
+
+def test_respawn_ends_a_running_recovery_and_forgets_the_stretch() -> None:
+    arbiter = RecoveryArbiter()
+    start_recovery(arbiter)
+    end = arbiter.on_respawn()
+    assert end is not None and end["event"] == "end" and end["outcome"] is None
+    assert end["reason"] == "respawn" and not arbiter.recovering
+    assert arbiter.stats.interrupted == 1 and not arbiter.contact.active
+    # a contact after the respawn is a new collision: it triggers again
+    assert arbiter.step(stopped(collision=True), PPO_ACTION).trigger == Trigger.COLLISION
+    assert arbiter.on_respawn() is not None and arbiter.on_respawn() is None
+
+
+def test_paper_literal_config_is_the_papers_rules() -> None:
+    paper = RecoveryConfig.paper_literal()
+    assert (paper.recovery_hold, paper.timeout_steps, paper.trigger_mode) == (1, 30, "per_step")
+    assert not paper.success_requires_clear and paper.caps_apply_to_stall
+    assert paper.respawn_contact_steps == 0 and not paper.respawn_after_failed_recovery
+    with pytest.raises(ValueError, match="trigger_mode"):
+        RecoveryConfig(trigger_mode="sometimes")
+    with pytest.raises(ValueError, match="recovery_hold"):
+        RecoveryConfig(recovery_hold=0)
+
+
+# ------------------------------------------------------- the wall scene (real physics, seeded)
+class PreferReverseWhenBlocked:
+    """Hand-built risk model: with the nose against something (``blocked``), reverse is safe
+    and forward is not; once free, forward is safe. Steer adds a little risk."""
+
+    def risk(self, state: Mapping[str, object], candidates: np.ndarray):
+        c = np.asarray(candidates, dtype=float)
+        forward = 0.9 if state.get("blocked", False) else 0.05
+        collision = np.where(c[:, 1] < 0.0, 0.2, forward) + 0.05 * np.abs(c[:, 0])
+        return _Result(collision, collision, np.ones(len(c), dtype=bool))
+
+
+@pytest.fixture(scope="module")
+def wall_env():
+    from crrl_mj.train.gym_env import DrivingGymEnv
+
+    env = DrivingGymEnv("straight", seed=0, recovery="none", num_npcs=0, num_pedestrians=0,
+                        camera=False, terminate_on=(), max_steps=100_000)
+    yield env
+    env.close()
+
+
+def wall_trial(env, seed: int, selector: str, config: RecoveryConfig) -> tuple[float, str | None]:
+    """V2 stalled nose-first against a building (PPO pushing), then the arbiter takes over.
+
+    Returns how far it backed off (m, along its heading) and the first recovery's outcome.
+    """
+    from crrl_mj.assets import vehicle as car
+
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    task, physics = env._base.task, env._base.physics
+    wall = next(g for g in task.world.geoms if g.name == "north_building9")
+    yaw = np.pi / 2 + np.deg2rad(rng.uniform(-10.0, 10.0))
+    x = wall.pos[0] + rng.uniform(-5.0, 5.0)
+    y = wall.pos[1] - wall.size[1] - car.LENGTH_M / 2 - 0.2
+    task._spawn[1] = (x, y, yaw)
+    task._place_ego(physics, 1)
+    physics.forward()
+    push = np.array([0.0, rng.uniform(0.5, 1.0)])
+    for _ in range(40):  # pinned: contact, ~0 km/h, throttle applied
+        env.step(np.array([[0.0, 0.0], push]))
+    obs = env._obs
+    assert obs["v2/collision_impulse"] > 0 and obs["v2/speed_kmh"] < 0.5
+    start = np.array(obs["v2/position"][:2])
+    heading = np.array([np.cos(yaw), np.sin(yaw)])
+    arbiter = RecoveryArbiter(config, make_selector(selector, config), PreferReverseWhenBlocked())
+    backed, outcome = 0.0, None
+    for _ in range(config.timeout_steps + 5):
+        blocked = arbiter.contact.active or bool(obs["v2/collision_impulse"] > 0)
+        state = VehicleState.from_observation(obs, "v2", {"blocked": blocked})
+        out = arbiter.step(state, push + np.array([rng.normal(0.0, 0.1), 0.0]))
+        ends = [e for e in out.events if e["event"] == "end"]
+        if ends:
+            outcome = ends[0]["outcome"]
+            break
+        env.step(np.array([[0.0, 0.0], out.action]))
+        obs = env._obs
+        backed = max(backed, float(np.dot(start - obs["v2/position"][:2], heading)))
+    return backed, outcome
+
+
+@pytest.mark.parametrize("selector", ["heuristic_cycling", "causal_risk_ranked"])
+def test_default_hold_backs_a_stalled_car_off_a_wall(wall_env, selector: str) -> None:
+    config = RecoveryConfig(trigger_on_off_road=False)  # the scene is beside the road
+    results = [wall_trial(wall_env, seed, selector, config) for seed in range(10)]
+    good = [b >= 1.0 and o == "success" for b, o in results]
+    assert sum(good) >= 8, results
+
+
+def test_paper_per_step_cycling_does_not_back_off_the_wall(wall_env) -> None:
+    """The control: the paper's per-step cycling averages reverse and forward away."""
+    config = RecoveryConfig.paper_literal(trigger_on_off_road=False)
+    results = [wall_trial(wall_env, seed, "heuristic_cycling", config) for seed in range(3)]
+    assert all(b < 0.5 for b, _ in results), results
+
+
+# ------------------------------------------------------------ respawn and counting in the env
+def pinned_env(tmp_path, recovery: str, config: RecoveryConfig | None = None):
+    """V2 nose-first against a building, V1 parked; causal reward, MCAP telemetry."""
+    from crrl_mj.assets import vehicle as car
+    from crrl_mj.train.gym_env import DrivingGymEnv
+
+    env = DrivingGymEnv("straight", seed=0, recovery=("none", recovery), reward="causal",
+                        recovery_config=config, num_npcs=0, num_pedestrians=0, camera=False,
+                        terminate_on=(), max_steps=1000, telemetry=tmp_path / "pinned.mcap")
+    env.reset(seed=0)
+    task, physics = env._base.task, env._base.physics
+    wall = next(g for g in task.world.geoms if g.name == "north_building9")
+    task._spawn[1] = (wall.pos[0], wall.pos[1] - wall.size[1] - car.LENGTH_M / 2 - 0.2, np.pi / 2)
+    task._place_ego(physics, 1)
+    physics.forward()
+    return env
+
+
+def run_pinned(env, steps: int = 200) -> tuple[dict[str, float], list[dict]]:
+    infos = []
+    for _ in range(steps):
+        _, _, _, _, info = env.step(np.array([[0.0, 0.0], [0.0, 0.7]]))
+        infos.append(info)
+    summary = env.episode_summary()
+    env.close()
+    return summary, infos
+
+
+def test_an_ego_pinned_without_recovery_is_respawned_after_40_contact_steps(tmp_path) -> None:
+    from crrl_mj.telemetry import episode_table, recovery_events
+
+    env = pinned_env(tmp_path, "none")
+    summary, infos = run_pinned(env)
+    table = episode_table(tmp_path / "pinned.mcap", vehicle="v2")
+    steps = table[table["step"] >= 1]
+    contact = steps["collision"].astype(bool).to_numpy()
+    runs, run = [], 0
+    for c in contact:
+        run = run + 1 if c else 0
+        runs.append(run)
+    assert max(runs) <= CONFIG.respawn_contact_steps
+    respawned = steps["respawned"].astype(bool).to_numpy()
+    assert respawned.sum() == summary["respawns_v2"] >= 3
+    assert summary["respawns_contact_steps_v2"] == summary["respawns_v2"]
+    # collisions are events: one onset per contact stretch, contact steps counted apart
+    # (each respawn ended one; the last may still be running)
+    assert summary["collisions_v2"] - summary["respawns_v2"] in (0, 1)
+    assert summary["contact_steps_v2"] == contact.sum() > 3 * summary["collisions_v2"]
+    assert summary["longest_contact_v2"] == CONFIG.respawn_contact_steps
+    events = recovery_events(tmp_path / "pinned.mcap")
+    respawns = events[events["event"] == "respawn"]
+    assert len(respawns) == summary["respawns_v2"]
+    assert set(respawns["reason"]) == {"contact_steps"} and set(respawns["vehicle"]) == {"v2"}
+    # the causal reward charges -20 once per collision, not per contact step
+    collision_terms = sum(1 for i in infos if i["rewards"][1] <= -19.0)
+    assert collision_terms == summary["collisions_v2"]
+
+
+def test_a_recovery_that_times_out_in_contact_respawns_the_ego(tmp_path) -> None:
+    from crrl_mj.telemetry import recovery_events
+
+    # forward-only pools: the arbiter cannot back off, so its recovery must fail
+    config = RecoveryConfig(trigger_on_off_road=False, very_slow_pool=((0.0, 0.4),),
+                            slow_pool=((0.0, 0.4),), timeout_steps=20, respawn_contact_steps=0)
+    env = pinned_env(tmp_path, "heuristic", config)
+    summary, _ = run_pinned(env, 120)
+    events = recovery_events(tmp_path / "pinned.mcap")
+    ends = events[events["event"] == "end"]
+    assert (ends["outcome"] == "timeout").all() and ends["respawn"].astype(bool).all()
+    respawns = events[events["event"] == "respawn"]
+    assert len(respawns) == len(ends) == summary["respawns_failed_recovery_v2"] >= 2
+    assert summary["recovery_timeouts_v2"] == len(ends)
+
+
+def test_a_respawn_never_lands_on_another_car() -> None:
+    from crrl_mj.envs.task import RESPAWN_CLEARANCE_M
+    from crrl_mj.train.gym_env import DrivingGymEnv
+
+    env = DrivingGymEnv("straight", seed=0, num_npcs=0, num_pedestrians=0, camera=False,
+                        terminate_on=(), max_steps=100)
+    env.reset(seed=0)
+    task, physics = env._base.task, env._base.physics
+    spawn = task._spawn[1]
+    task._spawn[0] = spawn  # park V1 exactly on V2's spawn point
+    task._place_ego(physics, 0)
+    task._spawn[1] = (spawn[0] + 40.0 * np.cos(spawn[2]), spawn[1] + 40.0 * np.sin(spawn[2]), spawn[2])
+    task._place_ego(physics, 1)
+    task._spawn[1] = spawn
+    physics.forward()
+    task.request_respawn(1)
+    env.step(np.zeros((2, 2)))
+    assert task.respawned[1] and task.respawns[1] == 1
+    gap = np.linalg.norm(physics.ego_positions()[1, :2] - physics.ego_positions()[0, :2])
+    assert gap > RESPAWN_CLEARANCE_M
+    env.close()
