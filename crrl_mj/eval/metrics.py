@@ -261,6 +261,11 @@ DURATION_BINS: tuple[int, ...] = (1, 2, 5, 10, 20, 30, 45, 60, 90, 10**9)
 """Upper bounds (inclusive) of the duration histogram bins, steps: 1, 2, 3-5, 6-10, ..."""
 
 
+def _text(value: object) -> str | None:
+    """A string field of an event row; None for a missing value (None or pandas' NaN)."""
+    return value if isinstance(value, str) and value else None
+
+
 def _r_squared(x: np.ndarray, y: np.ndarray) -> float:
     """R^2 of the least-squares line y ~ x (squared Pearson correlation); NaN if degenerate."""
     x, y = np.asarray(x, float), np.asarray(y, float)
@@ -286,7 +291,8 @@ def duration_histogram(durations: Iterable[int]) -> dict[str, int]:
 
 
 def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
-                         vehicles: Iterable[str] = ("v1", "v2")) -> dict:
+                         vehicles: Iterable[str] = ("v1", "v2"),
+                         recovery_vehicles: Iterable[str] | None = None) -> dict:
     """What the recovery module did in a set of MCAP logs, per recovery and per episode.
 
     Returns a JSON-ready dict: ``recoveries`` (finished + interrupted), ``durations`` per
@@ -299,11 +305,14 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
     (telemetry), per vehicle ``longest_contact`` (consecutive contact steps), ``collisions``
     (onsets) and ``contact_steps`` totals, and ``reward_vs_contact_r2``: R^2 of episode reward
     against contact steps over the episodes, per vehicle (with the per-episode pairs in
-    ``episodes``).
+    ``episodes``). Telemetry figures cover ``vehicles``; recovery figures cover
+    ``recovery_vehicles`` (default: the same). Episodes without a step (the reset a vector
+    env logs after its last episode) are left out.
     """
     from crrl_mj.telemetry import episode_table, recovery_events
 
     wanted = {str(v) for v in vehicles}
+    recovering = wanted if recovery_vehicles is None else {str(v) for v in recovery_vehicles}
     finished: dict[str, list[int]] = {t: [] for t in TRIGGERS}
     interrupted, reverse_actions, actions, with_reverse = 0, 0, 0, 0
     outcomes = {"success": 0, "timeout": 0, "interrupted": 0}
@@ -312,14 +321,14 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
     per_vehicle: dict[str, dict[str, float]] = {}
     for index, path in enumerate(paths):
         events = recovery_events(path)
-        events = events[events["vehicle"].isin(wanted)] if not events.empty else events
+        events = events[events["vehicle"].isin(recovering)] if not events.empty else events
         if not events.empty:
             for _, group in events.groupby(["episode", "vehicle"], sort=True):
                 running: dict | None = None
                 for row in group.to_dict("records"):
                     kind = row.get("event")
                     if kind == "start":
-                        running = {"trigger": row.get("trigger"), "reverse": False}
+                        running = {"trigger": _text(row.get("trigger")), "reverse": False}
                     elif kind == "action":
                         actions += 1
                         if _executed_throttle(row.get("executed")) < 0.0:
@@ -327,8 +336,8 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
                             if running is not None:
                                 running["reverse"] = True
                     elif kind == "end":
-                        outcome = row.get("outcome")
-                        trigger = row.get("trigger") or (running or {}).get("trigger")
+                        outcome = _text(row.get("outcome"))
+                        trigger = _text(row.get("trigger")) or _text((running or {}).get("trigger"))
                         if outcome in ("success", "timeout"):
                             outcomes[outcome] += 1
                             if trigger in finished:
@@ -348,6 +357,8 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
         table = table[table["vehicle"].isin(wanted)]
         for (episode, vehicle), group in table.groupby(["episode", "vehicle"], sort=True):
             steps = group[group["step"] >= 1].sort_values("step", kind="stable")
+            if steps.empty:
+                continue
             contact = _bool_column(steps, "collision")
             onsets = contact & ~np.concatenate(([False], contact[:-1]))
             row = {"file": index, "episode": int(episode), "vehicle": str(vehicle),
@@ -387,3 +398,23 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
         "vehicles": per_vehicle,
         "episodes": per_episode,
     }
+
+
+def recovery_table(diag: dict) -> str:
+    """Markdown table of the figures of :func:`crrl_mj.eval.metrics.recovery_diagnostics`."""
+    pct = lambda x: f"{100 * x:.1f} %" if x == x else "n/a"  # noqa: E731
+    rows = [("recoveries started", str(diag["recoveries"])),
+            ("share of finished recoveries lasting 1 step", pct(diag["one_step_share"])),
+            ("median recovery duration (steps)", f"{diag['median_duration']:.1f}"),
+            ("success / timeout / interrupted", " / ".join(pct(diag[f"{k}_share"]) for k in ("success", "timeout", "interrupted"))),
+            ("recovery actions in reverse", pct(diag["reverse_action_share"])),
+            ("recoveries with a reverse action", pct(diag["recoveries_with_reverse_share"])),
+            ("respawns (by reason)", ", ".join(f"{k}: {v}" for k, v in sorted(diag["respawns"].items())) or "0")]
+    for trigger, hist in diag["histogram"].items():
+        if sum(hist.values()):
+            rows.append((f"durations, {trigger} (steps: count)", ", ".join(f"{k}: {v}" for k, v in hist.items() if v)))
+    for v, figures in sorted(diag["vehicles"].items()):
+        rows.append((f"{v}: longest continuous contact (steps)", str(figures["longest_contact"])))
+        rows.append((f"{v}: collisions (onsets) / contact steps", f"{figures['collisions']} / {figures['contact_steps']}"))
+        rows.append((f"{v}: R^2 of episode reward vs contact steps", f"{figures['reward_vs_contact_r2']:.3f}"))
+    return "\n".join(["| figure | value |", "|---|---|"] + [f"| {a} | {b} |" for a, b in rows])

@@ -123,13 +123,44 @@ def build_report(
     written = {t.name: t.write(tables_dir) for t in tables}
     plots, skipped_plots = build_plots(ev, plots_dir, conditions, scenarios)
 
+    recovery_lines, recovery_plots = _recovery_section(ev, plots_dir, conditions, vehicle)
+    plots = [*plots, *recovery_plots]
     report_path = run_dir / "report.md"
     report_path.write_text(_report_text(
         run_dir, ev, tables, plots, skipped_tables + skipped_plots, config,
         dict(versions_used) if versions_used is not None else versions(), timing or {},
         holm_family, vehicle, conditions, scenarios,
-    ))
+    ) + "\n".join(recovery_lines))
     return ReportResult(report_path, written, plots, skipped_tables + skipped_plots, stats)
+
+
+def _recovery_section(ev: pd.DataFrame, plots_dir: Path, conditions: Sequence[str],
+                      vehicle: str) -> tuple[list[str], list[Path]]:
+    """Per condition, the recovery diagnostics of its MCAP logs (README "Recovery rules"):
+    durations per trigger, outcomes, reverse usage, respawns, longest contact, reward vs
+    contact steps; one plot each. Needs the ``mcap`` column (absent when the report is
+    rebuilt from a bare frame: then nothing)."""
+    if "mcap" not in ev:
+        return [], []
+    from crrl_mj.train.plots import plot_recovery_diagnostics
+
+    from .metrics import recovery_diagnostics, recovery_table
+
+    lines = ["", "## Recovery diagnostics", "",
+             f"From the MCAP logs of each condition ({vehicle}'s recoveries, both egos' contact)."]
+    plots: list[Path] = []
+    for condition in conditions:
+        files = sorted({str(p) for p in ev.loc[ev["condition"] == condition, "mcap"]
+                        if isinstance(p, str) and Path(p).is_file()})
+        if not files:
+            continue
+        diag = recovery_diagnostics(files, recovery_vehicles=[vehicle])
+        plot = plot_recovery_diagnostics(diag, plots_dir / f"recovery_{condition}.png", vehicle=vehicle,
+                                         title=f"Recovery diagnostics: condition {condition}")
+        plots.append(plot)
+        lines += ["", f"### Condition {condition}", "", recovery_table(diag), "",
+                  f"![recovery diagnostics {condition}](plots/{plot.name})"]
+    return (lines + [""], plots) if plots else ([], [])
 
 
 def _count_range(counts: pd.Series) -> str:

@@ -263,9 +263,30 @@ class Pipeline:
         if trainer.episodes:
             plot_training_curve(trainer.episodes, self.run_dir / "training_curve.png", title=f"CRRL causal training: {cfg.task.name}")
         self.summary["train"] = _train_summary(trainer.episodes, trainer.history)
+        self.summary["recovery"] = self._recovery_diagnostics()
         self.summary["train"]["iterations"] = trainer.iteration
         self.summary["train"]["checkpoint"] = str(last)
         self.summary["train"]["telemetry"] = str(session)
+
+    def _recovery_diagnostics(self) -> dict[str, Any] | None:
+        """Recovery diagnostics of every training session's MCAP logs (V2, the learner):
+        ``recovery_diagnostics.json`` + ``.png``. A log that cannot be read is reported, not
+        fatal: the run's checkpoint and summary matter more."""
+        from crrl_mj.eval.metrics import recovery_diagnostics
+        from crrl_mj.train.plots import plot_recovery_diagnostics
+
+        files = sorted((self.run_dir / "train_logs").glob("session_*/*.mcap"))
+        if not files:
+            return None
+        try:
+            diag = recovery_diagnostics(files)
+        except Exception as exc:  # noqa: BLE001 - a damaged log must not cost the summary
+            self._log(f"recovery diagnostics: could not read the training logs ({exc})")
+            return None
+        (self.run_dir / "recovery_diagnostics.json").write_text(json.dumps(diag, indent=1, default=float))
+        plot_recovery_diagnostics(diag, self.run_dir / "recovery_diagnostics.png",
+                                  title=f"Recovery diagnostics: causal training, {self.cfg.task.name}")
+        return diag
 
     # ------------------------------------------------------------------ summary
     def write_summary(self) -> None:
@@ -292,6 +313,14 @@ class Pipeline:
                       f"checkpoint: `{tr['checkpoint']}`", f"MCAP logs: `{tr['telemetry']}`"]
             if (self.run_dir / "training_curve.png").is_file():
                 lines.append(f"training curve: `{self.run_dir / 'training_curve.png'}`")
+        rec = self.summary.get("recovery")
+        if rec:
+            from crrl_mj.eval.metrics import recovery_table
+
+            lines += ["", "## Recovery diagnostics (all training episodes, both egos' logs)", "",
+                      recovery_table(rec), "",
+                      f"plot: `{self.run_dir / 'recovery_diagnostics.png'}`, "
+                      f"data: `{self.run_dir / 'recovery_diagnostics.json'}`"]
         text = "\n".join(lines) + "\n"
         (self.run_dir / "summary.md").write_text(text)
         print("\n" + text)

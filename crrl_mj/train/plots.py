@@ -60,3 +60,62 @@ def plot_training_curve(episodes: list[dict[str, Any]], path: str | Path, *, win
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_recovery_diagnostics(diagnostics: dict[str, Any], path: str | Path, *,
+                              vehicle: str = "v2", title: str = "Recovery diagnostics") -> Path:
+    """Four panels from :func:`crrl_mj.eval.metrics.recovery_diagnostics`: the duration
+    histogram per trigger, recovery outcomes, the longest continuous contact per episode, and
+    episode reward against contact steps (with its R^2) for ``vehicle``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(20, 4.2))
+    ax = axes[0]
+    hist = diagnostics.get("histogram", {})
+    labels = list(next(iter(hist.values()), {}).keys())
+    x = np.arange(len(labels))
+    bottom = np.zeros(len(labels))
+    for trigger, colour in (("collision", "tab:red"), ("off_road", "tab:orange"), ("stalled", "tab:blue")):
+        counts = np.array([hist.get(trigger, {}).get(label, 0) for label in labels], dtype=float)
+        ax.bar(x, counts, bottom=bottom, color=colour, label=trigger)
+        bottom += counts
+    ax.set_xticks(x, labels, rotation=45)
+    ax.set_xlabel("recovery duration (steps)")
+    ax.set_ylabel("finished recoveries")
+    ax.set_title(f"durations (median {diagnostics.get('median_duration', float('nan')):.0f}, "
+                 f"1-step {100 * diagnostics.get('one_step_share', float('nan')):.0f} %)")
+    ax.legend()
+    ax = axes[1]
+    names = ("success", "timeout", "interrupted")
+    shares = [diagnostics.get(f"{n}_share", float("nan")) for n in names]
+    ax.bar(names, shares, color=("tab:green", "tab:red", "tab:gray"))
+    ax.set_ylim(0, 1)
+    ax.set_title(f"outcomes of {diagnostics.get('recoveries', 0)} recoveries; reverse "
+                 f"{100 * diagnostics.get('reverse_action_share', float('nan')):.0f} % of actions")
+    episodes = [e for e in diagnostics.get("episodes", []) if e["vehicle"] == vehicle]
+    ax = axes[2]
+    ax.plot(np.arange(1, len(episodes) + 1), [e["longest_contact"] for e in episodes], "o-",
+            color="tab:red", ms=3)
+    ax.axhline(40, color="k", ls="--", lw=1, label="respawn at 40")
+    respawns = sum(diagnostics.get("respawns", {}).values())
+    ax.set_title(f"longest continuous contact ({vehicle}); respawns: {respawns}")
+    ax.set_xlabel("episode (file order)")
+    ax.set_ylabel("steps")
+    ax.legend()
+    ax = axes[3]
+    contact = [e["contact_steps"] for e in episodes]
+    reward = [e["reward"] for e in episodes]
+    ax.scatter(contact, reward, s=10, color="tab:purple")
+    r2 = diagnostics.get("vehicles", {}).get(vehicle, {}).get("reward_vs_contact_r2", float("nan"))
+    ax.set_title(f"episode reward vs contact steps ({vehicle}), R^2 = {r2:.2f}")
+    ax.set_xlabel("contact steps")
+    ax.set_ylabel("episode reward")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -10,7 +10,13 @@ import numpy as np
 import pytest
 from eval_fakes import ScriptedEnv, VehicleScript
 
-from crrl_mj.eval.metrics import METRIC_COLUMNS, episode_metrics
+from crrl_mj.eval.metrics import (
+    METRIC_COLUMNS,
+    _r_squared,
+    duration_histogram,
+    episode_metrics,
+    recovery_diagnostics,
+)
 from crrl_mj.telemetry import TelemetryFileError, TelemetryWrapper
 
 T0 = 10  # steps of episode 0
@@ -44,10 +50,11 @@ def _constant(steps: int, speed: float, dx: float, reward: float) -> VehicleScri
 RECOVERY_SCHEDULE = {
     # step about to be taken -> events logged before it (as the arbiter does)
     2: [{"event": "start", "trigger": "stalled"}, {"event": "action"}],
-    3: [{"event": "action"}],
-    4: [{"event": "action"}],
+    3: [{"event": "action", "executed": [0.0, -0.3]}],
+    4: [{"event": "action", "executed": [0.1, 0.4]}],
     5: [{"event": "end", "outcome": "success", "duration_steps": 3}],
-    6: [{"event": "start", "trigger": "off_road"}, {"event": "action"}],
+    6: [{"event": "respawn", "reason": "contact_steps"},
+        {"event": "start", "trigger": "off_road"}, {"event": "action"}],
     7: [{"event": "action"}],
     8: [{"event": "action"}],
     9: [{"event": "action"}],
@@ -145,3 +152,36 @@ def test_unreadable_file_is_one_clear_error(tmp_path: Path) -> None:
     bad.write_bytes(b"not an mcap file at all")
     with pytest.raises(TelemetryFileError, match="not an MCAP file"):
         episode_metrics(bad)
+
+
+def test_contact_respawn_and_reverse_counts(log: Path) -> None:
+    r = _row(episode_metrics(log), 0, "v2")
+    assert r["longest_contact"] == 2  # rows 2-3
+    assert r["respawns"] == 1  # row 6
+    assert r["reverse_actions"] == 1  # one action executed with throttle < 0
+
+
+def test_recovery_diagnostics_of_a_log(log: Path) -> None:
+    d = recovery_diagnostics([log], recovery_vehicles=["v2"])
+    assert d["recoveries"] == 3
+    assert d["durations"] == {"collision": [], "off_road": [4], "stalled": [3]}
+    assert d["histogram"]["stalled"]["3-5"] == 1 and d["histogram"]["off_road"]["3-5"] == 1
+    assert d["one_step_share"] == 0.0 and d["median_duration"] == pytest.approx(3.5)
+    assert d["success_share"] == pytest.approx(1 / 3) and d["timeout_share"] == pytest.approx(1 / 3)
+    assert d["interrupted_share"] == pytest.approx(1 / 3)
+    assert d["reverse_action_share"] == pytest.approx(1 / 8)
+    assert d["recoveries_with_reverse_share"] == pytest.approx(1 / 3)
+    assert d["respawns"] == {"contact_steps": 1}
+    v2 = d["vehicles"]["v2"]
+    assert (v2["episodes"], v2["longest_contact"], v2["collisions"], v2["contact_steps"]) == (2, 2, 2, 3)
+    assert v2["respawned_rows"] == 1
+
+
+def test_r_squared_and_histogram_bins() -> None:
+    x = np.arange(10.0)
+    assert _r_squared(x, -21.4 * x + 3.0) == pytest.approx(1.0)  # a pure contact counter
+    assert _r_squared(x, np.array([1.0, -1.0] * 5)) < 0.2
+    assert math.isnan(_r_squared(x[:2], x[:2]))
+    hist = duration_histogram([1, 1, 2, 4, 30, 31, 200])
+    assert hist["1"] == 2 and hist["2"] == 1 and hist["3-5"] == 1 and hist["21-30"] == 1
+    assert hist["31-45"] == 1 and hist[">90"] == 1 and sum(hist.values()) == 7

@@ -46,6 +46,8 @@ def synthetic_episodes(seed: int = 0) -> pd.DataFrame:
                         "mean_speed_kmh": float(rng.uniform(2, 6) + 0.5 * ci),
                         "collisions": int(rng.integers(0, 3)),
                         "collision_steps": int(rng.integers(0, 6)),
+                        "longest_contact": int(rng.integers(0, 6)),
+                        "respawns": int(rng.integers(0, 2)),
                         "recoveries": recoveries,
                         "successful_recoveries": successes,
                         "timeouts": recoveries - successes,
@@ -53,6 +55,7 @@ def synthetic_episodes(seed: int = 0) -> pd.DataFrame:
                         "success_rate_pct": 100.0 * successes / recoveries if recoveries else np.nan,
                         "recovery_actions": 12 * recoveries,
                         "recovering_steps": 12 * recoveries,
+                        "reverse_actions": 4 * recoveries,
                         "mean_recovery_duration": float(rng.uniform(5, 30)) if recoveries else np.nan,
                         "zero_recovery": recoveries == 0,
                     }

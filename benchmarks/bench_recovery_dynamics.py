@@ -1,0 +1,98 @@
+"""Recovery dynamics of a training run, from its MCAP logs and outputs (issue 11's figures).
+
+Run: ``python benchmarks/bench_recovery_dynamics.py RUN_DIR [--vehicle v2] [--plot PATH]``
+where ``RUN_DIR`` is a ``python -m crrl_mj.train`` run folder (``<out>/<task>``). Prints,
+each with its target:
+
+- share of recoveries lasting one step (<= 25 %) and the median recovery duration (5-30 steps),
+  from the ``/{v}/recovery`` events of ``train_logs/session_*/*.mcap``;
+- the longest continuous contact of any ego (<= 40 steps), from the telemetry rows;
+- R^2 of episode reward against contact steps over the run's episodes (<= 0.8), telemetry;
+- the critic's value explained variance over the last 20 PPO iterations (>= 0.5), from
+  ``history.json`` (or the checkpoint's history while the run is still going);
+
+then the recovery diagnostics (duration histogram per trigger, success / timeout shares,
+reverse usage, respawns) and writes the four-panel plot (default:
+``RUN_DIR/recovery_diagnostics.png``). Exit code 0 whatever the figures: this reports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from crrl_mj.eval.metrics import recovery_diagnostics, recovery_table
+from crrl_mj.train.plots import plot_recovery_diagnostics
+
+
+def _history(run: Path) -> list[dict]:
+    path = run / "history.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    last = run / "checkpoints" / "last.pt"
+    if last.is_file():  # the run is still going: its last checkpoint carries the history
+        from crrl_mj.train.policy import load_checkpoint
+
+        return list(load_checkpoint(last)["crrl_mj"].get("history", []))
+    return []
+
+
+def _check(value: float, low: float, high: float) -> str:
+    if not math.isfinite(value):
+        return "n/a"
+    return "met" if low <= value <= high else "MISSED"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", type=Path, help="run folder <out>/<task>")
+    parser.add_argument("--vehicle", default="v2", help="the learner whose recoveries count (default v2)")
+    parser.add_argument("--plot", type=Path, default=None)
+    args = parser.parse_args()
+    run = args.run
+    files = sorted((run / "train_logs").glob("session_*/*.mcap"))
+    if not files:
+        raise SystemExit(f"{run}: no train_logs/session_*/*.mcap (not a crrl_mj.train run folder?)")
+    diag = recovery_diagnostics(files, vehicles=("v1", "v2"), recovery_vehicles=(args.vehicle,))
+    history = _history(run)
+    ev = [float(h["value_explained_variance"]) for h in history if "value_explained_variance" in h]
+    last20 = [x for x in ev[-20:] if math.isfinite(x)]
+    ev_mean = float(np.mean(last20)) if last20 else float("nan")
+    longest = max((v["longest_contact"] for v in diag["vehicles"].values()), default=0)
+    r2 = diag["vehicles"].get(args.vehicle, {}).get("reward_vs_contact_r2", float("nan"))
+    episodes = diag["vehicles"].get(args.vehicle, {}).get("episodes", 0)
+
+    print(f"run: {run}  ({len(files)} MCAP files, {episodes} episodes of {args.vehicle}, "
+          f"{len(history)} PPO iterations)")
+    print(f"{'figure':58s} {'value':>10s}  target      verdict")
+    rows = [
+        ("share of recoveries lasting 1 step", 100 * diag["one_step_share"], "<= 25 %", 0.0, 25.0, "%"),
+        ("median recovery duration (steps)", diag["median_duration"], "5-30", 5.0, 30.0, ""),
+        ("longest continuous contact, any ego (steps)", float(longest), "<= 40", 0.0, 40.0, ""),
+        (f"R^2 episode reward vs contact steps ({args.vehicle})", r2, "<= 0.8", -math.inf, 0.8, ""),
+        (f"value explained variance, last {len(last20)} iterations", ev_mean, ">= 0.5", 0.5, math.inf, ""),
+    ]
+    for name, value, target, low, high, unit in rows:
+        print(f"{name:58s} {value:9.3f}{unit:1s}  {target:10s}  {_check(value, low, high)}")
+    if ev:
+        print("value explained variance per iteration (last 20): "
+              + " ".join(f"{x:.2f}" for x in ev[-20:]))
+    print(f"\nrecovery diagnostics ({args.vehicle}):")
+    print(recovery_table(diag))
+    print("\ncontact and respawns (both egos):")
+    for v, figures in sorted(diag["vehicles"].items()):
+        print(f"  {v}: episodes {figures['episodes']}, collisions (onsets) {figures['collisions']}, "
+              f"contact steps {figures['contact_steps']}, longest contact {figures['longest_contact']}, "
+              f"respawned rows {figures['respawned_rows']}, R^2 reward~contact {figures['reward_vs_contact_r2']:.3f}")
+    print(f"  respawn events by reason: {diag['respawns'] or 'none'}")
+    plot = args.plot or run / "recovery_diagnostics.png"
+    plot_recovery_diagnostics(diag, plot, vehicle=args.vehicle, title=f"Recovery diagnostics: {run}")
+    print(f"\nplot: {plot}")
+
+
+if __name__ == "__main__":
+    main()
