@@ -36,7 +36,10 @@ MAX_PLAUSIBLE_SPEED_KMH = 150.0
 # within 3 m. Respawning into another car makes MuJoCo push the overlap apart violently (seen:
 # 86 km/h in one step); when every pose is blocked the respawn waits for the next step.
 RESPAWN_CLEARANCE_M = 7.0
-RESPAWN_SHIFTS_M = (0.0, -10.0, 10.0, -20.0, 20.0, -30.0, 30.0)
+RESPAWN_SHIFTS_M = (0.0, -10.0, 10.0, -20.0, 20.0, -30.0, 30.0, -45.0, 45.0, -60.0, 60.0)
+# When every pose is blocked at full clearance, the one with the most room is taken if no car
+# centre is within this (> a car length end to end: no overlap) and no pedestrian within 1.5 m.
+RESPAWN_MIN_CLEARANCE_M = 5.0
 
 
 def speed_factor(v_kmh: np.ndarray) -> np.ndarray:
@@ -192,7 +195,8 @@ class DrivingTask(base.Task):
 
     def _clear_respawn_pose(self, physics: DrivingPhysics, k: int) -> tuple[float, float, float] | None:
         """The spawn pose of ego ``k`` or a pose along its lane clear of other cars and
-        pedestrians (see ``RESPAWN_SHIFTS_M``); None when all are blocked."""
+        pedestrians (see ``RESPAWN_SHIFTS_M``), else the roomiest one that overlaps nothing
+        (``RESPAWN_MIN_CLEARANCE_M``); None when all are blocked."""
         x, y, yaw = self._spawn[k]
         ego_xy = physics.ego_positions()[:, :2]
         cars = [ego_xy[j] for j in range(len(EGO_NAMES)) if j != k]
@@ -205,6 +209,7 @@ class DrivingTask(base.Task):
         lane_id, waypoint = int(np.ravel(lane.lane_id)[0]), int(np.ravel(lane.waypoint)[0])
         table = t.table
         s0 = (waypoint - table.offset[lane_id]) * table.spacing[lane_id]
+        best, best_room = None, -np.inf
         for shift in RESPAWN_SHIFTS_M:
             if shift == 0.0:
                 pose = (x, y, yaw)
@@ -215,10 +220,13 @@ class DrivingTask(base.Task):
                 xy, h = table.pose(np.array([lane_id]), np.array([s]))
                 pose = (float(xy[0, 0]), float(xy[0, 1]), float(h[0]))
             p = np.array(pose[:2])
-            if (np.all(np.linalg.norm(cars_xy - p, axis=1) > RESPAWN_CLEARANCE_M)
-                    and np.all(np.linalg.norm(peds_xy - p, axis=1) > 3.0)):
+            car_room = float(np.min(np.linalg.norm(cars_xy - p, axis=1), initial=np.inf))
+            ped_room = float(np.min(np.linalg.norm(peds_xy - p, axis=1), initial=np.inf))
+            if car_room > RESPAWN_CLEARANCE_M and ped_room > 3.0:
                 return pose
-        return None
+            if car_room > RESPAWN_MIN_CLEARANCE_M and ped_room > 1.5 and car_room > best_room:
+                best, best_room = pose, car_room
+        return best
 
     def before_step(self, action, physics: DrivingPhysics) -> None:
         action = validate_action(action)

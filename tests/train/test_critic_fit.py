@@ -37,3 +37,32 @@ def test_presets_pick_monte_carlo_returns_for_the_paper() -> None:
         compose(["gae_lambda=1.5"])
     with pytest.raises(ValueError, match="reward_scale=0.0"):
         compose(["reward_scale=0"])
+
+
+def test_ppo_learns_from_scaled_rewards_and_logs_env_units(encoder_file) -> None:
+    from crrl_mj.train.policy import ObservationEncoder
+    from crrl_mj.train.trainer import Trainer
+    from crrl_mj.train.vecenv import DrivingVecEnv
+
+    def run(scale: float):
+        env = DrivingVecEnv("straight", learners=("v2",), encoder=ObservationEncoder(str(encoder_file)),
+                            seed=3, max_steps=8, rollout_steps=8, vectorization="sync",
+                            env_kwargs={"num_npcs": 0, "num_pedestrians": 0, "reward": "causal",
+                                        "terminate_on": ()})
+        try:
+            trainer = Trainer(env, default_train_cfg(stage="causal", num_steps_per_env=8, num_mini_batches=1),
+                              None, seed=0, tensorboard=False, reward_scale=scale)
+            stats = trainer.iterate()
+            return stats, trainer.alg.storage.rewards.clone()
+        finally:
+            env.close()
+
+    plain, rewards = run(1.0)
+    scaled, scaled_rewards = run(0.1)
+    # same seeded rollout, scaled for PPO (the last step also carries rsl-rl's time-out
+    # bootstrap gamma * V(s), which differs between the two critics' updates)
+    assert torch.allclose(scaled_rewards[:-1], 0.1 * rewards[:-1])
+    assert scaled["mean_step_reward"] == pytest.approx(plain["mean_step_reward"])  # logs: env units
+    assert "value_explained_variance" in scaled
+    with pytest.raises(ValueError, match="reward_scale"):
+        run(0.0)
