@@ -31,15 +31,17 @@ OFF_ROAD_DISTANCE_M = 2.0
 # An ego faster than this is a physics blow-up (the car tops out at 60 km/h on full drive):
 # observed after hard contacts, a few steps before MuJoCo itself reports instability.
 MAX_PLAUSIBLE_SPEED_KMH = 150.0
-# Respawns on request (training env's respawn rules): the spawn pose, or the first pose along
-# the spawn's lane at these shifts (m) with no car within RESPAWN_CLEARANCE_M and no pedestrian
-# within 3 m. Respawning into another car makes MuJoCo push the overlap apart violently (seen:
-# 86 km/h in one step); when every pose is blocked the respawn waits for the next step.
+# Respawns on request (training env's respawn rules): the spawn pose, or else the nearest lane
+# waypoint (in its lane's direction, at least RESPAWN_MIN_SHIFT_M from the spawn, within
+# RESPAWN_SEARCH_M) with no car within RESPAWN_CLEARANCE_M and no pedestrian within 3 m.
+# Respawning into another car makes MuJoCo push the overlap apart violently (seen: 86 km/h in
+# one step). Failing that, the roomiest such waypoint with no car within
+# RESPAWN_MIN_CLEARANCE_M (> a car length centre to centre: no overlap) and no pedestrian
+# within 1.5 m; when even that fails the respawn waits for the next step.
 RESPAWN_CLEARANCE_M = 7.0
-RESPAWN_SHIFTS_M = (0.0, -10.0, 10.0, -20.0, 20.0, -30.0, 30.0, -45.0, 45.0, -60.0, 60.0)
-# When every pose is blocked at full clearance, the one with the most room is taken if no car
-# centre is within this (> a car length end to end: no overlap) and no pedestrian within 1.5 m.
 RESPAWN_MIN_CLEARANCE_M = 5.0
+RESPAWN_MIN_SHIFT_M = 8.0
+RESPAWN_SEARCH_M = 120.0
 
 
 def speed_factor(v_kmh: np.ndarray) -> np.ndarray:
@@ -194,9 +196,8 @@ class DrivingTask(base.Task):
         self.respawn_requests[int(k)] = True
 
     def _clear_respawn_pose(self, physics: DrivingPhysics, k: int) -> tuple[float, float, float] | None:
-        """The spawn pose of ego ``k`` or a pose along its lane clear of other cars and
-        pedestrians (see ``RESPAWN_SHIFTS_M``), else the roomiest one that overlaps nothing
-        (``RESPAWN_MIN_CLEARANCE_M``); None when all are blocked."""
+        """Where ego ``k`` respawns: its spawn pose when clear, else a lane waypoint near it
+        (see ``RESPAWN_CLEARANCE_M``); None when every candidate is blocked."""
         x, y, yaw = self._spawn[k]
         ego_xy = physics.ego_positions()[:, :2]
         cars = [ego_xy[j] for j in range(len(EGO_NAMES)) if j != k]
@@ -205,28 +206,30 @@ class DrivingTask(base.Task):
             cars += list(t.xy[t.active])
         cars_xy = np.asarray(cars, dtype=float).reshape(-1, 2)
         peds_xy = np.asarray(t.ped_xy, dtype=float).reshape(-1, 2)
-        lane = self.world.lanes.query(np.array([[x, y]]), np.array([yaw]))
-        lane_id, waypoint = int(np.ravel(lane.lane_id)[0]), int(np.ravel(lane.waypoint)[0])
-        table = t.table
-        s0 = (waypoint - table.offset[lane_id]) * table.spacing[lane_id]
-        best, best_room = None, -np.inf
-        for shift in RESPAWN_SHIFTS_M:
-            if shift == 0.0:
-                pose = (x, y, yaw)
-            else:
-                s = s0 + shift
-                if not 0.0 <= s <= table.length[lane_id]:
-                    continue
-                xy, h = table.pose(np.array([lane_id]), np.array([s]))
-                pose = (float(xy[0, 0]), float(xy[0, 1]), float(h[0]))
-            p = np.array(pose[:2])
-            car_room = float(np.min(np.linalg.norm(cars_xy - p, axis=1), initial=np.inf))
-            ped_room = float(np.min(np.linalg.norm(peds_xy - p, axis=1), initial=np.inf))
-            if car_room > RESPAWN_CLEARANCE_M and ped_room > 3.0:
-                return pose
-            if car_room > RESPAWN_MIN_CLEARANCE_M and ped_room > 1.5 and car_room > best_room:
-                best, best_room = pose, car_room
-        return best
+
+        def room(points: np.ndarray, others: np.ndarray) -> np.ndarray:
+            if not len(others):
+                return np.full(len(points), np.inf)
+            return np.min(np.linalg.norm(points[:, None, :] - others[None, :, :], axis=2), axis=1)
+
+        spawn = np.array([[x, y]])
+        if room(spawn, cars_xy)[0] > RESPAWN_CLEARANCE_M and room(spawn, peds_xy)[0] > 3.0:
+            return (x, y, yaw)
+        lanes = self.world.lanes
+        dist = np.linalg.norm(lanes.xy - spawn, axis=1)
+        near = np.flatnonzero((dist >= RESPAWN_MIN_SHIFT_M) & (dist <= RESPAWN_SEARCH_M))
+        if not len(near):
+            return None
+        near = near[np.argsort(dist[near], kind="stable")]
+        car_room, ped_room = room(lanes.xy[near], cars_xy), room(lanes.xy[near], peds_xy)
+        ok = np.flatnonzero((car_room > RESPAWN_CLEARANCE_M) & (ped_room > 3.0))
+        if not len(ok):
+            fallback = np.flatnonzero((car_room > RESPAWN_MIN_CLEARANCE_M) & (ped_room > 1.5))
+            if not len(fallback):
+                return None
+            ok = fallback[[int(np.argmax(car_room[fallback]))]]
+        i = near[ok[0]]
+        return (float(lanes.xy[i, 0]), float(lanes.xy[i, 1]), float(lanes.heading[i]))
 
     def before_step(self, action, physics: DrivingPhysics) -> None:
         action = validate_action(action)
