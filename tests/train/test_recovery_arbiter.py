@@ -808,3 +808,24 @@ def test_a_respawn_never_lands_on_another_car() -> None:
     gap = np.linalg.norm(physics.ego_positions()[1, :2] - physics.ego_positions()[0, :2])
     assert gap > RESPAWN_CLEARANCE_M
     env.close()
+
+
+def test_a_blocked_respawn_waits_and_is_logged_when_it_happens(tmp_path, monkeypatch) -> None:
+    from crrl_mj.telemetry import recovery_events
+
+    env = pinned_env(tmp_path, "none")
+    task = env._base.task
+    real = task._clear_respawn_pose
+    blocked = {"on": True}
+    monkeypatch.setattr(task, "_clear_respawn_pose",
+                        lambda physics, k: None if blocked["on"] else real(physics, k))
+    infos = [env.step(np.array([[0.0, 0.0], [0.0, 0.7]]))[4] for _ in range(60)]
+    assert task.respawn_requests[1] and task.respawns[1] == 0  # pinned past 40: still waiting
+    assert env.episode_summary()["respawns_v2"] == 0
+    blocked["on"] = False
+    env.step(np.array([[0.0, 0.0], [0.0, 0.7]]))
+    assert task.respawns[1] == 1 and env.episode_summary()["respawns_v2"] == 1
+    env.close()
+    respawns = recovery_events(tmp_path / "pinned.mcap").query("event == 'respawn'")
+    assert len(respawns) == 1 and respawns["contact_steps"].iloc[0] > CONFIG.respawn_contact_steps
+    assert infos  # the episode went on while blocked
