@@ -1,7 +1,7 @@
 """Recovery dynamics of a training run, from its MCAP logs and outputs (issue 11's figures).
 
 Run: ``python benchmarks/bench_recovery_dynamics.py RUN_DIR [--vehicle v2] [--plot PATH]``
-where ``RUN_DIR`` is a ``python -m crrl_mj.train`` run folder (``<out>/<task>``). Prints,
+(or ``--wall``: the wall-scene table behind the default hold, see below) where ``RUN_DIR`` is a ``python -m crrl_mj.train`` run folder (``<out>/<task>``). Prints,
 each with its target:
 
 - share of recoveries lasting one step (<= 25 %) and the median recovery duration (5-30 steps),
@@ -14,6 +14,10 @@ each with its target:
 then the recovery diagnostics (duration histogram per trigger, success / timeout shares,
 reverse usage, respawns) and writes the four-panel plot (default:
 ``RUN_DIR/recovery_diagnostics.png``). Exit code 0 whatever the figures: this reports.
+
+``--wall``: for holds 1 (paper), 12, 30, 40 (default), 50 and both selectors, 10 seeded trials
+of :func:`crrl_mj.train.recovery_scenes.wall_trial` (V2 pinned nose-first against a building):
+how many backed off >= 1 m and succeeded, the distance backed off and the duration.
 """
 
 from __future__ import annotations
@@ -47,12 +51,42 @@ def _check(value: float, low: float, high: float) -> str:
     return "met" if low <= value <= high else "MISSED"
 
 
+def wall_table(trials: int = 10) -> None:
+    """Print the wall-scene figures per hold and selector."""
+    from crrl_mj.train.recovery import RecoveryConfig
+    from crrl_mj.train.recovery_scenes import wall_scene_env, wall_trial
+
+    env = wall_scene_env()
+    print(f"{'rules':16s} {'selector':20s} {'>=1 m + success':>15s} {'backed off m (min/median)':>26s} "
+          f"{'duration (median)':>18s}")
+    try:
+        for hold in (1, 12, 30, 40, 50):
+            config = (RecoveryConfig.paper_literal(trigger_on_off_road=False) if hold == 1
+                      else RecoveryConfig(trigger_on_off_road=False, recovery_hold=hold))
+            label = "paper-literal" if hold == 1 else f"hold {hold}" + (" (default)" if hold == 40 else "")
+            for selector in ("heuristic_cycling", "causal_risk_ranked"):
+                res = [wall_trial(env, seed, selector, config) for seed in range(trials)]
+                good = sum(b >= 1.0 and o == "success" for b, o, _ in res)
+                backed = [b for b, _, _ in res]
+                print(f"{label:16s} {selector:20s} {good:>9d}/{trials:<5d} "
+                      f"{min(backed):>12.2f} / {np.median(backed):<11.2f} "
+                      f"{np.median([d for _, _, d in res]):>12.0f}")
+    finally:
+        env.close()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run", type=Path, help="run folder <out>/<task>")
+    parser.add_argument("run", type=Path, nargs="?", help="run folder <out>/<task>")
+    parser.add_argument("--wall", action="store_true", help="print the wall-scene table instead")
     parser.add_argument("--vehicle", default="v2", help="the learner whose recoveries count (default v2)")
     parser.add_argument("--plot", type=Path, default=None)
     args = parser.parse_args()
+    if args.wall:
+        wall_table()
+        return
+    if args.run is None:
+        parser.error("give a run folder (or --wall)")
     run = args.run
     files = sorted((run / "train_logs").glob("session_*/*.mcap"))
     if not files:

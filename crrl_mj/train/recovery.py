@@ -112,13 +112,15 @@ class RecoveryConfig:
       per-step cycling. Why 40: the env smooths commands 0.9/0.1, so a car pushing with
       throttle 0.7 needs ~12 steps of a -0.3 command before the applied throttle turns
       negative (0.7 * 0.9^n = 0.3 * (1 - 0.9^n) at n = 11.4), and reverse -0.3 tops out at
-      4.5 km/h; any shorter hold averages reverse and forward away. Measured on the wall scene
-      of tests/train/test_recovery_arbiter.py (stalled nose-first against a building, PPO
-      pushing 0.7; heuristic and a reverse-preferring risk model gave the same figures):
-      hold 12 backs off 0.31 m then times out; 30: 0.62 m, success after 52 steps; 40: 1.2 m,
-      success after 64 steps; 50: 1.87 m, 76 steps. 40 is the shortest hold that backs off
-      >= 1 m. Risk-ranked selection holds its choice the same way (the risk model is queried
-      once per hold).
+      4.5 km/h; any shorter hold averages reverse and forward away. Measured on the wall
+      scene (:mod:`crrl_mj.train.recovery_scenes`: V2 pinned nose-first against a building,
+      PPO pushing 0.5-1.0; ``python benchmarks/bench_recovery_dynamics.py --wall``), trials
+      out of 10 that backed off >= 1 m and succeeded, heuristic / risk-ranked with a
+      reverse-preferring model: paper-literal 0 / 0 (0.15 m median), hold 12: 0 / 0,
+      hold 30: 8 / 7 (1.02 m), hold 40: 10 / 10 (1.65 / 1.63 m, success after 64 steps),
+      hold 50: 10 / 10 (2.27 m, 75 steps). 40 is the shortest hold that backs off >= 1 m
+      every time. Risk-ranked selection holds its choice the same way (the risk model is
+      queried once per hold).
     - **Timeout** ``timeout_steps`` = 90 recovery actions (4.5 s, paper: 30): a back-off
       needs ~40 steps reversing plus ~20 forward to pass the 5 km/h success speed (reverse
       alone never does, it tops out at 4.5 km/h), 64 steps on the wall scene; 30 cannot fit it.

@@ -28,6 +28,7 @@ from crrl_mj.train.recovery import (
     candidate_pool,
     make_selector,
 )
+from crrl_mj.train.recovery_scenes import wall_scene_env, wall_trial
 
 CONFIG = RecoveryConfig()
 PER_STEP = RecoveryConfig(recovery_hold=1)
@@ -637,72 +638,18 @@ def test_paper_literal_config_is_the_papers_rules() -> None:
 
 
 # ------------------------------------------------------- the wall scene (real physics, seeded)
-class PreferReverseWhenBlocked:
-    """Hand-built risk model: with the nose against something (``blocked``), reverse is safe
-    and forward is not; once free, forward is safe. Steer adds a little risk."""
-
-    def risk(self, state: Mapping[str, object], candidates: np.ndarray):
-        c = np.asarray(candidates, dtype=float)
-        forward = 0.9 if state.get("blocked", False) else 0.05
-        collision = np.where(c[:, 1] < 0.0, 0.2, forward) + 0.05 * np.abs(c[:, 0])
-        return _Result(collision, collision, np.ones(len(c), dtype=bool))
-
-
 @pytest.fixture(scope="module")
 def wall_env():
-    from crrl_mj.train.gym_env import DrivingGymEnv
-
-    env = DrivingGymEnv("straight", seed=0, recovery="none", num_npcs=0, num_pedestrians=0,
-                        camera=False, terminate_on=(), max_steps=100_000)
+    env = wall_scene_env()
     yield env
     env.close()
-
-
-def wall_trial(env, seed: int, selector: str, config: RecoveryConfig) -> tuple[float, str | None]:
-    """V2 stalled nose-first against a building (PPO pushing), then the arbiter takes over.
-
-    Returns how far it backed off (m, along its heading) and the first recovery's outcome.
-    """
-    from crrl_mj.assets import vehicle as car
-
-    env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    task, physics = env._base.task, env._base.physics
-    wall = next(g for g in task.world.geoms if g.name == "north_building9")
-    yaw = np.pi / 2 + np.deg2rad(rng.uniform(-10.0, 10.0))
-    x = wall.pos[0] + rng.uniform(-5.0, 5.0)
-    y = wall.pos[1] - wall.size[1] - car.LENGTH_M / 2 - 0.2
-    task._spawn[1] = (x, y, yaw)
-    task._place_ego(physics, 1)
-    physics.forward()
-    push = np.array([0.0, rng.uniform(0.5, 1.0)])
-    for _ in range(40):  # pinned: contact, ~0 km/h, throttle applied
-        env.step(np.array([[0.0, 0.0], push]))
-    obs = env._obs
-    assert obs["v2/collision_impulse"] > 0 and obs["v2/speed_kmh"] < 0.5
-    start = np.array(obs["v2/position"][:2])
-    heading = np.array([np.cos(yaw), np.sin(yaw)])
-    arbiter = RecoveryArbiter(config, make_selector(selector, config), PreferReverseWhenBlocked())
-    backed, outcome = 0.0, None
-    for _ in range(config.timeout_steps + 5):
-        blocked = arbiter.contact.active or bool(obs["v2/collision_impulse"] > 0)
-        state = VehicleState.from_observation(obs, "v2", {"blocked": blocked})
-        out = arbiter.step(state, push + np.array([rng.normal(0.0, 0.1), 0.0]))
-        ends = [e for e in out.events if e["event"] == "end"]
-        if ends:
-            outcome = ends[0]["outcome"]
-            break
-        env.step(np.array([[0.0, 0.0], out.action]))
-        obs = env._obs
-        backed = max(backed, float(np.dot(start - obs["v2/position"][:2], heading)))
-    return backed, outcome
 
 
 @pytest.mark.parametrize("selector", ["heuristic_cycling", "causal_risk_ranked"])
 def test_default_hold_backs_a_stalled_car_off_a_wall(wall_env, selector: str) -> None:
     config = RecoveryConfig(trigger_on_off_road=False)  # the scene is beside the road
     results = [wall_trial(wall_env, seed, selector, config) for seed in range(10)]
-    good = [b >= 1.0 and o == "success" for b, o in results]
+    good = [b >= 1.0 and o == "success" for b, o, _ in results]
     assert sum(good) >= 8, results
 
 
@@ -710,7 +657,7 @@ def test_paper_per_step_cycling_does_not_back_off_the_wall(wall_env) -> None:
     """The control: the paper's per-step cycling averages reverse and forward away."""
     config = RecoveryConfig.paper_literal(trigger_on_off_road=False)
     results = [wall_trial(wall_env, seed, "heuristic_cycling", config) for seed in range(3)]
-    assert all(b < 0.5 for b, _ in results), results
+    assert all(b < 0.5 for b, _, _ in results), results
 
 
 # ------------------------------------------------------------ respawn and counting in the env

@@ -1,0 +1,91 @@
+"""Crafted recovery scenes on the real simulator, shared by the tests and the benchmark.
+
+The wall scene: V2 stalled nose-first against a building (PPO pushing on), then a recovery
+arbiter takes over, wired exactly as :class:`~crrl_mj.train.gym_env.DrivingGymEnv` wires it
+(state before the action, executed command to the simulator). It is the scene behind the
+default ``recovery_hold`` (README "Recovery rules"; ``tests/train/test_recovery_arbiter.py``;
+``python benchmarks/bench_recovery_dynamics.py --wall``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from crrl_mj.train.recovery import RecoveryArbiter, RecoveryConfig, VehicleState, make_selector
+
+WALL = "north_building9"
+"""A building beside the ``straight`` road (seed 0 world), its south face towards the road."""
+
+
+@dataclass(frozen=True)
+class _Risk:
+    collision: np.ndarray
+    failure: np.ndarray
+    valid: np.ndarray
+
+
+class PreferReverseWhenBlocked:
+    """Hand-built risk model: with the nose against something (``state["blocked"]``) reverse
+    is safe (0.2) and forward is not (0.9); once free, forward is safe (0.05). Steer adds
+    0.05 x |steer|. Makes risk-ranked selection choose reverse where it should."""
+
+    def risk(self, state: Mapping[str, object], candidates: np.ndarray) -> _Risk:
+        c = np.asarray(candidates, dtype=float)
+        forward = 0.9 if state.get("blocked", False) else 0.05
+        collision = np.where(c[:, 1] < 0.0, 0.2, forward) + 0.05 * np.abs(c[:, 0])
+        return _Risk(collision, collision, np.ones(len(c), dtype=bool))
+
+
+def wall_scene_env():
+    """A camera-less ``straight`` world without traffic, no recovery of its own."""
+    from crrl_mj.train.gym_env import DrivingGymEnv
+
+    return DrivingGymEnv("straight", seed=0, recovery="none", num_npcs=0, num_pedestrians=0,
+                         camera=False, terminate_on=(), max_steps=100_000)
+
+
+def wall_trial(env, seed: int, selector: str, config: RecoveryConfig,
+               push_steps: int = 40) -> tuple[float, str | None, int]:
+    """One seeded trial: V2 placed 0.2 m from the wall (x +-5 m, yaw +-10 deg), pushed for
+    ``push_steps`` at a throttle of 0.5-1.0 until pinned, then recovered.
+
+    Returns the distance backed off (m, along its heading, best over the recovery), the first
+    recovery's outcome (None if it had not ended) and its duration in steps.
+    """
+    from crrl_mj.assets import vehicle as car
+
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    task, physics = env._base.task, env._base.physics
+    wall = next(g for g in task.world.geoms if g.name == WALL)
+    yaw = np.pi / 2 + np.deg2rad(rng.uniform(-10.0, 10.0))
+    x = wall.pos[0] + rng.uniform(-5.0, 5.0)
+    y = wall.pos[1] - wall.size[1] - car.LENGTH_M / 2 - 0.2
+    task._spawn[1] = (x, y, yaw)
+    task._place_ego(physics, 1)
+    physics.forward()
+    push = np.array([0.0, rng.uniform(0.5, 1.0)])
+    for _ in range(push_steps):
+        env.step(np.array([[0.0, 0.0], push]))
+    obs = env._obs
+    if not (obs["v2/collision_impulse"] > 0 and obs["v2/speed_kmh"] < 0.5):
+        raise RuntimeError("wall scene: V2 is not pinned against the wall")
+    start = np.array(obs["v2/position"][:2])
+    heading = np.array([np.cos(yaw), np.sin(yaw)])
+    arbiter = RecoveryArbiter(config, make_selector(selector, config), PreferReverseWhenBlocked())
+    backed, outcome, duration = 0.0, None, 0
+    for _ in range(config.timeout_steps + 5):
+        blocked = arbiter.contact.active or bool(obs["v2/collision_impulse"] > 0)
+        state = VehicleState.from_observation(obs, "v2", {"blocked": blocked})
+        out = arbiter.step(state, push + np.array([rng.normal(0.0, 0.1), 0.0]))
+        ends = [e for e in out.events if e["event"] == "end"]
+        if ends:
+            outcome, duration = ends[0]["outcome"], int(ends[0]["duration_steps"])
+            break
+        env.step(np.array([[0.0, 0.0], out.action]))
+        obs = env._obs
+        backed = max(backed, float(np.dot(start - obs["v2/position"][:2], heading)))
+    return backed, outcome, duration
