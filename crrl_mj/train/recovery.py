@@ -100,13 +100,14 @@ class RecoveryConfig:
       of its lane (off-road; the same 2 m that defines off-road), or the car moves (stall:
       the speed test itself). Paper-literal: speed alone (``success_requires_clear=False``).
     - **Respawn** (the paper's graph has collision -> respawned). An ego is put back at its
-      episode spawn pose when (a) a collision or off-road recovery timed out with its trigger
-      still active (``respawn_after_failed_recovery``), or (b) it has been in one contact
-      stretch for ``respawn_contact_steps`` steps, with or without recovery (the frozen V1
-      has none; it also covers the caps being spent). (b) bounds continuous contact to 40
-      steps (2 s). Every respawn is a
-      ``/{v}/recovery`` event ``"respawn"``, a telemetry row with ``respawned`` true, and
-      counted per episode.
+      episode spawn pose (or, when blocked, the nearest clear lane waypoint:
+      ``crrl_mj.envs.task.RESPAWN_CLEARANCE_M``) when (a) a collision or off-road recovery
+      timed out with its trigger still active (``respawn_after_failed_recovery``), or (b) it
+      has been in one contact stretch for ``respawn_contact_steps`` steps, with or without
+      recovery (the frozen V1 has none; it also covers the caps being spent). (b) bounds
+      continuous contact to 40 steps (2 s) unless every respawn pose is blocked. Every
+      respawn is a ``/{v}/recovery`` event ``"respawn"``, a telemetry row with ``respawned``
+      true, and counted per episode (:class:`~crrl_mj.train.gym_env.DrivingGymEnv` does it).
     - **Hold.** Each selected candidate is executed for ``recovery_hold`` consecutive steps
       (default 40, 2 s) before the selector picks again; ``recovery_hold=1`` is the paper's
       per-step cycling. Why 40: the env smooths commands 0.9/0.1, so a car pushing with
