@@ -91,7 +91,11 @@ def main() -> None:
     files = sorted((run / "train_logs").glob("session_*/*.mcap"))
     if not files:
         raise SystemExit(f"{run}: no train_logs/session_*/*.mcap (not a crrl_mj.train run folder?)")
-    diag = recovery_diagnostics(files, vehicles=("v1", "v2"), recovery_vehicles=(args.vehicle,))
+    config = run / "config.json"
+    max_steps = json.loads(config.read_text())["config"]["max_steps"] if config.is_file() else 1
+    # per-episode figures from finished episodes only (a running run is mid-episode)
+    diag = recovery_diagnostics(files, vehicles=("v1", "v2"), recovery_vehicles=(args.vehicle,),
+                                min_steps=max_steps)
     history = _history(run)
     ev = [float(h["value_explained_variance"]) for h in history if "value_explained_variance" in h]
     last20 = [x for x in ev[-20:] if math.isfinite(x)]
@@ -100,7 +104,7 @@ def main() -> None:
     r2 = diag["vehicles"].get(args.vehicle, {}).get("reward_vs_contact_r2", float("nan"))
     episodes = diag["vehicles"].get(args.vehicle, {}).get("episodes", 0)
 
-    print(f"run: {run}  ({len(files)} MCAP files, {episodes} episodes of {args.vehicle}, "
+    print(f"run: {run}  ({len(files)} MCAP files, {episodes} finished episodes of {args.vehicle}, "
           f"{len(history)} PPO iterations)")
     print(f"{'figure':58s} {'value':>10s}  target      verdict")
     rows = [

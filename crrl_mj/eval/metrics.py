@@ -292,7 +292,8 @@ def duration_histogram(durations: Iterable[int]) -> dict[str, int]:
 
 def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
                          vehicles: Iterable[str] = ("v1", "v2"),
-                         recovery_vehicles: Iterable[str] | None = None) -> dict:
+                         recovery_vehicles: Iterable[str] | None = None,
+                         min_steps: int = 1) -> dict:
     """What the recovery module did in a set of MCAP logs, per recovery and per episode.
 
     Returns a JSON-ready dict: ``recoveries`` (finished + interrupted), ``durations`` per
@@ -306,8 +307,10 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
     (onsets) and ``contact_steps`` totals, and ``reward_vs_contact_r2``: R^2 of episode reward
     against contact steps over the episodes, per vehicle (with the per-episode pairs in
     ``episodes``). Telemetry figures cover ``vehicles``; recovery figures cover
-    ``recovery_vehicles`` (default: the same). Episodes without a step (the reset a vector
-    env logs after its last episode) are left out.
+    ``recovery_vehicles`` (default: the same). Episodes with fewer than ``min_steps`` steps
+    (the reset a vector env logs after its last episode; the episode a still-running or
+    killed run was in) are left out of the per-episode figures (``episodes``, R^2, totals);
+    the longest contact still covers them.
     """
     from crrl_mj.telemetry import episode_table, recovery_events
 
@@ -360,6 +363,12 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
             if steps.empty:
                 continue
             contact = _bool_column(steps, "collision")
+            v = per_vehicle.setdefault(str(vehicle), {"episodes": 0, "longest_contact": 0,
+                                                      "contact_steps": 0, "collisions": 0,
+                                                      "respawned_rows": 0})
+            v["longest_contact"] = max(v["longest_contact"], _longest_run(contact))
+            if len(steps) < min_steps:
+                continue
             onsets = contact & ~np.concatenate(([False], contact[:-1]))
             row = {"file": index, "episode": int(episode), "vehicle": str(vehicle),
                    "reward": float(np.nansum(_numeric(steps, "reward"))),
@@ -367,11 +376,7 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
                    "longest_contact": _longest_run(contact),
                    "respawned_rows": int(_bool_column(steps, "respawned").sum())}
             per_episode.append(row)
-            v = per_vehicle.setdefault(str(vehicle), {"episodes": 0, "longest_contact": 0,
-                                                      "contact_steps": 0, "collisions": 0,
-                                                      "respawned_rows": 0})
             v["episodes"] += 1
-            v["longest_contact"] = max(v["longest_contact"], row["longest_contact"])
             for key in ("contact_steps", "collisions", "respawned_rows"):
                 v[key] += row[key]
     for vehicle, v in per_vehicle.items():

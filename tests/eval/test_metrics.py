@@ -185,3 +185,10 @@ def test_r_squared_and_histogram_bins() -> None:
     hist = duration_histogram([1, 1, 2, 4, 30, 31, 200])
     assert hist["1"] == 2 and hist["2"] == 1 and hist["3-5"] == 1 and hist["21-30"] == 1
     assert hist["31-45"] == 1 and hist[">90"] == 1 and sum(hist.values()) == 7
+
+
+def test_recovery_diagnostics_leave_out_unfinished_episodes(log: Path) -> None:
+    d = recovery_diagnostics([log], recovery_vehicles=["v2"], min_steps=T0)
+    assert d["vehicles"]["v2"]["episodes"] == 1  # the 4-step episode is not a finished one
+    assert [e["episode"] for e in d["episodes"] if e["vehicle"] == "v2"] == [0]
+    assert d["vehicles"]["v2"]["longest_contact"] == 2
