@@ -126,7 +126,8 @@ def main() -> None:
         print(f"  {v}: episodes {figures['episodes']}, collisions (onsets) {figures['collisions']}, "
               f"contact steps {figures['contact_steps']}, longest contact {figures['longest_contact']}, "
               f"respawned rows {figures['respawned_rows']}, R^2 reward~contact {figures['reward_vs_contact_r2']:.3f}")
-    print(f"  respawn events by reason: {diag['respawns'] or 'none'}")
+    print(f"  respawn events of {args.vehicle} by reason: {diag['respawns'] or 'none'} "
+          f"(respawned telemetry rows above count both egos)")
     plot = args.plot or run / "recovery_diagnostics.png"
     plot_recovery_diagnostics(diag, plot, vehicle=args.vehicle, title=f"Recovery diagnostics: {run}")
     print(f"\nplot: {plot}")
