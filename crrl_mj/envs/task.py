@@ -31,6 +31,17 @@ OFF_ROAD_DISTANCE_M = 2.0
 # An ego faster than this is a physics blow-up (the car tops out at 60 km/h on full drive):
 # observed after hard contacts, a few steps before MuJoCo itself reports instability.
 MAX_PLAUSIBLE_SPEED_KMH = 150.0
+# Respawns on request (training env's respawn rules): the spawn pose, or else the nearest lane
+# waypoint (in its lane's direction, at least RESPAWN_MIN_SHIFT_M from the spawn, within
+# RESPAWN_SEARCH_M) with no car within RESPAWN_CLEARANCE_M and no pedestrian within 3 m.
+# Respawning into another car makes MuJoCo push the overlap apart violently (seen: 86 km/h in
+# one step). Failing that, the roomiest such waypoint with no car within
+# RESPAWN_MIN_CLEARANCE_M (> a car length centre to centre: no overlap) and no pedestrian
+# within 1.5 m; when even that fails the respawn waits for the next step.
+RESPAWN_CLEARANCE_M = 7.0
+RESPAWN_MIN_CLEARANCE_M = 5.0
+RESPAWN_MIN_SHIFT_M = 8.0
+RESPAWN_SEARCH_M = 120.0
 
 
 def speed_factor(v_kmh: np.ndarray) -> np.ndarray:
@@ -85,6 +96,8 @@ class DrivingTask(base.Task):
         self.steps = 0
         self.failed = np.zeros(n, dtype=bool)
         self.respawned = np.zeros(n, dtype=bool)
+        self.respawn_requests = np.zeros(n, dtype=bool)
+        self.respawns = np.zeros(n, dtype=np.int64)  # per episode, requested + failure respawns
         self.diverged = False
         self._last_obs: OrderedDict | None = None
         self._spawn = {}
@@ -148,6 +161,8 @@ class DrivingTask(base.Task):
         self.steps = 0
         self.failed[:] = False
         self.respawned[:] = True
+        self.respawn_requests[:] = False
+        self.respawns[:] = 0
         self.diverged = False
         self._lane = None
         self._lane_fresh = False
@@ -178,14 +193,73 @@ class DrivingTask(base.Task):
             half = t.ped_yaw / 2
             d.mocap_quat[self._ped_mocap] = np.column_stack([np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)])
 
+    def request_respawn(self, k: int) -> None:
+        """Put ego ``k`` back at this episode's spawn pose at the start of the next step
+        (before its action is applied; the step's ``respawned`` flag is then true). Used by
+        the training env's respawn rules (README "Recovery rules"); the episode goes on."""
+        self.respawn_requests[int(k)] = True
+
+    def _clear_respawn_pose(self, physics: DrivingPhysics, k: int) -> tuple[float, float, float] | None:
+        """Where ego ``k`` respawns: its spawn pose when clear, else a lane waypoint near it
+        (see ``RESPAWN_CLEARANCE_M``); None when every candidate is blocked."""
+        x, y, yaw = self._spawn[k]
+        ego_xy = physics.ego_positions()[:, :2]
+        cars = [ego_xy[j] for j in range(len(EGO_NAMES)) if j != k]
+        t = self.traffic
+        if t.num_npcs:
+            cars += list(t.xy[t.active])
+        cars_xy = np.asarray(cars, dtype=float).reshape(-1, 2)
+        peds_xy = np.asarray(t.ped_xy, dtype=float).reshape(-1, 2)
+
+        def room(points: np.ndarray, others: np.ndarray) -> np.ndarray:
+            if not len(others):
+                return np.full(len(points), np.inf)
+            return np.min(np.linalg.norm(points[:, None, :] - others[None, :, :], axis=2), axis=1)
+
+        spawn = np.array([[x, y]])
+        if room(spawn, cars_xy)[0] > RESPAWN_CLEARANCE_M and room(spawn, peds_xy)[0] > 3.0:
+            return (x, y, yaw)
+        lanes = self.world.lanes
+        dist = np.linalg.norm(lanes.xy - spawn, axis=1)
+        near = np.flatnonzero((dist >= RESPAWN_MIN_SHIFT_M) & (dist <= RESPAWN_SEARCH_M))
+        if not len(near):
+            return None
+        near = near[np.argsort(dist[near], kind="stable")]
+        car_room, ped_room = room(lanes.xy[near], cars_xy), room(lanes.xy[near], peds_xy)
+        ok = np.flatnonzero((car_room > RESPAWN_CLEARANCE_M) & (ped_room > 3.0))
+        if not len(ok):
+            fallback = np.flatnonzero((car_room > RESPAWN_MIN_CLEARANCE_M) & (ped_room > 1.5))
+            if not len(fallback):
+                return None
+            ok = fallback[[int(np.argmax(car_room[fallback]))]]
+        i = near[ok[0]]
+        return (float(lanes.xy[i, 0]), float(lanes.xy[i, 1]), float(lanes.heading[i]))
+
     def before_step(self, action, physics: DrivingPhysics) -> None:
         action = validate_action(action)
+        self.respawned[:] = False
+        if self.respawn_requests.any():
+            placed = False
+            for k in np.flatnonzero(self.respawn_requests):
+                pose = self._clear_respawn_pose(physics, int(k))
+                if pose is None:
+                    continue  # blocked: stays requested, tried again next step
+                spawn = self._spawn[int(k)]
+                self._spawn[int(k)] = pose
+                self._place_ego(physics, int(k))  # also zeroes the car's smoothed command
+                self._spawn[int(k)] = spawn
+                self.stalled_steps[k] = 0
+                self.respawned[k] = True
+                self.respawns[k] += 1
+                self.respawn_requests[k] = False
+                placed = True
+            if placed:
+                physics.forward()
         physics.fleet.command(action)
         physics.fleet.actuate(physics.data)
         self.traffic.step(CONTROL_TIMESTEP_S, physics.ego_positions()[:, :2])
         self._write_traffic(physics)
         physics.collisions.clear()
-        self.respawned[:] = False
 
     def after_step(self, physics: DrivingPhysics) -> None:
         self.steps += 1
@@ -216,6 +290,7 @@ class DrivingTask(base.Task):
                 self._place_ego(physics, int(k))
                 self.stalled_steps[k] = 0
                 self.respawned[k] = True
+                self.respawns[k] += 1
             physics.forward()
             self._lane_fresh = False
 

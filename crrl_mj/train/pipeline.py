@@ -215,14 +215,15 @@ class Pipeline:
         v1 = DrivingPolicy.load(self.driver_path, encoder)
         iterations = math.ceil(cfg.episodes / cfg.worlds)
         train_cfg = default_train_cfg(stage="causal", num_steps_per_env=cfg.max_steps, num_mini_batches=cfg.mini_batches,
-                                      learning_rate=cfg.lr, init_std=cfg.action_std)
+                                      learning_rate=cfg.lr, init_std=cfg.action_std, lam=cfg.gae_lambda,
+                                      clipped_value_loss=cfg.value_clip)
         session = _fresh_session(self.run_dir / "train_logs")
         env = DrivingVecEnv([cfg.task.name] * cfg.worlds, learners=("v2",), encoder=encoder, other_policy=v1,
                             seed=cfg.seed, max_steps=cfg.max_steps, rollout_steps=cfg.max_steps,
                             env_kwargs=self._env_kwargs(recovery=("none", cfg.selector), risk=True),
                             telemetry_dir=session, vectorization=cfg.vectorization)
         try:
-            trainer = Trainer(env, train_cfg, self.run_dir, seed=cfg.seed,
+            trainer = Trainer(env, train_cfg, self.run_dir, seed=cfg.seed, reward_scale=cfg.reward_scale,
                               metadata={"stage": "causal", "task": cfg.task.name, "config": asdict(cfg),
                                         "pretrained": str(self.driver_path), "causal_model": str(self.model_path)})
             last = self.run_dir / "checkpoints" / "last.pt"
@@ -262,9 +263,30 @@ class Pipeline:
         if trainer.episodes:
             plot_training_curve(trainer.episodes, self.run_dir / "training_curve.png", title=f"CRRL causal training: {cfg.task.name}")
         self.summary["train"] = _train_summary(trainer.episodes, trainer.history)
+        self.summary["recovery"] = self._recovery_diagnostics()
         self.summary["train"]["iterations"] = trainer.iteration
         self.summary["train"]["checkpoint"] = str(last)
         self.summary["train"]["telemetry"] = str(session)
+
+    def _recovery_diagnostics(self) -> dict[str, Any] | None:
+        """Recovery diagnostics of every training session's MCAP logs (V2, the learner):
+        ``recovery_diagnostics.json`` + ``.png``. A log that cannot be read is reported, not
+        fatal: the run's checkpoint and summary matter more."""
+        from crrl_mj.eval.metrics import recovery_diagnostics
+        from crrl_mj.train.plots import plot_recovery_diagnostics
+
+        files = sorted((self.run_dir / "train_logs").glob("session_*/*.mcap"))
+        if not files:
+            return None
+        try:
+            diag = recovery_diagnostics(files)
+        except Exception as exc:  # noqa: BLE001 - a damaged log must not cost the summary
+            self._log(f"recovery diagnostics: could not read the training logs ({exc})")
+            return None
+        (self.run_dir / "recovery_diagnostics.json").write_text(json.dumps(diag, indent=1, default=float))
+        plot_recovery_diagnostics(diag, self.run_dir / "recovery_diagnostics.png",
+                                  title=f"Recovery diagnostics: causal training, {self.cfg.task.name}")
+        return diag
 
     # ------------------------------------------------------------------ summary
     def write_summary(self) -> None:
@@ -277,14 +299,28 @@ class Pipeline:
             for name, key in (("episode reward, first 50 (mean)", "reward_first"),
                               ("episode reward, last 50 (mean)", "reward_last"),
                               ("distance per episode, last 50 (m)", "distance_last"),
-                              ("collisions per episode, last 50", "collisions_last")):
+                              ("collisions (events: contact onsets) per episode, last 50", "collisions_last"),
+                              ("contact steps per episode, last 50", "contact_steps_last"),
+                              ("longest continuous contact, whole run (steps)", "longest_contact_max"),
+                              ("respawns per episode, last 50", "respawns_last")):
                 lines.append(f"| {name} | {tr[key + '_v1']:.2f} | {tr[key + '_v2']:.2f} |")
             lines += [f"| recoveries per episode, last 50 | - | {tr['recoveries_last']:.2f} |",
                       f"| recovery success rate, last 50 | - | {tr['success_last']:.2f} |",
+                      f"| recovery timeouts per episode, last 50 | - | {tr['timeouts_last']:.2f} |",
+                      f"| reverse recovery steps per episode, last 50 | - | {tr['reverse_last']:.2f} |",
+                      f"| value explained variance, mean of the last 20 iterations | - | {tr['value_ev_last20']:.3f} |",
                       "", f"episodes: {tr['episodes']}, iterations: {tr['iterations']}",
                       f"checkpoint: `{tr['checkpoint']}`", f"MCAP logs: `{tr['telemetry']}`"]
             if (self.run_dir / "training_curve.png").is_file():
                 lines.append(f"training curve: `{self.run_dir / 'training_curve.png'}`")
+        rec = self.summary.get("recovery")
+        if rec:
+            from crrl_mj.eval.metrics import recovery_table
+
+            lines += ["", "## Recovery diagnostics (all training episodes, both egos' logs)", "",
+                      recovery_table(rec), "",
+                      f"plot: `{self.run_dir / 'recovery_diagnostics.png'}`, "
+                      f"data: `{self.run_dir / 'recovery_diagnostics.json'}`"]
         text = "\n".join(lines) + "\n"
         (self.run_dir / "summary.md").write_text(text)
         print("\n" + text)
@@ -312,6 +348,14 @@ def _train_summary(episodes: list[dict[str, Any]], history: list[dict[str, float
         out[f"reward_last_{v}"] = mean(last, f"reward_{v}")
         out[f"distance_last_{v}"] = mean(last, f"distance_m_{v}")
         out[f"collisions_last_{v}"] = mean(last, f"collisions_{v}")
+        out[f"contact_steps_last_{v}"] = mean(last, f"contact_steps_{v}")
+        out[f"respawns_last_{v}"] = mean(last, f"respawns_{v}")
+        out[f"longest_contact_max_{v}"] = max((e.get(f"longest_contact_{v}", 0.0) for e in episodes), default=float("nan"))
     out["recoveries_last"] = mean(last, "recoveries_v2")
     out["success_last"] = mean(last, "recovery_success_rate_v2")
+    out["timeouts_last"] = mean(last, "recovery_timeouts_v2")
+    out["reverse_last"] = mean(last, "recovery_reverse_steps_v2")
+    ev = [h["value_explained_variance"] for h in history[-20:] if "value_explained_variance" in h]
+    ev = [x for x in ev if np.isfinite(x)]
+    out["value_ev_last20"] = float(np.mean(ev)) if ev else float("nan")
     return out
