@@ -59,8 +59,10 @@ class EvalConfig:
         metadata=_help("worker processes (>= 1; 0 runs the episodes in this process)"),
     )
     recovery_timeout: int = field(
-        default=30,
-        metadata=_help("recovery timeout in evaluation, recovery actions (>= 1; paper: 30)"),
+        default=90,
+        metadata=_help("recovery timeout in evaluation, recovery actions (>= 1); default 90 = the "
+                       "training default (RecoveryConfig.timeout_steps: a held reverse back-off takes "
+                       "~64 steps, README 'Recovery rules'); the paper's literal value is 30"),
     )
     pretrained: str | None = field(
         default=None,

@@ -144,7 +144,7 @@ RECOVERY_SCHEMA: dict[str, Any] = {
     "properties": {
         "episode": _INT,
         "step": _INT,
-        "event": {"type": "string", "enum": ["start", "action", "end"]},
+        "event": {"type": "string", "enum": ["start", "action", "end", "respawn"]},
         "trigger": {"type": ["string", "null"]},
         "pool": {"type": "array", "items": _vec(2, _NUM_OR_NULL)},
         "candidates": {"type": "array"},
