@@ -99,6 +99,15 @@ class PretrainConfig:
             raise CliError(f"frames={self.frames!r}: no such file (make one with python -m crrl_mj.perception.collect)")
         if self.resume and not Path(self.resume).is_file():
             raise CliError(f"resume={self.resume!r}: no such checkpoint")
+        if self.resume:
+            # refuse a crafted, truncated or exported file before any run folder exists
+            from crrl_mj.train.policy import load_checkpoint
+            from crrl_mj.train.trainer import check_resumable
+
+            try:
+                check_resumable(load_checkpoint(self.resume), self.resume)
+            except (OSError, ValueError) as exc:
+                raise CliError(f"resume={self.resume!r}: {exc}") from None
         if self.encoder and not Path(self.encoder).is_file():
             raise CliError(f"encoder={self.encoder!r}: no such file")
 

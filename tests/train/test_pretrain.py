@@ -59,3 +59,22 @@ def test_tiny_pretraining_run_writes_a_loadable_driver(encoder_file, tmp_path):
     assert "optimizer_state_dict" not in torch.load(out / "driver.pt", weights_only=False)
     act = policy.act(np.zeros((2, 80, 160, 3), np.uint8), np.zeros((2, 5), np.float32))
     assert act.shape == (2, 2)
+
+
+def test_pretrain_refuses_an_unreadable_or_exported_resume_file_before_writing(tmp_path):
+    import subprocess
+    import sys
+
+    from crrl_mj.train import artifacts
+
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"junk")
+    frames = tmp_path / "frames.npz"
+    frames.write_bytes(b"")
+    for resume in (junk, artifacts.shipped_driver_path()):
+        out = tmp_path / "out"
+        r = subprocess.run([sys.executable, "-m", "crrl_mj.train.pretrain", f"frames={frames}",
+                            f"resume={resume}", f"out={out}"], capture_output=True, text=True)
+        assert r.returncode == 1, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "resume=" in r.stderr
+        assert not out.exists()
