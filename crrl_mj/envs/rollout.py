@@ -87,7 +87,7 @@ def main(argv: list[str]) -> int:
                         frames.append(np.concatenate([ts.observation["v1/segmentation"],
                                                       ts.observation["v2/segmentation"]], axis=1))
                     bar.update(1)
-                    bar.set_postfix(v1=f"{ts.observation['v1/speed_kmh']:.1f}km/h",
+                    bar.set_postfix(refresh=False, v1=f"{ts.observation['v1/speed_kmh']:.1f}km/h",
                                     v2=f"{ts.observation['v2/speed_kmh']:.1f}km/h")
             summary.append({"episode": ep, "steps": steps, "v1_distance_m": round(float(distance[0]), 1),
                             "v2_distance_m": round(float(distance[1]), 1),

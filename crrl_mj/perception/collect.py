@@ -382,7 +382,7 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
                         next_episode += 1
                         for d in drivers:
                             d.reset()
-                bar.set_postfix(frames=len(rows["episode"]), scenario=name)
+                bar.set_postfix(refresh=False, frames=len(rows["episode"]), scenario=name)
             finally:
                 camera.close()
                 env.close()

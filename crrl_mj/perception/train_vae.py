@@ -386,7 +386,7 @@ def train_vae(
             batch_terms = [float(t.detach()) for t in terms]
             sums += np.multiply(batch_terms, len(idx))
             seen += len(idx)
-            batch_bar.set_postfix(loss=f"{batch_terms[0]:.1f}", kl=f"{batch_terms[2]:.1f}")
+            batch_bar.set_postfix(refresh=False, loss=f"{batch_terms[0]:.1f}", kl=f"{batch_terms[2]:.1f}")
         val_loss, confusion = evaluate(
             model, val_frames, val_ids, beta=beta, batch_size=max(batch_size, 64), device=device
         )

@@ -242,7 +242,7 @@ class Pipeline:
                 r1 = np.mean([e["reward_v1"] for e in eps]) if eps else float("nan")
                 r2 = np.mean([e["reward_v2"] for e in eps]) if eps else float("nan")
                 rec = np.mean([e.get("recoveries_v2", 0.0) for e in eps]) if eps else float("nan")
-                bar.set_postfix(R_v1=f"{r1:.0f}", R_v2=f"{r2:.0f}", rec_ep=f"{rec:.1f}",
+                bar.set_postfix(refresh=False, R_v1=f"{r1:.0f}", R_v2=f"{r2:.0f}", rec_ep=f"{rec:.1f}",
                                 rec_share=f"{stats['recovery_action_share']:.2f}", sps=f"{stats['env_steps_per_s']:.0f}")
                 trainer.write_json("episodes.json", trainer.episodes)
 

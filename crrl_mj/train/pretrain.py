@@ -250,7 +250,7 @@ def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) ->
 
         def show(stats: dict[str, float]) -> None:
             bar.update(1)
-            bar.set_postfix(r_step=f"{stats['mean_step_reward']:.3f}",
+            bar.set_postfix(refresh=False, r_step=f"{stats['mean_step_reward']:.3f}",
                             ep_len=f"{stats.get('episode/length', float('nan')):.0f}",
                             std=f"{stats['action_std']:.3f}", sps=f"{stats['env_steps_per_s']:.0f}")
 
