@@ -151,7 +151,7 @@ def test_telemetry_arguments_run_or_one_line_error(argv):
     ("crrl_mj.envs.rollout", ["speed=-50"], "speed=-50.0 must be >= 1.0"),
     ("crrl_mj.envs.rollout", ["npcs=100000"], "holds at most 59 NPC cars"),
     ("crrl_mj.envs.rollout", ["seed=-1"], "seed=-1 must be >= 0"),
-    ("crrl_mj.envs.rollout", ["camera=no", "video=true"], "video=true needs camera=true"),
+    ("crrl_mj.envs.rollout", ["camera=no", "video=true"], "video=true view=segmentation needs camera=true"),
     ("crrl_mj.train", ["+foo=3"], "foo=3: no such option"),
 ])
 def test_cli_process_exits_1_with_one_line_and_leaves_nothing(module, args, message, tmp_path):
