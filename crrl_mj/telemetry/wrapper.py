@@ -308,7 +308,7 @@ class TelemetryWrapper(dm_env.Environment):
             }
             obstacles = get(prefix + "obstacles")
             if obstacles is not None:  # nearest obstacle ahead / behind (crrl_mj.envs.obstacles)
-                for row, side in zip(np.asarray(obstacles, dtype=np.float64).reshape(2, 3), ("front", "rear")):
+                for row, side in zip(np.asarray(obstacles, dtype=np.float64).reshape(2, 3), ("front", "rear"), strict=True):
                     record[f"{side}_obstacle_m"] = _finite(row[0])
                     record[f"{side}_obstacle_closing_mps"] = _finite(row[1])
                     record[f"{side}_obstacle_class"] = schemas.OBSTACLE_CLASS_NAMES[int(row[2])]

@@ -6,7 +6,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from crrl_mj.eval.multiseed import aggregate, iqm, paired_wilcoxon, score_matrix, stratified_bootstrap
+from crrl_mj.eval.multiseed import (
+    aggregate,
+    iqm,
+    paired_wilcoxon,
+    score_matrix,
+    stratified_bootstrap,
+)
 
 
 def test_iqm_is_the_mean_of_the_middle_half():
