@@ -27,7 +27,8 @@ recovery-speed states (risk spread over the very-slow pool, reverse vs forward, 
 and, given interventions= (the CSV of python -m crrl_mj.envs.intervention), the
 interventional table with Spearman's rho and the shuffled-model control.
 convert: rewrite a model file of the old pickle format in the current format. Reading a
-pickle can run code: only for files you trust (--trust is required).
+pickle through a data-only allowlist (pgmpy/networkx/numpy classes; any other global is refused
+unread): --trust is required, since the data is taken as it is.
 
 options:
 {options}
@@ -89,7 +90,7 @@ OPTIONS: dict[str, Option] = {
     "plot": Option(str, None, "validate: reliability plot image (.png)", ("validate",)),
     "interventions": Option(str, None, "validate: CSV table of python -m crrl_mj.envs.intervention", ("validate",)),
     "image": Option(str, None, "inspect: draw the graph to this image file (.png/.svg/.pdf)", ("inspect",)),
-    "trust": Option(_bool, False, "convert: the old file is trusted (required; reading a pickle can run code)",
+    "trust": Option(_bool, False, "convert: the old file is trusted (required; its data is taken as it is)",
                     ("convert",)),
     "force": Option(_bool, False, "fit/inspect/validate/convert: allow replacing an existing output file",
                     ("fit", "inspect", "validate", "convert")),
@@ -346,7 +347,7 @@ def cmd_convert(argv: Sequence[str]) -> int:
     if not src.is_file():
         raise CliError(f"no such model file: {src}")
     if not opts["trust"]:
-        raise CliError(f"convert reads {src} as a pickle, which can run code: pass --trust only for a file you trust")
+        raise CliError(f"convert reads {src} as a pickle (data-only allowlist): pass --trust only for a file you trust")
     _check_output(dst, opts["force"], [src])
     from crrl_mj.causal import model
 

@@ -32,7 +32,7 @@ File format (``save``/``load``): a zip archive (``.npz`` layout, readable by
 descriptions, metadata, the SHA-256 of every array and of the header itself) and one ``.npy``
 per distinct CPD table. Nothing is unpickled; every digest is checked on load, so a flipped
 byte is refused. ``convert_pickle`` turns a file of the old gzip-pickle format into this one
-(only for files you trust: reading a pickle can run code).
+(a restricted unpickler that refuses every global but pgmpy/networkx/numpy data classes).
 """
 
 from __future__ import annotations
@@ -756,14 +756,14 @@ def convert_pickle(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, 
                    overwrite: bool = False) -> Path:
     """Convert a model file of the old gzip-pickle format into the current format.
 
-    Reading a pickle can run arbitrary code: only for files you trust (``trust=True`` is
-    required). The network, bins and metadata are carried over; a network fitted by an older
+    The pickle is read by :class:`_DataUnpickler` (data classes only; any other global is refused
+    unread); ``trust=True`` is still required. The network, bins and metadata are carried over; a network fitted by an older
     crrl_mj without the obstacle/direction nodes converts, but ``RiskModel.load`` then says
     it needs refitting.
     """
     if not trust:
-        raise ValueError("converting a pickle runs the code it contains: pass trust=True (--trust) "
-                         "only for a file you trust")
+        raise ValueError("converting reads a pickle (through a data-only allowlist): pass trust=True "
+                         "(--trust) only for a file you trust")
     import pickle
 
     src, dst = Path(src), Path(dst)
@@ -773,9 +773,11 @@ def convert_pickle(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, 
         raise FileExistsError(f"{dst} exists (pass --force to replace it)")
     try:
         with gzip.open(src, "rb") as f:
-            payload = pickle.load(f)  # noqa: S301 - explicit, trusted conversion only
-    except FileNotFoundError:
-        raise
+            payload = _DataUnpickler(f).load()
+    except (FileNotFoundError, pickle.UnpicklingError) as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise ValueError(f"{src}: {exc}") from None
     except Exception as exc:
         raise ValueError(f"{src} is not an old-format risk model ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
@@ -784,6 +786,47 @@ def convert_pickle(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, 
                                 payload.get("metadata") or {}, payload.get("vehicle", "v2"))
     _write_archive(dst, header, arrays)
     return dst
+
+
+class _DataUnpickler:
+    """Unpickles an old-format model without running code from it: only classes of pgmpy,
+    networkx and crrl_mj.causal (the network, its CPDs, the bins), numpy's array/dtype/scalar rebuilders and a few builtin
+    containers may be named; any other global (``os.system``, ``builtins.open``, ...) is refused."""
+
+    _BUILTINS = frozenset({"set", "frozenset", "slice", "complex", "object", "dict", "list", "tuple", "int",
+                           "float", "str", "bool", "bytes", "bytearray", "range"})
+    _NUMPY = frozenset({"_reconstruct", "scalar", "ndarray", "dtype"})
+
+    def __init__(self, file) -> None:
+        import pickle
+
+        outer = self
+
+        class _Restricted(pickle.Unpickler):
+            def find_class(self, module: str, name: str):
+                return outer.find_class(module, name, super().find_class)
+
+        self._unpickler = _Restricted(file)
+
+    def find_class(self, module: str, name: str, load):
+        import inspect
+        import pickle
+
+        ok = (
+            (module == "builtins" and name in self._BUILTINS)
+            or (module in ("collections",) and name in ("OrderedDict", "defaultdict"))
+            or (module == "copyreg" and name == "_reconstructor")
+            or (module.split(".")[0] == "numpy" and (name in self._NUMPY or module == "numpy.dtypes"))
+        )
+        if not ok and (module.split(".")[0] in ("pgmpy", "networkx") or module.startswith("crrl_mj.causal.")):
+            ok = inspect.isclass(load(module, name))
+        if not ok:
+            raise pickle.UnpicklingError(f"refused to load {module}.{name}: an old risk model holds only "
+                                         "pgmpy/networkx/numpy/crrl_mj.causal data")
+        return load(module, name)
+
+    def load(self):
+        return self._unpickler.load()
 
 
 def fit_risk_model(

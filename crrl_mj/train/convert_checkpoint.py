@@ -3,8 +3,9 @@
 Checkpoints are read with ``torch.load(weights_only=True)`` (tensors and plain data only), so
 opening a file never runs code. Trainer checkpoints written before that stored numpy's and
 python's RNG states as pickled numpy objects and are refused with a line naming this command.
-This command unpickles ``OLD.pt`` in full, which runs whatever code the file holds: pass
-``--trust`` only for a file you made yourself or otherwise trust. It writes ``NEW.pt`` with
+This command reads ``OLD.pt`` with ``weights_only=True`` plus an allowlist of data-only globals
+(numpy arrays, scalars and dtypes, paths): a file naming anything else is refused unread, so
+nothing in it ever runs. ``--trust`` is still required: the data is taken as it is. It writes ``NEW.pt`` with
 the RNG states as tensors / plain lists, checks that ``NEW.pt`` loads with
 ``weights_only=True``, and never overwrites ``OLD.pt`` or an existing ``NEW.pt``.
 """
@@ -39,6 +40,24 @@ def plain(obj: Any) -> Any:
     return obj
 
 
+_NUMPY_DATA = ("_reconstruct", "scalar", "ndarray", "dtype")
+_PATHS = ("pathlib.PosixPath", "pathlib.WindowsPath", "pathlib.PurePosixPath", "pathlib.PureWindowsPath", "pathlib.Path")
+
+
+def _convertible(name: str) -> bool:
+    """Globals an old checkpoint may hold that only rebuild data (numpy arrays, dtypes, paths)."""
+    if name in _PATHS or name.startswith("numpy.dtypes."):
+        return True
+    return name.startswith("numpy.") and name.rsplit(".", 1)[-1] in _NUMPY_DATA
+
+
+def _resolve(name: str):
+    import importlib
+
+    module, attr = name.rsplit(".", 1)
+    return getattr(importlib.import_module(module), attr)
+
+
 def convert(old: str | Path, new: str | Path) -> Path:
     """Convert the trusted checkpoint ``old`` into ``new`` (see the module docstring)."""
     import torch
@@ -54,7 +73,21 @@ def convert(old: str | Path, new: str | Path) -> Path:
             raise ValueError(f"NEW={new} is the input file; write the converted checkpoint to another path")
         raise ValueError(f"NEW={new} already exists; choose another path (nothing is overwritten)")
     try:
-        payload = torch.load(old, map_location="cpu", weights_only=False)  # trusted by the user (--trust)
+        # weights_only unpickling with a short allowlist of data-only globals: old files hold numpy
+        # RNG arrays and paths, never code, so nothing in them is executed even with --trust
+        found = torch.serialization.get_unsafe_globals_in_checkpoint(old)
+        refused = [name for name in found if not _convertible(name)]
+        if refused:
+            raise ValueError(f"{old}: holds {', '.join(refused)}, which the converter does not load "
+                             f"(it converts numpy arrays, scalars and dtypes and paths only)")
+        import numpy as np
+
+        # numpy dtypes rebuild as their numpy.dtypes class, which the scan does not list
+        dtype_classes = [getattr(np.dtypes, n) for n in dir(np.dtypes) if n.endswith("DType")]
+        with torch.serialization.safe_globals([_resolve(name) for name in found] + dtype_classes):
+            payload = torch.load(old, map_location="cpu", weights_only=True)
+    except ValueError:
+        raise
     except Exception as exc:  # noqa: BLE001 - any failure means "not a checkpoint"
         raise ValueError(f"{old}: not a readable checkpoint: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
     if not isinstance(payload, dict) or not isinstance(payload.get("crrl_mj"), dict):

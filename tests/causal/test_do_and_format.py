@@ -131,6 +131,10 @@ def test_old_pickle_format_is_refused_and_the_converter_converts_trusted_files(t
     assert cli.main(["convert", str(good), str(good), "--trust", "--force"]) == 1  # never its own input
     assert "is also an input" in capsys.readouterr().err
     assert cli.main(["convert", str(good), str(tmp_path / "good.npz"), "--trust"]) == 0
+    # even with --trust, a payload that names code is refused unread, never run
+    assert cli.main(["convert", str(old), str(tmp_path / "evil.npz"), "--trust"]) == 1
+    err = capsys.readouterr().err
+    assert "refused to load" in err and "open" in err and not marker.exists()
     conv = RiskModel.load(tmp_path / "good.npz")
     s = {"speed_kmh": 0.0, "distance_m": 5.0, "ttc_s": 1.0, "other_motion": "toward",
          **{f"{side}_obstacle_{k}": v for side in ("front", "rear")

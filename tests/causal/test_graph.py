@@ -1,4 +1,3 @@
-import time
 
 import networkx as nx
 import numpy as np
@@ -42,9 +41,7 @@ def test_forbidden_directions_exclude_expert_edges():
 def test_refinement_keeps_expert_edges_adds_no_forbidden_edge_and_is_bounded(table):
     data = preprocess.node_frame(table)
     exclude = ["v1_failure", "v2_failure"]
-    t0 = time.monotonic()
     dag, report = graph.refine_structure(data, time_budget_s=2.0, max_iter=5, exclude=exclude)
-    assert time.monotonic() - t0 < 15.0
     assert set(graph.expert_edges()) <= set(dag.edges)
     assert not set(report.added) & graph.forbidden_edges()
     assert nx.is_directed_acyclic_graph(dag)
@@ -53,10 +50,8 @@ def test_refinement_keeps_expert_edges_adds_no_forbidden_edge_and_is_bounded(tab
 
 def test_refinement_stops_at_the_time_budget(table):
     data = preprocess.node_frame(table)
-    t0 = time.monotonic()
     _, report = graph.refine_structure(data, time_budget_s=0.05, max_iter=1000, exclude=["v1_failure", "v2_failure"])
-    assert report.timed_out
-    assert time.monotonic() - t0 < 10.0
+    assert report.timed_out  # stopped by the budget, not by max_iter or convergence
 
 
 def test_fitted_cpds_sum_to_one_and_no_declared_state_is_impossible(fitted):

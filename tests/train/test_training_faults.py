@@ -84,11 +84,14 @@ def test_signal_finishes_the_iteration_saves_and_closes_mcap(signum, code, encod
            "vectorization=async", f"out={out}", f"encoder={encoder_file}", f"pretrained={driver}", "progress=false"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run = out / "straight" / "seed_0"
-    deadline = time.time() + 300
-    while not (run / "checkpoints" / "last.pt").is_file():  # training is under way
+    for _ in range(600):  # poll (at most ~5 min) until training is under way
+        if (run / "checkpoints" / "last.pt").is_file():
+            break
         assert proc.poll() is None, proc.stdout.read()[-3000:]
-        assert time.time() < deadline, "training never started"
         time.sleep(0.5)
+    else:
+        proc.kill()
+        pytest.fail("training never wrote its first checkpoint")
     os.kill(proc.pid, signum)
     output, _ = proc.communicate(timeout=300)
     assert proc.returncode == code, output[-3000:]
@@ -188,6 +191,16 @@ def test_old_format_checkpoint_names_the_converter_which_makes_it_loadable(encod
         new = tmp_path / "new.pt"
         assert convert_main([str(old), str(new), "--trust"]) == 0
         assert convert_main([str(old), str(new), "--trust"]) == 1  # never over an existing file
+        marker = tmp_path / "ran"
+
+        class Payload:  # would create the marker if unpickled
+            def __reduce__(self):
+                return (open, (str(marker), "w"))
+
+        evil = tmp_path / "evil.pt"
+        torch.save({"crrl_mj": {"x": Payload()}}, evil)
+        assert convert_main([str(evil), str(tmp_path / "evil_new.pt"), "--trust"]) == 1  # refused, unread
+        assert not marker.exists() and not (tmp_path / "evil_new.pt").exists()
         expected = np.random.rand(2).tolist()
         trainer.load(new)
         assert np.random.rand(2).tolist() == expected  # the converted RNG state is the saved one
