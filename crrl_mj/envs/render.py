@@ -223,3 +223,23 @@ def class_luts(classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     classes = np.asarray(classes, dtype=np.int64)
     return (np.vstack([PALETTE[SemanticClass.SKY][None], PALETTE[classes]]),
             np.concatenate([[SemanticClass.SKY], classes]))
+
+
+class ChaseCamera:
+    """A car's chase camera (``v1/track`` / ``v2/track``) rendered off-screen at ``size`` =
+    (height, width) through ``mujoco.Renderer`` (for videos and ``render()``, not observations)."""
+
+    def __init__(self, physics, size: tuple[int, int] = (240, 320), camera: str = "v2/track") -> None:
+        height, width = size
+        model = physics.model.ptr
+        model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+        self._physics, self._camera = physics, camera
+        self._renderer = mujoco.Renderer(model, height, width)
+
+    def render(self) -> np.ndarray:
+        self._renderer.update_scene(self._physics.data.ptr, camera=self._camera)
+        return self._renderer.render().copy()
+
+    def close(self) -> None:
+        self._renderer.close()

@@ -98,24 +98,14 @@ class _VideoFrames:
     """Frames of the chosen view from the env's physics and observation."""
 
     def __init__(self, env, view: str) -> None:
-        self.view = view
-        self.renderer = None
-        if view in ("track", "both"):
-            import mujoco
+        from crrl_mj.envs.render import ChaseCamera
 
-            model = env.physics.model.ptr
-            height, width = TRACK_SIZE
-            model.vis.global_.offheight = max(model.vis.global_.offheight, height)
-            model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
-            self.renderer = mujoco.Renderer(model, height, width)
-        self.physics = env.physics
+        self.view = view
+        self.cameras = ([ChaseCamera(env.physics, TRACK_SIZE, f"{v}/track") for v in ("v1", "v2")]
+                        if view in ("track", "both") else [])
 
     def _track(self) -> np.ndarray:
-        rows = []
-        for vehicle in ("v1", "v2"):
-            self.renderer.update_scene(self.physics.data.ptr, camera=f"{vehicle}/track")
-            rows.append(self.renderer.render().copy())
-        return np.concatenate(rows, axis=1)
+        return np.concatenate([camera.render() for camera in self.cameras], axis=1)
 
     @staticmethod
     def _segmentation(observation, scale: int) -> np.ndarray:
@@ -132,8 +122,8 @@ class _VideoFrames:
         return np.concatenate([track, seg], axis=0)
 
     def close(self) -> None:
-        if self.renderer is not None:
-            self.renderer.close()
+        for camera in self.cameras:
+            camera.close()
 
 
 def _write_video(path, frames: list[np.ndarray], fmt: str) -> None:

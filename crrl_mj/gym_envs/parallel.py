@@ -26,12 +26,14 @@ try:
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError('crrl_mj.gym_envs.parallel needs pettingzoo: pip install -e ".[marl]"') from exc
 
+from crrl_mj.envs.render import ChaseCamera
 from crrl_mj.gym_envs.single_ego import (
     OBSERVATIONS,
     _choice,
     agent_action_space,
     agent_observation,
     agent_observation_space,
+    close_world,
 )
 
 AGENTS = ("v1", "v2")
@@ -124,22 +126,12 @@ class DrivingParallelEnv(ParallelEnv):
     def render(self):
         if self.render_mode is None:
             return None
-        import mujoco
-
-        physics = self._world._base.physics
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(physics.model.ptr, 240, 320)
-        self._renderer.update_scene(physics.data.ptr, camera="v2/track")
-        return self._renderer.render().copy()
+            self._renderer = ChaseCamera(self._world._base.physics)
+        return self._renderer.render()
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        if self._world is not None:
-            self._world.close()
-            self._world = None
-
+        close_world(self)
 
 def parallel_env(scenario: str = "tjunction", **kwargs: Any) -> DrivingParallelEnv:
     """PettingZoo-style constructor: ``parallel_env("tjunction", observation="nav")``."""

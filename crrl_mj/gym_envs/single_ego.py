@@ -40,6 +40,7 @@ import gymnasium as gym
 import numpy as np
 
 from crrl_mj.assets import vehicle as car
+from crrl_mj.envs.render import ChaseCamera
 
 OBSERVATIONS = ("segmentation", "policy", "nav")
 V1_DRIVERS = ("scripted", "pretrained")
@@ -78,6 +79,16 @@ def agent_observation(world_obs: dict[str, np.ndarray], row: int, kind: str) -> 
         return np.concatenate([world_obs["latent"][row], nav]).astype(np.float32)
     return {"segmentation": np.array(world_obs["segmentation"][row], dtype=np.uint8), "nav": nav}
 
+
+
+def close_world(env) -> None:
+    """Close an interface env's chase camera and world (idempotent)."""
+    if env._renderer is not None:
+        env._renderer.close()
+        env._renderer = None
+    if env._world is not None:
+        env._world.close()
+        env._world = None
 
 class SingleEgoDrivingEnv(gym.Env):
     """V2 as the agent of a two-car crrl_mj world; see the module docstring.
@@ -204,22 +215,9 @@ class SingleEgoDrivingEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
             return None
-        import mujoco
-
-        physics = self._world._base.physics
         if self._renderer is None:
-            height, width = self.render_size
-            model = physics.model.ptr
-            model.vis.global_.offheight = max(model.vis.global_.offheight, height)
-            model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
-            self._renderer = mujoco.Renderer(model, height, width)
-        self._renderer.update_scene(physics.data.ptr, camera="v2/track")
-        return self._renderer.render().copy()
+            self._renderer = ChaseCamera(self._world._base.physics, self.render_size)
+        return self._renderer.render()
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        if self._world is not None:
-            self._world.close()
-            self._world = None
+        close_world(self)
