@@ -141,6 +141,12 @@ def bench(
     summary = summarize(path)
     table = episode_table(path)
     read_s = time.perf_counter() - read_start
+    fast_start = time.perf_counter()
+    fast = summarize(path, from_summary=True)  # what `inspect` does (without --verify)
+    inspect_fast_s = time.perf_counter() - fast_start
+    slow_start = time.perf_counter()
+    assert summarize(path) == fast  # `inspect --verify`: decodes every message
+    inspect_full_s = time.perf_counter() - slow_start
     assert not summary.truncated and len(table) == 2 * (steps + 1)
     return {
         "config": f"{compression}, {chunk_size // 1024} KiB" + ("" if camera else ", no images"),
@@ -149,6 +155,8 @@ def bench(
         "raw_image_bytes": 2 * H * W * 3 if camera else 0,
         "close_ms": close_s * 1e3,
         "read_s": read_s,
+        "inspect_fast_s": inspect_fast_s,
+        "inspect_full_s": inspect_full_s,
         "messages": summary.message_count,
         "chunks": summary.chunk_count,
     }
@@ -173,7 +181,7 @@ def main() -> None:
     print(f"full logging, 2 vehicles, {args.steps} steps: telemetry + reward + pose + "
           f"{H}x{W} rgb8 image per vehicle per step, /scene every 20 steps")
     print(f"{'config':<28}{'log ms/step':>12}{'% of 5 ms':>10}{'% of 20 ms':>11}"
-          f"{'bytes/step':>12}{'ratio':>7}{'chunks':>8}{'read s':>8}")
+          f"{'bytes/step':>12}{'ratio':>7}{'chunks':>8}{'read s':>8}{'inspect s':>16}")
     with tempfile.TemporaryDirectory() as tmp:
         for config in args.configs:
             compression, chunk_kib, *flags = config.split(":")
@@ -187,10 +195,12 @@ def main() -> None:
             print(f"{r['config']:<28}{r['log_ms']:>12.3f}{r['log_ms'] / 5 * 100:>9.1f}%"
                   f"{r['log_ms'] / 20 * 100:>10.1f}%{r['bytes_per_step']:>12.0f}"
                   f"{ratio:>7}{r['chunks']:>8}"
-                  f"{r['read_s']:>8.2f}")
+                  f"{r['read_s']:>8.2f}"
+                  f"{r['inspect_fast_s']:>8.3f}/{r['inspect_full_s']:<7.2f}")
     print(f"log ms/step = best of {args.repeats}: wrapped step time minus bare env step time; "
           "ratio = raw image bytes per step / file bytes per step; read s = summarize + "
-          "episode_table over the whole file")
+          "episode_table over the whole file; inspect s = `inspect` from the summary section "
+          "(data CRC + summary) / `inspect --verify` (every message decoded)")
 
 
 if __name__ == "__main__":

@@ -58,6 +58,12 @@ def _build_parser() -> argparse.ArgumentParser:
     inspect.add_argument(
         "--json", action="store_true", help="print the summary as JSON instead of text"
     )
+    inspect.add_argument(
+        "--verify", action="store_true",
+        help="decode and CRC-check every chunk and message instead of answering from the "
+        "summary section (the default for a complete file whose CRCs all check; a cut-short "
+        "or damaged file is always scanned in full)",
+    )
     export = commands.add_parser(
         "export",
         help="write one episode's per-step telemetry table to CSV",
@@ -148,7 +154,7 @@ def _summary_json(summary: Summary) -> str:
 
 
 def _inspect(args: argparse.Namespace) -> int:
-    summary = summarize(args.file, recover=True)
+    summary = summarize(args.file, recover=True, from_summary=not args.verify)
     print(_summary_json(summary) if args.json else _format_summary(summary))
     if summary.damage:  # reported in full above; still an error: the file is not intact
         print(f"error: {summary.path}: damaged, not merely cut short (see DAMAGED above); recovered "

@@ -13,9 +13,10 @@ handles the three cases a user meets:
   :class:`TelemetryFileError` with a one-line message naming the path and the problem. No
   function returns data from a chunk whose CRC failed.
 
-The summary section of the file is never trusted for data (it is only CRC-checked): counts
-and episodes are computed from the messages themselves, so a cut-short file summarises the
-same way as a complete one.
+By default the summary section of the file is not trusted for data (it is only CRC-checked):
+counts and episodes are computed from the messages themselves, so a cut-short file summarises
+the same way as a complete one. ``summarize(..., from_summary=True)`` (what ``inspect`` uses)
+answers from the summary section instead, but only for a complete file whose every CRC checks.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from mcap.data_stream import ReadDataStream
 from mcap.decoder import DecoderFactory
 from mcap.exceptions import EndOfFile, McapError, RecordLengthLimitExceeded
 from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
 from mcap.records import (
     Attachment,
     Channel,
@@ -568,13 +570,27 @@ class Summary:
     orphan_messages: int = 0
 
 
-def summarize(path: str | os.PathLike[str], *, recover: bool = False) -> Summary:
+def summarize(
+    path: str | os.PathLike[str], *, recover: bool = False, from_summary: bool = False
+) -> Summary:
     """Channels with counts and schema names, episodes, duration, cut-short flag, metadata.
 
     ``recover=True`` summarises a damaged file too instead of raising: every CRC-valid chunk
     (also those after the damage) is counted, ``damage`` says where the file is damaged and
     ``orphan_messages`` counts valid messages whose channel record was in the damaged part.
+
+    ``from_summary=True`` answers from the file's summary section (statistics, channels,
+    metadata index) and the writer's ``crrl_mj.index`` record instead of decoding every
+    message: milliseconds instead of seconds for a long run. It is used only for a complete
+    file whose footer, summary CRC **and data-section CRC** all check (the CRC is one pass
+    over the raw bytes; nothing is decompressed or decoded), so its answer equals the full
+    scan's; a cut-short file, a file by another writer (no index record) or any CRC mismatch
+    falls back to the full scan.
     """
+    if from_summary:
+        fast = _summary_from_index(path)
+        if fast is not None:
+            return fast
     scan = _open_scan(path, recover=recover)
     decode = _Decoder(scan.state.path)
     counts: dict[int, int] = {}
@@ -616,9 +632,95 @@ def summarize(path: str | os.PathLike[str], *, recover: bool = False) -> Summary
         duration_s=0.0 if start is None or end is None else (end - start) / 1e9,
         truncated=not scan.state.complete,
         metadata=dict(metadata),
-        other_metadata={k: v for k, v in scan.metadata.items() if k != schemas.RUN_METADATA_NAME},
+        other_metadata={k: v for k, v in scan.metadata.items() if k not in _OWN_METADATA},
         damage=tuple(scan.damage),
         orphan_messages=scan.orphan_messages,
+    )
+
+
+_OWN_METADATA = (schemas.RUN_METADATA_NAME, schemas.INDEX_METADATA_NAME)
+_DATA_END_SIZE = 1 + 8 + 4  # opcode, length, data_section_crc
+
+
+def _summary_from_index(path: str | os.PathLike[str]) -> Summary | None:
+    """:func:`summarize` from the summary section; None where only a full scan can answer."""
+    try:
+        state = _check_file(path)  # footer + summary CRC
+    except TelemetryFileError:
+        return None  # the full scan reports it in its own words
+    if not state.complete:
+        return None
+    try:
+        with open(state.path, "rb") as f:
+            footer_at = state.size - len(MCAP_MAGIC) - _FOOTER_RECORD_SIZE
+            f.seek(footer_at + 1 + 8)
+            summary_start = struct.unpack("<Q", f.read(8))[0]
+            if summary_start < len(MCAP_MAGIC) + _DATA_END_SIZE:
+                return None  # no summary section
+            f.seek(summary_start - _DATA_END_SIZE)
+            opcode, length, data_crc = struct.unpack("<BQI", f.read(_DATA_END_SIZE))
+            if opcode != Opcode.DATA_END or length != 4 or data_crc == 0:
+                return None
+            f.seek(0)
+            crc, left = 0, summary_start - _DATA_END_SIZE
+            while left > 0:
+                block = f.read(min(left, 1 << 22))
+                if not block:
+                    return None
+                crc = zlib.crc32(block, crc)
+                left -= len(block)
+            if crc != data_crc:
+                return None  # damaged: the full scan says where
+            f.seek(0)
+            reader = SeekingReader(f)  # reads the magic where the stream stands
+            summary = reader.get_summary()
+            if summary is None or summary.statistics is None:
+                return None
+            metadata: dict[str, dict[str, str]] = {}
+            for record in reader.iter_metadata():
+                data = dict(record.metadata)
+                stored = data.pop(METADATA_CRC_KEY, None)
+                if stored is not None and stored != metadata_crc(data):
+                    return None
+                metadata[record.name] = data
+    except (OSError, McapError, EndOfFile, struct.error, ValueError):
+        return None
+    index = metadata.get(schemas.INDEX_METADATA_NAME)
+    if index is None:
+        return None
+    try:
+        steps = {int(k): int(v) for k, v in json.loads(index["steps_per_episode"]).items()}
+        vehicles = [str(v) for v in json.loads(index["vehicles"])]
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
+    stats = summary.statistics
+    channels: dict[str, ChannelSummary] = {}
+    for channel_id, channel in summary.channels.items():
+        count = stats.channel_message_counts.get(channel_id, 0)
+        if count == 0:
+            continue  # the full scan only sees channels that carry messages
+        schema = summary.schemas.get(channel.schema_id)
+        previous = channels.get(channel.topic)
+        channels[channel.topic] = ChannelSummary(
+            channel.topic, schema.name if schema else "", channel.message_encoding,
+            count + (previous.message_count if previous else 0),
+        )
+    start = stats.message_start_time if stats.message_count else None
+    end = stats.message_end_time if stats.message_count else None
+    return Summary(
+        path=str(state.path),
+        channels=dict(sorted(channels.items())),
+        message_count=int(stats.message_count),
+        chunk_count=int(stats.chunk_count),
+        episodes=sorted(steps),
+        steps_per_episode=dict(sorted(steps.items())),
+        vehicles=sorted(vehicles),
+        start_time_ns=start,
+        end_time_ns=end,
+        duration_s=0.0 if start is None or end is None else (end - start) / 1e9,
+        truncated=False,
+        metadata=dict(metadata.get(schemas.RUN_METADATA_NAME, {})),
+        other_metadata={k: v for k, v in metadata.items() if k not in _OWN_METADATA},
     )
 
 

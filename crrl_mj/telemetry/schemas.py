@@ -20,6 +20,9 @@ LOG_TOPIC = "/log"
 """foxglove.Log lines (recovery starts/ends) for Foxglove's Log panel."""
 METRICS_TOPIC = "/train/metrics"
 RUN_METADATA_NAME = "run"
+INDEX_METADATA_NAME = "crrl_mj.index"
+"""Metadata record the writer adds at close: episodes, steps per episode and vehicles of the
+``/{v}/telemetry`` channels, so ``inspect`` can answer from the summary section."""
 RUN_METADATA_REQUIRED = ("scenario", "seed", "step_limit")
 """Keys the caller must give; ``config`` defaults to ``"{}"`` and ``git_rev`` is detected."""
 

@@ -288,6 +288,8 @@ class McapRunWriter:
         self._sequence: dict[int, int] = {}
         self._json_schemas: dict[str, int] = {}
         self._proto_schemas: dict[type, int] = {}
+        self._episode_steps: dict[int, int] = {}  # for the index record written at close
+        self._vehicles: set[str] = set()
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -430,6 +432,13 @@ class McapRunWriter:
         if "vehicle" not in record:
             record = {**record, "vehicle": vehicle}
         self._log_json(schemas.telemetry_topic(vehicle), schemas.TELEMETRY_SCHEMA, record, t_ns)
+        if self._active():
+            try:
+                episode, step = int(record["episode"]), int(record["step"])
+            except (KeyError, TypeError, ValueError):
+                return  # not indexable; the reader's full scan still sees the record
+            self._episode_steps[episode] = max(self._episode_steps.get(episode, 0), step + 1)
+            self._vehicles.add(vehicle)
 
     def log_recovery_event(self, vehicle: str, event: Mapping[str, Any], t_ns: int) -> None:
         """Log a ``/{vehicle}/recovery`` event (start / action / end)."""
@@ -544,6 +553,12 @@ class McapRunWriter:
         """Write the summary and footer and close the file; safe to call twice."""
         if self._closed:
             return
+        # the index (episodes, steps, vehicles) lets `inspect` answer from the summary section
+        # without decoding every message; the reader falls back to a full scan without it
+        self.log_metadata(schemas.INDEX_METADATA_NAME, {
+            "steps_per_episode": {str(k): v for k, v in sorted(self._episode_steps.items())},
+            "vehicles": sorted(self._vehicles),
+        })
         self._closed = True
         if self.failed:
             return

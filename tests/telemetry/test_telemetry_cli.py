@@ -142,3 +142,12 @@ def test_argument_errors_are_one_line(rollout: Path) -> None:
         proc = _cli(*args)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_inspect_from_summary_equals_verify(rollout: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`inspect` answers from the summary section; `--verify` decodes every message; the user
+    sees the same report either way (and a damaged file is caught by both: see above)."""
+    assert main(["inspect", str(rollout), "--json"]) == 0
+    fast = capsys.readouterr().out
+    assert main(["inspect", str(rollout), "--json", "--verify"]) == 0
+    assert capsys.readouterr().out == fast

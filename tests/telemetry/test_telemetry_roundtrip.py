@@ -244,3 +244,35 @@ def test_compressions_read_back(tmp_path: Path, compression: str) -> None:
         for step in range(20):
             writer.log_telemetry("v1", _telemetry(0, step, "v1"), step)
     assert [m["step"] for _, _, m in iter_messages(path)] == list(range(20))
+
+
+def test_summary_section_answers_like_the_full_scan(full_file: Path) -> None:
+    """`inspect`'s fast path (summary section + the writer's index) gives the full scan's
+    answer field for field on a complete file."""
+    from crrl_mj.telemetry.reader import _summary_from_index
+
+    assert _summary_from_index(full_file) is not None  # the fast path answered, no fallback
+    assert summarize(full_file, from_summary=True) == summarize(full_file)
+
+
+def test_summary_section_is_not_trusted_when_the_data_is_damaged(full_file: Path) -> None:
+    """A flipped byte inside a chunk fails the data-section CRC, so the fast path falls back to
+    the full scan, which names the damage instead of answering from the intact summary."""
+    from crrl_mj.telemetry import TelemetryFileError
+
+    data = bytearray(full_file.read_bytes())
+    data[len(data) // 3] ^= 0xFF
+    full_file.write_bytes(bytes(data))
+    with pytest.raises(TelemetryFileError):
+        summarize(full_file, from_summary=True)
+    assert summarize(full_file, from_summary=True, recover=True).damage
+
+
+def test_summary_section_of_a_cut_short_file_falls_back(full_file: Path) -> None:
+    data = full_file.read_bytes()
+    full_file.write_bytes(data[: len(data) // 2])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fast = summarize(full_file, from_summary=True)
+        slow = summarize(full_file)
+    assert fast.truncated and fast == slow
