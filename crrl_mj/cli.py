@@ -8,6 +8,30 @@ import sys
 import typing
 from pathlib import Path
 
+#: Libraries whose deprecation notices are about their own API churn, not about anything a
+#: crrl_mj user did (e.g. pgmpy 1.1's ``StructureScore`` FutureWarning at import).
+NOISY_LIBRARIES = ("pgmpy", "torch", "tensorboard", "gymnasium", "pettingzoo", "networkx",
+                   "dm_control", "absl", "hydra", "omegaconf", "ray", "pygame", "moviepy", "mcap")
+
+
+def quiet_library_warnings() -> None:
+    """Hide third-party DeprecationWarning / PendingDeprecationWarning / FutureWarning at the
+    command lines' entry points (every ``crrl_mj`` CLI calls this first).
+
+    Only those three categories and only from :data:`NOISY_LIBRARIES`; every other warning,
+    ours included, is shown. A user who wants them back passes ``-W`` to Python (any
+    ``-W`` / ``PYTHONWARNINGS`` setting disables this filter) or sets
+    ``CRRL_MJ_LIBRARY_WARNINGS=1``. Tests and library use are unaffected (nothing is filtered
+    on import)."""
+    import os
+    import warnings
+
+    if sys.warnoptions or os.environ.get("CRRL_MJ_LIBRARY_WARNINGS"):
+        return
+    for library in NOISY_LIBRARIES:
+        for category in (DeprecationWarning, PendingDeprecationWarning, FutureWarning):
+            warnings.filterwarnings("ignore", category=category, module=rf"{library}(\..*)?$")
+
 
 class CliError(ValueError):
     """A bad command-line value; the CLIs print it as one line and exit 1."""
@@ -116,6 +140,7 @@ def parse_key_values(argv: list[str], schema: type, *, prog: str, doc: str):
     Types come from the annotations (strict booleans, finite numbers), ranges and choices from
     the fields' ``min``/``max``/``choices`` metadata (:func:`check_value`); the schema's
     ``__post_init__`` adds what depends on several fields."""
+    quiet_library_warnings()
     fields = {f.name: f for f in dataclasses.fields(schema)}
     hints = typing.get_type_hints(schema)
     if any(a in ("-h", "--help", "help") for a in argv):

@@ -403,6 +403,9 @@ COMMANDS = {"fit": cmd_fit, "inspect": cmd_inspect, "validate": cmd_validate, "c
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status."""
+    from crrl_mj.cli import quiet_library_warnings
+
+    quiet_library_warnings()
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())

@@ -195,6 +195,9 @@ def run(cfg: EvalConfig) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (0 ok, 1 bad option or failed evaluation)."""
+    from crrl_mj.cli import quiet_library_warnings
+
+    quiet_library_warnings()
     args = list(sys.argv[1:] if argv is None else argv)
     register_configs()
     hydra_flags = [a for a in args if a.split("=", 1)[0] in _HYDRA_FLAGS + _MULTIRUN_FLAGS]

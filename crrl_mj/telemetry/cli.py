@@ -194,6 +194,9 @@ class _UsageError(Exception):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status."""
+    from crrl_mj.cli import quiet_library_warnings
+
+    quiet_library_warnings()
     args = _build_parser().parse_args(argv)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TelemetryWarning)

@@ -125,6 +125,9 @@ def _check_seed(seed: int) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from crrl_mj.cli import quiet_library_warnings
+
+    quiet_library_warnings()
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a in ("-h", "--help", "help") for a in argv):
         from crrl_mj.train.config import help_text

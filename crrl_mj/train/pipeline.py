@@ -8,7 +8,7 @@ Called by ``python -m crrl_mj.train`` (Hydra front end in ``__main__.py``) with 
 | ``artifacts`` | uses the shipped ``crrl_mj/artifacts/{encoder,driver}.pt`` (or ``encoder=``/``pretrained=``); regenerates them into ``artifacts/`` when missing or ``regenerate=true`` | the files exist |
 | ``collect`` | ``logs/world_*.mcap``: both egos drive the pretrained policy (V2 with exploration noise and heuristic recovery) | ``logs/COMPLETE`` exists |
 | ``fit`` | ``causal_model.npz`` (+ ``causal_model.json`` summary) | the file exists |
-| ``train`` | ``checkpoints/`` (atomic, ``last.pt``), ``train_logs/session_*/world_*.mcap`` (with recovery events), ``tensorboard/``, ``episodes.json``, ``training_curve.png``, ``summary.md`` | resumes from ``checkpoints/last.pt`` |
+| ``train`` | ``checkpoints/`` (atomic, ``last.pt``), ``train_logs/session_*/world_*.mcap`` (with recovery events), ``train_logs/metrics_session_*.mcap`` (``/train/metrics``), ``tensorboard/``, ``episodes.json``, ``training_curve.png``, ``summary.md`` | resumes from ``checkpoints/last.pt`` |
 
 ``resume=<run folder>`` continues a run in place; otherwise a fresh folder is made (an existing
 one is never overwritten).
@@ -224,6 +224,7 @@ class Pipeline:
                             telemetry_dir=session, vectorization=cfg.vectorization)
         try:
             trainer = Trainer(env, train_cfg, self.run_dir, seed=cfg.seed, reward_scale=cfg.reward_scale,
+                              metrics_log=session.parent / f"metrics_{session.name}.mcap",
                               metadata={"stage": "causal", "task": cfg.task.name, "config": asdict(cfg),
                                         "pretrained": str(self.driver_path), "causal_model": str(self.model_path)})
             last = self.run_dir / "checkpoints" / "last.pt"

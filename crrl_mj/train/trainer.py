@@ -121,7 +121,7 @@ class Trainer:
     def __init__(self, env, train_cfg: dict[str, Any], run_dir: str | Path | None, *, seed: int = 0,
                  std_schedule: Callable[[int], float] | None = None, critic_warmup: int = 0,
                  tensorboard: bool = True, metadata: dict[str, Any] | None = None,
-                 reward_scale: float = 1.0) -> None:
+                 reward_scale: float = 1.0, metrics_log: str | Path | None = None) -> None:
         if env.rollout_steps != train_cfg["num_steps_per_env"]:
             raise ValueError("env.rollout_steps must equal num_steps_per_env (iterations start at episode boundaries)")
         self.seed = int(seed)
@@ -148,6 +148,17 @@ class Trainer:
             from torch.utils.tensorboard import SummaryWriter
 
             self.writer = SummaryWriter(log_dir=str(self.run_dir / "tensorboard"))
+        # the same per-iteration scalars as TensorBoard, as /train/metrics in an MCAP file (a
+        # Foxglove Plot panel reads them next to the worlds' logs); flushed every iteration
+        self.metrics_log = None
+        if metrics_log is not None:
+            from crrl_mj.telemetry import McapRunWriter
+
+            self.metrics_log = McapRunWriter(metrics_log, {
+                "scenario": ",".join(getattr(env, "scenarios", ())) or "unknown", "seed": self.seed,
+                "step_limit": int(getattr(env, "max_episode_length", 0)),
+                "config": {"train_cfg": self.train_cfg, "reward_scale": self.reward_scale},
+                **{k: v for k, v in self.metadata.items() if k in ("stage", "task")}})
 
     @property
     def actor(self) -> torch.nn.Module:
@@ -220,6 +231,10 @@ class Trainer:
                 if k != "iteration":
                     self.writer.add_scalar(k if "/" in k else f"train/{k}", v, self.iteration)
             self.writer.flush()
+        if self.metrics_log is not None:
+            self.metrics_log.log_metrics({**{k: v for k, v in stats.items() if k != "iteration"},
+                                          "iteration": self.iteration}, time.time_ns())
+            self.metrics_log.flush()
         return stats
 
     def learn(self, iterations: int, *, keep_every: int = 10,
@@ -295,6 +310,9 @@ class Trainer:
         if self.writer is not None:
             self.writer.close()
             self.writer = None
+        if self.metrics_log is not None:
+            self.metrics_log.close()
+            self.metrics_log = None
 
     def write_json(self, name: str, obj: Any) -> Path | None:
         if self.run_dir is None:

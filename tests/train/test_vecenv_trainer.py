@@ -226,3 +226,29 @@ def test_iteration_boundary_logs_no_phantom_episodes(encoder_file, tmp_path):
     table = reader.episode_table(env.telemetry_paths[0], vehicle="v2")
     counts = table.groupby("episode").size()
     assert list(counts.iloc[:3]) == [9, 9, 9]  # reset row + 8 steps, no 1-row episodes
+
+
+def test_train_metrics_reach_the_mcap_log(encoder_file, tmp_path):
+    """Every iteration's scalars (the ones TensorBoard gets) are on /train/metrics, wall-clock
+    stamped, readable while training runs (flushed) and after close."""
+    import time
+
+    from crrl_mj.telemetry import iter_messages, summarize
+
+    env = make_env(encoder_file, steps=5)
+    path = tmp_path / "metrics.mcap"
+    try:
+        cfg = default_train_cfg(stage="pretrain", num_steps_per_env=5, num_mini_batches=1)
+        trainer = Trainer(env, cfg, None, seed=1, tensorboard=False, metrics_log=path)
+        t0 = time.time_ns()
+        trainer.learn(2)
+        trainer.close()
+    finally:
+        env.close()
+    records = [(t, m) for topic, t, m in iter_messages(path) if topic == "/train/metrics"]
+    assert [m["iteration"] for _, m in records] == [1, 2]
+    assert all(t >= t0 for t, _ in records)  # wall clock, not 0 ns
+    for (_, m), stats in zip(records, trainer.history, strict=True):
+        assert m["value_explained_variance"] == pytest.approx(stats["value_explained_variance"], nan_ok=True)
+        assert m["loss/value"] == pytest.approx(stats["loss/value"])
+    assert summarize(path).metadata["seed"] == "1"
