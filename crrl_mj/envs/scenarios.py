@@ -100,5 +100,10 @@ def make(name: str, *, seed: int = 0, max_steps: int = DEFAULT_MAX_STEPS, **opti
     physics.bind(fleet, world.lanes, CollisionSensor(model, [c.geom_ids for c in fleet.cars], wheels))
     task = DrivingTask(world, layout, opts, random=np.random.RandomState(seed))
     n_sub = int(round(CONTROL_TIMESTEP_S / model.opt.timestep))
-    return DrivingEnvironment(physics, task, time_limit=max_steps * CONTROL_TIMESTEP_S,
-                              n_sub_steps=n_sub, legacy_step=False)
+    env = DrivingEnvironment(physics, task, time_limit=max_steps * CONTROL_TIMESTEP_S,
+                             n_sub_steps=n_sub, legacy_step=False)
+    # dm_control derives the step limit as time_limit / control_timestep in floating point:
+    # 3 * 0.05 / 0.05 = 3.0000000000000004, so 210 of the values 1..3000 (3, 6, 12, 24, 29,
+    # ...) would run one step too many. The limit is a count of control steps: set it exactly.
+    env._step_limit = int(max_steps)
+    return env

@@ -261,6 +261,7 @@ class DrivingGymEnv(gym.Env):
             self._latent = ObservationEncoder(latent_encoder, **dict(latent_options or {}))
         self.observation_space, self.action_space = self.spaces(self.camera, latent=self._latent is not None)
         self._obs: Mapping[str, Any] | None = None
+        self._ended = False  # the last step ended the episode: step() needs a reset() first
         self._pending_seed: int | None = None
         self._episode_seed = int(seed)
         self._episodes = 0
@@ -317,12 +318,15 @@ class DrivingGymEnv(gym.Env):
         self._steps = 0
         self._stats = self._new_stats()
         o = self._obs = ts.observation
+        self._ended = False
         self._stats["last_xy"] = np.stack([np.asarray(o[f"{v}/position"])[:2] for v in EGO_NAMES])
         return self._observation(o), {"seed": self._episode_seed}
 
     def step(self, action):
         if self._obs is None:
             raise RuntimeError("step() called before reset()")
+        if self._ended:
+            raise RuntimeError("the episode has ended (terminated or truncated); call reset() before step()")
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2, 2) or not np.isfinite(a).all():
             raise ValueError(f"action must be a finite (2, 2) array (rows v1, v2; columns steer, throttle), got {a.tolist()}")
@@ -402,6 +406,7 @@ class DrivingGymEnv(gym.Env):
         }
         if ts.last():
             info["episode"] = self.episode_summary()
+            self._ended = True
         return self._observation(o), float(rewards[1]), terminated, truncated, info
 
     def _respawn(self, k: int, reason: str) -> None:

@@ -272,3 +272,14 @@ def test_numpy_integers_and_lists_are_accepted():
         assert env.reset().first()
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("max_steps", [3, 6, 7])
+def test_an_episode_lasts_exactly_max_steps(max_steps):
+    """dm_control's float step limit (3 * 0.05 / 0.05 > 3) used to add a step for 3 and 6."""
+    env = envs.load("straight", max_steps=max_steps, camera=False, num_npcs=0, num_pedestrians=0)
+    ts, n = env.reset(), 0
+    while not ts.last():
+        ts = env.step(np.array([[0.0, 0.3], [0.0, 0.3]]))
+        n += 1
+    assert n == max_steps and ts.discount == 1.0  # a truncation, not a failure

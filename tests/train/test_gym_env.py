@@ -94,3 +94,17 @@ def test_bad_options_are_rejected():
             env.step(np.full((2, 2), np.nan))
     finally:
         env.close()
+
+
+def test_stepping_a_finished_episode_asks_for_reset():
+    env = DrivingGymEnv("straight", seed=0, camera=False, drivers="scripted", max_steps=3, **SMALL)
+    try:
+        env.reset(seed=1)
+        ended = [env.step(np.zeros((2, 2)))[3] for _ in range(3)]
+        assert ended == [False, False, True]  # truncated at max_steps (exactly 3)
+        with pytest.raises(RuntimeError, match=r"episode has ended .* call reset\(\)"):
+            env.step(np.zeros((2, 2)))
+        env.reset(seed=2)
+        env.step(np.zeros((2, 2)))  # a fresh episode steps again
+    finally:
+        env.close()
