@@ -201,5 +201,10 @@ def main(argv: list[str]) -> int:
     return 0
 
 
+def cli() -> int:
+    """Console-script entry point (``crrl-rollout``)."""
+    return run_cli(main)
+
+
 if __name__ == "__main__":
     raise SystemExit(run_cli(main))
