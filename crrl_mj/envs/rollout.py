@@ -126,15 +126,57 @@ class _VideoFrames:
             camera.close()
 
 
-def _write_video(path, frames: list[np.ndarray], fmt: str) -> None:
-    """MP4 at the control rate (20 fps) or GIF of every second frame at 100 ms (imageio's GIF
-    durations are milliseconds: the old ``duration=0.1`` wrote a 0 ms frame delay)."""
-    import imageio.v2 as imageio
+class VideoWriter:
+    """Streams frames to an MP4 at the control rate (20 fps) or a GIF of every second frame at
+    100 ms (imageio's GIF durations are milliseconds: the old ``duration=0.1`` wrote a 0 ms
+    frame delay). Frames go to the encoder as they come, so a long episode never sits in memory
+    (500 chase-camera frames would be ~230 MB); the file appears under its name only when
+    closed (written to ``<stem>.part<suffix>`` first)."""
 
-    if fmt == "mp4":
-        imageio.mimsave(path, frames, fps=CONTROL_HZ, codec="libx264", quality=7, macro_block_size=16)
-    else:
-        imageio.mimsave(path, frames[::2], duration=1000.0 * 2 / CONTROL_HZ, loop=0)
+    def __init__(self, path, fmt: str) -> None:
+        from pathlib import Path
+
+        import imageio.v2 as imageio
+
+        if fmt not in VIDEO_FORMATS:
+            raise ValueError(f"video format {fmt!r} is not one of {VIDEO_FORMATS}")
+        self.path = Path(path)
+        self.fmt = fmt
+        self.frames = 0
+        # ffmpeg picks the container from the suffix: keep it last
+        self._part = self.path.with_name(f"{self.path.stem}.part{self.path.suffix}")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if fmt == "mp4":
+            self._writer = imageio.get_writer(self._part, format="FFMPEG", fps=CONTROL_HZ, codec="libx264",
+                                              quality=7, macro_block_size=16)
+        else:
+            self._writer = imageio.get_writer(self._part, format="GIF", mode="I",
+                                              duration=1000.0 * 2 / CONTROL_HZ, loop=0)
+
+    def append(self, frame: np.ndarray) -> None:
+        if self.fmt == "mp4" or self.frames % 2 == 0:
+            self._writer.append_data(np.ascontiguousarray(frame))
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._writer is None:
+            return
+        self._writer.close()
+        self._writer = None
+        if self.frames:
+            self._part.replace(self.path)
+        else:
+            self._part.unlink(missing_ok=True)
+
+
+def _write_video(path, frames: list[np.ndarray], fmt: str) -> None:
+    """Write a list of frames with :class:`VideoWriter`."""
+    video = VideoWriter(path, fmt)
+    try:
+        for frame in frames:
+            video.append(frame)
+    finally:
+        video.close()
 
 
 def main(argv: list[str]) -> int:
@@ -159,15 +201,17 @@ def main(argv: list[str]) -> int:
     meta = {"scenario": cfg.task, "seed": cfg.seed, "step_limit": cfg.steps, "config": asdict(cfg)}
     logged = TelemetryWrapper(env, out / "rollout.mcap", meta, log_images=cfg.camera)
     summary = []
+    frames = None
     try:
         for ep in range(cfg.episodes):
             ts = logged.reset()
             for d in drivers:
                 d.reset()
-            frames, distance, steps = [], np.zeros(2), 0
+            distance, steps = np.zeros(2), 0
+            frames = VideoWriter(out / f"episode_{ep}.{cfg.video_format}", cfg.video_format) if video else None
             prev = np.stack([ts.observation["v1/position"], ts.observation["v2/position"]])
             with tqdm(total=cfg.steps, desc=f"{cfg.task} episode {ep}", unit="step", mininterval=1.0) as bar:
-                if video is not None:
+                if frames is not None:
                     frames.append(video.frame(ts.observation))
                 while not ts.last():
                     if policy is None:
@@ -180,7 +224,7 @@ def main(argv: list[str]) -> int:
                     pos = np.stack([ts.observation["v1/position"], ts.observation["v2/position"]])
                     distance += np.linalg.norm((pos - prev)[:, :2], axis=1)
                     prev, steps = pos, steps + 1
-                    if video is not None:
+                    if frames is not None:
                         frames.append(video.frame(ts.observation))
                     bar.update(1)
                     bar.set_postfix(refresh=False, v1=f"{ts.observation['v1/speed_kmh']:.1f}km/h",
@@ -188,9 +232,11 @@ def main(argv: list[str]) -> int:
             summary.append({"episode": ep, "steps": steps, "v1_distance_m": round(float(distance[0]), 1),
                             "v2_distance_m": round(float(distance[1]), 1),
                             "ended": "time limit" if ts.discount == 1.0 else "terminal"})
-            if frames:
-                _write_video(out / f"episode_{ep}.{cfg.video_format}", frames, cfg.video_format)
+            if frames is not None:
+                frames.close()
     finally:
+        if frames is not None:
+            frames.close()  # a no-op after a normal close
         if video is not None:
             video.close()
         logged.close()

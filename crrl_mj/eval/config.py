@@ -111,6 +111,14 @@ class EvalConfig:
     log_images: bool = field(
         default=False, metadata=_help("also log V1/V2 segmentation frames to the MCAP files")
     )
+    video: str = field(
+        default="none",
+        metadata=_help(
+            "none | mp4 | gif: record the first episode of each condition x scenario (V1 | V2 "
+            "chase cameras side by side, at the control rate) to <out>/videos/"
+            "<condition>_<scenario>.<format> (mp4 needs imageio-ffmpeg: pip install -e \".[video]\")"
+        ),
+    )
     progress: bool = field(default=True, metadata=_help("show a tqdm progress bar over episodes"))
     seeds: list[int] | None = field(
         default=None,
@@ -197,6 +205,9 @@ def _check_file(key: str, path: str | None, needed_by: str, scenarios: list[str]
             raise CliError(f"{key}={resolved}: no such file{which}")
 
 
+EVAL_VIDEO_FORMATS = ("none", "mp4", "gif")
+
+
 def validate(cfg: EvalConfig) -> EvalConfig:
     """Range and consistency checks Hydra's schema cannot express; raises :class:`CliError`.
 
@@ -217,6 +228,13 @@ def validate(cfg: EvalConfig) -> EvalConfig:
         setattr(cfg, key, value)
     if cfg.reward not in REWARD_MODES:
         raise CliError(f"reward={cfg.reward!r}: valid: {list(REWARD_MODES)}")
+    if cfg.video not in EVAL_VIDEO_FORMATS:
+        raise CliError(f"video={cfg.video!r}: valid: {list(EVAL_VIDEO_FORMATS)}")
+    if cfg.video == "mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise CliError('video=mp4 needs imageio-ffmpeg: pip install -e ".[video]" (or video=gif)') from None
     if cfg.holm_family not in HOLM_FAMILIES:
         raise CliError(f"holm_family={cfg.holm_family!r}: valid: {list(HOLM_FAMILIES)}")
     if not str(cfg.out).strip():

@@ -72,6 +72,8 @@ class EpisodeTask:
     log_images: bool
     train_seed: int | None = None
     """The training seed whose models this task plays (``seeds=[...]``); None without seeds."""
+    video_path: str | None = None
+    """Record the task's first episode (both chase cameras) to this file (mp4 or gif)."""
 
     @property
     def label(self) -> str:
@@ -125,6 +127,9 @@ def plan_tasks(cfg: EvalConfig, run_dir: str | Path) -> list[EpisodeTask]:
 
 def _plan(cfg: EvalConfig, mcap_dir: Path, tasks: list[EpisodeTask], train_seed: int | None) -> list[EpisodeTask]:
     chunk = cfg.episodes_per_task or cfg.episodes
+    # run_dir/mcap[/seed_s] -> run_dir/videos[/seed_s]
+    video_dir = (mcap_dir.parent / "videos" if train_seed is None
+                 else mcap_dir.parent.parent / "videos" / f"seed_{train_seed}")
     for scenario in cfg.scenarios:
         seeds = episode_seeds(cfg.seed, scenario, cfg.episodes)
         pretrained = scenario_path(cfg.pretrained, scenario)
@@ -156,6 +161,8 @@ def _plan(cfg: EvalConfig, mcap_dir: Path, tasks: list[EpisodeTask], train_seed:
                     reward=cfg.reward,
                     log_images=bool(cfg.log_images),
                     train_seed=train_seed,
+                    video_path=(str(video_dir / f"{condition_name}_{scenario}.{cfg.video}")
+                                if cfg.video != "none" and start == 0 else None),
                 ))
     return tasks
 
@@ -230,20 +237,45 @@ def run_task(
     v2_policy = _policy(policy_loader, task.policies[1])
     env = env_factory(task)
     steps = 0
+    cameras = video = None
     try:
-        for seed in task.episode_seeds:
+        for k, seed in enumerate(task.episode_seeds):
             obs, _ = env.reset(seed=int(seed))
+            if k == 0 and task.video_path is not None:
+                cameras, video = _open_video(env, task.video_path)
+                video.append(cameras.frame(None))
             for _ in range(task.max_steps):
                 obs, _, terminated, truncated, _ = env.step(_act(v1_policy, v2_policy, obs))
                 steps += 1
+                if video is not None:
+                    video.append(cameras.frame(None))
                 if terminated or truncated:
                     break
+            if video is not None:
+                video.close()
+                cameras.close()
+                cameras = video = None
             if on_episode is not None:
                 on_episode(steps)
     finally:
+        if video is not None:
+            video.close()
+        if cameras is not None:
+            cameras.close()
         env.close()
     run_s = time.perf_counter() - start
     return _task_metrics(task, run_s, steps)
+
+
+def _open_video(env: Any, path: str) -> tuple[Any, Any]:
+    """Chase cameras of both egos (``v1/track`` | ``v2/track``) on the env's physics, and the
+    streaming writer (:class:`crrl_mj.envs.rollout.VideoWriter`) for ``path``."""
+    from crrl_mj.envs.rollout import VideoWriter, _VideoFrames
+
+    physics_env = getattr(env, "_base", env)  # DrivingGymEnv wraps the dm_control env
+    if not hasattr(physics_env, "physics"):
+        raise EvalError(f"video={Path(path).suffix[1:]}: this environment has no physics to render")
+    return _VideoFrames(physics_env, "track"), VideoWriter(path, Path(path).suffix[1:])
 
 
 def _task_metrics(task: EpisodeTask, run_s: float, steps: int) -> pd.DataFrame:

@@ -57,6 +57,7 @@ class TrainConfig:
     log_images: bool = field(default=False, metadata={"help": "log segmentation frames (every 5th step) to MCAP"})
     vectorization: str = field(default="async", metadata={"help": "async (processes) | sync (in-process) | ray (Ray actors, one per world; RAY_ADDRESS)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
+    tb_video_every: int = field(default=10, metadata={"help": "every this many iterations, a 5 s clip of V2 driving the checkpoint just written goes to TensorBoard (Images tab; 0 = off)"})
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -66,7 +67,7 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("episodes", "max_steps", "worlds", "mini_batches", "collect_episodes"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}={getattr(cfg, name)} must be >= 1")
-    for name in ("npcs", "pedestrians", "regen_episodes", "regen_vae_epochs", "regen_ppo_iterations"):
+    for name in ("npcs", "pedestrians", "regen_episodes", "regen_vae_epochs", "regen_ppo_iterations", "tb_video_every"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"{name}={getattr(cfg, name)} must be >= 0")
     if not 0.0 <= cfg.gae_lambda <= 1.0:

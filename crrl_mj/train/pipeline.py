@@ -246,6 +246,8 @@ class Pipeline:
                 bar.set_postfix(refresh=False, R_v1=f"{r1:.0f}", R_v2=f"{r2:.0f}", rec_ep=f"{rec:.1f}",
                                 rec_share=f"{stats['recovery_action_share']:.2f}", sps=f"{stats['env_steps_per_s']:.0f}")
                 trainer.write_json("episodes.json", trainer.episodes)
+                if cfg.tb_video_every and trainer.iteration % cfg.tb_video_every == 0:
+                    self._tensorboard_clip(trainer, last)
 
             with graceful_stop(trainer.request_stop) as stop:
                 trainer.learn(max(iterations - trainer.iteration, 0), callback=show)
@@ -268,6 +270,22 @@ class Pipeline:
         self.summary["train"]["iterations"] = trainer.iteration
         self.summary["train"]["checkpoint"] = str(last)
         self.summary["train"]["telemetry"] = str(session)
+
+    def _tensorboard_clip(self, trainer: Any, checkpoint: Path) -> None:
+        """A 5 s clip of V2 driving ``checkpoint`` (written just before) to TensorBoard
+        (:mod:`crrl_mj.train.video`). Never fatal: a clip is a view, not a result."""
+        if trainer.writer is None or not checkpoint.is_file():
+            return
+        from crrl_mj.train.video import add_tensorboard_clip, policy_clip
+
+        cfg = self.cfg
+        try:
+            frames = policy_clip(checkpoint, cfg.task.name, seed=cfg.seed, steps=100, recovery=cfg.selector,
+                                 risk_model=str(self.model_path) if cfg.selector == "causal" else None,
+                                 num_npcs=cfg.npcs, num_pedestrians=cfg.pedestrians)
+            add_tensorboard_clip(trainer.writer, "policy/v2_chase_camera", frames, trainer.iteration)
+        except Exception as exc:  # noqa: BLE001 - the run goes on without its clip
+            self._log(f"tensorboard clip at iteration {trainer.iteration} skipped: {exc}")
 
     def _recovery_diagnostics(self) -> dict[str, Any] | None:
         """Recovery diagnostics of every training session's MCAP logs (V2, the learner):

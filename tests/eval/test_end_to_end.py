@@ -43,9 +43,19 @@ def test_tiny_real_ablation_produces_every_table_and_plot(models, tmp_path: Path
     from crrl_mj.eval import cli
 
     out = tmp_path / "run"
-    rc = cli.main(["episodes=2", "max_steps=40", "workers=2", "progress=false",
+    rc = cli.main(["episodes=2", "max_steps=40", "workers=2", "progress=false", "video=mp4",
                    f"out={out}", *(f"{k}={v}" for k, v in models.items())])
     assert rc == 0
+    import imageio.v2 as imageio
+
+    videos = sorted((out / "videos").iterdir())
+    assert [v.name for v in videos] == sorted(f"{c}_{s}.mp4" for c in "ABCD"
+                                              for s in ("straight", "roundabout", "tjunction"))
+    reader = imageio.get_reader(videos[0])
+    assert reader.get_meta_data()["fps"] == 20  # one video second = one driving second
+    frames = [frame for frame in reader]
+    assert len(frames) == 41 and frames[0].shape == (240, 640, 3)  # reset + 40 steps, V1 | V2
+    assert not list((out / "videos").glob("*.part.*"))
     for name in TABLES:
         assert (out / "tables" / f"{name}.md").is_file() and (out / "tables" / f"{name}.csv").is_file()
     for name in PLOTS:

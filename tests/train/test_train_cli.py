@@ -81,16 +81,25 @@ def test_short_end_to_end_train(encoder_file, tmp_path):
     out = tmp_path / "runs"
     cmd = [sys.executable, "-m", "crrl_mj.train", "task=straight", "preset=smoke", f"out={out}",
            f"encoder={encoder_file}", f"pretrained={driver}", "action_std=0.01", "collect_noise=0.0",
-           "progress=false"]
+           "progress=false", "tb_video_every=2"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     run = out / "straight" / "seed_0"
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from crrl_mj.telemetry import reader
+
+    board = EventAccumulator(str(run / "tensorboard"), size_guidance={"images": 0})
+    board.Reload()
+    assert [i.step for i in board.Images("policy/v2_chase_camera")] == [2]  # iteration 2 of 2
+    assert "value_explained_variance" in str(board.Tags()["scalars"])
+    metrics = [m for t, _, m in reader.iter_messages(run / "train_logs" / "metrics_session_0.mcap")
+               if t == "/train/metrics"]
+    assert [m["iteration"] for m in metrics] == [1, 2]
     assert str(run) in proc.stdout
     for name in ("config.json", "causal_model.npz", "checkpoints/last.pt", "training_curve.png", "summary.md",
                  "episodes.json"):
         assert (run / name).is_file(), name
-    from crrl_mj.telemetry import reader
-
     files = sorted((run / "train_logs").rglob("*.mcap"))
     assert files
     events = [r for f in files for r in reader.recovery_events(f).to_dict("records")]
