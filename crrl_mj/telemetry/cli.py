@@ -20,8 +20,12 @@ from .errors import TelemetryFileError, TelemetryWarning
 from .reader import Summary, episode_table, format_ranges, summarize
 
 EPILOG = """\
+Options are also accepted as key=value like every crrl_mj command line: episode=3 out=ep3.csv
+vehicle=v1 force=true json=true verify=true.
+
 examples:
   python -m crrl_mj.telemetry inspect runs/straight_s0/telemetry.mcap
+  python -m crrl_mj.telemetry export runs/straight_s0/telemetry.mcap episode=3 out=ep3.csv
   python -m crrl_mj.telemetry export runs/straight_s0/telemetry.mcap --episode 3 --out ep3.csv
   python -m crrl_mj.telemetry export FILE.mcap --episode 0 --vehicle v1 --out ep0_v1.csv --force
 """
@@ -192,11 +196,40 @@ class _UsageError(Exception):
     pass
 
 
+#: key=value spellings (the idiom of every other crrl_mj command line) of the flags above.
+_KEY_VALUE_OPTIONS = {"episode": "--episode", "out": "--out", "vehicle": "--vehicle"}
+_KEY_VALUE_FLAGS = {"json": "--json", "verify": "--verify", "force": "--force"}
+
+
+def _key_values_to_flags(argv: Sequence[str]) -> list[str]:
+    """``episode=3 out=ep.csv force=true`` -> ``--episode 3 --out ep.csv --force``, so this CLI
+    takes key=value options like the others (the ``--flag`` forms keep working). A FILE path
+    containing ``=`` still works: only the known keys are translated."""
+    out: list[str] = []
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if sep and key in _KEY_VALUE_OPTIONS:
+            out += [_KEY_VALUE_OPTIONS[key], value]
+        elif sep and key in _KEY_VALUE_FLAGS:
+            flag = value.strip().lower()
+            if flag not in ("true", "false"):
+                raise _UsageError(f"{arg!r}: {key} takes true or false")
+            out += [_KEY_VALUE_FLAGS[key]] if flag == "true" else []
+        else:
+            out.append(arg)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status."""
     from crrl_mj.cli import quiet_library_warnings
 
     quiet_library_warnings()
+    try:
+        argv = _key_values_to_flags(sys.argv[1:] if argv is None else argv)
+    except _UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     args = _build_parser().parse_args(argv)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", TelemetryWarning)

@@ -151,3 +151,14 @@ def test_inspect_from_summary_equals_verify(rollout: Path, capsys: pytest.Captur
     fast = capsys.readouterr().out
     assert main(["inspect", str(rollout), "--json", "--verify"]) == 0
     assert capsys.readouterr().out == fast
+
+
+def test_key_value_options_like_every_other_cli(rollout: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "ep1.csv"
+    assert main(["export", str(rollout), "episode=1", f"out={out}", "vehicle=v2"]) == 0
+    table = pd.read_csv(out)
+    assert set(table["vehicle"]) == {"v2"} and set(table["episode"]) == {1}
+    assert main(["export", str(rollout), "episode=1", f"out={out}"]) == 1  # exists: no overwrite
+    assert main(["export", str(rollout), "episode=1", f"out={out}", "force=true"]) == 0
+    assert main(["inspect", str(rollout), "verify=maybe"]) == 1
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "error: 'verify=maybe': verify takes true or false"
