@@ -252,3 +252,18 @@ def test_train_metrics_reach_the_mcap_log(encoder_file, tmp_path):
         assert m["value_explained_variance"] == pytest.approx(stats["value_explained_variance"], nan_ok=True)
         assert m["loss/value"] == pytest.approx(stats["loss/value"])
     assert summarize(path).metadata["seed"] == "1"
+
+
+def test_each_world_file_names_its_world(encoder_file, tmp_path):
+    """Every world writes its own MCAP (same topics), so the world id is in the run metadata."""
+    from crrl_mj.telemetry import read_metadata
+
+    env = make_env(encoder_file, steps=3, worlds=2, telemetry_dir=tmp_path)
+    try:
+        env.step(torch.zeros(env.num_envs, 2))
+    finally:
+        env.close()
+    paths = sorted(tmp_path.glob("*.mcap"))
+    assert [p.name for p in paths] == ["world_0_straight.mcap", "world_1_straight.mcap"]
+    assert [read_metadata(p)["world"] for p in paths] == ["0", "1"]
+    assert [read_metadata(p)["seed"] for p in paths] == ["3", "4"]  # seed + world
