@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 
 from crrl_mj.assets import vehicle as car
+from crrl_mj.assets.merge import MERGED_BODY, MERGED_GROUP, MERGED_PART, merged_meshes
 from crrl_mj.assets.roads.common import RoadWorld
 from crrl_mj.semantics import PALETTE, SemanticClass, tag
 
@@ -57,8 +58,15 @@ class SceneLayout:
 
 def compose(world: RoadWorld, *, num_npcs: int = 30, num_pedestrians: int = 10,
             ego_prefixes: tuple[str, ...] = EGO_PREFIXES,
-            render_size: tuple[int, int] = (640, 480)) -> tuple[mujoco.MjModel, SceneLayout]:
-    """Compile the scene for ``world``. Egos start at the world's nominal spawn poses."""
+            render_size: tuple[int, int] = (640, 480),
+            merge_static: bool = True) -> tuple[mujoco.MjModel, SceneLayout]:
+    """Compile the scene for ``world``. Egos start at the world's nominal spawn poses.
+
+    ``merge_static`` (default) also adds, per semantic class, one render-only mesh of all static
+    primitives of that class (``crrl_mj.assets.merge``: geom group 4 on a fixed body, no
+    collisions, invisible to physics, obstacle rays and RGB views) for the fast segmentation
+    cameras; ``False`` compiles the scene without them.
+    """
     spec = mujoco.MjSpec()
     spec.modelname = f"crrl_{world.name}"
     spec.option.timestep = TIMESTEP_S
@@ -94,6 +102,16 @@ def compose(world: RoadWorld, *, num_npcs: int = 30, num_pedestrians: int = 10,
                     quat=yaw_quat(g.yaw).tolist(), rgba=_rgba(g.cls),
                     contype=1 if g.collide else 0, conaffinity=1 if g.collide else 0,
                     group=0 if g.collide else 2)
+
+    if merge_static:
+        body = wb.add_body(name=MERGED_BODY)  # no joint: welded to the world
+        q = spec.visual.quality
+        for cls, (verts, faces) in merged_meshes(world.geoms, q.numslices, q.numstacks).items():
+            name = tag(cls, MERGED_PART)
+            spec.add_mesh(name=name, uservert=verts.ravel().tolist(), userface=faces.ravel().tolist(),
+                          inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL)
+            body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name, contype=0,
+                          conaffinity=0, group=MERGED_GROUP, rgba=_rgba(cls), mass=0.0)
 
     vehicle_xml = car.VEHICLE_XML.read_text()
     spawns = list(world.ego_spawns.values())

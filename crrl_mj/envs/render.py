@@ -42,6 +42,7 @@ import os
 import mujoco
 import numpy as np
 
+from crrl_mj.assets.merge import MERGEABLE, MERGED_BODY, MERGED_GROUP
 from crrl_mj.semantics import PALETTE, SemanticClass
 
 CULL_MODES = ("none", "frustum", "frustum+distance", "frustum+size")
@@ -65,13 +66,15 @@ class FastSegmentation:
         cull_distance_m: distance beyond which ``"frustum+distance"`` drops geoms.
         cull_min_px: projected radius (pixels) under which ``"frustum+size"`` drops geoms.
         geomgroup: the drawn geom groups (6 flags).
+        merge: draw the per-class merged static meshes (``crrl_mj.assets.merge``) instead of
+            the individual static primitives, when the model has them (see the module docstring).
     """
 
     def __init__(self, model: mujoco.MjModel, camera_ids: tuple[int, ...], classes: np.ndarray, *,
                  width: int, height: int, cull: str = "frustum",
                  cull_distance_m: float = DEFAULT_CULL_DISTANCE_M,
                  cull_min_px: float = DEFAULT_CULL_MIN_PX,
-                 geomgroup: tuple[int, ...] = (1, 1, 1, 0, 0, 0)) -> None:
+                 geomgroup: tuple[int, ...] = (1, 1, 1, 0, 0, 0), merge: bool = True) -> None:
         if cull not in CULL_MODES:
             raise ValueError(f"unknown cull mode {cull!r}; allowed: {', '.join(CULL_MODES)}")
         if not cull_distance_m > 0:
@@ -103,6 +106,11 @@ class FastSegmentation:
         f[mujoco.mjtRndFlag.mjRND_IDCOLOR.value] = 1
         self._option = mujoco.MjvOption()
         self._option.geomgroup[:] = geomgroup
+        # merged static meshes: drawn instead of the primitives they hold (always hidden then)
+        merged, absorbed = merged_geoms(model)
+        self.merge = bool(merge) and bool(merged.any())
+        if self.merge:
+            self._option.geomgroup[MERGED_GROUP] = 1
         self._cams = []
         for cid in self.camera_ids:
             cam = mujoco.MjvCamera()
@@ -117,6 +125,9 @@ class FastSegmentation:
         self._group0 = self._group.copy()
         drawn = np.asarray(geomgroup, dtype=bool)
         self._drawable = (self._group0 >= 0) & (self._group0 < len(drawn)) & drawn[np.clip(self._group0, 0, len(drawn) - 1)]
+        self._absorbed = absorbed & self._drawable if self.merge else np.zeros(model.ngeom, dtype=bool)
+        self._drawable = (self._drawable | (merged if self.merge else False)) & ~self._absorbed
+        self._any_absorbed = bool(self._absorbed.any())
         self._cullable = self._drawable & (model.geom_type != _PLANE) & (model.geom_type != _MESH) & (model.geom_rbound > 0)
         self._rbound = model.geom_rbound.copy()
         self._near = float(model.vis.map.znear * model.stat.extent)
@@ -162,7 +173,8 @@ class FastSegmentation:
     def _scene_ids(self, data: mujoco.MjData, k: int) -> np.ndarray:
         """Render camera ``k``; (H, W) per-pixel geom id + 1 (0 = background), top row first."""
         visible = self._visible(data, k)
-        hidden = self._drawable & ~visible
+        culled = self._drawable & ~visible
+        hidden = culled | self._absorbed if self._any_absorbed else culled
         if hidden.any():
             self._group[hidden] = _HIDDEN_GROUP
         try:
@@ -170,7 +182,7 @@ class FastSegmentation:
         finally:
             if hidden.any():
                 self._group[hidden] = self._group0[hidden]
-        self.culled += int(hidden.sum())
+        self.culled += int(culled.sum())
         self.frames += 1
         mujoco.mjr_render(self._rect, self._scene, self._ctx)
         mujoco.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
@@ -216,6 +228,22 @@ class FastSegmentation:
             self.close()
         except Exception:
             pass
+
+
+_MERGEABLE_TYPES = tuple(int(getattr(mujoco.mjtGeom, f"mjGEOM_{t.upper()}")) for t in MERGEABLE)
+
+
+def merged_geoms(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """(merged, absorbed) geom masks: the per-class merged static meshes of
+    ``crrl_mj.assets.merge`` and the world-body primitives they hold (both empty when the model
+    was composed with ``merge_static=False``)."""
+    body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, MERGED_BODY)
+    if body < 0:
+        none = np.zeros(model.ngeom, dtype=bool)
+        return none, none.copy()
+    merged = (model.geom_bodyid == body) & (model.geom_type == _MESH) & (model.geom_group == MERGED_GROUP)
+    absorbed = (model.geom_bodyid == 0) & np.isin(model.geom_type, _MERGEABLE_TYPES)
+    return merged, absorbed
 
 
 def class_luts(classes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -25,8 +25,20 @@ def geom_classes(model: mujoco.MjModel) -> np.ndarray:
 RENDER_PATHS = ("fast", "renderer")
 #: Environment variables that set the defaults of :class:`SegmentationCamera` (they reach the
 #: vector env's worker processes): ``CRRL_RENDER_PATH`` (``fast`` | ``renderer``),
-#: ``CRRL_RENDER_CULL`` (``none`` | ``frustum`` | ``frustum+distance``), ``CRRL_CULL_DISTANCE_M``.
-RENDER_ENV_VARS = ("CRRL_RENDER_PATH", "CRRL_RENDER_CULL", "CRRL_CULL_DISTANCE_M")
+#: ``CRRL_RENDER_CULL`` (``none`` | ``frustum`` | ``frustum+distance``), ``CRRL_CULL_DISTANCE_M``,
+#: ``CRRL_RENDER_MERGE`` (``1`` default: merged static meshes; ``0``: one draw per primitive).
+RENDER_ENV_VARS = ("CRRL_RENDER_PATH", "CRRL_RENDER_CULL", "CRRL_CULL_DISTANCE_M", "CRRL_RENDER_MERGE")
+
+
+def render_merge(merge: bool | None = None) -> bool:
+    """Resolve the fast path's static-mesh merging: the argument, else ``CRRL_RENDER_MERGE``
+    (``1``/``0``), else on."""
+    if merge is not None:
+        return bool(merge)
+    raw = os.environ.get("CRRL_RENDER_MERGE") or "1"
+    if raw not in ("0", "1"):
+        raise ValueError(f"CRRL_RENDER_MERGE must be 0 or 1, got {raw!r}")
+    return raw == "1"
 
 
 def render_settings(render_path: str | None = None, cull: str | None = None,
@@ -62,13 +74,18 @@ class SegmentationCamera:
             0.4-1.7 % of pixels change on average at 80 m, up to 3.4 %; ``"frustum+size"``
             (drop sub-half-pixel geoms) changes at most 0.04 % (README "Performance").
         cull_distance_m: see ``cull``.
+        merge: the fast path draws one merged mesh per class for the static primitives
+            (``crrl_mj.assets.merge``; default, pixel-identical class images, tested) instead
+            of one draw call per primitive; ``False`` (or ``CRRL_RENDER_MERGE=0``) draws them
+            one by one.
     """
 
     def __init__(self, model: mujoco.MjModel, camera_ids: tuple[int, ...], *, render_path: str | None = None,
-                 cull: str | None = None, cull_distance_m: float | None = None):
+                 cull: str | None = None, cull_distance_m: float | None = None, merge: bool | None = None):
         from crrl_mj.envs.render import CULL_MODES, FastSegmentation, class_luts
 
         render_path, cull, cull_distance_m = render_settings(render_path, cull, cull_distance_m)
+        merge = render_merge(merge)
 
         if render_path not in RENDER_PATHS:
             raise ValueError(f"unknown render_path {render_path!r}; allowed: {', '.join(RENDER_PATHS)}")
@@ -82,7 +99,8 @@ class SegmentationCamera:
         self.renderer = self.fast = None
         if render_path == "fast":
             self.fast = FastSegmentation(model, camera_ids, classes, width=car.CAMERA_WIDTH,
-                                         height=car.CAMERA_HEIGHT, cull=cull, cull_distance_m=cull_distance_m)
+                                         height=car.CAMERA_HEIGHT, cull=cull, cull_distance_m=cull_distance_m,
+                                         merge=merge)
             return
         try:
             self.renderer = mujoco.Renderer(model, height=car.CAMERA_HEIGHT, width=car.CAMERA_WIDTH)

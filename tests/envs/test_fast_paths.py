@@ -32,10 +32,12 @@ def cameras():
     ids = tuple(c.camera_id for c in env.physics.fleet.cars)
     cams = {
         "exact": SegmentationCamera(m, ids, render_path="renderer"),
-        "none": SegmentationCamera(m, ids, render_path="fast", cull="none"),
-        "frustum": SegmentationCamera(m, ids, render_path="fast", cull="frustum"),
-        "distance": SegmentationCamera(m, ids, render_path="fast", cull="frustum+distance", cull_distance_m=80.0),
-        "size": SegmentationCamera(m, ids, render_path="fast", cull="frustum+size"),
+        "none": SegmentationCamera(m, ids, render_path="fast", cull="none", merge=False),
+        "frustum": SegmentationCamera(m, ids, render_path="fast", cull="frustum", merge=False),
+        "distance": SegmentationCamera(m, ids, render_path="fast", cull="frustum+distance", cull_distance_m=80.0,
+                                       merge=False),
+        "size": SegmentationCamera(m, ids, render_path="fast", cull="frustum+size", merge=False),
+        "merge": SegmentationCamera(m, ids),  # the default: frustum culling + merged static meshes
     }
     yield env, cams
     for c in cams.values():
@@ -59,12 +61,46 @@ def test_culled_frames_match_the_exact_renderer(cameras):
             np.testing.assert_array_equal(a, b)
         culled_any |= cams["frustum"].fast.culled > 0
     assert culled_any, "frustum culling never culled anything: the test would not test it"
+    assert cams["merge"].fast.merge, "the default camera should draw the merged static meshes"
     # behind-camera / outside-frustum culling and the low-level path are pixel-identical
     assert worst["none"] == 0.0
     assert worst["frustum"] == 0.0
-    # documented tolerances of the approximate modes (README "Performance")
+    # documented tolerances (README "Performance"): merged meshes differ only on edge / tie
+    # pixels (measured at most 3 of 12,800 per frame), the approximate culls more
+    assert worst["merge"] <= 0.0005
     assert worst["distance"] <= 0.05
     assert worst["size"] <= 0.005
+
+
+def test_merged_static_meshes_replace_the_primitives_only_in_the_fast_cameras(cameras):
+    """The merged meshes (group 4, no collisions) change neither the physics nor any other
+    view; the fast camera draws them instead of the primitives (fewer scene geoms)."""
+    import mujoco
+
+    from crrl_mj.assets.roads import build_road
+    from crrl_mj.assets.scene import compose
+    from crrl_mj.envs.render import merged_geoms
+
+    world = build_road("tjunction", 0)
+    plain, _ = compose(world, merge_static=False)
+    merged, _ = compose(world, merge_static=True)
+    is_merged, absorbed = merged_geoms(merged)
+    assert is_merged.sum() >= 5 and absorbed.sum() > 100
+    assert not merged_geoms(plain)[0].any()
+    assert (merged.geom_contype[is_merged] == 0).all() and (merged.geom_conaffinity[is_merged] == 0).all()
+    rng = np.random.default_rng(0)
+    d0, d1 = mujoco.MjData(plain), mujoco.MjData(merged)
+    lo, hi = plain.actuator_ctrlrange.T
+    for _ in range(100):
+        d0.ctrl[:] = d1.ctrl[:] = rng.uniform(lo, hi)
+        mujoco.mj_step(plain, d0)
+        mujoco.mj_step(merged, d1)
+    np.testing.assert_array_equal(d0.qpos, d1.qpos)
+    env, cams = cameras
+    d = env.physics.data.ptr
+    cams["merge"].render(d)
+    cams["frustum"].render(d)
+    assert cams["merge"].fast._scene.ngeom < cams["frustum"].fast._scene.ngeom
 
 
 def test_culling_restores_the_geom_groups(cameras):
@@ -83,6 +119,10 @@ def test_bad_render_settings_are_one_line_errors(cameras, monkeypatch):
         SegmentationCamera(m, (0,), cull="all")
     monkeypatch.setenv("CRRL_CULL_DISTANCE_M", "far")
     with pytest.raises(ValueError, match="CRRL_CULL_DISTANCE_M"):
+        SegmentationCamera(m, (0,))
+    monkeypatch.delenv("CRRL_CULL_DISTANCE_M")
+    monkeypatch.setenv("CRRL_RENDER_MERGE", "yes")
+    with pytest.raises(ValueError, match="CRRL_RENDER_MERGE must be 0 or 1, got 'yes'"):
         SegmentationCamera(m, (0,))
 
 
