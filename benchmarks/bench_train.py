@@ -11,7 +11,9 @@ heuristic cycling without), the causal reward, MCAP telemetry, and PPO updates (
 For each inference path in ``--paths`` (run interleaved, A/B/A/B over ``--repeats``; medians):
 
 - ``exact``: ``mujoco.Renderer`` segmentation, float32 NCHW encoder, reference traffic update;
-- ``fast``: the defaults (culled low-level rendering, channels-last encoder, fast traffic);
+- ``fast``: the defaults (culled low-level rendering with the merged static meshes,
+  channels-last encoder, fast traffic);
+- ``nomerge``: ``fast`` with one draw per static primitive (``CRRL_RENDER_MERGE=0``);
 - ``bf16``: ``fast`` + the encoder in bfloat16 (approximate, opt-in);
 - ``int8``: ``fast`` + dynamic int8 Linear layers in the encoder (approximate, opt-in);
 
@@ -41,13 +43,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 PATHS = {
     "exact": {"CRRL_RENDER_PATH": "renderer", "CRRL_ENCODER_CHANNELS_LAST": "0", "CRRL_ENCODER_PRECISION": "fp32",
-              "CRRL_TRAFFIC_FAST": "0"},
+              "CRRL_TRAFFIC_FAST": "0", "CRRL_RENDER_MERGE": "0"},
     "fast": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
-             "CRRL_TRAFFIC_FAST": "1"},
+             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
+    "nomerge": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
+                "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "0"},
     "bf16": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "bf16",
-             "CRRL_TRAFFIC_FAST": "1"},
+             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
     "int8": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "int8",
-             "CRRL_TRAFFIC_FAST": "1"},
+             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
 }
 PAPER_STEPS = 2000 * 500
 _TICK = os.sysconf("SC_CLK_TCK")
@@ -339,6 +343,9 @@ def main() -> None:
     bad = [s for s in paths if s not in PATHS]
     if bad or not paths:
         p.error(f"unknown --paths {bad or args.paths!r}; allowed: {', '.join(PATHS)}")
+    load0 = os.getloadavg()
+    print(f"machine: {os.cpu_count()} CPUs, load average at start {load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f} "
+          "(1/5/15 min); wall rates depend on it, the CPU-time projections much less", flush=True)
     if args.encoder_error:
         use_path("fast")
         encoder_error()
@@ -376,6 +383,8 @@ def main() -> None:
               + f"; sum {total:.2f} (IPC: wall of a no-op round trip)")
         print(f"[{name}] preset=paper: 2000 episodes x 500 steps = 1 M env steps -> {hours:.2f} h at the measured "
               f"wall rate, {PAPER_STEPS / free / 3600:.2f} h at the CPU-time rate on 2 free cores (target <= 2 h)")
+    load1 = os.getloadavg()
+    print(f"load average at the end {load1[0]:.1f} / {load1[1]:.1f} / {load1[2]:.1f}")
     if pre is not None:
         print(f"pretraining ({args.worlds} worlds, both egos learn, path {paths[0]}): {pre['steps_per_s']:.1f} env "
               f"steps/s = {pre['samples_per_s']:.1f} samples/s, peak memory {pre['peak_gib']:.2f} GiB")

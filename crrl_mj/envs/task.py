@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -92,6 +93,7 @@ class DrivingTask(base.Task):
         self.camera: SegmentationCamera | None = None
         self._npc_mocap: np.ndarray | None = None
         self._ped_mocap: np.ndarray | None = None
+        self._npc_span = self._ped_span = None
         self.stalled_steps = np.zeros(n, dtype=np.int32)
         self.steps = 0
         self.failed = np.zeros(n, dtype=bool)
@@ -137,6 +139,7 @@ class DrivingTask(base.Task):
             m = physics.model
             self._npc_mocap = np.array([m.body_mocapid[m.name2id(b, "body")] for b in self.layout.npc_bodies], dtype=int)
             self._ped_mocap = np.array([m.body_mocapid[m.name2id(b, "body")] for b in self.layout.pedestrian_bodies], dtype=int)
+            self._npc_span, self._ped_span = _span(self._npc_mocap), _span(self._ped_mocap)
             if self.options.camera:
                 self.camera = SegmentationCamera(m.ptr, tuple(c.camera_id for c in physics.fleet.cars))
 
@@ -181,17 +184,22 @@ class DrivingTask(base.Task):
     def _write_traffic(self, physics: DrivingPhysics) -> None:
         d = physics.data
         t = self.traffic
-        if len(self._npc_mocap):
-            d.mocap_pos[self._npc_mocap, :2] = t.xy
-            d.mocap_pos[self._npc_mocap, 2] = 0.0
-            d.mocap_pos[self._npc_mocap[~t.active], 2] = -50.0
-            half = t.yaw / 2
-            d.mocap_quat[self._npc_mocap] = np.column_stack([np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)])
-        if len(self._ped_mocap):
-            d.mocap_pos[self._ped_mocap, :2] = t.ped_xy
-            d.mocap_pos[self._ped_mocap, 2] = 0.0
-            half = t.ped_yaw / 2
-            d.mocap_quat[self._ped_mocap] = np.column_stack([np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)])
+        pos, quat = d.mocap_pos, d.mocap_quat
+        for ids, span, xy, yaw, active in ((self._npc_mocap, self._npc_span, t.xy, t.yaw, t.active),
+                                           (self._ped_mocap, self._ped_span, t.ped_xy, t.ped_yaw, None)):
+            if not len(ids):
+                continue
+            rows = ids if span is None else span  # a slice (a view) when the mocap ids are consecutive
+            pos[rows, :2] = xy
+            pos[rows, 2] = 0.0 if active is None else np.where(active, 0.0, -50.0)
+            half = yaw / 2
+            if span is None:
+                quat[rows] = np.column_stack([np.cos(half), np.zeros_like(half), np.zeros_like(half), np.sin(half)])
+            else:  # written in place through the view
+                q = quat[rows]
+                q[:, 0] = np.cos(half)
+                q[:, 1:3] = 0.0
+                q[:, 3] = np.sin(half)
 
     def request_respawn(self, k: int) -> None:
         """Put ego ``k`` back at this episode's spawn pose at the start of the next step
@@ -264,23 +272,27 @@ class DrivingTask(base.Task):
     def after_step(self, physics: DrivingPhysics) -> None:
         self.steps += 1
         speed = physics.speed_kmh()
-        if not np.all(np.isfinite(speed)) or np.any(speed > MAX_PLAUSIBLE_SPEED_KMH):
+        speed_l = speed.tolist()
+        if not all(v <= MAX_PLAUSIBLE_SPEED_KMH for v in speed_l):  # also false for NaN
             from dm_control.rl import control
 
             raise control.PhysicsError(f"ego speed {np.round(speed, 1).tolist()} km/h is beyond "
                                        f"{MAX_PLAUSIBLE_SPEED_KMH} km/h: the simulation blew up")
-        self.stalled_steps = np.where(speed < STALL_SPEED_KMH, self.stalled_steps + 1, 0).astype(np.int32)
+        slow = [v < STALL_SPEED_KMH for v in speed_l]
+        self.stalled_steps = np.array([n + 1 if s else 0 for n, s in zip(self.stalled_steps.tolist(), slow, strict=True)],
+                                      dtype=np.int32)
         lane = physics.lane_state()
-        failed = np.zeros(len(EGO_NAMES), dtype=bool)
+        # the terminations in plain Python over the egos (same tests as the numpy form)
         t = self.options.terminate_on
-        if "collision" in t:
-            failed |= physics.collisions.impulse > 0.0
-        if "lane" in t:
-            failed |= np.abs(lane.lateral_offset_m) > MAX_LANE_DISTANCE_M
-        if "stall" in t:
-            failed |= (speed < STALL_SPEED_KMH) & (self.steps > STALL_GRACE_STEPS)
-        if "overspeed" in t:
-            failed |= speed > MAX_SPEED_KMH
+        impulse = physics.collisions.impulse.tolist() if "collision" in t else None
+        lateral = lane.lateral_offset_m.tolist() if "lane" in t else None
+        grace_over = self.steps > STALL_GRACE_STEPS
+        failed = np.array([
+            (impulse is not None and impulse[k] > 0.0)
+            or (lateral is not None and abs(lateral[k]) > MAX_LANE_DISTANCE_M)
+            or ("stall" in t and slow[k] and grace_over)
+            or ("overspeed" in t and speed_l[k] > MAX_SPEED_KMH)
+            for k in range(len(EGO_NAMES))], dtype=bool)
         self.failed = failed
         self._lane = lane
         self._lane_fresh = True
@@ -298,8 +310,23 @@ class DrivingTask(base.Task):
         lane = self._lane
         if lane is None:
             return np.zeros(len(EGO_NAMES))
-        r = pretraining_reward(self._speed, lane.lateral_offset_m, lane.heading_error_rad)
-        return np.where(self.failed, TERMINAL_REWARD, r).astype(np.float64)
+        # pretraining_reward in plain Python over the egos (the same arithmetic, bit-identical)
+        out = []
+        for v, lat, head, failed in zip(self._speed.tolist(), lane.lateral_offset_m.tolist(),
+                                        lane.heading_error_rad.tolist(), self.failed.tolist(), strict=True):
+            if failed:
+                out.append(TERMINAL_REWARD)
+                continue
+            if v < MIN_SPEED_KMH:
+                speed = v / MIN_SPEED_KMH
+            elif v <= TARGET_SPEED_KMH:
+                speed = 1.0
+            else:
+                speed = min(max(1.0 - (v - TARGET_SPEED_KMH) / (MAX_SPEED_KMH - TARGET_SPEED_KMH), 0.0), 1.0)
+            centring = max(1.0 - abs(lat) / MAX_LANE_DISTANCE_M, 0.0)
+            alignment = max(1.0 - abs(math.degrees(head)) / MAX_HEADING_DEG, 0.0)
+            out.append(speed * centring * alignment)
+        return np.array(out, dtype=np.float64)
 
     def get_termination(self, physics: DrivingPhysics):
         if self.diverged:
@@ -322,26 +349,32 @@ class DrivingTask(base.Task):
         off_road = lane.distance_m > OFF_ROAD_DISTANCE_M
         obs = OrderedDict()
         images = self.camera.render(d.ptr) if self.camera is not None else None
+        # Python floats / numpy scalars built once per step (same values as indexing the arrays)
+        speed_l, yaw_l = speed.tolist(), yaw.tolist()
+        lat_l, head_l = lane.lateral_offset_m.tolist(), lane.heading_error_rad.tolist()
+        throttle_l = controls[:, 1].tolist()
+        impulse_l, party_l = physics.collisions.impulse.tolist(), physics.collisions.party.tolist()
+        off_l, stalled_l, resp_l = off_road.tolist(), self.stalled_steps.tolist(), self.respawned.tolist()
+        f64, i32, b_ = np.float64, np.int32, np.bool_
         for k, v in enumerate(EGO_NAMES):
             if images is not None:
                 obs[f"{v}/segmentation"] = images[k]
-            obs[f"{v}/nav"] = np.array([
-                controls[k, 1], speed[k], speed[k] / TARGET_SPEED_KMH,
-                abs(lane.lateral_offset_m[k]) / MAX_LANE_DISTANCE_M,
-                abs(np.rad2deg(lane.heading_error_rad[k])) / MAX_HEADING_DEG,
-            ])
-            obs[f"{v}/speed_kmh"] = np.float64(speed[k])
+            sp = speed_l[k]
+            obs[f"{v}/nav"] = np.array([throttle_l[k], sp, sp / TARGET_SPEED_KMH,
+                                        abs(lat_l[k]) / MAX_LANE_DISTANCE_M,
+                                        abs(math.degrees(head_l[k])) / MAX_HEADING_DEG])
+            obs[f"{v}/speed_kmh"] = f64(sp)
             obs[f"{v}/position"] = pos[k].copy()
-            obs[f"{v}/yaw"] = np.float64(yaw[k])
+            obs[f"{v}/yaw"] = f64(yaw_l[k])
             obs[f"{v}/velocity"] = vel[k].copy()
             obs[f"{v}/controls"] = controls[k].copy()
-            obs[f"{v}/lane_offset_m"] = np.float64(lane.lateral_offset_m[k])
-            obs[f"{v}/heading_error_rad"] = np.float64(lane.heading_error_rad[k])
-            obs[f"{v}/collision_impulse"] = np.float64(physics.collisions.impulse[k])
-            obs[f"{v}/collision_with"] = np.int32(physics.collisions.party[k])
-            obs[f"{v}/off_road"] = np.bool_(off_road[k])
-            obs[f"{v}/stalled_steps"] = np.int32(self.stalled_steps[k])
-            obs[f"{v}/respawned"] = np.bool_(self.respawned[k])
+            obs[f"{v}/lane_offset_m"] = f64(lat_l[k])
+            obs[f"{v}/heading_error_rad"] = f64(head_l[k])
+            obs[f"{v}/collision_impulse"] = f64(impulse_l[k])
+            obs[f"{v}/collision_with"] = i32(party_l[k])
+            obs[f"{v}/off_road"] = b_(off_l[k])
+            obs[f"{v}/stalled_steps"] = i32(stalled_l[k])
+            obs[f"{v}/respawned"] = b_(resp_l[k])
         # ---- obstacle features (crrl_mj.envs.obstacles; evidence of the causal risk model) ----
         sensor = getattr(self, "_obstacle_sensor", None)
         if sensor is None:
@@ -361,8 +394,20 @@ class DrivingTask(base.Task):
         return self._last_obs
 
 
+def _span(ids: np.ndarray) -> slice | None:
+    """``ids`` as a slice when they are consecutive (a view instead of a gather/scatter)."""
+    if len(ids) and np.array_equal(ids, np.arange(ids[0], ids[0] + len(ids))):
+        return slice(int(ids[0]), int(ids[0]) + len(ids))
+    return None
+
+
 def validate_action(action) -> np.ndarray:
     """Check an action against the (2, 2) spec: shape and finiteness raise, range clips."""
+    if type(action) is np.ndarray and action.dtype == np.float64 and action.shape == (2, 2):
+        # the common case without the generic checks (same result: a clipped copy)
+        if not np.isfinite(action).all():
+            raise ValueError(f"action must be finite, got {action.tolist()}")
+        return np.minimum(np.maximum(action, -1.0), 1.0)
     a = np.asarray(action)
     if a.shape != (2, 2):
         raise ValueError(f"action must have shape (2, 2) (rows V1, V2; columns steer, throttle), got shape {a.shape}")

@@ -16,6 +16,7 @@ scripted drivers and tests use it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -148,12 +149,28 @@ class CarFleet:
         self.brake = np.zeros(len(self)) if brake is None else np.minimum(np.maximum(brake, 0.0), 1.0)
 
     def actuate(self, data: mujoco.MjData) -> None:
-        """Write the applied command into ``data.ctrl`` (once per control step)."""
+        """Write the applied command into ``data.ctrl`` (once per control step).
+
+        Same values as ``ackermann`` + ``powertrain_torque`` (bit-identical: the transcendental
+        functions run on the same numpy arrays, the rest is the same IEEE arithmetic on Python
+        floats, cheaper than numpy at two cars)."""
         left, right = ackermann(self.applied[:, 0])
-        tau = powertrain_torque(self.applied[:, 1], self.forward_speed_kmh(data))
-        # one scatter into ctrl: (left, right, drive per wheel, brake per wheel), same values
-        data.ctrl[self._ctrl_idx] = np.concatenate(
-            [left, right, np.repeat(tau, self._n_drive), np.repeat(self.brake, self._n_brake)])
+        yaw = self.yaw(data).tolist()
+        vel = data.qvel[self._vel_idx].tolist()
+        taus = []
+        for (_, a), (vx, vy, _), h in zip(self.applied.tolist(), vel, yaw, strict=True):
+            v = (vx * math.cos(h) + vy * math.sin(h)) * 3.6
+            if a < 0.0:
+                target, upper, lower = a * car.REVERSE_TOP_SPEED_KMH, car.REGEN_FRACTION, -1.0
+            else:
+                target = a * car.MAX_THROTTLE * car.FORWARD_TOP_SPEED_KMH
+                upper, lower = (1.0 if a > 0.0 else car.REGEN_FRACTION), -car.REGEN_FRACTION
+            demand = (target - v) / car.SPEED_BAND_KMH
+            taus.append(car.MAX_WHEEL_TORQUE_NM * min(max(demand, lower), upper))
+        # one scatter into ctrl: (left, right, drive per wheel, brake per wheel)
+        nd, nb = self._n_drive, self._n_brake
+        data.ctrl[self._ctrl_idx] = (left.tolist() + right.tolist() + [t for t in taus for _ in range(nd)]
+                                     + [b for b in self.brake.tolist() for _ in range(nb)])
 
     # ---- read-outs -------------------------------------------------------------------
     def position(self, data: mujoco.MjData) -> np.ndarray:
@@ -163,16 +180,19 @@ class CarFleet:
         return data.qpos[self._quat_idx]
 
     def yaw(self, data: mujoco.MjData) -> np.ndarray:
-        q = self.quaternion(data)
-        w, x, y, z = q.T
-        return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        # the arguments in Python floats (same IEEE arithmetic as the numpy form), one arctan2
+        num, den = [], []
+        for w, x, y, z in data.qpos[self._quat_idx].tolist():
+            num.append(2.0 * (w * z + x * y))
+            den.append(1.0 - 2.0 * (y * y + z * z))
+        return np.arctan2(np.array(num), np.array(den))
 
     def velocity(self, data: mujoco.MjData) -> np.ndarray:
         """Linear velocity, world frame (MuJoCo free joints store it that way)."""
         return data.qvel[self._vel_idx]
 
     def speed_kmh(self, data: mujoco.MjData) -> np.ndarray:
-        return np.linalg.norm(self.velocity(data), axis=1) * 3.6
+        return np.array([math.sqrt(x * x + y * y + z * z) * 3.6 for x, y, z in data.qvel[self._vel_idx].tolist()])
 
     def forward_speed_kmh(self, data: mujoco.MjData) -> np.ndarray:
         """Signed speed along the heading (negative = reversing)."""

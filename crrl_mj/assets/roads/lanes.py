@@ -81,8 +81,15 @@ class LaneGraph:
         self.lane_of = np.concatenate([np.full(len(ln.points), ln.lane_id) for ln in lanes])
         self.s_of = np.concatenate([ln.s for ln in lanes])
         self._tree = cKDTree(self.xy)
+        self._rows_cache: dict[int, np.ndarray] = {}
         if [ln.lane_id for ln in lanes] != list(range(len(lanes))):
             raise ValueError("lane ids must be 0..n-1 in order")
+
+    def _rows(self, n: int) -> np.ndarray:
+        rows = self._rows_cache.get(n)
+        if rows is None:
+            rows = self._rows_cache[n] = np.arange(n)
+        return rows
 
     def by_name(self, name: str) -> Lane:
         for ln in self.lanes:
@@ -100,27 +107,24 @@ class LaneGraph:
         """
         xy = np.asarray(xy, dtype=float)
         single = xy.ndim == 1
-        pts = np.atleast_2d(xy)
+        pts = xy.reshape(1, -1) if single else xy
+        n = len(pts)
         k = min(self.CANDIDATES, len(self.xy))
         dist, idx = self._tree.query(pts, k=k)
-        dist = dist.reshape(len(pts), k)
-        idx = idx.reshape(len(pts), k)
+        if k == 1:
+            dist, idx = dist.reshape(n, 1), idx.reshape(n, 1)
         if yaw is None:
-            best = np.zeros(len(pts), dtype=int)
+            w = idx[:, 0]
         else:
-            yaw_arr = np.atleast_1d(np.asarray(yaw, dtype=float))
+            yaw_arr = np.asarray(yaw, dtype=float).reshape(n)
             err = wrap_angle(yaw_arr[:, None] - self.heading[idx])
             # 2 m of lateral distance is worth a fully reversed heading.
             score = dist + (1.0 - np.cos(err))
-            best = score.argmin(axis=1)
-        rows = np.arange(len(pts))
-        w = idx[rows, best]
+            w = idx[self._rows(n), score.argmin(axis=1)]
         h = self.heading[w]
         rel = pts - self.xy[w]
         lateral = np.cos(h) * rel[:, 1] - np.sin(h) * rel[:, 0]
-        heading_err = (
-            np.zeros(len(pts)) if yaw is None else wrap_angle(np.atleast_1d(yaw) - h)
-        )
+        heading_err = np.zeros(n) if yaw is None else wrap_angle(yaw_arr - h)
         out = LaneQuery(lateral, heading_err, dist[:, 0], self.lane_of[w], w)
         if single:
             return LaneQuery(*(np.asarray(v)[0] for v in (lateral, heading_err, dist[:, 0],
