@@ -266,3 +266,54 @@ def test_encoder_flags_from_the_environment(monkeypatch):
     monkeypatch.setenv("CRRL_ENCODER_CHANNELS_LAST", "yes")
     with pytest.raises(ValueError, match="CRRL_ENCODER_CHANNELS_LAST must be 0 or 1"):
         ObservationEncoder(enc)
+
+
+def test_per_step_python_equals_the_numpy_reference_forms():
+    """The scalar rewrites of the env step (reward, actuation, read-outs, terminations) give
+    bit-identical numbers to the public numpy functions they replace, over a drive with
+    random actions mixed in (reversing, coasting, full throttle)."""
+    from crrl_mj.assets.roads.lanes import wrap_angle
+    from crrl_mj.envs.task import MAX_LANE_DISTANCE_M, TERMINAL_REWARD, pretraining_reward
+    from crrl_mj.envs.vehicle import ackermann, powertrain_torque
+
+    env = envs.load("roundabout", seed=2, camera=False, max_steps=10_000, terminate_on=("lane",))
+    ts = env.reset()
+    phys, task = env.physics, env.task
+    fleet, d = phys.fleet, phys.data.ptr
+    drivers = pair_drivers(env)
+    rng = np.random.default_rng(1)
+    failed_seen = 0
+    for k in range(300):
+        phase = (k // 25) % 3  # lane following, random (reversing, coasting), hard turns off the lane
+        if phase == 0:
+            a = joint_action(drivers, ts.observation)
+        elif phase == 1:
+            a = rng.uniform(-1.0, 1.0, (2, 2))
+        else:
+            a = np.array([[1.0, 1.0], [-1.0, 0.8]])
+        ts = env.step(a)
+        lane = task._lane
+        ref = np.where(task.failed, TERMINAL_REWARD,
+                       pretraining_reward(task._speed, lane.lateral_offset_m, lane.heading_error_rad))
+        np.testing.assert_array_equal(ts.reward, ref)
+        np.testing.assert_array_equal(task.failed, np.abs(lane.lateral_offset_m) > MAX_LANE_DISTANCE_M)
+        failed_seen += int(task.failed.any())
+        q = fleet.quaternion(d)
+        w, x, y, z = q.T
+        np.testing.assert_array_equal(fleet.yaw(d), np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+        np.testing.assert_array_equal(fleet.speed_kmh(d), np.linalg.norm(fleet.velocity(d), axis=1) * 3.6)
+        fleet.actuate(d)
+        left, right = ackermann(fleet.applied[:, 0])
+        tau = powertrain_torque(fleet.applied[:, 1], fleet.forward_speed_kmh(d))
+        for i, c in enumerate(fleet.cars):
+            assert list(d.ctrl[list(c.steer_act)]) == [left[i], right[i]]
+            assert set(d.ctrl[list(c.drive_act)].tolist()) == {tau[i]}
+        # the lane query: same waypoint choice as the per-point form
+        single = phys.lanes.query(fleet.position(d)[0, :2], fleet.yaw(d)[0])
+        both = phys.lanes.query(fleet.position(d)[:, :2], fleet.yaw(d))
+        assert single.waypoint == both.waypoint[0]
+        assert abs(float(wrap_angle(single.heading_error_rad - both.heading_error_rad[0]))) == 0.0
+        if ts.last():
+            ts = env.reset()
+    assert failed_seen > 0, 'no lane failure: the terminal-reward branch was not compared'
+    env.close()
