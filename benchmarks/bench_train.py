@@ -116,7 +116,7 @@ def build(args, tmp: Path, *, pretrain: bool):
                         encoder=encoder, other_policy=other, max_steps=args.steps, rollout_steps=args.steps,
                         env_kwargs=_env_kwargs(args, pretrain),
                         telemetry_dir=None if pretrain else tempfile.mkdtemp(prefix="mcap_", dir=tmp),
-                        vectorization="async")
+                        vectorization="async", encode_in_workers=args.encode == "workers")
     cfg = default_train_cfg(stage="pretrain" if pretrain else "causal", num_steps_per_env=args.steps)
     torch.set_num_threads(2)
     return env, Trainer(env, cfg, None, tensorboard=False)
@@ -144,6 +144,7 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
     env, trainer = build(args, tmp, pretrain=pretrain)
     try:
         trainer.iterate()  # warm-up (first frames, allocator)
+        ppo = _Clock(trainer.alg, "update")  # CPU of the update (main process, all its threads)
         policy = [_Clock(trainer.alg, "act")]
         if env.other_policy is not None:
             policy.append(_Clock(env.other_policy, "act_obs"))
@@ -163,7 +164,8 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
         return {"steps_per_s": steps / wall, "cpu_ms_per_step": 1e3 * cpu / steps,
                 "main_cpu_ms_per_step": 1e3 * used[0] / steps,
                 "collect_share": collect / wall, "update_s_per_it": update / args.iterations,
-                "ppo_ms_per_step": 1e3 * update / steps, "policy_ms_per_step": 1e3 * sum(c.s for c in policy) / steps,
+                "ppo_ms_per_step": 1e3 * ppo.s / steps, "ppo_wall_ms_per_step": 1e3 * update / steps,
+                "policy_ms_per_step": 1e3 * sum(c.s for c in policy) / steps,
                 "peak_gib": mem, "samples_per_s": steps * len(env.learner_idx) / wall}
     finally:
         env.close()
@@ -230,7 +232,8 @@ class _NoopWorld:
 
 
 def ipc_ms(worlds: int, steps: int = 300) -> float:
-    """Main-process wall ms per env step of an AsyncVectorEnv round trip with no-op worlds."""
+    """CPU ms (main + worker processes, from /proc) per env step of an AsyncVectorEnv round trip
+    with no-op worlds that have the training spaces: the inter-process copies and wake-ups."""
     import numpy as np
     from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
@@ -241,10 +244,11 @@ def ipc_ms(worlds: int, steps: int = 300) -> float:
         a = np.zeros((worlds, 2, 2), np.float32)
         for _ in range(20):
             vec.step(a)
-        t = time.perf_counter()
+        pids = [os.getpid()] + [p.pid for p in vec.processes]
+        cpu0 = [cpu_s(p) for p in pids]
         for _ in range(steps):
             vec.step(a)
-        return 1e3 * (time.perf_counter() - t) / steps / worlds
+        return 1e3 * sum(cpu_s(p) - c for p, c in zip(pids, cpu0, strict=True)) / steps / worlds
     finally:
         vec.close()
 
@@ -338,6 +342,9 @@ def main() -> None:
     p.add_argument("--breakdown-steps", type=int, default=300)
     p.add_argument("--quick", action="store_true", help="skip the pretraining run and the arbiter overhead")
     p.add_argument("--encoder-error", action="store_true")
+    p.add_argument("--encode", choices=("workers", "main"), default="workers",
+                   help="where the frames are encoded: in each world process (default, batch 2) or all worlds' "
+                        "frames in one batch in the main process (the world-side breakdown then has no encode)")
     args = p.parse_args()
     paths = [s for s in args.paths.split(",") if s]
     bad = [s for s in paths if s not in PATHS]
@@ -380,7 +387,9 @@ def main() -> None:
               f"{med['update_s_per_it']:.2f} s/iteration of {args.steps * args.worlds} samples, peak memory "
               f"{med['peak_gib']:.2f} GiB (target <= 4)")
         print(f"[{name}] per env step, CPU ms: " + ", ".join(f"{k} {v:.2f}" for k, v in st.items())
-              + f"; sum {total:.2f} (IPC: wall of a no-op round trip)")
+              + f"; sum {total:.2f} vs {med['cpu_ms_per_step']:.2f} measured over all processes (world stages in one "
+              f"process, policy/PPO in the training run's main process, IPC: CPU of a no-op round trip; PPO wall "
+              f"{med['ppo_wall_ms_per_step']:.2f})")
         print(f"[{name}] preset=paper: 2000 episodes x 500 steps = 1 M env steps -> {hours:.2f} h at the measured "
               f"wall rate, {PAPER_STEPS / free / 3600:.2f} h at the CPU-time rate on 2 free cores (target <= 2 h)")
     load1 = os.getloadavg()

@@ -9,9 +9,12 @@ tessellates the primitive (``render_context.c``: unit box, sphere and cylinder w
 fixed body (``MERGED_BODY``, welded to the world), in geom group ``MERGED_GROUP`` (4), with
 no collisions: the physics, the obstacle rays (groups 0, 1, 3), ``mujoco.Renderer`` and every
 RGB view (groups 0-2) never see them. :class:`crrl_mj.envs.render.FastSegmentation` with
-``merge=True`` (default) draws the merged meshes instead of the individual primitives;
-``tests/envs/test_fast_paths.py`` compares its class images with the exact
-``mujoco.Renderer`` path pixel for pixel.
+``merge=True`` (default) draws the merged meshes instead of the individual primitives. The
+mesh vertices go through a different float transform than the unit primitives, so a pixel
+whose centre lies on an edge, or where two surfaces tie in depth, can flip: measured mean
+0.004-0.006 % of pixels, at most 3 of 12,800 per frame (``benchmarks/bench_physics.py
+--render``); ``tests/envs/test_fast_paths.py`` checks the class images against the exact
+``mujoco.Renderer`` path within 0.05 %.
 """
 
 from __future__ import annotations

@@ -31,6 +31,17 @@
 - Shadows, reflections, skybox, fog and haze are off (segmentation draws flat ID colours;
   they only cost time).
 
+- **Merged static meshes** (``merge=True``, default; ``CRRL_RENDER_MERGE=0`` / ``merge=False``
+  draws the primitives one by one): software GL pays a fixed ~20-55 us per drawn geom, and
+  130-190 of a scene's geoms are static primitives (kerbs, sidewalks, poles, trees, buildings,
+  props). ``crrl_mj.assets.merge`` adds one render-only mesh per class holding all of them,
+  tessellated as MuJoCo draws the primitives; this camera draws those meshes and hides the
+  primitives. Only pixels on an edge or a depth tie can change (the mesh's vertices go through
+  another float transform): mean 0.004-0.006 %, at most 3 of 12,800 pixels per frame (0.023 %),
+  for 1.27 / 1.39 / 1.61 ms per frame on tjunction / straight / roundabout against 1.77 / 2.12
+  / 2.39 with frustum culling alone (-28 to -36 %) and 2.86 / 3.05 / 3.54 for
+  ``mujoco.Renderer`` (-55 %) (``bench_physics.py --render``, CPU, load average 11-12).
+
 ``cull="none"`` keeps the low-level path without culling.
 """
 

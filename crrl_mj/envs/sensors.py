@@ -75,9 +75,10 @@ class SegmentationCamera:
             (drop sub-half-pixel geoms) changes at most 0.04 % (README "Performance").
         cull_distance_m: see ``cull``.
         merge: the fast path draws one merged mesh per class for the static primitives
-            (``crrl_mj.assets.merge``; default, pixel-identical class images, tested) instead
-            of one draw call per primitive; ``False`` (or ``CRRL_RENDER_MERGE=0``) draws them
-            one by one.
+            (``crrl_mj.assets.merge``; default) instead of one draw call per primitive: -28 to
+            -36 % CPU per frame; only edge / depth-tie pixels can change (mean 0.004-0.006 %,
+            at most 3 of 12,800 per frame, tested); ``False`` (or ``CRRL_RENDER_MERGE=0``) draws
+            them one by one (pixel-identical to ``render_path="renderer"``).
     """
 
     def __init__(self, model: mujoco.MjModel, camera_ids: tuple[int, ...], *, render_path: str | None = None,
