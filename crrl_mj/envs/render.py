@@ -39,7 +39,7 @@
   primitives. Only pixels on an edge or a depth tie can change (the mesh's vertices go through
   another float transform): mean 0.004-0.006 %, at most 3 of 12,800 pixels per frame (0.023 %),
   for 1.27 / 1.39 / 1.61 ms per frame on tjunction / straight / roundabout against 1.77 / 2.12
-  / 2.39 with frustum culling alone (-28 to -36 %) and 2.86 / 3.05 / 3.54 for
+  / 2.39 with frustum culling alone (-28 to -34 %) and 2.86 / 3.05 / 3.54 for
   ``mujoco.Renderer`` (-55 %) (``bench_physics.py --render``, CPU, load average 11-12).
 
 ``cull="none"`` keeps the low-level path without culling.

@@ -66,9 +66,10 @@ class SegmentationCamera:
         model: the compiled model.
         camera_ids: the ego cameras, in output order.
         render_path: ``"fast"`` (default): :class:`crrl_mj.envs.render.FastSegmentation`, the
-            low-level ``mjr_render`` path with per-camera culling, pixel-identical to the exact
-            path with the default ``cull="frustum"``; ``"renderer"``: the exact reference path,
-            one ``mujoco.Renderer`` with its segmentation mode (1.4-1.5x the CPU per frame).
+            low-level ``mjr_render`` path with per-camera culling (``cull="frustum"``:
+            pixel-identical to the exact path) and the merged static meshes (see ``merge``);
+            ``"renderer"``: the exact reference path, one ``mujoco.Renderer`` with its
+            segmentation mode (~2.2x the CPU per frame of the default fast path).
         cull: culling of the fast path, see ``crrl_mj.envs.render.CULL_MODES``.
             ``"frustum+distance"`` (also drop geoms beyond ``cull_distance_m``) is approximate:
             0.4-1.7 % of pixels change on average at 80 m, up to 3.4 %; ``"frustum+size"``
@@ -76,7 +77,7 @@ class SegmentationCamera:
         cull_distance_m: see ``cull``.
         merge: the fast path draws one merged mesh per class for the static primitives
             (``crrl_mj.assets.merge``; default) instead of one draw call per primitive: -28 to
-            -36 % CPU per frame; only edge / depth-tie pixels can change (mean 0.004-0.006 %,
+            -34 % CPU per frame; only edge / depth-tie pixels can change (mean 0.004-0.006 %,
             at most 3 of 12,800 per frame, tested); ``False`` (or ``CRRL_RENDER_MERGE=0``) draws
             them one by one (pixel-identical to ``render_path="renderer"``).
     """
