@@ -11,7 +11,9 @@ heuristic cycling without), the causal reward, MCAP telemetry, and PPO updates (
 For each inference path in ``--paths`` (run interleaved, A/B/A/B over ``--repeats``; medians):
 
 - ``exact``: ``mujoco.Renderer`` segmentation, float32 NCHW encoder, reference traffic update;
-- ``fast``: the defaults (culled low-level rendering, channels-last encoder, fast traffic);
+- ``fast``: the defaults (culled low-level rendering with the merged static meshes,
+  channels-last encoder, fast traffic);
+- ``nomerge``: ``fast`` with one draw per static primitive (``CRRL_RENDER_MERGE=0``);
 - ``bf16``: ``fast`` + the encoder in bfloat16 (approximate, opt-in);
 - ``int8``: ``fast`` + dynamic int8 Linear layers in the encoder (approximate, opt-in);
 
@@ -41,13 +43,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 PATHS = {
     "exact": {"CRRL_RENDER_PATH": "renderer", "CRRL_ENCODER_CHANNELS_LAST": "0", "CRRL_ENCODER_PRECISION": "fp32",
-              "CRRL_TRAFFIC_FAST": "0"},
+              "CRRL_TRAFFIC_FAST": "0", "CRRL_RENDER_MERGE": "0"},
     "fast": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
-             "CRRL_TRAFFIC_FAST": "1"},
+             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
+    "nomerge": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
+                "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "0"},
     "bf16": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "bf16",
-             "CRRL_TRAFFIC_FAST": "1"},
+             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
     "int8": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "int8",
-             "CRRL_TRAFFIC_FAST": "1"},
+             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
 }
 PAPER_STEPS = 2000 * 500
 _TICK = os.sysconf("SC_CLK_TCK")
@@ -112,7 +116,7 @@ def build(args, tmp: Path, *, pretrain: bool):
                         encoder=encoder, other_policy=other, max_steps=args.steps, rollout_steps=args.steps,
                         env_kwargs=_env_kwargs(args, pretrain),
                         telemetry_dir=None if pretrain else tempfile.mkdtemp(prefix="mcap_", dir=tmp),
-                        vectorization="async")
+                        vectorization="async", encode_in_workers=args.encode == "workers")
     cfg = default_train_cfg(stage="pretrain" if pretrain else "causal", num_steps_per_env=args.steps)
     torch.set_num_threads(2)
     return env, Trainer(env, cfg, None, tensorboard=False)
@@ -140,6 +144,7 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
     env, trainer = build(args, tmp, pretrain=pretrain)
     try:
         trainer.iterate()  # warm-up (first frames, allocator)
+        ppo = _Clock(trainer.alg, "update")  # CPU of the update (main process, all its threads)
         policy = [_Clock(trainer.alg, "act")]
         if env.other_policy is not None:
             policy.append(_Clock(env.other_policy, "act_obs"))
@@ -159,7 +164,8 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
         return {"steps_per_s": steps / wall, "cpu_ms_per_step": 1e3 * cpu / steps,
                 "main_cpu_ms_per_step": 1e3 * used[0] / steps,
                 "collect_share": collect / wall, "update_s_per_it": update / args.iterations,
-                "ppo_ms_per_step": 1e3 * update / steps, "policy_ms_per_step": 1e3 * sum(c.s for c in policy) / steps,
+                "ppo_ms_per_step": 1e3 * ppo.s / steps, "ppo_wall_ms_per_step": 1e3 * update / steps,
+                "policy_ms_per_step": 1e3 * sum(c.s for c in policy) / steps,
                 "peak_gib": mem, "samples_per_s": steps * len(env.learner_idx) / wall}
     finally:
         env.close()
@@ -226,7 +232,8 @@ class _NoopWorld:
 
 
 def ipc_ms(worlds: int, steps: int = 300) -> float:
-    """Main-process wall ms per env step of an AsyncVectorEnv round trip with no-op worlds."""
+    """CPU ms (main + worker processes, from /proc) per env step of an AsyncVectorEnv round trip
+    with no-op worlds that have the training spaces: the inter-process copies and wake-ups."""
     import numpy as np
     from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
@@ -237,10 +244,11 @@ def ipc_ms(worlds: int, steps: int = 300) -> float:
         a = np.zeros((worlds, 2, 2), np.float32)
         for _ in range(20):
             vec.step(a)
-        t = time.perf_counter()
+        pids = [os.getpid()] + [p.pid for p in vec.processes]
+        cpu0 = [cpu_s(p) for p in pids]
         for _ in range(steps):
             vec.step(a)
-        return 1e3 * (time.perf_counter() - t) / steps / worlds
+        return 1e3 * sum(cpu_s(p) - c for p, c in zip(pids, cpu0, strict=True)) / steps / worlds
     finally:
         vec.close()
 
@@ -334,11 +342,17 @@ def main() -> None:
     p.add_argument("--breakdown-steps", type=int, default=300)
     p.add_argument("--quick", action="store_true", help="skip the pretraining run and the arbiter overhead")
     p.add_argument("--encoder-error", action="store_true")
+    p.add_argument("--encode", choices=("workers", "main"), default="workers",
+                   help="where the frames are encoded: in each world process (default, batch 2) or all worlds' "
+                        "frames in one batch in the main process (the world-side breakdown then has no encode)")
     args = p.parse_args()
     paths = [s for s in args.paths.split(",") if s]
     bad = [s for s in paths if s not in PATHS]
     if bad or not paths:
         p.error(f"unknown --paths {bad or args.paths!r}; allowed: {', '.join(PATHS)}")
+    load0 = os.getloadavg()
+    print(f"machine: {os.cpu_count()} CPUs, load average at start {load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f} "
+          "(1/5/15 min); wall rates depend on it, the CPU-time projections much less", flush=True)
     if args.encoder_error:
         use_path("fast")
         encoder_error()
@@ -373,9 +387,13 @@ def main() -> None:
               f"{med['update_s_per_it']:.2f} s/iteration of {args.steps * args.worlds} samples, peak memory "
               f"{med['peak_gib']:.2f} GiB (target <= 4)")
         print(f"[{name}] per env step, CPU ms: " + ", ".join(f"{k} {v:.2f}" for k, v in st.items())
-              + f"; sum {total:.2f} (IPC: wall of a no-op round trip)")
+              + f"; sum {total:.2f} vs {med['cpu_ms_per_step']:.2f} measured over all processes (world stages in one "
+              f"process, policy/PPO in the training run's main process, IPC: CPU of a no-op round trip; PPO wall "
+              f"{med['ppo_wall_ms_per_step']:.2f})")
         print(f"[{name}] preset=paper: 2000 episodes x 500 steps = 1 M env steps -> {hours:.2f} h at the measured "
               f"wall rate, {PAPER_STEPS / free / 3600:.2f} h at the CPU-time rate on 2 free cores (target <= 2 h)")
+    load1 = os.getloadavg()
+    print(f"load average at the end {load1[0]:.1f} / {load1[1]:.1f} / {load1[2]:.1f}")
     if pre is not None:
         print(f"pretraining ({args.worlds} worlds, both egos learn, path {paths[0]}): {pre['steps_per_s']:.1f} env "
               f"steps/s = {pre['samples_per_s']:.1f} samples/s, peak memory {pre['peak_gib']:.2f} GiB")
