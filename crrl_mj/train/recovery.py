@@ -37,10 +37,12 @@ __all__ = [
     "RiskResultLike",
     "Selection",
     "StretchTracker",
+    "OFF_ROAD_CANDIDATES",
     "TRIGGER_MODES",
     "Trigger",
     "VehicleState",
     "candidate_pool",
+    "lane_seek_steer",
     "make_selector",
 ]
 
@@ -122,6 +124,20 @@ class RecoveryConfig:
       hold 50: 10 / 10 (2.27 m, 75 steps). 40 is the shortest hold that backs off >= 1 m
       every time. Risk-ranked selection holds its choice the same way (the risk model is
       queried once per hold).
+    - **Off-road recovery seeks the lane** (``off_road_candidates="lane_seek"``). The fixed
+      moving pool (straight ahead or +-0.15 steer) rarely brings a car back within 2 m of its
+      lane: on the merged default run 37 of 40 off-road recoveries ran 61-90 steps and timed
+      out. For the off-road trigger the forward candidates are therefore closed-loop lane
+      seekers, one per ``lane_seek_pool`` entry ``(approach_deg, throttle)``: each step the
+      steer turns the car towards the nearest lane centre, read from the observation's
+      ``lane_offset_m`` / ``heading_error_rad`` (target heading: ``approach_deg`` towards the
+      lane, tapering to parallel over the last ``lane_seek_ramp_m``), and is recomputed on
+      every held step, so the 40-step hold keeps the candidate, not a stale steer. Below
+      5 km/h the speed pool's reverse candidates stay in the off-road pool (a car stopped
+      nose-first off the road can still back off). The risk model ranks the lane seekers by
+      the ``(steer, throttle)`` they command in the current state. Without lane values in the
+      state (``VehicleState`` built without them) the speed pool is used.
+      ``off_road_candidates="pool"`` (paper-literal) keeps the speed pools for every trigger.
     - **Timeout** ``timeout_steps`` = 90 recovery actions (4.5 s, paper: 30): a back-off
       needs ~40 steps reversing plus ~20 forward to pass the 5 km/h success speed (reverse
       alone never does, it tops out at 4.5 km/h), 64 steps on the wall scene; 30 cannot fit it.
@@ -173,6 +189,26 @@ class RecoveryConfig:
     )
     """v >= 5 km/h: three forward candidates with gentle steering corrections. The paper gives
     no values; these are our choice (gentle = |steer| <= 0.15)."""
+    off_road_candidates: str = "lane_seek"
+    """Forward candidates of an off-road recovery: ``"lane_seek"`` (closed-loop steer towards
+    the lane, :func:`lane_seek_steer`; class docstring) or ``"pool"`` (the speed pools, as
+    for every other trigger; paper-literal)."""
+    lane_seek_pool: tuple[Action, ...] = (
+        (45.0, 0.45),
+        (30.0, 0.45),
+        (60.0, 0.4),
+    )
+    """Lane seekers as ``(approach_deg, throttle)``: the heading, relative to the lane, at which
+    the car is steered back towards it, and its throttle (our choice, measured on the off-road
+    scene, README "Recovery rules")."""
+    lane_seek_ramp_m: float = 2.0
+    """Within this distance of the lane centre the target approach angle tapers linearly to 0
+    (parallel to the lane), so the car does not overshoot to the other side."""
+    lane_seek_gain: float = 2.0
+    """Wheel angle per radian of heading error. 2.0 turns harder than the heading error itself
+    to make up for the 0.9/0.1 command smoothing (gain 1.0 took ~15 steps to turn the car)."""
+    full_steer_rad: float = 0.6
+    """Wheel angle of steer 1.0 (``crrl_mj.assets.vehicle.MAX_STEER_RAD``)."""
 
     # Selection
     candidates_per_query: int = 3
@@ -241,6 +277,20 @@ class RecoveryConfig:
         for name in ("max_successful_recoveries", "max_recoveries"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.off_road_candidates not in OFF_ROAD_CANDIDATES:
+            raise ValueError(f"off_road_candidates must be one of {', '.join(OFF_ROAD_CANDIDATES)}, "
+                             f"got {self.off_road_candidates!r}")
+        seekers = np.asarray(self.lane_seek_pool, dtype=np.float64)
+        if (seekers.ndim != 2 or seekers.shape[1] != 2 or len(seekers) == 0
+                or not np.all(np.isfinite(seekers))
+                or np.any((seekers[:, 0] <= 0.0) | (seekers[:, 0] >= 90.0))
+                or np.any((seekers[:, 1] <= 0.0) | (seekers[:, 1] > 1.0))):
+            raise ValueError("lane_seek_pool must be a non-empty sequence of (approach_deg in (0, 90), "
+                             f"throttle in (0, 1]), got {self.lane_seek_pool!r}")
+        for name in ("lane_seek_ramp_m", "lane_seek_gain", "full_steer_rad"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         for name in ("very_slow_pool", "slow_pool", "moving_pool"):
             pool = np.asarray(getattr(self, name), dtype=np.float64)
             if pool.ndim != 2 or pool.shape[1] != 2 or len(pool) == 0:
@@ -252,7 +302,8 @@ class RecoveryConfig:
     @classmethod
     def paper_literal(cls, **overrides: Any) -> RecoveryConfig:
         """The paper's rules word for word: per-step triggers and cycling, success on speed
-        alone, 30-step timeout, caps that also stop stall detection, no respawn."""
+        alone, 30-step timeout, caps that also stop stall detection, no respawn, the speed
+        pools for the off-road trigger too."""
         values: dict[str, Any] = {
             "trigger_mode": "per_step",
             "success_requires_clear": False,
@@ -262,12 +313,14 @@ class RecoveryConfig:
             "recovery_hold": 1,
             "respawn_after_failed_recovery": False,
             "respawn_contact_steps": 0,
+            "off_road_candidates": "pool",
         }
         values.update(overrides)
         return cls(**values)
 
 
 TRIGGER_MODES = ("event", "per_step")
+OFF_ROAD_CANDIDATES = ("lane_seek", "pool")
 
 
 class StretchTracker:
@@ -357,6 +410,29 @@ class _PoolTable:
         return self.moving
 
 
+def lane_seek_steer(lane_offset_m: float, heading_error_rad: float, approach_deg: float,
+                    config: RecoveryConfig | None = None) -> float:
+    """Steer command in [-1, 1] (positive = right, CARLA's convention) that turns a car
+    driving forward back towards the nearest lane centre.
+
+    ``lane_offset_m`` is the signed offset from the lane centre (left positive) and
+    ``heading_error_rad`` the yaw minus the lane heading (CONTRACTS.md). A car facing against
+    the lane (|heading error| > 90 deg) is steered onto the lane axis in its own direction,
+    never into a U-turn. Target heading relative to the lane: ``approach_deg`` towards the
+    centre, tapering linearly to 0 within ``lane_seek_ramp_m``; the wheel angle is
+    ``lane_seek_gain`` times the heading error to that target.
+    """
+    config = config or RecoveryConfig()
+    offset, error = float(lane_offset_m), float(heading_error_rad)
+    if abs(error) > math.pi / 2:  # drive along the lane axis the way the car is facing
+        error = math.remainder(error - math.pi, 2 * math.pi)
+        offset = -offset
+    ramp = max(-1.0, min(1.0, offset / config.lane_seek_ramp_m))
+    target = -math.radians(approach_deg) * ramp  # left of the lane: head right (negative)
+    wheel = config.lane_seek_gain * (error - target)  # pointing left of the target: steer right
+    return max(-1.0, min(1.0, wheel / config.full_steer_rad))
+
+
 # --------------------------------------------------------------------------------------------
 # Vehicle state
 # --------------------------------------------------------------------------------------------
@@ -367,22 +443,34 @@ class VehicleState:
     ``collision`` is this step's collision *event* (impulse > 0 during the step), ``off_road``
     the current off-road flag. ``risk_state`` is handed unchanged to the risk model
     (``RiskModel.STATE_KEYS``: raw runtime values such as speed, distance, TTC).
+    ``lane_offset_m`` / ``heading_error_rad`` (observation keys of the same names; NaN when
+    unknown) steer the off-road lane seekers (``RecoveryConfig.off_road_candidates``).
     """
 
     speed_kmh: float
     collision: bool = False
     off_road: bool = False
     risk_state: Mapping[str, object] = field(default_factory=lambda: _EMPTY_MAPPING)
+    lane_offset_m: float = math.nan
+    heading_error_rad: float = math.nan
+
+    @property
+    def knows_lane(self) -> bool:
+        """Whether the lane offset and heading error are known (finite)."""
+        return math.isfinite(self.lane_offset_m) and math.isfinite(self.heading_error_rad)
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> VehicleState:
         """Build from a plain mapping with ``speed_kmh`` and optional ``collision``,
-        ``off_road`` and ``risk_state`` (defaults: no event, empty risk state)."""
+        ``off_road``, ``risk_state``, ``lane_offset_m`` and ``heading_error_rad`` (defaults:
+        no event, empty risk state, lane unknown)."""
         return cls(
             speed_kmh=float(values["speed_kmh"]),
             collision=bool(values.get("collision", False)),
             off_road=bool(values.get("off_road", False)),
             risk_state=values.get("risk_state", _EMPTY_MAPPING),
+            lane_offset_m=float(values.get("lane_offset_m", math.nan)),
+            heading_error_rad=float(values.get("heading_error_rad", math.nan)),
         )
 
     @classmethod
@@ -400,6 +488,8 @@ class VehicleState:
             collision=impulse > 0.0 or other != 0,
             off_road=bool(observation.get(f"{vehicle}/off_road", False)),
             risk_state=risk_state if risk_state is not None else _EMPTY_MAPPING,
+            lane_offset_m=float(observation.get(f"{vehicle}/lane_offset_m", math.nan)),
+            heading_error_rad=float(observation.get(f"{vehicle}/heading_error_rad", math.nan)),
         )
 
 
@@ -698,6 +788,7 @@ class RecoveryArbiter:
         self.off_road.reset()
         self._triggered = {Trigger.COLLISION: 0, Trigger.OFF_ROAD: 0}
         self._held: np.ndarray | None = None
+        self._held_seek: Action | None = None
         self._hold_left = 0
         return interrupted
 
@@ -711,7 +802,7 @@ class RecoveryArbiter:
             event["reason"] = reason
         self.recovering = False
         self.recovery_trigger = None
-        self._held, self._hold_left = None, 0
+        self._held, self._held_seek, self._hold_left = None, None, 0
         return event
 
     def on_respawn(self) -> dict[str, Any] | None:
@@ -818,7 +909,7 @@ class RecoveryArbiter:
         if not self.recovering and not respawn:
             trigger = self.detect_trigger(state)
             if trigger is not None:
-                events.append(self._start(trigger, self._pools.pool(speed)))
+                events.append(self._start(trigger, state))
 
         if not self.recovering:
             self.step_index += 1
@@ -826,16 +917,20 @@ class RecoveryArbiter:
             return ArbiterOutput(action=action, recovering=False, events=tuple(events),
                                  respawn=respawn)
 
-        pool = self._pools.pool(speed)
+        pool, seekers = self._pool(state)
         held = self._held is not None and self._hold_left > 0
         if held:
             chosen = self._held
+            if self._held_seek is not None and state.knows_lane:  # closed loop: fresh steer
+                chosen = self._seek_action(self._held_seek, state)
+                self._held = chosen
             selection = Selection(index=-1)
             self._hold_left -= 1
         else:
             selection = self.selector.select(pool, state, self.risk_model)
             chosen = pool[selection.index]
             self._held, self._hold_left = chosen, config.recovery_hold - 1
+            self._held_seek = seekers[selection.index] if seekers is not None else None
         executed = self._execute(chosen, ppo_action)
         self.recovery_steps += 1
         self.stats.recovery_actions += 1
@@ -868,6 +963,32 @@ class RecoveryArbiter:
             trigger=self.recovery_trigger,
         )
 
+    def _pool(self, state: VehicleState) -> tuple[np.ndarray, tuple[Action | None, ...] | None]:
+        """This step's candidate pool and, per row, the lane seeker ``(approach_deg, throttle)``
+        that produced it (None: a fixed candidate; ``seekers`` None: no lane seekers at all).
+
+        Off-road recoveries with ``off_road_candidates="lane_seek"`` and a known lane get the
+        lane seekers, followed below the moving speed by the speed pool's reverse candidates;
+        everything else gets the speed pool (RecoveryConfig docstring)."""
+        speed_pool = self._pools.pool(state.speed_kmh)
+        config = self.config
+        if (self.recovery_trigger != Trigger.OFF_ROAD or config.off_road_candidates != "lane_seek"
+                or not state.knows_lane):
+            return speed_pool, None
+        seekers: list[Action | None] = [(float(a), float(t)) for a, t in config.lane_seek_pool]
+        rows = [self._seek_action(spec, state) for spec in seekers]
+        if state.speed_kmh < config.pool_moving_kmh:
+            for row in speed_pool:
+                if row[1] < 0.0:
+                    rows.append(np.asarray(row, dtype=np.float64))
+                    seekers.append(None)
+        return np.stack(rows), tuple(seekers)
+
+    def _seek_action(self, seeker: Action, state: VehicleState) -> np.ndarray:
+        approach, throttle = seeker
+        steer = lane_seek_steer(state.lane_offset_m, state.heading_error_rad, approach, self.config)
+        return np.array([steer, throttle], dtype=np.float64)
+
     def _execute(self, chosen: np.ndarray, ppo_action: np.ndarray | Sequence[float]) -> np.ndarray:
         """Forward: blend with PPO (clipped to the action box first); reverse: apply directly."""
         if chosen[1] < 0.0:
@@ -878,19 +999,19 @@ class RecoveryArbiter:
         # Gaussian PPO samples can leave [-1, 1]; clip so the blend stays a valid command.
         return np.clip(blend * chosen + (1.0 - blend) * ppo, -1.0, 1.0)
 
-    def _start(self, trigger: str, pool: np.ndarray) -> dict[str, Any]:
+    def _start(self, trigger: str, state: VehicleState) -> dict[str, Any]:
         self.recovering = True
         self.recovery_trigger = trigger
         self.recovery_steps = 0
         self.stall_counter = 0
-        self._held, self._hold_left = None, 0
+        self._held, self._held_seek, self._hold_left = None, None, 0
         if trigger == Trigger.COLLISION:
             self._triggered[trigger] = self.contact.index
         elif trigger == Trigger.OFF_ROAD:
             self._triggered[trigger] = self.off_road.index
         self.stats.recoveries += 1
         self.stats.triggers[trigger] += 1
-        return self._event("start", pool=pool)
+        return self._event("start", pool=self._pool(state)[0])
 
     def _finish(self, outcome: str, *, respawn: bool = False) -> dict[str, Any]:
         if outcome == "success":
@@ -905,7 +1026,7 @@ class RecoveryArbiter:
         self.stats.respawns_requested += int(respawn)
         self.recovering = False
         self.recovery_trigger = None
-        self._held, self._hold_left = None, 0
+        self._held, self._held_seek, self._hold_left = None, None, 0
         return event
 
     def _event(

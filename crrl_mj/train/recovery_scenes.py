@@ -5,6 +5,11 @@ arbiter takes over, wired exactly as :class:`~crrl_mj.train.gym_env.DrivingGymEn
 (state before the action, executed command to the simulator). It is the scene behind the
 default ``recovery_hold`` (README "Recovery rules"; ``tests/train/test_recovery_arbiter.py``;
 ``python benchmarks/bench_recovery_dynamics.py --wall``).
+
+The off-road scene: V2 driving 3-4 m beside its lane (on the sidewalk, past the kerb) with PPO
+drifting, the off-road trigger fires and the recovery must bring it back within 2 m of the
+lane. It is the scene behind the default ``off_road_candidates="lane_seek"``
+(``tests/train/test_recovery_offroad.py``; ``bench_recovery_dynamics.py --offroad``).
 """
 
 from __future__ import annotations
@@ -89,3 +94,52 @@ def wall_trial(env, seed: int, selector: str, config: RecoveryConfig,
         obs = env._obs
         backed = max(backed, float(np.dot(start - obs["v2/position"][:2], heading)))
     return backed, outcome, duration
+
+
+SIDEWALK_TOP_M = 0.14
+"""Height of the ``straight`` world's sidewalk (and kerb) top above the road."""
+
+
+def offroad_trial(env, seed: int, selector: str, config: RecoveryConfig
+                  ) -> tuple[float, float, str | None, int]:
+    """One seeded trial: V2 placed 3-4 m to the right of its (westbound) lane, on the sidewalk,
+    yaw along the lane +-15 deg, moving at 10-20 km/h, with PPO holding throttle 0.5 and a
+    noisy steer; a recovery arbiter runs from the first step.
+
+    Returns the start and the final lane offset magnitude (m), the first recovery's outcome
+    (None if none ended) and its duration in steps.
+    """
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    task, physics = env._base.task, env._base.physics
+    lane_y = 1.75  # V2's westbound lane of the straight road (heading pi)
+    yaw = np.pi + np.deg2rad(rng.uniform(-15.0, 15.0))
+    x, y = rng.uniform(-5.0, 5.0), lane_y + rng.uniform(3.0, 4.0)
+    task._spawn[1] = (x, y, yaw)
+    task._place_ego(physics, 1)
+    cars = physics.fleet.cars[1]
+    data = physics.data
+    data.qpos[cars.qpos_adr + 2] += SIDEWALK_TOP_M
+    speed = rng.uniform(10.0, 20.0) / 3.6
+    data.qvel[cars.qvel_adr:cars.qvel_adr + 2] = speed * np.array([np.cos(yaw), np.sin(yaw)])
+    physics.fleet.applied[1] = (0.0, 0.5)
+    physics.forward()
+    ppo = np.array([0.0, 0.5])
+    env.step(np.array([[0.0, 0.0], ppo]))
+    obs = env._obs
+    if not bool(obs["v2/off_road"]):
+        raise RuntimeError("off-road scene: V2 is not off the road")
+    start = abs(float(obs["v2/lane_offset_m"]))
+    arbiter = RecoveryArbiter(config, make_selector(selector, config), PreferReverseWhenBlocked())
+    outcome, duration = None, 0
+    for _ in range(config.timeout_steps + 10):
+        blocked = arbiter.contact.active or bool(obs["v2/collision_impulse"] > 0)
+        state = VehicleState.from_observation(obs, "v2", {"blocked": blocked})
+        out = arbiter.step(state, ppo + np.array([rng.normal(0.0, 0.2), 0.0]))
+        ends = [e for e in out.events if e["event"] == "end"]
+        if ends:
+            outcome, duration = ends[0]["outcome"], int(ends[0]["duration_steps"])
+            break
+        env.step(np.array([[0.0, 0.0], out.action]))
+        obs = env._obs
+    return start, abs(float(obs["v2/lane_offset_m"])), outcome, duration
