@@ -94,6 +94,8 @@ class DrivingTask(base.Task):
         self._ped_mocap: np.ndarray | None = None
         self.stalled_steps = np.zeros(n, dtype=np.int32)
         self.steps = 0
+        # steps since each ego's last (re)spawn: the stall grace restarts with every respawn
+        self.steps_since_spawn = np.zeros(n, dtype=np.int64)
         self.failed = np.zeros(n, dtype=bool)
         self.respawned = np.zeros(n, dtype=bool)
         self.respawn_requests = np.zeros(n, dtype=bool)
@@ -159,6 +161,7 @@ class DrivingTask(base.Task):
         physics.collisions.clear()
         self.stalled_steps[:] = 0
         self.steps = 0
+        self.steps_since_spawn[:] = 0
         self.failed[:] = False
         self.respawned[:] = True
         self.respawn_requests[:] = False
@@ -249,6 +252,7 @@ class DrivingTask(base.Task):
                 self._place_ego(physics, int(k))  # also zeroes the car's smoothed command
                 self._spawn[int(k)] = spawn
                 self.stalled_steps[k] = 0
+                self.steps_since_spawn[k] = 0
                 self.respawned[k] = True
                 self.respawns[k] += 1
                 self.respawn_requests[k] = False
@@ -263,6 +267,7 @@ class DrivingTask(base.Task):
 
     def after_step(self, physics: DrivingPhysics) -> None:
         self.steps += 1
+        self.steps_since_spawn += 1
         speed = physics.speed_kmh()
         if not np.all(np.isfinite(speed)) or np.any(speed > MAX_PLAUSIBLE_SPEED_KMH):
             from dm_control.rl import control
@@ -278,7 +283,9 @@ class DrivingTask(base.Task):
         if "lane" in t:
             failed |= np.abs(lane.lateral_offset_m) > MAX_LANE_DISTANCE_M
         if "stall" in t:
-            failed |= (speed < STALL_SPEED_KMH) & (self.steps > STALL_GRACE_STEPS)
+            # the grace counts from the ego's last (re)spawn: a respawned car starts at rest and
+            # would otherwise stall on its first step and respawn again forever (respawn=True)
+            failed |= (speed < STALL_SPEED_KMH) & (self.steps_since_spawn > STALL_GRACE_STEPS)
         if "overspeed" in t:
             failed |= speed > MAX_SPEED_KMH
         self.failed = failed
@@ -286,13 +293,27 @@ class DrivingTask(base.Task):
         self._lane_fresh = True
         self._speed = speed
         if self.options.respawn and failed.any():
+            placed = False
             for k in np.flatnonzero(failed):  # the episode goes on for the other ego
+                # where it can drive: the spawn pose if clear, else a clear lane waypoint;
+                # when all are blocked the respawn waits in the request queue (before_step)
+                pose = self._clear_respawn_pose(physics, int(k))
+                if pose is None:
+                    self.respawn_requests[k] = True
+                    continue
+                spawn = self._spawn[int(k)]
+                self._spawn[int(k)] = pose
                 self._place_ego(physics, int(k))
+                self._spawn[int(k)] = spawn
                 self.stalled_steps[k] = 0
+                self.steps_since_spawn[k] = 0
+                self.respawn_requests[k] = False
                 self.respawned[k] = True
                 self.respawns[k] += 1
-            physics.forward()
-            self._lane_fresh = False
+                placed = True
+            if placed:
+                physics.forward()
+                self._lane_fresh = False
 
     def get_reward(self, physics: DrivingPhysics) -> np.ndarray:
         lane = self._lane
