@@ -1,7 +1,8 @@
 """Recovery dynamics of a training run, from its MCAP logs and outputs (issue 11's figures).
 
 Run: ``python benchmarks/bench_recovery_dynamics.py RUN_DIR [--vehicle v2] [--plot PATH]``
-(or ``--wall``: the wall-scene table behind the default hold, see below) where ``RUN_DIR`` is a ``python -m crrl_mj.train`` run folder (``<out>/<task>``). Prints,
+(or ``--wall`` / ``--offroad``: the crafted-scene tables behind the default hold and the
+lane-seeking off-road candidates, see below) where ``RUN_DIR`` is a ``python -m crrl_mj.train`` run folder (``<out>/<task>``). Prints,
 each with its target:
 
 - share of recoveries lasting one step (<= 25 %) and the median recovery duration (5-30 steps),
@@ -18,6 +19,12 @@ reverse usage, respawns) and writes the four-panel plot (default:
 ``--wall``: for holds 1 (paper), 12, 30, 40 (default), 50 and both selectors, 10 seeded trials
 of :func:`crrl_mj.train.recovery_scenes.wall_trial` (V2 pinned nose-first against a building):
 how many backed off >= 1 m and succeeded, the distance backed off and the duration.
+
+``--offroad``: for the lane-seeking off-road candidates (default) and the paper's speed pools
+(``off_road_candidates="pool"``) and both selectors, 10 seeded trials of
+:func:`crrl_mj.train.recovery_scenes.offroad_trial` (V2 3-4 m beside its lane, on the
+sidewalk, 10-20 km/h): how many were back within 2 m with a success inside the timeout, the
+final lane offset and the duration.
 """
 
 from __future__ import annotations
@@ -75,18 +82,45 @@ def wall_table(trials: int = 10) -> None:
         env.close()
 
 
+def offroad_table(trials: int = 10) -> None:
+    """Print the off-road-scene figures per candidate rule and selector."""
+    from crrl_mj.train.recovery import RecoveryConfig
+    from crrl_mj.train.recovery_scenes import offroad_trial, wall_scene_env
+
+    env = wall_scene_env()
+    print(f"{'off-road candidates':22s} {'selector':20s} {'back <2 m + success':>19s} "
+          f"{'start / final offset m (median)':>32s} {'duration (median, max)':>23s}")
+    try:
+        for mode in ("lane_seek", "pool"):
+            config = RecoveryConfig(off_road_candidates=mode)
+            label = mode + (" (default)" if mode == "lane_seek" else " (paper)")
+            for selector in ("heuristic_cycling", "causal_risk_ranked"):
+                res = [offroad_trial(env, seed, selector, config) for seed in range(trials)]
+                good = sum(o == "success" and f < 2.0 and d < config.timeout_steps for _, f, o, d in res)
+                durations = [d for *_, d in res]
+                print(f"{label:22s} {selector:20s} {good:>13d}/{trials:<5d} "
+                      f"{np.median([a for a, *_ in res]):>17.2f} / {np.median([f for _, f, *_ in res]):<12.2f} "
+                      f"{np.median(durations):>14.1f}, {max(durations):<6d}")
+    finally:
+        env.close()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, nargs="?", help="run folder <out>/<task>")
     parser.add_argument("--wall", action="store_true", help="print the wall-scene table instead")
+    parser.add_argument("--offroad", action="store_true", help="print the off-road-scene table instead")
     parser.add_argument("--vehicle", default="v2", help="the learner whose recoveries count (default v2)")
     parser.add_argument("--plot", type=Path, default=None)
     args = parser.parse_args()
-    if args.wall:
-        wall_table()
+    if args.wall or args.offroad:
+        if args.wall:
+            wall_table()
+        if args.offroad:
+            offroad_table()
         return
     if args.run is None:
-        parser.error("give a run folder (or --wall)")
+        parser.error("give a run folder (or --wall / --offroad)")
     run = args.run
     files = sorted((run / "train_logs").glob("session_*/*.mcap"))
     if not files:
