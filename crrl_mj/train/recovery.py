@@ -138,6 +138,9 @@ class RecoveryConfig:
       the ``(steer, throttle)`` they command in the current state. Without lane values in the
       state (``VehicleState`` built without them) the speed pool is used.
       ``off_road_candidates="pool"`` (paper-literal) keeps the speed pools for every trigger.
+      A lane seeker drives alone (``lane_seek_blend`` = 1.0, no PPO share). A collision during
+      an off-road recovery hands over to a collision recovery
+      (``collision_preempts_off_road``), whose pools can reverse off the obstacle.
     - **Timeout** ``timeout_steps`` = 90 recovery actions (4.5 s, paper: 30): a back-off
       needs ~40 steps reversing plus ~20 forward to pass the 5 km/h success speed (reverse
       alone never does, it tops out at 4.5 km/h), 64 steps on the wall scene; 30 cannot fit it.
@@ -209,6 +212,16 @@ class RecoveryConfig:
     to make up for the 0.9/0.1 command smoothing (gain 1.0 took ~15 steps to turn the car)."""
     full_steer_rad: float = 0.6
     """Wheel angle of steer 1.0 (``crrl_mj.assets.vehicle.MAX_STEER_RAD``)."""
+    lane_seek_blend: float = 1.0
+    """Share of a lane seeker in its executed command (the rest is PPO's action). 1.0: the
+    seeker drives alone, as reverse does; ``forward_blend`` (0.8) let PPO's steer take up to
+    0.2 off a full lock, and the cars that left a T-junction across the road needed the lock
+    for their 100-140 deg turn back within the timeout."""
+    collision_preempts_off_road: bool = True
+    """A new contact stretch during an off-road recovery ends it (outcome null, ``reason:
+    "collision"``) and a collision recovery (speed pools, reverse) starts; the same off-road
+    stretch may trigger again afterwards. False (paper-literal): the off-road recovery keeps
+    pushing its forward candidate into the obstacle until it times out."""
 
     # Selection
     candidates_per_query: int = 3
@@ -258,8 +271,9 @@ class RecoveryConfig:
 
     def __post_init__(self) -> None:
         """Reject values that would make the state machine meaningless."""
-        if not 0.0 <= self.forward_blend <= 1.0:
-            raise ValueError(f"forward_blend must be in [0, 1], got {self.forward_blend}")
+        for name in ("forward_blend", "lane_seek_blend"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.stall_reset_speed_kmh < self.stall_speed_kmh:
             raise ValueError("stall_reset_speed_kmh must be >= stall_speed_kmh")
         if not self.pool_slow_kmh <= self.pool_moving_kmh:
@@ -314,6 +328,7 @@ class RecoveryConfig:
             "respawn_after_failed_recovery": False,
             "respawn_contact_steps": 0,
             "off_road_candidates": "pool",
+            "collision_preempts_off_road": False,
         }
         values.update(overrides)
         return cls(**values)
@@ -894,6 +909,14 @@ class RecoveryArbiter:
         self.off_road.update(state.off_road)
         respawn = False
 
+        if (self.recovering and self.recovery_trigger == Trigger.OFF_ROAD
+                and config.collision_preempts_off_road and config.trigger_mode == "event"
+                and self.contact.active and self._triggered[Trigger.COLLISION] != self.contact.index):
+            # a new collision ends the off-road recovery; the collision recovery takes over
+            # below and the same off-road stretch may trigger again once it is done
+            events.append(self._interrupt("collision"))
+            self._triggered[Trigger.OFF_ROAD] = -1
+
         if self.recovering:
             outcome = None
             cleared = self.trigger_cleared(state)
@@ -931,7 +954,8 @@ class RecoveryArbiter:
             chosen = pool[selection.index]
             self._held, self._hold_left = chosen, config.recovery_hold - 1
             self._held_seek = seekers[selection.index] if seekers is not None else None
-        executed = self._execute(chosen, ppo_action)
+        executed = self._execute(chosen, ppo_action,
+                                 self.config.lane_seek_blend if self._held_seek is not None else None)
         self.recovery_steps += 1
         self.stats.recovery_actions += 1
         self.stats.fallbacks += int(selection.fallback)
@@ -989,12 +1013,14 @@ class RecoveryArbiter:
         steer = lane_seek_steer(state.lane_offset_m, state.heading_error_rad, approach, self.config)
         return np.array([steer, throttle], dtype=np.float64)
 
-    def _execute(self, chosen: np.ndarray, ppo_action: np.ndarray | Sequence[float]) -> np.ndarray:
-        """Forward: blend with PPO (clipped to the action box first); reverse: apply directly."""
+    def _execute(self, chosen: np.ndarray, ppo_action: np.ndarray | Sequence[float],
+                 blend: float | None = None) -> np.ndarray:
+        """Forward: blend with PPO (clipped to the action box first; ``blend`` default
+        ``forward_blend``); reverse: apply directly."""
         if chosen[1] < 0.0:
             # Reverse is rule-based and bounded (paper: PPO never learned reverse control).
             return chosen.copy()
-        blend = self.config.forward_blend
+        blend = self.config.forward_blend if blend is None else blend
         ppo = np.clip(np.asarray(ppo_action, dtype=np.float64).reshape(2), -1.0, 1.0)
         # Gaussian PPO samples can leave [-1, 1]; clip so the blend stays a valid command.
         return np.clip(blend * chosen + (1.0 - blend) * ppo, -1.0, 1.0)

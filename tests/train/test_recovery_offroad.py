@@ -151,3 +151,45 @@ def test_fixed_gentle_pool_leaves_off_road_cars_off_the_road(scene_env) -> None:
     config = RecoveryConfig(off_road_candidates="pool")
     results = [offroad_trial(scene_env, seed, "heuristic_cycling", config) for seed in range(10)]
     assert sum(o == "success" for _, _, o, _ in results) <= 6, results
+
+
+def test_a_collision_during_an_off_road_recovery_hands_over_to_a_collision_recovery() -> None:
+    config = RecoveryConfig()
+    arbiter = RecoveryArbiter(config)
+    arbiter.step(off_road_state(-3.5, 0.0, speed=10.0), [0.0, 0.5])
+    assert arbiter.recovery_trigger == "off_road"
+    blocked = VehicleState(speed_kmh=0.2, off_road=True, collision=True, lane_offset_m=-3.5,
+                           heading_error_rad=0.0)
+    out = arbiter.step(blocked, [0.0, 0.5])
+    kinds = [(e["event"], e["trigger"], e.get("reason")) for e in out.events]
+    assert kinds[:2] == [("end", "off_road", "collision"), ("start", "collision", None)]
+    assert arbiter.recovery_trigger == "collision"
+    # the collision pools (very slow: reverse included) now drive, not the lane seekers
+    np.testing.assert_allclose([e for e in out.events if e["event"] == "start"][0]["pool"],
+                               candidate_pool(0.2, config))
+    # contact over and moving again: the collision recovery succeeds, and the same off-road
+    # stretch triggers a fresh off-road recovery
+    free = VehicleState(speed_kmh=8.0, off_road=True, lane_offset_m=-3.0, heading_error_rad=0.3)
+    outcomes = []
+    for _ in range(config.contact_gap_steps + 1):
+        out = arbiter.step(free, [0.0, 0.5])
+        outcomes += [(e["event"], e["trigger"], e["outcome"]) for e in out.events if e["event"] != "action"]
+    assert ("end", "collision", "success") in outcomes
+    assert ("start", "off_road", None) in outcomes
+    # paper-literal: no hand-over, the off-road recovery keeps running
+    literal = RecoveryArbiter(RecoveryConfig(collision_preempts_off_road=False))
+    literal.step(off_road_state(-3.5, 0.0, speed=10.0), [0.0, 0.5])
+    out = literal.step(blocked, [0.0, 0.5])
+    assert literal.recovery_trigger == "off_road"
+    assert not [e for e in out.events if e["event"] in ("start", "end")]
+
+
+def test_lane_seekers_drive_alone_by_default() -> None:
+    arbiter = RecoveryArbiter(RecoveryConfig())
+    out = arbiter.step(off_road_state(-3.5, 0.0), [1.0, -0.5])  # PPO pulls the other way
+    action = [e for e in out.events if e["event"] == "action"][0]
+    np.testing.assert_allclose(out.action, action["chosen"])
+    blended = RecoveryArbiter(RecoveryConfig(lane_seek_blend=0.8))
+    out = blended.step(off_road_state(-3.5, 0.0), [1.0, -0.5])
+    chosen = np.asarray([e for e in out.events if e["event"] == "action"][0]["chosen"])
+    np.testing.assert_allclose(out.action, np.clip(0.8 * chosen + 0.2 * np.array([1.0, -0.5]), -1, 1))
