@@ -96,6 +96,8 @@ class DrivingTask(base.Task):
         self._npc_span = self._ped_span = None
         self.stalled_steps = np.zeros(n, dtype=np.int32)
         self.steps = 0
+        # steps since each ego's last (re)spawn: the stall grace restarts with every respawn
+        self.steps_since_spawn = np.zeros(n, dtype=np.int64)
         self.failed = np.zeros(n, dtype=bool)
         self.respawned = np.zeros(n, dtype=bool)
         self.respawn_requests = np.zeros(n, dtype=bool)
@@ -162,6 +164,7 @@ class DrivingTask(base.Task):
         physics.collisions.clear()
         self.stalled_steps[:] = 0
         self.steps = 0
+        self.steps_since_spawn[:] = 0
         self.failed[:] = False
         self.respawned[:] = True
         self.respawn_requests[:] = False
@@ -257,6 +260,7 @@ class DrivingTask(base.Task):
                 self._place_ego(physics, int(k))  # also zeroes the car's smoothed command
                 self._spawn[int(k)] = spawn
                 self.stalled_steps[k] = 0
+                self.steps_since_spawn[k] = 0
                 self.respawned[k] = True
                 self.respawns[k] += 1
                 self.respawn_requests[k] = False
@@ -271,6 +275,7 @@ class DrivingTask(base.Task):
 
     def after_step(self, physics: DrivingPhysics) -> None:
         self.steps += 1
+        self.steps_since_spawn += 1
         speed = physics.speed_kmh()
         speed_l = speed.tolist()
         if not all(v <= MAX_PLAUSIBLE_SPEED_KMH for v in speed_l):  # also false for NaN
@@ -286,11 +291,13 @@ class DrivingTask(base.Task):
         t = self.options.terminate_on
         impulse = physics.collisions.impulse.tolist() if "collision" in t else None
         lateral = lane.lateral_offset_m.tolist() if "lane" in t else None
-        grace_over = self.steps > STALL_GRACE_STEPS
+        # the stall grace counts from the ego's last (re)spawn: a respawned car starts at rest and
+        # would otherwise stall on its first step and respawn again forever (respawn=True)
+        since_spawn = self.steps_since_spawn.tolist()
         failed = np.array([
             (impulse is not None and impulse[k] > 0.0)
             or (lateral is not None and abs(lateral[k]) > MAX_LANE_DISTANCE_M)
-            or ("stall" in t and slow[k] and grace_over)
+            or ("stall" in t and slow[k] and since_spawn[k] > STALL_GRACE_STEPS)
             or ("overspeed" in t and speed_l[k] > MAX_SPEED_KMH)
             for k in range(len(EGO_NAMES))], dtype=bool)
         self.failed = failed
@@ -298,13 +305,27 @@ class DrivingTask(base.Task):
         self._lane_fresh = True
         self._speed = speed
         if self.options.respawn and failed.any():
+            placed = False
             for k in np.flatnonzero(failed):  # the episode goes on for the other ego
+                # where it can drive: the spawn pose if clear, else a clear lane waypoint;
+                # when all are blocked the respawn waits in the request queue (before_step)
+                pose = self._clear_respawn_pose(physics, int(k))
+                if pose is None:
+                    self.respawn_requests[k] = True
+                    continue
+                spawn = self._spawn[int(k)]
+                self._spawn[int(k)] = pose
                 self._place_ego(physics, int(k))
+                self._spawn[int(k)] = spawn
                 self.stalled_steps[k] = 0
+                self.steps_since_spawn[k] = 0
+                self.respawn_requests[k] = False
                 self.respawned[k] = True
                 self.respawns[k] += 1
-            physics.forward()
-            self._lane_fresh = False
+                placed = True
+            if placed:
+                physics.forward()
+                self._lane_fresh = False
 
     def get_reward(self, physics: DrivingPhysics) -> np.ndarray:
         lane = self._lane
