@@ -18,7 +18,9 @@ and the rest of the slot runs as a new episode (new id, env reset) in the same w
 Every ``every``-th control step both egos' frames are kept. Obstacles are a few per cent of
 the pixels of such frames (issue 13), so ``obstacle_every=K`` (default 10) also keeps both egos'
 frames on every K-th step on which either ego's camera has a vehicle, pedestrian or static
-prop 5-30 m ahead in its field of view (``OBSTACLE_RANGE_M``); with the default 20
+prop 5-30 m ahead in its field of view (``OBSTACLE_RANGE_M``), and ``static_every=K`` (default
+0: off) keeps, every K-th step, the frame of each camera that has a static prop 5-30 m ahead
+(props are the rarest class: ~12 % of the default frames, 0.04 % of the pixels); with the default 20
 pedestrians per world (the env's default is 10) about half of the frames show an obstacle
 at close range. The ``.npz`` (written atomically,
 never over an existing file unless ``overwrite=true``) holds, per kept frame:
@@ -194,6 +196,13 @@ class CollectConfig:
             "or prop is 5-30 m ahead in either camera's view (>= 0; 0: off)"
         },
     )
+    static_every: int = field(
+        default=0,
+        metadata={
+            "help": "also keep, every K-th step, the frame of each camera that has a static prop "
+            "5-30 m ahead in its view (only that camera's; >= 0; 0: off)"
+        },
+    )
     seed: int = field(
         default=0,
         metadata={"help": "base seed: episode e uses world seed+e; drivers are seeded from it"},
@@ -238,7 +247,7 @@ class CollectConfig:
         for name in ("episodes", "steps", "every"):
             if getattr(self, name) < 1:
                 raise CliError(f"{name}={getattr(self, name)} must be >= 1")
-        for name in ("npcs", "pedestrians", "obstacle_every"):
+        for name in ("npcs", "pedestrians", "obstacle_every", "static_every"):
             if getattr(self, name) < 0:
                 raise CliError(f"{name}={getattr(self, name)} must be >= 0")
         if not 0.0 <= self.perturb <= 1.0:
@@ -320,11 +329,21 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
                     action = joint_action(drivers, obs)
                     regular = step % cfg.every == 0
                     ahead = None
-                    if regular or (cfg.obstacle_every and step % cfg.obstacle_every == 0):
+                    obstacle_step = bool(cfg.obstacle_every) and step % cfg.obstacle_every == 0
+                    static_step = bool(cfg.static_every) and step % cfg.static_every == 0
+                    if regular or obstacle_step or static_step:
                         ahead = obstacles_in_view(physics, env.task, camera_ids, static_xy)
-                    if ahead is not None and (regular or ((ahead >= lo) & (ahead <= hi)).any()):
+                    keep: list[int] = []
+                    if ahead is not None:
+                        close = (ahead >= lo) & (ahead <= hi)  # (camera, kind)
+                        if regular or (obstacle_step and close.any()):
+                            keep = [0, 1]
+                        elif static_step:  # only the cameras that see a prop
+                            keep = [k for k in range(2) if close[k, 2]]
+                    if keep:
                         images = camera.render_classes(physics.data.ptr)
-                        for k, v in enumerate(("v1", "v2")):
+                        for k in keep:
+                            v = ("v1", "v2")[k]
                             d = drivers[k]
                             rows["classes"].append(images[k].astype(np.uint8))
                             rows["nav"].append(obs[f"{v}/nav"])

@@ -267,6 +267,7 @@ def train_vae(
     lr_schedule: str = "cosine",
     warmup_steps: int = 200,
     class_weighting: str = "sqrt_inverse",
+    weight_power_end: float | None = None,
     out_dir: str | os.PathLike[str],
     progress: bool = True,
     val_fraction: float = 0.1,
@@ -299,7 +300,11 @@ def train_vae(
     frequency`` (median-frequency balancing, same rescaling and clipping); ``"none"``
     is the plain per-pixel cross-entropy (the default before issue 13; ``sqrt_inverse`` is the
     default since, the shipped encoder's loss, measured effect in
-    ``crrl_mj/artifacts/PROVENANCE.md``). The held-out metrics are always unweighted. Besides
+    ``crrl_mj/artifacts/PROVENANCE.md``). ``weight_power_end`` anneals the weighting: the
+    power (0.5 or 1) moves linearly, epoch by epoch, to this value at the last epoch (e.g.
+    0.25: milder weights at the end, so the decoder stops over-painting the thin classes once
+    the encoder has learned to represent them; ``None``: a fixed power). The held-out
+    metrics are always unweighted. Besides
     the log and preview, ``per_class.md`` gets the held-out recall and IoU of every class.
     """
     check_frames(frames)
@@ -313,6 +318,8 @@ def train_vae(
         raise ValueError(
             f"class_weighting must be one of {', '.join(CLASS_WEIGHTINGS)}, got {class_weighting!r}"
         )
+    if weight_power_end is not None and not 0.0 <= weight_power_end <= 1.0:
+        raise ValueError(f"weight_power_end must be in [0, 1], got {weight_power_end}")
     if lr_schedule not in LR_SCHEDULES or warmup_steps < 0:
         raise ValueError(
             f"lr_schedule must be one of {', '.join(LR_SCHEDULES)} and warmup_steps >= 0, "
@@ -335,10 +342,13 @@ def train_vae(
     all_frames = torch.from_numpy(frames)  # shares memory; batches are gathered by index
     val_frames, val_ids = all_frames[val_idx], all_ids[val_idx]
     weights = None
+    counts = None
+    powers = [0.0] * epochs
     if class_weighting != "none" and config.recon == "class":
         counts = np.bincount(all_ids[train_idx].numpy().ravel(), minlength=NUM_CLASSES)
-        power = {"sqrt_inverse": 0.5, "inverse": 1.0}[class_weighting]
-        weights = torch.from_numpy(class_weights_from_frequencies(counts, power=power)).to(device)
+        powers = weight_powers(
+            {"sqrt_inverse": 0.5, "inverse": 1.0}[class_weighting], weight_power_end, epochs
+        )
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -364,6 +374,10 @@ def train_vae(
     epoch_bar = tqdm(range(epochs), desc="vae epochs", unit="epoch", disable=not progress)
     for epoch in epoch_bar:
         model.train()
+        if counts is not None:
+            weights = torch.from_numpy(
+                class_weights_from_frequencies(counts, power=powers[epoch])
+            ).to(device)
         sums = np.zeros(3)
         seen = 0
         batch_bar = tqdm(
@@ -403,6 +417,7 @@ def train_vae(
                 "val_class_accuracy": accuracy,
                 "val_recall": {k: round(v, 4) for k, v in epoch_recall.items()},
                 "lr_end": float(optimiser.param_groups[0]["lr"]),
+                "weight_power": round(powers[epoch], 4),
             }
         )
         epoch_bar.set_postfix(
@@ -422,6 +437,8 @@ def train_vae(
         "lr_schedule": lr_schedule,
         "warmup_steps": warmup_steps,
         "class_weighting": class_weighting,
+        "weight_power_end": weight_power_end,
+        # the weights of the last epoch (the first epoch's differ when annealed)
         "class_weights": None if weights is None else [round(float(w), 4) for w in weights],
         "val_fraction": val_fraction,
         "split": "by group" if groups is not None else "by frame",
@@ -460,7 +477,9 @@ def train_vae(
             confusion,
             accuracy=accuracy,
             title=f"Held-out per-class metrics ({len(val_idx)} frames, decoding z = mu, "
-            f"epoch {epochs}, class_weighting={class_weighting})",
+            f"epoch {epochs}, class_weighting={class_weighting}"
+            + ("" if weight_power_end is None else f", power -> {weight_power_end}")
+            + ")",
         )
     )
     os.replace(tmp, table_path)
@@ -511,6 +530,13 @@ def class_weights_from_frequencies(
     return np.clip(weights, *clip).astype(np.float32)
 
 
+def weight_powers(start: float, end: float | None, epochs: int) -> list[float]:
+    """Per-epoch class-weighting powers: ``start`` to ``end`` linearly (``None``: constant)."""
+    if end is None or epochs == 1:
+        return [float(start)] * epochs if end is None else [float(end)]
+    return [float(start + (end - start) * e / (epochs - 1)) for e in range(epochs)]
+
+
 #: Learning-rate schedules of ``train_vae`` (see its docstring).
 LR_SCHEDULES = ("cosine", "constant")
 #: The cosine schedule ends at this fraction of the peak learning rate.
@@ -556,6 +582,7 @@ class CliArgs:
     lr_schedule: str = "cosine"
     warmup_steps: int = 200
     class_weighting: str = "sqrt_inverse"
+    weight_power_end: float = -1.0  # < 0: no annealing
     val_fraction: float = 0.1
     latent_dim: int = 95
     recon: str = "class"  # "class" (cross-entropy over classes) or "rgb" (BCE on pixels)
@@ -577,6 +604,8 @@ _HELP = {
     "warmup_steps": "linear warm-up steps of the cosine schedule (at most 10% of all steps)",
     "class_weighting": "sqrt_inverse | inverse | none (rare classes weigh more in the "
     "cross-entropy: (median / frequency) ** 0.5 or ** 1)",
+    "weight_power_end": "anneal the weighting's power linearly to this value at the last "
+    "epoch, in [0, 1] (e.g. 0.25); -1: no annealing",
     "val_fraction": "held-out fraction of frames (or of episodes), in (0, 1)",
     "latent_dim": "latent size (the paper: 95)",
     "recon": "reconstruction loss: class | rgb",
@@ -643,6 +672,11 @@ def parse_args(argv: Sequence[str]) -> CliArgs:
             "class_weighting",
             args.class_weighting in CLASS_WEIGHTINGS,
             "one of " + ", ".join(CLASS_WEIGHTINGS),
+        ),
+        (
+            "weight_power_end",
+            args.weight_power_end == -1.0 or 0 <= args.weight_power_end <= 1,
+            "-1 or in [0, 1]",
         ),
         ("val_fraction", 0 < args.val_fraction < 1, "in (0, 1)"),
         ("latent_dim", args.latent_dim >= 1, ">= 1"),
@@ -732,6 +766,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             lr_schedule=args.lr_schedule,
             warmup_steps=args.warmup_steps,
             class_weighting=args.class_weighting,
+            weight_power_end=None if args.weight_power_end < 0 else args.weight_power_end,
             out_dir=args.out,
             progress=args.progress,
             val_fraction=args.val_fraction,

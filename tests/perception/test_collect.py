@@ -232,3 +232,30 @@ def test_obstacle_rule_adds_frames_with_obstacles_close_ahead(tmp_path):
     close = ((ahead >= 5.0) & (ahead <= 30.0)).any(axis=1)
     for s in np.unique(steps[extra]):
         assert close[steps == s].any()
+
+
+def test_static_rule_keeps_only_the_cameras_that_see_a_prop(tmp_path):
+    out = tmp_path / "frames.npz"
+    argv = [
+        f"out={out}",
+        "episodes=3",
+        "steps=150",
+        "every=150",
+        "obstacle_every=0",
+        "static_every=3",
+        "npcs=2",
+        "pedestrians=0",
+        "progress=false",
+    ]
+    assert run_cli(main, argv) == 0
+    with np.load(out) as d:
+        extra, static_m, steps = d["obstacle_frame"], d["ahead_static_m"], d["step"]
+    assert np.all(steps[~extra] == 0)
+    assert extra.sum() > 0 and np.all(steps[extra] % 3 == 0)
+    # every extra frame is one whose own camera has a prop 5-30 m ahead
+    assert np.all((static_m[extra] >= 5.0) & (static_m[extra] <= 30.0))
+
+
+def test_static_rule_rejects_a_negative_period(tmp_path, capsys):
+    assert run_cli(main, [f"out={tmp_path / 'f.npz'}", "static_every=-1"]) == 1
+    assert "static_every=-1 must be >= 0" in capsys.readouterr().err

@@ -291,3 +291,36 @@ def test_inverse_weighting_weighs_rare_classes_more_than_sqrt_inverse():
     rare, common = 10, 1  # pedestrian, road
     assert inv_w[rare] / inv_w[common] > sqrt_w[rare] / sqrt_w[common] > 1.0
     assert inv_w.max() <= 10.0 and inv_w.min() >= 0.1
+
+
+def test_weight_power_schedule_runs_linearly_to_its_end():
+    from crrl_mj.perception.train_vae import weight_powers
+
+    assert weight_powers(0.5, None, 3) == [0.5, 0.5, 0.5]
+    assert weight_powers(0.5, 0.25, 3) == pytest.approx([0.5, 0.375, 0.25])
+    assert weight_powers(0.5, 0.25, 1) == [0.25]
+
+
+def test_annealed_weighting_ends_milder_and_is_logged(frames, tmp_path):
+    result = train_vae(
+        frames[:12],
+        epochs=2,
+        seed=0,
+        out_dir=tmp_path / "a",
+        class_weighting="sqrt_inverse",
+        weight_power_end=0.0,
+        **FAST,
+    )
+    log = json.loads(result.log_path.read_text())
+    assert [h["weight_power"] for h in log["history"]] == [0.5, 0.0]
+    # power 0 at the last epoch: every present class weighs the same (1)
+    assert log["train_config"]["weight_power_end"] == 0.0
+    assert max(log["train_config"]["class_weights"]) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="weight_power_end"):
+        train_vae(frames[:12], epochs=1, out_dir=tmp_path / "b", weight_power_end=2.0, **FAST)
+
+
+def test_cli_rejects_a_bad_weight_power_end(frames_npz, tmp_path, capsys):
+    argv = [f"frames={frames_npz}", f"out={tmp_path / 'out'}", "weight_power_end=1.5"]
+    assert main(argv) == 1
+    assert "weight_power_end=1.5 must be -1 or in [0, 1]" in capsys.readouterr().err
