@@ -8,7 +8,7 @@ was replaced needs its old encoder (e.g. ``git show <rev>:crrl_mj/artifacts/enco
 
 Both egos drive the frozen policy (deterministic mean action), no recovery, no terminations
 (episodes always run ``--steps`` control steps), 30 NPC cars and 10 pedestrians, fixed episode
-seeds. Per scenario it prints, for V1 and V2 pooled: mean speed (km/h), distance (m, median and
+seeds (``--seed-base`` + 0 .. episodes - 1; 1000 by default). Per scenario it prints, for V1 and V2 pooled: mean speed (km/h), distance (m, median and
 mean), stalled % (steps below 0.5 km/h), off-road % (not on a lane or > 2 m from it),
 collisions per episode. The bars: issue 4, on ``straight`` the median distance is >= 100 m and
 off-road <= 20 %; issue 13, on ``straight`` >= 120 m, on ``tjunction`` >= 100 m with off-road
@@ -73,9 +73,15 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--scenarios", default=",".join(ALL_SCENARIOS))
     p.add_argument("--csv", default="", help="also write the per-episode rows here")
+    p.add_argument("--seed-base", type=int, default=1000,
+                   help="episode seeds are seed-base + i (default 1000, the reported figures; "
+                   "use others, e.g. 2000, to choose between drivers without tuning on those)")
     args = p.parse_args()
+    if args.episodes < 1 or args.steps < 1 or args.seed_base < 0:
+        p.error(f"need --episodes >= 1, --steps >= 1, --seed-base >= 0; got {args.episodes}, "
+                f"{args.steps}, {args.seed_base}")
     driver = args.driver or str(shipped_driver_path())
-    seeds = [1000 + i for i in range(args.episodes)]
+    seeds = [args.seed_base + i for i in range(args.episodes)]
     jobs = []
     for s in args.scenarios.split(","):
         half = (len(seeds) + 1) // 2
