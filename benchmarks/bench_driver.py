@@ -10,7 +10,8 @@ Both egos drive the frozen policy (deterministic mean action), no recovery, no t
 (episodes always run ``--steps`` control steps), 30 NPC cars and 10 pedestrians, fixed episode
 seeds (``--seed-base`` + 0 .. episodes - 1; 1000 by default). Per scenario it prints, for V1 and V2 pooled: mean speed (km/h), distance (m, median and
 mean), stalled % (steps below 0.5 km/h), off-road % (not on a lane or > 2 m from it),
-collisions per episode. The bars: issue 4, on ``straight`` the median distance is >= 100 m and
+collisions per episode (coll/ep: collision events, a contact that starts) and control steps in
+contact per episode (contact/ep: an ego pinned against a wall for 300 steps counts 300). The bars: issue 4, on ``straight`` the median distance is >= 100 m and
 off-road <= 20 %; issue 13, on ``straight`` >= 120 m, on ``tjunction`` >= 100 m with off-road
 <= 5 % (and fewer collisions per episode than the driver it replaced: run both, see
 ``--encoder``).
@@ -51,7 +52,8 @@ def run_episodes(scenario: str, seeds: list[int], driver: str, steps: int,
                 rows.append({"scenario": scenario, "seed": seed, "vehicle": v,
                              "mean_speed_kmh": ep[f"mean_speed_kmh_{v}"], "distance_m": ep[f"distance_m_{v}"],
                              "stalled_pct": ep[f"stalled_pct_{v}"], "off_road_pct": ep[f"off_road_pct_{v}"],
-                             "collisions": ep[f"collisions_{v}"], "reward": ep[f"reward_{v}"]})
+                             "collisions": ep[f"collisions_{v}"],
+                             "contact_steps": ep.get(f"contact_steps_{v}", float("nan")), "reward": ep[f"reward_{v}"]})
     finally:
         env.close()
     del np
@@ -99,11 +101,11 @@ def main() -> None:
     print(f"driver: {driver}{f' (encoder {args.encoder})' if args.encoder else ''}; {args.episodes} episodes x {args.steps} steps per scenario, both egos, "
           f"no recovery; wall {wall / 60:.1f} min with {args.workers} workers")
     print(f"{'scenario':<11} {'speed km/h':>10} {'dist med m':>10} {'dist mean':>9} {'stalled %':>9} "
-          f"{'off-road %':>10} {'coll/ep':>7} {'reward':>7}")
+          f"{'off-road %':>10} {'coll/ep':>7} {'contact/ep':>10} {'reward':>7}")
     for s, g in df.groupby("scenario", sort=False):
         print(f"{s:<11} {g.mean_speed_kmh.mean():>10.1f} {g.distance_m.median():>10.1f} {g.distance_m.mean():>9.1f} "
               f"{g.stalled_pct.mean():>9.1f} {g.off_road_pct.mean():>10.1f} {g.collisions.mean():>7.2f} "
-              f"{g.reward.mean():>7.1f}")
+              f"{g.contact_steps.mean():>10.2f} {g.reward.mean():>7.1f}")
     if "straight" in set(df.scenario):
         g = df[df.scenario == "straight"]
         ok = g.distance_m.median() >= 100 and g.off_road_pct.mean() <= 20

@@ -1,9 +1,10 @@
 """Collect segmentation frames (and driving labels) from the simulator for the VAE (SPEC 4).
 
-    python -m crrl_mj.perception.collect out=data/frames.npz seed=0
+    python -m crrl_mj.perception.collect out=data/frames.npz seed=0 static_every=3
 
-(the defaults, the shipped encoder's data set: 11,878 frames of 45 world slots of 1,000 steps,
-9.4 minutes on a 2-core CPU that other jobs shared; see ``crrl_mj/artifacts/PROVENANCE.md``).
+(the shipped encoder's data set: 14,688 frames of 45 world slots of 1,000 steps, 5.7 minutes
+on a 2-core CPU that other jobs shared; without ``static_every=3`` the defaults give 11,878;
+see ``crrl_mj/artifacts/PROVENANCE.md``).
 
 Drives both egos of every scenario with the scripted pure-pursuit ``LaneFollower``, perturbed
 by random bursts (hard steer, stop, reverse, drift, chasing the other ego; see

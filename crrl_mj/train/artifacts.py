@@ -13,9 +13,9 @@ ARTIFACTS_DIR = Path(__file__).resolve().parents[1] / "artifacts"
 ENCODER_FILE = "encoder.pt"
 DRIVER_FILE = "driver.pt"
 
-REGENERATE_ENCODER = ("python -m crrl_mj.perception.collect out=data/frames.npz seed=0 && "
-                      "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=4 seed=0 "
-                      "class_weighting=sqrt_inverse")
+REGENERATE_ENCODER = ("python -m crrl_mj.perception.collect out=data/frames.npz seed=0 static_every=3 && "
+                      "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=10 seed=0 "
+                      "class_weighting=sqrt_inverse weight_power_end=0.3")
 REGENERATE_DRIVER = ("python -m crrl_mj.train.pretrain frames=data/frames.npz encoder=crrl_mj/artifacts/encoder.pt "
                      "iterations=10 scenarios=straight,roundabout,tjunction seed=0")
 
