@@ -33,6 +33,20 @@ def quiet_library_warnings() -> None:
             warnings.filterwarnings("ignore", category=category, module=rf"{library}(\..*)?$")
 
 
+def one_line_argument_parser(**kwargs):
+    """An ``argparse.ArgumentParser`` that reports a usage error like every other crrl_mj
+    command line: one ``error: ...; see PROG --help`` line on stderr and exit status 1 (plain
+    argparse prints the usage block and exits 2). Sub-parsers made with
+    ``add_subparsers(parser_class=type(parser))`` behave the same."""
+    import argparse
+
+    class OneLineArgumentParser(argparse.ArgumentParser):
+        def error(self, message: str):  # type: ignore[override]
+            self.exit(1, f"error: {message}; see {self.prog} --help\n")
+
+    return OneLineArgumentParser(**kwargs)
+
+
 class CliError(ValueError):
     """A bad command-line value; the CLIs print it as one line and exit 1."""
 

@@ -651,7 +651,7 @@ def parse_args(argv: Sequence[str]) -> CliArgs:
         if not sep:
             raise CliError(f"expected key=value, got {arg!r} (see --help)")
         if key not in known:
-            raise CliError(f"unknown key {key!r}; valid keys: {', '.join(known)}")
+            raise CliError(f"unknown option {key!r}; valid options: {', '.join(known)}")
         kind = type(known[key].default)
         try:
             values[key] = _parse_bool(text) if kind is bool else kind(text)
@@ -745,6 +745,9 @@ def load_frames(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray | 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; returns the exit status."""
+    from crrl_mj.cli import quiet_library_warnings
+
+    quiet_library_warnings()
     argv = list(sys.argv[1:] if argv is None else argv)
     if any(a in ("-h", "--help", "help") for a in argv):
         print(_usage())
@@ -776,7 +779,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             command=shlex.join(["python", "-m", "crrl_mj.perception.train_vae", *argv]),
         )
     except (CliError, FileExistsError, ValueError) as exc:
-        print(f"train_vae: error: {exc}", file=sys.stderr)
+        print(f"error: {exc}", file=sys.stderr)
         return 1
     summary = {
         "encoder": str(result.encoder_path),

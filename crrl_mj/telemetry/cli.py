@@ -34,15 +34,10 @@ examples:
 _MAX_EPISODE_LINES = 20
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    """argparse with one-line errors (``error: ...; see --help``, exit 2) instead of usage + error."""
-
-    def error(self, message: str):  # type: ignore[override]
-        self.exit(2, f"error: {message}; see {self.prog} --help\n")
-
-
 def _build_parser() -> argparse.ArgumentParser:
-    parser = _OneLineParser(
+    from crrl_mj.cli import one_line_argument_parser
+
+    parser = one_line_argument_parser(
         prog="python -m crrl_mj.telemetry",
         description="Inspect crrl_mj MCAP telemetry files and export episodes to CSV. "
         "Files are CRC-checked; a file cut short by a crash is read up to its last complete "
@@ -51,7 +46,7 @@ def _build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
-                                     parser_class=_OneLineParser)
+                                     parser_class=type(parser))
     inspect = commands.add_parser(
         "inspect",
         help="summarise a file: channels, message counts, episodes, duration, metadata",

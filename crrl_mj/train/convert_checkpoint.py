@@ -107,7 +107,10 @@ def convert(old: str | Path, new: str | Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m crrl_mj.train.convert_checkpoint",
+    from crrl_mj.cli import one_line_argument_parser, quiet_library_warnings
+
+    quiet_library_warnings()
+    parser = one_line_argument_parser(prog="python -m crrl_mj.train.convert_checkpoint",
                                      description=__doc__.split("\n\n", 1)[1], epilog=USAGE_EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("old", type=Path, metavar="OLD.pt", help="the old checkpoint (must be trusted)")

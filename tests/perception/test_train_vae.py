@@ -123,7 +123,7 @@ def test_cli_trains_and_records_the_command(frames_npz, tmp_path, capsys):
     [
         ([], "missing required key frames"),
         (["frames={npz}"], "missing required key out"),
-        (["frames={npz}", "out={out}", "epoch=3"], "unknown key 'epoch'"),
+        (["frames={npz}", "out={out}", "epoch=3"], "unknown option 'epoch'"),
         (["frames={npz}", "out={out}", "epochs=three"], "not a valid int"),
         (["frames={npz}", "out={out}", "epochs=0"], "epochs=0 must be >= 1"),
         (["frames={npz}", "out={out}", "recon=mse"], "one of class, rgb"),

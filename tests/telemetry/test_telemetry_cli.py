@@ -108,7 +108,7 @@ def test_help_and_usage_errors(capsys: pytest.CaptureFixture[str]) -> None:
     assert "--force" in _cli("export", "--help").stdout
     with pytest.raises(SystemExit) as info:
         main(["export", "x.mcap"])  # --episode and --out are required
-    assert info.value.code == 2
+    assert info.value.code == 1
 
 
 def test_export_never_overwrites_its_own_input(rollout: Path) -> None:
@@ -140,7 +140,7 @@ def test_failed_export_leaves_no_partial_file(rollout: Path, tmp_path: Path, mon
 def test_argument_errors_are_one_line(rollout: Path) -> None:
     for args in (("export", rollout, "--episode", "x", "--out", "o.csv"), ("inspect",), ("frobnicate",)):
         proc = _cli(*args)
-        assert proc.returncode == 2 and "Traceback" not in proc.stderr
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
