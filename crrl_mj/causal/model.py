@@ -113,6 +113,10 @@ ACTION_LIMIT = 1.0 + 1e-9
 #: Up to this many candidates ``risk`` indexes in plain Python (faster than numpy there).
 _SMALL_K = 16
 _ACTION_AXES = 3  # steer, throttle, direction
+#: Stride names of the compiled axes, in ``RiskModel.evidence_nodes`` order.
+_AXIS_KEYS = ("steer", "throttle", "direction", *SIMPLE_KEYS, "path_dist", "path_closing", "path_class")
+#: Hot-path value kinds (``RiskModel._fast_spec``).
+_NONNEG, _FINITE_BINNED, _LABEL, _FINITE, _BOOL, _LABEL_CHECKED = range(6)
 
 
 class ModelFileError(ValueError):
@@ -207,7 +211,8 @@ class RiskModel:
         self._steer_edges = self.bins["steer_cat"].edges
         self._throttle_edges = self.bins["throttle_cat"].edges
         self._labels: dict[str, list] = {}
-        self._tables: dict[str, tuple[np.ndarray, np.ndarray, dict[str, int]]] = {}
+        self._tables: dict[str, tuple[np.ndarray, np.ndarray, dict[str, int], np.ndarray]] = {}
+        self._fast: dict[str, dict[str, tuple[int, Any, int, int]]] = {}
         self._ve: dict[str, Any] = {}
         for v in preprocess.VEHICLES:
             self._check_nodes(v)
@@ -269,8 +274,9 @@ class RiskModel:
         shape = [card[i] if a in parents else 1 for i, a in enumerate(axes)]
         return np.broadcast_to(values.reshape(shape), card)
 
-    def _compile(self, v: str) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
-        """Flattened P(collision=1 | E), P(failure=1 | E) over the evidence axes, and strides."""
+    def _compile(self, v: str) -> tuple[np.ndarray, np.ndarray, dict[str, int], np.ndarray]:
+        """Flattened P(collision=1 | E), P(failure=1 | E) over the evidence axes, their strides,
+        and both stacked (``(2, N + 1)``, last column the invalid candidate's 1.0)."""
         pc = self._gather(f"{v}_collision", v)
         po = self._gather(f"{v}_off_road", v)
         fail_cpd = self.network.get_cpds(f"{v}_failure")
@@ -286,9 +292,13 @@ class RiskModel:
         pf = (g[1, 1] * pc * po + g[1, 0] * pc * (1 - po) + g[0, 1] * (1 - pc) * po
               + g[0, 0] * (1 - pc) * (1 - po))  # fmt: skip
         shape = pc.shape
-        keys = ["steer", "throttle", "direction", *SIMPLE_KEYS, "path_dist", "path_closing", "path_class"]
-        strides = {k: int(np.prod(shape[i + 1:], dtype=np.int64)) for i, k in enumerate(keys)}
-        return np.ascontiguousarray(pc).ravel().copy(), np.ascontiguousarray(pf).ravel().copy(), strides
+        strides = {k: int(np.prod(shape[i + 1:], dtype=np.int64)) for i, k in enumerate(_AXIS_KEYS)}
+        # One (2, N + 1) array: row 0 collision, row 1 failure, and a last column of 1.0 that
+        # invalid candidates index (risk 1.0), so one ``take`` answers a whole query.
+        both = np.ones((2, pc.size + 1))
+        both[0, :-1] = np.ascontiguousarray(pc).ravel()
+        both[1, :-1] = np.ascontiguousarray(pf).ravel()
+        return both[0, :-1], both[1, :-1], strides, both
 
     # -------------------------------------------------------------- evidence
     def _build_key_spec(self) -> dict[str, tuple[int, Any]]:
@@ -411,25 +421,22 @@ class RiskModel:
             return self._invalid(k, f"unknown vehicle {v!r}")
         if type(state) is not dict and not isinstance(state, Mapping):
             return self._invalid(k, f"state must be a mapping, got {type(state).__name__}")
-        codes, error = self._state_codes(state)
-        if error:
-            return self._invalid(k, error)
-        if len(codes) < len(COMPILED_KEYS):
-            return self.risk_do(state, cand, v)
         table = self._tables.get(v)
         if table is None:
             table = self._tables[v] = self._compile(v)
-        coll, fail, st = table
-        base = (codes["speed_kmh"] * st["speed_kmh"] + codes["distance_m"] * st["distance_m"]
-                + codes["ttc_s"] * st["ttc_s"] + codes["other_motion"] * st["other_motion"])  # fmt: skip
-        front = base + (codes["front_obstacle_m"] * st["path_dist"]
-                        + codes["front_obstacle_closing_mps"] * st["path_closing"]
-                        + codes["front_obstacle_class"] * st["path_class"])  # fmt: skip
-        rear = base + (codes["rear_obstacle_m"] * st["path_dist"]
-                       + codes["rear_obstacle_closing_mps"] * st["path_closing"]
-                       + codes["rear_obstacle_class"] * st["path_class"])  # fmt: skip
+            self._fast.pop(v, None)
+        both, st = table[3], table[2]
+        offsets = self._offsets(state, v)
+        if offsets is None:  # a bad value, a compiled key missing or an unusual type: the slow path
+            codes, error = self._state_codes(state)
+            if error:
+                return self._invalid(k, error)
+            if len(codes) < len(COMPILED_KEYS):
+                return self.risk_do(state, cand, v)
+            offsets = self._offsets_of(codes, st)
+        front, rear = offsets
         if k <= _SMALL_K:
-            return self._risk_small(cand, front, rear, table)
+            return self._risk_small(cand, front, rear, both, st)
         steer = cand[:, 0]
         throttle = cand[:, 1]
         mag = np.abs(throttle)
@@ -440,38 +447,122 @@ class RiskModel:
             + np.searchsorted(self._steer_edges, steer, side="right") * st["steer"]
             + np.searchsorted(self._throttle_edges, mag, side="right") * st["throttle"]
         )
-        idx[~ok] = 0
-        collision = np.where(ok, coll[idx], 1.0)
-        failure = np.where(ok, fail[idx], 1.0)
+        idx[~ok] = both.shape[1] - 1
+        out = both.take(idx, axis=1)
         if not ok.all():
             self.last_error = "action outside [-1, 1]^2 or not finite"
-        return RiskResult(collision, failure, ok)
+        return RiskResult(out[0], out[1], ok)
 
-    def _risk_small(self, cand: np.ndarray, front: int, rear: int, table) -> RiskResult:
+    def _fast_spec(self, v: str) -> dict[str, tuple[int, Any, int, int]]:
+        """Per state key: (kind, bin edges / label codes, slot, stride) for ``_offsets``.
+        slot 0 = an axis every candidate shares, 1 = the front obstacle's (forward
+        candidates), 2 = the rear obstacle's (reverse candidates), -1 = validated only."""
+        st = self._tables[v][2]
+        kinds = {0: _NONNEG, 1: _FINITE_BINNED, 2: _LABEL, 3: _FINITE, 4: _BOOL, 5: _LABEL_CHECKED}
+        stride_of = {**{key: st[key] for key in SIMPLE_KEYS},
+                     **{f"{side}_{k}": st[f"path_{n.split('_')[0]}"] for side in ("front", "rear")
+                        for k, n in OBSTACLE_KEYS}}  # fmt: skip
+        spec = {}
+        for key, (kind, arg) in self._key_spec.items():
+            slot = -1 if key not in COMPILED_KEYS else (1 if key.startswith("front_") else
+                                                         2 if key.startswith("rear_") else 0)
+            spec[key] = (kinds[kind], arg, slot, stride_of.get(key, 0))
+        return spec
+
+    def _offsets(self, state: Mapping[str, object], v: str) -> tuple[int, int] | None:
+        """The hot path of ``risk``: validate the state and fold every compiled key straight
+        into the two table offsets (forward candidates index the front obstacle, reverse
+        ones the rear one). ``None`` when a value is bad or a compiled key is missing
+        (``_state_codes`` then says why / ``risk_do`` answers)."""
+        spec = self._fast.get(v)
+        if spec is None:
+            spec = self._fast[v] = self._fast_spec(v)
+        shared = front = rear = 0
+        seen = 0
+        inf = math.inf
+        for key, value in state.items():
+            entry = spec.get(key)
+            if entry is None:
+                return None
+            if value is None:
+                continue
+            kind, arg, slot, stride = entry
+            if kind == _LABEL:
+                if type(value) is not str:
+                    return None
+                code = arg.get(value)
+                if code is None:
+                    return None
+            elif kind <= _FINITE:
+                if type(value) is not float:
+                    if isinstance(value, (bool, np.bool_, str)):
+                        return None
+                    try:
+                        value = float(value)  # type: ignore[arg-type]
+                    except (TypeError, ValueError):
+                        return None
+                if kind == _NONNEG:
+                    if not value >= 0.0 or (value == inf and key != "ttc_s"):  # False for NaN
+                        return None
+                elif not -inf < value < inf:
+                    return None
+                if kind == _FINITE:
+                    continue
+                code = bisect_right(arg, value)
+            elif kind == _BOOL:
+                if not (isinstance(value, (bool, np.bool_, int, np.integer)) and int(value) in (0, 1)):
+                    return None
+                continue
+            else:
+                if not (type(value) is str and value in arg):
+                    return None
+                continue
+            seen += 1
+            if slot == 0:
+                shared += code * stride
+            elif slot == 1:
+                front += code * stride
+            else:
+                rear += code * stride
+        if seen < len(COMPILED_KEYS):
+            return None
+        return shared + front, shared + rear
+
+    @staticmethod
+    def _offsets_of(codes: Mapping[str, int], st: Mapping[str, int]) -> tuple[int, int]:
+        """``_offsets`` from ``_state_codes``' codes (the same numbers, the slow way)."""
+        shared = sum(codes[key] * st[key] for key in SIMPLE_KEYS)
+        side = {s_: sum(codes[f"{s_}_{k}"] * st[f"path_{n.split('_')[0]}"] for k, n in OBSTACLE_KEYS)
+                for s_ in ("front", "rear")}
+        return shared + side["front"], shared + side["rear"]
+
+    def _risk_small(self, cand: np.ndarray, front: int, rear: int, both: np.ndarray, st) -> RiskResult:
         """Plain-Python indexing for the arbiter's few candidates: numpy's per-call
-        overhead (~1 us per ufunc) would dominate at K <= 16."""
-        coll_t, fail_t, st = table
+        overhead (~1 us per ufunc) would dominate at K <= 16. One ``take`` gathers the
+        collision and failure risks of every candidate."""
         s_stride, t_stride, d_stride = st["steer"], st["throttle"], st["direction"]
         s_edges, t_edges = self._steer_edges, self._throttle_edges
         front += self._forward_code * d_stride
         rear += self._reverse_code * d_stride
         limit = -preprocess.FORWARD_THROTTLE
-        coll, fail, val = [], [], []
+        invalid = both.shape[1] - 1
+        idx = []
+        all_ok = True
         for steer, throttle in cand.tolist():
             mag = abs(throttle)
             if abs(steer) <= ACTION_LIMIT and mag <= ACTION_LIMIT:  # False for NaN
-                i = ((rear if throttle < limit else front) + bisect_right(s_edges, steer) * s_stride
-                     + bisect_right(t_edges, mag) * t_stride)  # fmt: skip
-                coll.append(float(coll_t[i]))
-                fail.append(float(fail_t[i]))
-                val.append(True)
+                idx.append((rear if throttle < limit else front) + bisect_right(s_edges, steer) * s_stride
+                           + bisect_right(t_edges, mag) * t_stride)  # fmt: skip
             else:
-                coll.append(1.0)
-                fail.append(1.0)
-                val.append(False)
-        if not all(val):
+                idx.append(invalid)
+                all_ok = False
+        out = both.take(idx, axis=1)
+        if all_ok:
+            valid = np.ones(len(idx), dtype=bool)
+        else:
+            valid = np.array([i != invalid for i in idx], dtype=bool)
             self.last_error = "action outside [-1, 1]^2 or not finite"
-        return RiskResult(np.array(coll), np.array(fail), np.array(val, dtype=bool))
+        return RiskResult(out[0], out[1], valid)
 
     def table_risk(self, table: pd.DataFrame, vehicle: str | None = None) -> np.ndarray:
         """P(collision=1 | E) for every row of a ``preprocess`` table from its node columns
@@ -480,8 +571,8 @@ class RiskModel:
         v = vehicle or self.vehicle
         if v not in self._tables:
             self._tables[v] = self._compile(v)
-        coll, _, st = self._tables[v]
-        keys = ["steer", "throttle", "direction", *SIMPLE_KEYS, "path_dist", "path_closing", "path_class"]
+        coll, _, st, _ = self._tables[v]
+        keys = _AXIS_KEYS
         idx = np.zeros(len(table), dtype=np.int64)
         ok = np.ones(len(table), dtype=bool)
         for key, node in zip(keys, self.evidence_nodes(v), strict=True):
