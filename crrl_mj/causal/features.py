@@ -247,3 +247,14 @@ def obstacle_state(obstacles: Sequence[Sequence[float]]) -> dict[str, object]:
         out[f"{side}_obstacle_closing_mps"] = float(row[1])
         out[f"{side}_obstacle_class"] = OBSTACLE_CLASS_LABELS[int(row[2])]
     return out
+
+
+#: ``{v}/collision_with`` code -> the risk model's contact class (what the car touches this step).
+CONTACT_CLASSES = ("none", "vehicle", "pedestrian", "static")
+
+
+def in_contact(impulse: float | None, party: int | None = None) -> bool:
+    """The risk model's ``in_contact`` key from a ``{v}/collision_impulse`` (and optional
+    ``{v}/collision_with`` code) observation: the telemetry's ``collision`` flag, i.e. the
+    car touches something this step."""
+    return bool((impulse is not None and float(impulse) > 0.0) or (party is not None and int(party) != 0))

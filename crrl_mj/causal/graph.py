@@ -71,6 +71,12 @@ EDGE_FAMILIES: dict[str, list[tuple[str, str]]] = {
         ("{v}_direction", "{v}_collision"),
         ("{v}_throttle_cat", "{v}_collision"),
     ],
+    # (ours) 1c. Contact now: a car touching something (seen by the rays or not) is more
+    # likely still touching it in 1 s, and its contact is what starts a recovery.
+    "contact_state": [
+        ("{v}_contact_now", "{v}_collision"),
+        ("{v}_contact_now", "{v}_recovering"),
+    ],
     # 2. Reward feedback and value.
     "reward_feedback": [
         ("{v}_reward_cat", "{v}_throttle_next"),
@@ -435,6 +441,7 @@ def logistic_cpd(
     pooled: Iterable[str] = (),
     l2: float = LOGISTIC_L2,
     codes: dict[str, np.ndarray] | None = None,
+    interactions: Iterable[tuple[str, ...]] | None = None,
 ) -> tuple[TabularCPD, dict]:
     """Binary outcome CPD from a logistic model, compiled to a full table.
 
@@ -451,9 +458,9 @@ def logistic_cpd(
     gnode = _generic(node)
     vehicle = node[:2]
     groups: list[tuple[str, ...]] = [(g,) for g in generic]
-    for a, b in LOGISTIC_INTERACTIONS.get(gnode, ()):
-        if a in generic and b in generic:
-            groups.append((a, b))
+    for term in LOGISTIC_INTERACTIONS.get(gnode, ()) if interactions is None else interactions:
+        if all(m in generic for m in term):
+            groups.append(tuple(term))
     card = {g: len(states[p]) for g, p in zip(generic, parents, strict=True)}
     cards_by_group = {g: int(np.prod([card[m] for m in g])) for g in groups}
 
@@ -491,9 +498,9 @@ def logistic_cpd(
     for g, off in zip(groups, offsets, strict=True):
         block = w[off: off + cards_by_group[g]].reshape([card[m] for m in g])
         axes = [generic.index(m) for m in g]
-        if len(axes) == 2 and axes[0] > axes[1]:
-            block = block.T
-            axes = axes[::-1]
+        order = sorted(range(len(axes)), key=axes.__getitem__)
+        block = np.transpose(block, order)
+        axes = [axes[i] for i in order]
         view = [1] * len(shape)
         for a in axes:
             view[a] = shape[a]

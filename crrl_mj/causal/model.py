@@ -57,7 +57,7 @@ import pandas as pd
 from pgmpy.factors.discrete import TabularCPD
 from pgmpy.models import DiscreteBayesianNetwork
 
-from crrl_mj.causal import graph, preprocess
+from crrl_mj.causal import features, graph, preprocess
 from crrl_mj.causal.preprocess import Bins
 from crrl_mj.fsutil import atomic_write
 
@@ -74,6 +74,8 @@ STATE_KEYS_DOC: dict[str, str] = {
     "distance_m": "centre distance to the other car, >= 0",
     "ttc_s": "time to collision with the other car, >= 0; inf = not closing",
     "other_motion": "the other car seen from this one: stopped / toward / crossing / away",
+    "in_contact": "bool: the car touches something this step (features.in_contact)",
+    "contact_with": "what it touches: none / vehicle / pedestrian / static (not needed given in_contact)",
     "front_obstacle_m": "gap from the front bumper to the nearest obstacle ahead, >= 0 (20 = none)",
     "front_obstacle_closing_mps": "closing speed on it, > 0 = the gap shrinks",
     "front_obstacle_class": "none / vehicle / pedestrian / static / wall",
@@ -92,6 +94,7 @@ SIMPLE_KEYS: dict[str, str] = {
     "distance_m": "distance_cat",
     "ttc_s": "ttc_cat",
     "other_motion": "{v}_other_motion",
+    "in_contact": "{v}_contact_now",
 }
 #: Path-obstacle kinds: (key suffix, node kind).
 OBSTACLE_KEYS = (("obstacle_m", "dist_cat"), ("obstacle_closing_mps", "closing_cat"), ("obstacle_class", "class"))
@@ -116,7 +119,7 @@ _ACTION_AXES = 3  # steer, throttle, direction
 #: Stride names of the compiled axes, in ``RiskModel.evidence_nodes`` order.
 _AXIS_KEYS = ("steer", "throttle", "direction", *SIMPLE_KEYS, "path_dist", "path_closing", "path_class")
 #: Hot-path value kinds (``RiskModel._fast_spec``).
-_NONNEG, _FINITE_BINNED, _LABEL, _FINITE, _BOOL, _LABEL_CHECKED = range(6)
+_NONNEG, _FINITE_BINNED, _LABEL, _FINITE, _BOOL, _LABEL_CHECKED, _BOOL_CODE = range(7)
 
 
 class ModelFileError(ValueError):
@@ -232,7 +235,8 @@ class RiskModel:
         """Axes of the compiled tables: three action nodes, then the state nodes."""
         v = vehicle or self.vehicle
         return [f"{v}_steer_cat", f"{v}_throttle_cat", f"{v}_direction", f"{v}_speed_cat", "distance_cat",
-                "ttc_cat", f"{v}_other_motion", f"{v}_path_dist_cat", f"{v}_path_closing_cat", f"{v}_path_class"]
+                "ttc_cat", f"{v}_other_motion", f"{v}_contact_now", f"{v}_path_dist_cat", f"{v}_path_closing_cat",
+                f"{v}_path_class"]
 
     def _check_nodes(self, v: str) -> None:
         needed = [f"{v}_collision", f"{v}_off_road", f"{v}_failure", *self.evidence_nodes(v),
@@ -305,7 +309,8 @@ class RiskModel:
         """Per state key: (kind, argument) for the validation / binning hot path.
 
         kinds: 0 number >= 0 binned (inf allowed for ttc_s), 1 finite number binned,
-        2 label -> code, 3 finite number (not compiled), 4 bool (not compiled), 5 label (not compiled).
+        2 label -> code, 3 finite number (not compiled), 4 bool (not compiled), 5 label (not compiled),
+        6 bool -> code 0/1.
         """
         spec: dict[str, tuple[int, Any]] = {}
         for key in STATE_KEYS_DOC:
@@ -314,8 +319,12 @@ class RiskModel:
                 spec[key] = (2, {lab: i for i, lab in enumerate(self._labels[kind])})
             elif kind == "relative_position":
                 spec[key] = (5, set(preprocess.SHARED_CATEGORICAL["v2_relative_to_v1"]))
+            elif kind == "contact_with":
+                spec[key] = (5, set(features.CONTACT_CLASSES))
             elif kind in ("approaching", "recovering"):
                 spec[key] = (4, None)
+            elif kind == "in_contact":
+                spec[key] = (6, None)
             elif kind == "obstacle_closing_mps":
                 spec[key] = (1, self._num_bins[kind].edges)
             elif kind in ("heading_diff_rad", "closing_speed_mps"):
@@ -344,9 +353,11 @@ class RiskModel:
                 elif not (isinstance(value, str) and value in arg):
                     return codes, f"{key} must be one of {sorted(arg)}, got {value!r}"
                 continue
-            if kind == 4:
+            if kind == 4 or kind == 6:
                 if not (isinstance(value, (bool, np.bool_, int, np.integer)) and int(value) in (0, 1)):
                     return codes, f"{key} must be a bool, got {value!r}"
+                if kind == 6:
+                    codes[key] = int(value)
                 continue
             if type(value) is float:
                 x = value
@@ -458,7 +469,7 @@ class RiskModel:
         slot 0 = an axis every candidate shares, 1 = the front obstacle's (forward
         candidates), 2 = the rear obstacle's (reverse candidates), -1 = validated only."""
         st = self._tables[v][2]
-        kinds = {0: _NONNEG, 1: _FINITE_BINNED, 2: _LABEL, 3: _FINITE, 4: _BOOL, 5: _LABEL_CHECKED}
+        kinds = {0: _NONNEG, 1: _FINITE_BINNED, 2: _LABEL, 3: _FINITE, 4: _BOOL, 5: _LABEL_CHECKED, 6: _BOOL_CODE}
         stride_of = {**{key: st[key] for key in SIMPLE_KEYS},
                      **{f"{side}_{k}": st[f"path_{n.split('_')[0]}"] for side in ("front", "rear")
                         for k, n in OBSTACLE_KEYS}}  # fmt: skip
@@ -509,10 +520,15 @@ class RiskModel:
                 if kind == _FINITE:
                     continue
                 code = bisect_right(arg, value)
-            elif kind == _BOOL:
-                if not (isinstance(value, (bool, np.bool_, int, np.integer)) and int(value) in (0, 1)):
+            elif kind == _BOOL_CODE or kind == _BOOL:
+                if value is True or value is False:
+                    code = 1 if value else 0
+                elif isinstance(value, (bool, np.bool_, int, np.integer)) and int(value) in (0, 1):
+                    code = int(value)
+                else:
                     return None
-                continue
+                if kind == _BOOL:
+                    continue
             else:
                 if not (type(value) is str and value in arg):
                     return None

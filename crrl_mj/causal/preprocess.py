@@ -107,8 +107,11 @@ HEADING_DIFF_BINS = Bins(
 #: car covers in 1 s at 7 km/h, 5 m one car length, beyond 12 m nothing is reachable within
 #: the 1 s outcome horizon at recovery speeds.
 OBSTACLE_M_BINS = Bins((0.5, 2.0, 5.0, 12.0), ("contact", "close", "near", "far", "clear"), "m")
-#: Closing speed on that obstacle, m/s (positive = the gap shrinks).
-OBSTACLE_CLOSING_BINS = Bins((0.3, 3.0), ("opening", "closing", "closing_fast"), "m/s")
+#: Closing speed on that obstacle, m/s (positive = the gap shrinks). |v| < 0.3 m/s is
+#: "steady" (a prop or a queued car in front of a stopped ego), below -0.3 the obstacle
+#: draws away (a car driving off after a rear-end touch: in the recovery logs a stopped car
+#: facing a receding car almost never hits it within 1 s, facing a steady one it often does).
+OBSTACLE_CLOSING_BINS = Bins((-0.3, 0.3, 3.0), ("receding", "steady", "closing", "closing_fast"), "m/s")
 #: Obstacle classes (``crrl_mj.envs.obstacles.OBSTACLE_CLASSES``).
 OBSTACLE_CLASSES = ("none", "vehicle", "pedestrian", "static", "wall")
 #: Direction of the commanded motion: throttle below -FORWARD_THROTTLE (or the reverse
@@ -169,7 +172,7 @@ VEHICLE_CATEGORICAL: dict[str, tuple[str, ...]] = {
     "path_class": OBSTACLE_CLASSES,
     "other_motion": OTHER_MOTIONS,
 }
-VEHICLE_BINARY = ("collision", "off_road", "respawned", "recovering", "failure")
+VEHICLE_BINARY = ("collision", "off_road", "respawned", "recovering", "failure", "contact_now")
 #: Bins of the shared (inter-vehicle) nodes.
 SHARED_BINS: dict[str, Bins] = {
     "distance_cat": DISTANCE_M_BINS,
@@ -337,6 +340,9 @@ def vehicle_stream(df: pd.DataFrame, vehicle: str) -> pd.DataFrame:
     respawned_flag = _binary(d["respawned"])
     out["collision_now"] = collision_now
     out["off_road_now"] = off_road_now
+    # The node: in contact this step (the state the arbiter sees when it ranks actions; a
+    # car stuck against something it cannot see ahead or behind is in contact now).
+    out["contact_now"] = collision_now
     ep_arr = ep.to_numpy()
     collision = future_any(collision_now, ep_arr, respawned_flag, tail=OUTCOME_TAIL_STEPS)
     off_road = future_any(off_road_now, ep_arr, respawned_flag, tail=OUTCOME_TAIL_STEPS)

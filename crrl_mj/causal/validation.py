@@ -123,6 +123,7 @@ def runtime_state(row: Mapping[str, object] | pd.Series, vehicle: str = "v2") ->
         "distance_m": float(row["distance_m"]),
         "ttc_s": float(row["ttc_s"]),
         "other_motion": row[f"{vehicle}_other_motion"],
+        "in_contact": bool(int(row[f"{vehicle}_contact_now"])),
     }
     for side in ("front", "rear"):
         s[f"{side}_obstacle_m"] = float(row[f"{vehicle}_{side}_obstacle_m"])
@@ -132,7 +133,7 @@ def runtime_state(row: Mapping[str, object] | pd.Series, vehicle: str = "v2") ->
 
 
 def _state_columns(vehicle: str) -> list[str]:
-    return [f"{vehicle}_speed_kmh", "distance_m", "ttc_s", f"{vehicle}_other_motion",
+    return [f"{vehicle}_speed_kmh", "distance_m", "ttc_s", f"{vehicle}_other_motion", f"{vehicle}_contact_now",
             *(f"{vehicle}_{side}_{c}" for side in ("front", "rear")
               for c in ("obstacle_m", "obstacle_closing_mps", "class"))]  # fmt: skip
 

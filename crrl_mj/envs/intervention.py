@@ -15,10 +15,12 @@ V2 is in contact with anything in the last 5 steps of the horizon, the outcome t
 predicts (``{v}_collision``: still or newly in contact after holding the action for 1 s,
 ``crrl_mj.causal.preprocess.future_any``). Each state comes from a new episode. The model is queried once per state with the same
 runtime state the arbiter builds (``crrl_mj.train.gym_env``: ``pair_state`` +
-``obstacle_state`` + speed). The table holds the model's P(collision | do(a), s), a shuffled
+``obstacle_state`` + speed + contact). The table holds the model's P(collision | do(a), s), a shuffled
 control model's (``crrl_mj.causal.validation.shuffled_model``), and the measured rate with
 its Wilson interval; ``python -m crrl_mj.causal validate LOGS interventions=TABLE.csv``
-computes Spearman's rho for both.
+computes Spearman's rho for both. The runtime state of each row is kept in ``state.*``
+columns, so ``rescore=TABLE.csv model=OTHER.npz`` checks another model against the same
+forced rollouts without simulating again.
 """
 
 from __future__ import annotations
@@ -58,16 +60,68 @@ def _set_state(obj, state: dict) -> None:
 
 def _risk_state(obs, k: int) -> dict[str, object]:
     """The arbiter's runtime state for ego ``k`` (as ``DrivingGymEnv._risk_state``)."""
-    from crrl_mj.causal.features import obstacle_state, pair_state
+    from crrl_mj.causal.features import CONTACT_CLASSES, in_contact, obstacle_state, pair_state
 
     me, other = ("v1", "v2")[k], ("v1", "v2")[1 - k]
     state = pair_state(obs[f"{me}/position"], obs[f"{me}/velocity"], float(obs[f"{me}/yaw"]),
                        obs[f"{other}/position"], obs[f"{other}/velocity"], float(obs[f"{other}/yaw"]),
                        ego_is_v1=(k == 0))
     state["speed_kmh"] = float(obs[f"{me}/speed_kmh"])
+    party = int(obs.get(f"{me}/collision_with", 0))
+    state["in_contact"] = in_contact(obs[f"{me}/collision_impulse"], party)
+    state["contact_with"] = CONTACT_CLASSES[party]
     state["recovering"] = True
     state.update(obstacle_state(obs[f"{me}/obstacles"]))
     return state
+
+
+#: Prefix of the runtime-state columns in the table (so any model can re-score it:
+#: ``rescore``).
+STATE_PREFIX = "state."
+
+
+def state_columns(state: dict[str, object]) -> dict[str, object]:
+    """The runtime state as table columns (``STATE_PREFIX`` + key)."""
+    return {f"{STATE_PREFIX}{k}": v for k, v in state.items()}
+
+
+def state_from_row(row) -> dict[str, object]:
+    """The runtime state back from a table row written by ``run`` (NaN cells = absent)."""
+    import math
+
+    out: dict[str, object] = {}
+    for col, value in row.items():
+        if not str(col).startswith(STATE_PREFIX) or value is None:
+            continue
+        if isinstance(value, float) and math.isnan(value):
+            continue
+        key = str(col)[len(STATE_PREFIX):]
+        if key in ("in_contact", "recovering", "approaching"):
+            value = value if isinstance(value, bool) else str(value).strip().lower() in ("true", "1", "1.0")
+        elif isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            value = float(value)
+        out[key] = value
+    return out
+
+
+def rescore(table, model, *, seed: int = 0):
+    """The table's measured rates with ``p_model`` / ``p_shuffled`` recomputed by ``model``
+    (and its shuffled control) from the stored runtime states: the simulator's side does
+    not depend on the model, so one set of forced rollouts checks any model."""
+    from crrl_mj.causal.validation import shuffled_model
+
+    if not any(str(c).startswith(STATE_PREFIX) for c in table.columns):
+        raise CliError(f"the table has no {STATE_PREFIX}* columns (written by an older version): rerun the rollouts")
+    control = shuffled_model(model, seed=seed)
+    out = table.copy()
+    p_model, p_shuf = [], []
+    for _, row in out.iterrows():
+        state = state_from_row(row)
+        action = np.array([[row["steer"], row["throttle"]]])
+        p_model.append(float(model.risk(state, action).collision[0]))
+        p_shuf.append(float(control.risk(state, action).collision[0]))
+    out["p_model"], out["p_shuffled"] = p_model, p_shuf
+    return out
 
 
 class RestoredStateSimulator:
@@ -148,12 +202,25 @@ class RestoredStateSimulator:
         return found
 
     # ---- forced rollouts ----------------------------------------------------------------
-    def rollouts(self, snap: dict, action: tuple[float, float], n: int) -> np.ndarray:
+    def rollouts(self, snap: dict, action: tuple[float, float], n: int, *, impulse_only: bool = False) -> np.ndarray:
+        """One outcome per forced rollout: V2 in contact in the last steps of the horizon.
+        Contact is the telemetry's ``collision`` flag that the model's outcome is built from
+        (a touching contact names a party even when its normal force is 0);
+        ``impulse_only=True`` counts only contacts with force (the check's first version)."""
+        return self._rollouts(snap, action, n)[1 if impulse_only else 0]
+
+    def rollouts_both(self, snap: dict, action: tuple[float, float], n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(telemetry-flag outcomes, impulse-only outcomes) of the same ``n`` rollouts."""
+        return self._rollouts(snap, action, n)
+
+    def _rollouts(self, snap: dict, action: tuple[float, float], n: int) -> tuple[np.ndarray, np.ndarray]:
+        from crrl_mj.causal.features import in_contact
         from crrl_mj.envs.drivers import joint_action
 
         p = self.env.physics
         car = p.fleet.cars[1]
         out = np.zeros(n, dtype=bool)
+        out_impulse = np.zeros(n, dtype=bool)
         for r in range(n):
             self.restore(snap)
             # jitter V2's pose a little (rollouts from a neighbourhood of the state)
@@ -169,10 +236,12 @@ class RestoredStateSimulator:
                 ts = self.env.step(a)
                 obs = ts.observation
                 # the model's outcome: in contact in the last OUTCOME_TAIL_STEPS of the horizon
-                if step > self.horizon - self.tail and obs["v2/collision_impulse"] > 0:
-                    out[r] = True
-                    break
-        return out
+                if step > self.horizon - self.tail:
+                    out_impulse[r] |= bool(obs["v2/collision_impulse"] > 0)
+                    out[r] |= in_contact(obs["v2/collision_impulse"], obs["v2/collision_with"])
+                    if out[r] and out_impulse[r]:
+                        break
+        return out, out_impulse
 
     def close(self) -> None:
         self.env.close()
@@ -187,6 +256,8 @@ class InterventionConfig:
     horizon: int = field(default=20, metadata={"help": "steps the action is forced (20 = 1 s, the model's horizon)"})
     seed: int = field(default=0, metadata={"help": "seed"})
     out: str = field(default="interventions.csv", metadata={"help": "CSV table written here (not overwritten)"})
+    rescore: str = field(default="", metadata={"help": "a table written before: re-score its states with model= "
+                                                       "(no rollouts; the measured rates do not depend on the model)"})
     logs: str = field(default="", metadata={"help": "replaced: states are restored from the simulator (use tasks=)"})
 
     def __post_init__(self) -> None:
@@ -203,11 +274,15 @@ class InterventionConfig:
         for name in ("states", "rollouts", "horizon"):
             if getattr(self, name) < 1:
                 raise CliError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.rescore and not Path(self.rescore).is_file():
+            raise CliError(f"rescore={self.rescore!r}: file not found")
         out = Path(self.out)
         if out.exists():
             raise CliError(f"out={self.out!r} exists; choose another path")
         if out.resolve() == Path(self.model).resolve():
             raise CliError(f"out={self.out!r} is the model file")
+        if self.rescore and out.resolve() == Path(self.rescore).resolve():
+            raise CliError(f"out={self.out!r} is the rescore= input")
         if not out.parent.exists():
             raise CliError(f"out={self.out!r}: folder {out.parent} does not exist")
 
@@ -236,7 +311,7 @@ def run(cfg: InterventionConfig, *, progress=print):
                 p_model = model.risk(state, actions).collision
                 p_shuf = control.risk(state, actions).collision
                 for j, action in enumerate(actions):
-                    hits = sim.rollouts(snap, tuple(action), cfg.rollouts)
+                    hits, hits_impulse = sim.rollouts_both(snap, tuple(action), cfg.rollouts)
                     k, n = int(hits.sum()), len(hits)
                     lo, hi = wilson_interval(k, n)
                     rows.append({
@@ -247,6 +322,8 @@ def run(cfg: InterventionConfig, *, progress=print):
                         "distance_m": state["distance_m"],
                         "p_model": float(p_model[j]), "p_shuffled": float(p_shuf[j]),
                         "rollouts": n, "collisions": k, "measured_rate": k / n, "ci_low": lo, "ci_high": hi,
+                        "collisions_impulse": int(hits_impulse.sum()), "measured_rate_impulse": float(hits_impulse.mean()),
+                        **state_columns(state),
                     })  # fmt: skip
                 progress(f"  state {state_id}: model {np.round(p_model, 3).tolist()} sim "
                          f"{[r['measured_rate'] for r in rows[-len(actions):]]}")
@@ -260,7 +337,19 @@ def main(argv: list[str]) -> int:
     cfg = parse_key_values(argv, InterventionConfig, prog="python -m crrl_mj.envs.intervention", doc=__doc__)
     from crrl_mj.causal.validation import format_interventions, interventional_check
 
-    table = run(cfg)
+    if cfg.rescore:
+        import pandas as pd
+
+        from crrl_mj.causal.model import RiskModel
+
+        try:
+            model = RiskModel.load(cfg.model)
+            table = rescore(pd.read_csv(cfg.rescore), model, seed=cfg.seed)
+        except (ValueError, KeyError, OSError) as exc:
+            raise CliError(f"rescore={cfg.rescore!r}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}"
+                           ) from None
+    else:
+        table = run(cfg)
     if table.empty:
         raise CliError("no recovery states found in the scenarios; nothing to validate")
     table.to_csv(cfg.out, index=False)

@@ -441,6 +441,9 @@ class DrivingGymEnv(gym.Env):
                            obs[f"{other}/position"], obs[f"{other}/velocity"], float(obs[f"{other}/yaw"]),
                            ego_is_v1=(k == 0))
         state["speed_kmh"] = float(obs[f"{me}/speed_kmh"])
+        # touching something this step (crrl_mj.causal.features.in_contact: the telemetry's
+        # collision flag, the risk model's contact_now node)
+        state["in_contact"] = bool(float(obs[f"{me}/collision_impulse"]) > 0.0 or int(obs.get(f"{me}/collision_with", 0)) != 0)
         if f"{me}/obstacles" in obs:  # nearest obstacle ahead / behind (crrl_mj.envs.obstacles)
             state.update(obstacle_state(obs[f"{me}/obstacles"]))
         # the risk model is only asked while a recovery runs

@@ -85,7 +85,7 @@ def test_save_load_round_trip_and_no_pickle_inside(fitted, tmp_path):
     assert all(arrays[n].dtype == np.float64 for n in arrays.files if n.startswith("cpd/"))
     loaded = RiskModel.load(path)
     s = validation.runtime_state(
-        {"v2_speed_kmh": 0.2, "distance_m": 8.0, "ttc_s": np.inf, "v2_other_motion": "stopped",
+        {"v2_speed_kmh": 0.2, "distance_m": 8.0, "ttc_s": np.inf, "v2_other_motion": "stopped", "v2_contact_now": 1,
          "v2_front_obstacle_m": 1.0, "v2_front_obstacle_closing_mps": 0.0, "v2_front_class": "wall",
          "v2_rear_obstacle_m": 20.0, "v2_rear_obstacle_closing_mps": 0.0, "v2_rear_class": "none"})  # fmt: skip
     assert np.array_equal(loaded.risk(s, POOL).collision, fitted.risk(s, POOL).collision)

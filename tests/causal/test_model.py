@@ -32,6 +32,8 @@ def _random_state(rng, keep: float = 0.7) -> dict:
         "relative_position": str(rng.choice(["ahead", "behind", "beside"])),
         "approaching": bool(rng.integers(2)),
         "recovering": bool(rng.integers(2)),
+        "in_contact": bool(rng.integers(2)),
+        "contact_with": str(rng.choice(["none", "vehicle", "pedestrian", "static"])),
     }
     return {k: v for k, v in full.items() if rng.random() < keep}
 
@@ -55,6 +57,33 @@ def test_compiled_risk_equals_variable_elimination_on_full_random_evidence(fitte
                 ref = ve.query([node], evidence=ev, show_progress=False).get_value(**{node: 1})
                 worst = max(worst, abs(got - ref))
     assert worst <= 1e-12
+
+
+def test_the_hot_path_gives_the_slow_paths_numbers_for_any_value_types(fitted):
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        state = _full_state(rng)
+        cands = rng.uniform(-1, 1, (3, 2))
+        fast = fitted.risk(state, cands)
+        assert fitted._offsets(state, "v2") is not None  # plain floats / str / bool: the hot path
+        # numpy scalars take the validating slow path; same table cells
+        odd = {k: (np.float32(v) if isinstance(v, float) and np.isfinite(v) else np.str_(v) if isinstance(v, str)
+                   else np.bool_(v) if isinstance(v, bool) else v) for k, v in state.items()}  # fmt: skip
+        slow = fitted.risk(odd, cands)
+        assert slow.valid.all() and fitted.last_error is None
+        np.testing.assert_allclose(slow.collision, fast.collision, rtol=0, atol=1e-6)  # float32 rounding of bins only
+        codes, error = fitted._state_codes(state)
+        assert error is None
+        assert fitted._offsets(state, "v2") == fitted._offsets_of(codes, fitted._tables["v2"][2])
+    # the car touching something changes the answer (the compiled contact axis)
+    state = {**_full_state(rng), "front_obstacle_m": 0.2, "front_obstacle_class": "static", "speed_kmh": 0.2}
+    touching = fitted.risk({**state, "in_contact": True}, POOL).collision
+    free = fitted.risk({**state, "in_contact": False}, POOL).collision
+    assert not np.array_equal(touching, free)
+    bad = fitted.risk({**state, "in_contact": "yes"}, POOL)
+    assert not bad.valid.any() and "in_contact must be a bool" in fitted.last_error
+    bad = fitted.risk({**state, "contact_with": "tree"}, POOL)
+    assert not bad.valid.any() and "contact_with must be one of" in fitted.last_error
 
 
 def test_partial_evidence_is_answered_exactly_too(fitted):

@@ -35,7 +35,9 @@ def test_nan_is_missing_not_a_bin():
 
 def test_every_cat_node_has_declared_states():
     states = pp.node_states()
-    assert len(states) == 60
+    assert len(states) == 62
+    assert states["v2_contact_now"] == [0, 1]
+    assert states["v1_path_closing_cat"] == ["receding", "steady", "closing", "closing_fast"]
     assert states["v2_direction"] == ["forward", "reverse"]
     assert states["v2_path_class"] == ["none", "vehicle", "pedestrian", "static", "wall"]
     assert states["v1_front_dist_cat"] == ["contact", "close", "near", "far", "clear"]
@@ -146,7 +148,7 @@ def test_path_obstacle_is_the_front_one_forward_and_the_rear_one_in_reverse():
     t = pp.table_from_telemetry(_long(rows))
     assert list(t["v2_path_dist_cat"]) == ["close", "far"]
     assert list(t["v2_path_class"]) == ["static", "pedestrian"]
-    assert list(t["v2_path_closing_cat"]) == ["opening", "closing_fast"]
+    assert list(t["v2_path_closing_cat"]) == ["steady", "closing_fast"]
     # logs without obstacle columns: nothing seen
     t2 = pp.table_from_telemetry(_long([{"episode": 0, "step": 0, "vehicle": v} for v in ("v1", "v2")]))
     assert t2.loc[0, "v1_front_class"] == "none" and t2.loc[0, "v1_front_dist_cat"] == "clear"
@@ -156,3 +158,17 @@ def test_other_motion_labels():
     dp = np.array([[10.0, 0.0]] * 4)  # the other car 10 m along +x
     v = np.array([[-5.0, 0.0], [5.0, 0.0], [0.0, 5.0], [0.1, 0.0]])
     assert list(pp.other_motion_label(dp, v)) == ["toward", "away", "crossing", "stopped"]
+
+
+def test_contact_now_is_this_steps_contact_and_a_receding_obstacle_is_its_own_bin():
+    rows = []
+    for s_, (hit, closing) in enumerate([(False, -2.0), (True, 0.1), (False, 1.0)]):
+        for v in ("v1", "v2"):
+            rows.append({"episode": 0, "step": s_, "vehicle": v, "throttle": 0.3, "collision": hit and v == "v2",
+                         "front_obstacle_m": 1.0, "front_obstacle_closing_mps": closing,
+                         "front_obstacle_class": "vehicle"})
+    t = pp.table_from_telemetry(_long(rows))
+    assert list(t["v2_contact_now"]) == [0, 1, 0]
+    assert list(t["v1_contact_now"]) == [0, 0, 0]
+    # the car ahead driving off (gap opening) is not the same evidence as one standing there
+    assert list(t["v2_path_closing_cat"]) == ["receding", "steady", "closing"]
