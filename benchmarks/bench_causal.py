@@ -3,12 +3,15 @@
     python benchmarks/bench_causal.py [rows=100000] [time_budget_s=60] [model=MODEL.npz]
 
 Targets (issues 5, 12): <= 10 us per candidate for ``RiskModel.risk`` with the arbiter's full
-runtime state, exactly equal to variable elimination; fit < 60 s on 100k rows. ``model=``
-times a fitted model file instead of fitting one on synthetic rows.
+runtime state at the arbiter's K (3), measured as this thread's CPU time (``time.thread_time``:
+the figure that does not depend on what else the machine runs), exactly equal to variable
+elimination; fit < 60 s on 100k rows. ``model=`` times a fitted model file instead of fitting
+one on synthetic rows.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 import warnings
@@ -24,7 +27,10 @@ POOL = np.array([[0.0, -0.3], [-0.3, -0.3], [0.3, -0.3], [0.0, 0.4], [-0.4, 0.35
 STATE = {"speed_kmh": 0.3, "distance_m": 7.0, "ttc_s": 2.5, "closing_speed_mps": 2.0, "other_motion": "toward",
          "heading_diff_rad": 3.0, "relative_position": "ahead", "approaching": True, "recovering": True,
          "front_obstacle_m": 1.2, "front_obstacle_closing_mps": 0.4, "front_obstacle_class": "vehicle",
-         "rear_obstacle_m": 6.0, "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "static"}  # fmt: skip
+         "rear_obstacle_m": 6.0, "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "static",
+         "in_contact": True}  # fmt: skip
+#: The arbiter's K (``RecoveryConfig.candidates_per_query``).
+ARBITER_K = 3
 
 
 def main(argv: list[str]) -> None:
@@ -56,14 +62,23 @@ def main(argv: list[str]) -> None:
               f"CPDs {md['cpd_seconds']} s + compile {md['compile_seconds']} s")  # fmt: skip
         print(f"total causal pipeline (preprocess + fit): {t3 - t1:.2f} s")
 
-    for k in (1, 3, 6):
+    # CPU time of this thread (time.thread_time), so other processes on a loaded machine do
+    # not count; best of 5 repeats of 20,000 calls, and the wall-clock figure beside it.
+    print(f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs")
+    for k in (1, ARBITER_K, 6):
         cands = POOL[:k]
-        n = 5000
-        start = time.perf_counter()
-        for _ in range(n):
-            fitted.risk(STATE, cands)
-        per_call = (time.perf_counter() - start) / n
-        print(f"compiled risk, K={k}: {per_call * 1e6:.1f} us/call, {per_call / k * 1e6:.2f} us/candidate")
+        n, cpu, wall = 20_000, [], []
+        for _ in range(5):
+            t_cpu, t_wall = time.thread_time(), time.perf_counter()
+            for _ in range(n):
+                fitted.risk(STATE, cands)
+            cpu.append((time.thread_time() - t_cpu) / n)
+            wall.append((time.perf_counter() - t_wall) / n)
+        best, med = min(cpu), float(np.median(cpu))
+        tag = " (the arbiter's K; criterion <= 10 us/candidate)" if k == ARBITER_K else ""
+        print(f"compiled risk, K={k}: CPU {best * 1e6:.1f} us/call (median {med * 1e6:.1f}) = "
+              f"{best / k * 1e6:.2f} us/candidate{tag}; wall {min(wall) * 1e6:.1f} us/call")
+    assert fitted.risk(STATE, POOL[:ARBITER_K]).valid.all() and fitted._offsets(STATE, fitted.vehicle) is not None
     big = np.random.default_rng(0).uniform(-1, 1, (1000, 2))
     start = time.perf_counter()
     for _ in range(200):

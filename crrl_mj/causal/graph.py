@@ -374,15 +374,27 @@ def bdeu_cpd(
     )
 
 
-#: Pairwise interactions of the logistic outcome CPDs, by generic name (``{v}_`` dropped).
-#: Main effects of every parent are always in.
-LOGISTIC_INTERACTIONS: dict[str, tuple[tuple[str, str], ...]] = {
+#: Interactions of the logistic outcome CPDs, by generic name (``{v}_`` dropped): pairs and
+#: a few triples. Main effects of every parent are always in. Beyond the paper's spatial pairs
+#: they say how the physics combines the evidence: the contact now with the direction, the
+#: path's gap and the action (pushing on vs backing off a contact); the gap with the speed and
+#: the throttle (a standing car 0.3 m from an obstacle at low throttle, not one rolling at it);
+#: the path's gap with its closing speed and class (a steady prop vs a car driving off); the
+#: direction with the other car's motion and distance (pulling out in front of it); the other
+#: car's distance with the path's class and gap (the vehicle in the path is the other ego).
+LOGISTIC_INTERACTIONS: dict[str, tuple[tuple[str, ...], ...]] = {
     "collision": (
         ("path_dist_cat", "throttle_cat"), ("path_dist_cat", "path_closing_cat"),
         ("path_dist_cat", "path_class"), ("path_dist_cat", "speed_cat"),
         ("path_dist_cat", "direction"), ("path_dist_cat", "steer_cat"),
         ("path_closing_cat", "speed_cat"), ("distance_cat", "ttc_cat"),
         ("distance_cat", "other_motion"), ("direction", "speed_cat"),
+        ("contact_now", "direction"), ("contact_now", "path_dist_cat"), ("contact_now", "steer_cat"),
+        ("contact_now", "throttle_cat"), ("contact_now", "speed_cat"),
+        ("direction", "other_motion"), ("direction", "distance_cat"), ("direction", "ttc_cat"),
+        ("other_motion", "ttc_cat"), ("distance_cat", "path_class"), ("distance_cat", "path_dist_cat"),
+        ("speed_cat", "path_dist_cat", "throttle_cat"), ("contact_now", "direction", "path_dist_cat"),
+        ("path_dist_cat", "path_closing_cat", "path_class"), ("direction", "other_motion", "distance_cat"),
     ),
     "off_road": (("speed_cat", "steer_cat"), ("direction", "speed_cat")),
 }  # fmt: skip
@@ -518,6 +530,89 @@ def logistic_cpd(
     return cpd, info
 
 
+#: Outcome-CPD models: "logistic" (the default) main effects + ``LOGISTIC_INTERACTIONS``,
+#: "gbm" gradient-boosted trees on the parents' codes (learns the joint effects itself; ~5x
+#: slower to fit, since every one of the table's columns is predicted by the trees). Both are
+#: compiled to the full table.
+OUTCOME_MODELS = ("logistic", "gbm")
+DEFAULT_OUTCOME_MODEL = "logistic"
+#: Boosted-tree settings of the "gbm" outcome CPDs (scikit-learn's HistGradientBoosting,
+#: log loss, every parent a categorical feature). Shallow trees (<= 15 leaves) and a minimum
+#: of 50 rows a leaf keep the joint effects to what the logs support; L2 on the leaf values.
+GBM_PARAMS = {"max_iter": 150, "learning_rate": 0.1, "max_leaf_nodes": 15, "min_samples_leaf": 50,
+              "l2_regularization": 1.0, "early_stopping": False}
+
+
+def gbm_cpd(
+    node: str,
+    parents: Iterable[str],
+    data: pd.DataFrame,
+    states: dict[str, list],
+    *,
+    pooled: Iterable[str] = (),
+    codes: dict[str, np.ndarray] | None = None,
+    seed: int = 0,
+) -> tuple[TabularCPD, dict]:
+    """Binary outcome CPD from gradient-boosted trees, compiled to a full table.
+
+    The trees split on the parents' states (categorical), so the joint effects the physics
+    has (how far the obstacle in the path is x which way the car moves x whether it already
+    touches something) are learnt from the rows instead of being listed by hand; a parent
+    configuration never seen in the logs gets the trees' answer for the states it shares with
+    seen ones. Rows as in ``logistic_cpd`` (both cars pooled). The table is exact for the
+    network it becomes: every column is the fitted model's P(node=1 | parents).
+    """
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    parents = sorted(parents)
+    generic = [_generic(p) for p in parents]
+    gnode = _generic(node)
+    vehicle = node[:2]
+    card = [len(states[p]) for p in parents]
+
+    def actual(g: str, v: str) -> str:
+        return g if g in data.columns and f"{v}_{g}" not in data.columns else f"{v}_{g}"
+
+    codes = {} if codes is None else codes
+    xs, ys = [], []
+    for v in dict.fromkeys([vehicle, *pooled]):
+        cols = [actual(g, v) for g in generic]
+        target = f"{v}_{gnode}"
+        for name in (target, *cols):
+            if name not in codes:
+                key = name if name in states else (f"{vehicle}_{_generic(name)}")
+                codes[name] = _codes(data[name], states[key])
+        valid = codes[target] >= 0
+        for c in cols:
+            valid &= codes[c] >= 0
+        xs.append(np.stack([codes[c][valid] for c in cols], 1) if cols else np.zeros((int(valid.sum()), 0)))
+        ys.append(codes[target][valid])
+    x = np.concatenate(xs).astype(np.float64)
+    y = np.concatenate(ys)
+    grid = np.indices(card, dtype=np.int16).reshape(len(card), -1).T if card else np.zeros((1, 0))
+    if len(np.unique(y)) < 2 or not card:
+        p1 = np.full(len(grid), np.clip(y.mean() if len(y) else 0.5, 1e-9, 1 - 1e-9))
+        info = {"rows": int(len(y)), "positives": int(y.sum()), "model": "constant"}
+    else:
+        clf = HistGradientBoostingClassifier(categorical_features=np.ones(len(card), dtype=bool),
+                                             random_state=seed, **GBM_PARAMS)
+        # every declared state is a category the trees may meet, seen in the rows or not
+        clf.fit(x, y)
+        p1 = np.empty(len(grid))
+        for lo in range(0, len(grid), 500_000):
+            chunk = grid[lo:lo + 500_000].astype(np.float64)
+            p1[lo:lo + len(chunk)] = clf.predict_proba(chunk)[:, list(clf.classes_).index(1)]
+        info = {"rows": int(len(y)), "positives": int(y.sum()), "model": "gbm", "trees": int(clf.n_iter_),
+                **{k: v for k, v in GBM_PARAMS.items()}}
+    p1 = np.clip(p1, 1e-9, 1 - 1e-9)
+    cpd = TabularCPD(
+        node, 2, np.vstack([1.0 - p1, p1]),
+        evidence=parents or None, evidence_card=card or None,
+        state_names={n_: list(states[n_]) for n_ in (node, *parents)},
+    )  # fmt: skip
+    return cpd, info
+
+
 def path_cpd(vehicle: str, kind: str, states: dict[str, list]) -> TabularCPD:
     """Deterministic P(path_X | direction, front_X, rear_X): front_X when forward, else rear_X."""
     node = f"{vehicle}_path_{kind}"
@@ -539,6 +634,7 @@ def path_cpd(vehicle: str, kind: str, states: dict[str, list]) -> TabularCPD:
 def fit_cpds(
     dag: nx.DiGraph, data: pd.DataFrame, *, equivalent_sample_size: float = 10.0,
     prior: str = DEFAULT_PRIOR, logistic: bool = True, fit_info: dict | None = None,
+    outcome_model: str | None = None,
 ) -> DiscreteBayesianNetwork:
     """CPDs over the declared states: ``*_failure`` exact OR gates, ``*_path_*`` exact
     selections, collision and off-road logistic (``logistic_cpd``; both cars pooled when their
@@ -548,6 +644,7 @@ def fit_cpds(
     Declared states mean a bin never seen in the logs still has a (small) probability, so
     no evidence the arbiter can send is impossible under the fitted network.
     """
+    outcome_model = outcome_model or DEFAULT_OUTCOME_MODEL
     states = preprocess.node_states()
     network = DiscreteBayesianNetwork()
     network.add_nodes_from(dag.nodes)
@@ -583,7 +680,12 @@ def fit_cpds(
                     state_names={rename[k]: list(val) for k, val in src.state_names.items()},
                 ))  # fmt: skip
                 continue
-            cpd, info = logistic_cpd(node, parents, data, states, pooled=pooled, codes=codes)
+            if outcome_model == "gbm":
+                cpd, info = gbm_cpd(node, parents, data, states, pooled=pooled, codes=codes)
+            elif outcome_model == "logistic":
+                cpd, info = logistic_cpd(node, parents, data, states, pooled=pooled, codes=codes)
+            else:
+                raise ValueError(f"outcome_model must be one of {OUTCOME_MODELS}, got {outcome_model!r}")
             logistic_cache[key] = cpd
             if fit_info is not None:
                 fit_info[suffix] = info

@@ -946,6 +946,7 @@ def fit_risk_model(
     prior: str = graph.DEFAULT_PRIOR,
     vehicle: str = "v2",
     logistic: bool = True,
+    outcome_model: str | None = None,
 ) -> RiskModel:
     """Fit a ``RiskModel`` from a ``preprocess.table_from_telemetry`` table.
 
@@ -955,6 +956,7 @@ def fit_risk_model(
     elsewhere) -> compiled risk tables.
     """
     t0 = time.monotonic()
+    outcome_model = outcome_model or graph.DEFAULT_OUTCOME_MODEL
     data = preprocess.node_frame(table)
     if refine:
         dag, report = graph.refine_structure(
@@ -965,7 +967,7 @@ def fit_risk_model(
     t1 = time.monotonic()
     fit_info: dict[str, Any] = {}
     network = graph.fit_cpds(dag, data, equivalent_sample_size=equivalent_sample_size, prior=prior,
-                             logistic=logistic, fit_info=fit_info)
+                             logistic=logistic, fit_info=fit_info, outcome_model=outcome_model)
     t2 = time.monotonic()
     counts = {}
     for v in preprocess.VEHICLES:
@@ -983,7 +985,7 @@ def fit_risk_model(
         "cpd_seconds": round(t2 - t1, 3),
         "equivalent_sample_size": equivalent_sample_size,
         "prior": prior,
-        "outcome_cpds": "logistic" if logistic else "tabular",
+        "outcome_cpds": outcome_model if logistic else "tabular",
         "logistic_fit": fit_info,
         "outcome_horizon_steps": preprocess.OUTCOME_HORIZON_STEPS,
         "outcome_counts": counts,
