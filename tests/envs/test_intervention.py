@@ -22,9 +22,13 @@ def test_restoring_a_saved_state_replays_the_same_future_and_forcing_differs():
             traces.append(np.concatenate([obs["v1/position"], obs["v2/position"]]))
         np.testing.assert_allclose(traces[0], traces[1], atol=1e-9)  # restore is complete
         state = _risk_state(snap["obs"], 1)
-        assert {"front_obstacle_m", "rear_obstacle_class", "speed_kmh", "other_motion"} <= set(state)
+        assert {"front_obstacle_m", "rear_obstacle_class", "speed_kmh", "other_motion", "in_contact",
+                "contact_with"} <= set(state)
         out = sim.rollouts(snap, (0.0, 0.4), 3)
         assert out.dtype == bool and out.shape == (3,)
+        flag, impulse = sim.rollouts_both(snap, (0.0, 0.4), 3)
+        assert flag.shape == impulse.shape == (3,)
+        assert not (impulse & ~flag).any()  # a contact with force is always a contact
     finally:
         sim.close()
 
