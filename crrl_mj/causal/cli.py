@@ -240,15 +240,15 @@ def cmd_fit(argv: Sequence[str]) -> int:
 _CLEAR = {"obstacle_m": 20.0, "obstacle_closing_mps": 0.0, "obstacle_class": "none"}
 EXAMPLE_STATES = {
     "stopped, car 1 m ahead, wall 3 m behind": {
-        "speed_kmh": 0.0, "distance_m": 6.0, "ttc_s": float("inf"), "other_motion": "stopped",
+        "speed_kmh": 0.0, "distance_m": 6.0, "ttc_s": float("inf"), "other_motion": "stopped", "in_contact": False,
         "front_obstacle_m": 1.0, "front_obstacle_closing_mps": 0.0, "front_obstacle_class": "vehicle",
         "rear_obstacle_m": 3.0, "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "wall"},
     "stopped, pedestrian 0.3 m behind, road ahead clear": {
-        "speed_kmh": 0.0, "distance_m": 30.0, "ttc_s": float("inf"), "other_motion": "crossing",
+        "speed_kmh": 0.0, "distance_m": 30.0, "ttc_s": float("inf"), "other_motion": "crossing", "in_contact": False,
         **{f"front_{k}": x for k, x in _CLEAR.items()},
         "rear_obstacle_m": 0.3, "rear_obstacle_closing_mps": 0.2, "rear_obstacle_class": "pedestrian"},
     "cruising, other car far, nothing in the way": {
-        "speed_kmh": 18.0, "distance_m": 60.0, "ttc_s": float("inf"), "other_motion": "away",
+        "speed_kmh": 18.0, "distance_m": 60.0, "ttc_s": float("inf"), "other_motion": "away", "in_contact": False,
         **{f"{side}_{k}": x for side in ("front", "rear") for k, x in _CLEAR.items()}},
 }  # fmt: skip
 EXAMPLE_CANDIDATES = ((0.0, -0.3), (-0.3, -0.3), (0.3, -0.3), (0.0, 0.4), (-0.4, 0.35), (0.4, 0.35))

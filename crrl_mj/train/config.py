@@ -37,7 +37,8 @@ class TrainConfig:
     reward_scale: float = field(default=0.1, metadata={"help": "factor on the rewards PPO learns from (critic targets ~+-15 instead of ~+-150); logs keep env units"})
     value_clip: bool = field(default=False, metadata={"help": "rsl-rl's clipped value loss (+-0.2 per update) in causal training"})
     selector: str = field(default="causal", metadata={"help": "recovery selection while training: causal (risk-ranked) | heuristic (cycling)"})
-    collect_episodes: int = field(default=6, metadata={"help": "episodes of logs for the causal model"})
+    collect_episodes: int = field(default=18, metadata={"help": "episodes of logs for the causal model (held-out "
+                                                                "Brier skill 0.14 with 6, 0.34 with 18: issue 12)"})
     collect_noise: float = field(default=0.3, metadata={"help": "std of the exploration noise on V2 while collecting"})
     causal_prior: str = field(default="marginal", metadata={"help": "CPD prior: marginal | BDeu"})
     fit_refine: bool = field(default=True, metadata={"help": "refine the expert DAG by constrained structure learning"})

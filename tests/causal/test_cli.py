@@ -65,7 +65,7 @@ def test_fit_then_inspect(tmp_path, log_csv, capsys):
     image = tmp_path / "graph.png"
     assert cli.main(["inspect", str(out), f"image={image}"]) == 0
     text = capsys.readouterr().out
-    assert "60 nodes" in text and "example queries" in text and "MISSING" not in text
+    assert "62 nodes" in text and "example queries" in text and "MISSING" not in text
     assert "collision parents:" in text and "v2_path_dist_cat" in text
     assert image.stat().st_size > 10_000
     assert cli.main(["inspect", str(out), f"image={image}"]) == 1  # image exists
