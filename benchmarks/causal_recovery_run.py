@@ -86,7 +86,9 @@ def live(opts: dict[str, str]) -> None:
             for ep in range(episodes):
                 env.reset(seed=seed + 100 * i + ep)
                 for _ in range(steps):
-                    env.step(np.zeros((2, 2)))
+                    _, _, term, trunc, _ = env.step(np.zeros((2, 2)))
+                    if term or trunc:  # stepping past the end would start a new episode unseen
+                        break
         finally:
             env.close()
     decisions = [(s, c, r) for s, c, r in rec.queries if len(c) > 1]
