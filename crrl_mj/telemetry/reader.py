@@ -618,23 +618,10 @@ def summarize(
         previous = channels.get(topic)
         count = counts[channel_id] + (previous.message_count if previous else 0)
         channels[topic] = ChannelSummary(topic, schema_name, encoding, count)
-    metadata = scan.metadata.get(schemas.RUN_METADATA_NAME, {})
-    return Summary(
-        path=str(scan.state.path),
-        channels=dict(sorted(channels.items())),
-        message_count=sum(counts.values()),
-        chunk_count=scan.chunk_count,
-        episodes=sorted(steps),
-        steps_per_episode=dict(sorted(steps.items())),
-        vehicles=sorted(vehicles),
-        start_time_ns=start,
-        end_time_ns=end,
-        duration_s=0.0 if start is None or end is None else (end - start) / 1e9,
-        truncated=not scan.state.complete,
-        metadata=dict(metadata),
-        other_metadata={k: v for k, v in scan.metadata.items() if k not in _OWN_METADATA},
-        damage=tuple(scan.damage),
-        orphan_messages=scan.orphan_messages,
+    return _summary(
+        scan.state.path, channels, sum(counts.values()), scan.chunk_count, steps, vehicles, start, end,
+        truncated=not scan.state.complete, metadata=scan.metadata,
+        damage=tuple(scan.damage), orphan_messages=scan.orphan_messages,
     )
 
 
@@ -707,20 +694,31 @@ def _summary_from_index(path: str | os.PathLike[str]) -> Summary | None:
         )
     start = stats.message_start_time if stats.message_count else None
     end = stats.message_end_time if stats.message_count else None
+    return _summary(state.path, channels, int(stats.message_count), int(stats.chunk_count), steps,
+                    vehicles, start, end, truncated=False, metadata=metadata)
+
+
+def _summary(path: Path, channels: dict[str, ChannelSummary], message_count: int, chunk_count: int,
+             steps: dict[int, int], vehicles: Iterable[str], start: int | None, end: int | None, *,
+             truncated: bool, metadata: dict[str, dict[str, str]], damage: tuple[str, ...] = (),
+             orphan_messages: int = 0) -> Summary:
+    """The :class:`Summary` both :func:`summarize` paths build, from what each one counted."""
     return Summary(
-        path=str(state.path),
+        path=str(path),
         channels=dict(sorted(channels.items())),
-        message_count=int(stats.message_count),
-        chunk_count=int(stats.chunk_count),
+        message_count=message_count,
+        chunk_count=chunk_count,
         episodes=sorted(steps),
         steps_per_episode=dict(sorted(steps.items())),
         vehicles=sorted(vehicles),
         start_time_ns=start,
         end_time_ns=end,
         duration_s=0.0 if start is None or end is None else (end - start) / 1e9,
-        truncated=False,
+        truncated=truncated,
         metadata=dict(metadata.get(schemas.RUN_METADATA_NAME, {})),
         other_metadata={k: v for k, v in metadata.items() if k not in _OWN_METADATA},
+        damage=damage,
+        orphan_messages=orphan_messages,
     )
 
 
