@@ -106,7 +106,10 @@ def check_value(key: str, value, typ, *, min=None, max=None, choices=None, exclu
 CHECK_KEYS = ("min", "max", "choices", "exclusive_min")
 
 
-def _convert(key: str, raw: str, typ):
+def convert_value(key: str, raw: str, typ):
+    """``raw`` (the text after ``key=``) as ``typ``: the one conversion every key=value CLI uses
+    (booleans true/false/yes/no/on/off/1/0, finite numbers, comma lists for tuples); a
+    :class:`CliError` naming the key and the value otherwise."""
     origin = typing.get_origin(typ)
     if typ is bool:
         low = raw.lower()
@@ -171,7 +174,7 @@ def parse_key_values(argv: list[str], schema: type, *, prog: str, doc: str):
             raise CliError(f"argument {arg!r} is not key=value; try --help")
         if key not in fields:
             raise CliError(f"unknown option {key!r}; valid options: {', '.join(fields)}")
-        values[key] = _convert(key, raw, hints[key])
+        values[key] = convert_value(key, raw, hints[key])
     for key, f in fields.items():
         rules = {k: f.metadata[k] for k in CHECK_KEYS if k in f.metadata}
         if rules and key in values:

@@ -633,17 +633,13 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
-def _parse_bool(text: str) -> bool:
-    lowered = text.lower()
-    if lowered in ("1", "true", "yes", "on"):
-        return True
-    if lowered in ("0", "false", "no", "off"):
-        return False
-    raise ValueError(text)
-
-
 def parse_args(argv: Sequence[str]) -> CliArgs:
-    """``key=value`` arguments -> ``CliArgs``; ``CliError`` naming the key on any problem."""
+    """``key=value`` arguments -> ``CliArgs``; ``CliError`` naming the key on any problem.
+
+    Values are converted by the shared :func:`crrl_mj.cli.convert_value` (the same booleans
+    and numbers as every other key=value command line)."""
+    from crrl_mj.cli import convert_value
+
     known = {f.name: f for f in fields(CliArgs)}
     values: dict[str, Any] = {}
     for arg in argv:
@@ -652,11 +648,7 @@ def parse_args(argv: Sequence[str]) -> CliArgs:
             raise CliError(f"expected key=value, got {arg!r} (see --help)")
         if key not in known:
             raise CliError(f"unknown option {key!r}; valid options: {', '.join(known)}")
-        kind = type(known[key].default)
-        try:
-            values[key] = _parse_bool(text) if kind is bool else kind(text)
-        except ValueError:
-            raise CliError(f"{key}={text!r} is not a valid {kind.__name__}") from None
+        values[key] = convert_value(key, text, type(known[key].default))
     args = CliArgs(**values)
     for name in ("frames", "out"):
         if not getattr(args, name):
