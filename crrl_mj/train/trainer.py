@@ -232,7 +232,8 @@ class Trainer:
                     self.writer.add_scalar(k if "/" in k else f"train/{k}", v, self.iteration)
             self.writer.flush()
         if self.metrics_log is not None:
-            self.metrics_log.log_metrics({**{k: v for k, v in stats.items() if k != "iteration"},
+            # a NaN is "no value this iteration" (e.g. no episode ended): left out, not a warning
+            self.metrics_log.log_metrics({**{k: v for k, v in stats.items() if k != "iteration" and np.isfinite(v)},
                                           "iteration": self.iteration}, time.time_ns())
             self.metrics_log.flush()
         return stats
