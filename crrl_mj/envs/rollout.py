@@ -94,7 +94,7 @@ class RolloutConfig:
             raise CliError(str(exc).replace("num_npcs=", "npcs=").replace("num_pedestrians=", "pedestrians=")) from None
 
 
-class _VideoFrames:
+class VideoFrames:
     """Frames of the chosen view from the env's physics and observation."""
 
     def __init__(self, env, view: str) -> None:
@@ -169,16 +169,6 @@ class VideoWriter:
             self._part.unlink(missing_ok=True)
 
 
-def _write_video(path, frames: list[np.ndarray], fmt: str) -> None:
-    """Write a list of frames with :class:`VideoWriter`."""
-    video = VideoWriter(path, fmt)
-    try:
-        for frame in frames:
-            video.append(frame)
-    finally:
-        video.close()
-
-
 def main(argv: list[str]) -> int:
     cfg = parse_key_values(argv, RolloutConfig, prog="python -m crrl_mj.envs.rollout", doc=__doc__)
     from tqdm import tqdm
@@ -197,7 +187,7 @@ def main(argv: list[str]) -> int:
         from crrl_mj.train.policy import DrivingPolicy
 
         policy = DrivingPolicy.load(cfg.policy)
-    video = _VideoFrames(env, cfg.view) if cfg.video else None
+    video = VideoFrames(env, cfg.view) if cfg.video else None
     meta = {"scenario": cfg.task, "seed": cfg.seed, "step_limit": cfg.steps, "config": asdict(cfg)}
     logged = TelemetryWrapper(env, out / "rollout.mcap", meta, log_images=cfg.camera)
     summary = []

@@ -270,12 +270,12 @@ def run_task(
 def _open_video(env: Any, path: str) -> tuple[Any, Any]:
     """Chase cameras of both egos (``v1/track`` | ``v2/track``) on the env's physics, and the
     streaming writer (:class:`crrl_mj.envs.rollout.VideoWriter`) for ``path``."""
-    from crrl_mj.envs.rollout import VideoWriter, _VideoFrames
+    from crrl_mj.envs.rollout import VideoFrames, VideoWriter
 
     physics_env = getattr(env, "_base", env)  # DrivingGymEnv wraps the dm_control env
     if not hasattr(physics_env, "physics"):
         raise EvalError(f"video={Path(path).suffix[1:]}: this environment has no physics to render")
-    return _VideoFrames(physics_env, "track"), VideoWriter(path, Path(path).suffix[1:])
+    return VideoFrames(physics_env, "track"), VideoWriter(path, Path(path).suffix[1:])
 
 
 def _task_metrics(task: EpisodeTask, run_s: float, steps: int) -> pd.DataFrame:

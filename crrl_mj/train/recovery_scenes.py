@@ -80,20 +80,14 @@ def wall_trial(env, seed: int, selector: str, config: RecoveryConfig,
         raise RuntimeError("wall scene: V2 is not pinned against the wall")
     start = np.array(obs["v2/position"][:2])
     heading = np.array([np.cos(yaw), np.sin(yaw)])
-    arbiter = RecoveryArbiter(config, make_selector(selector, config), PreferReverseWhenBlocked())
-    backed, outcome, duration = 0.0, None, 0
-    for _ in range(config.timeout_steps + 5):
-        blocked = arbiter.contact.active or bool(obs["v2/collision_impulse"] > 0)
-        state = VehicleState.from_observation(obs, "v2", {"blocked": blocked})
-        out = arbiter.step(state, push + np.array([rng.normal(0.0, 0.1), 0.0]))
-        ends = [e for e in out.events if e["event"] == "end"]
-        if ends:
-            outcome, duration = ends[0]["outcome"], int(ends[0]["duration_steps"])
-            break
-        env.step(np.array([[0.0, 0.0], out.action]))
-        obs = env._obs
-        backed = max(backed, float(np.dot(start - obs["v2/position"][:2], heading)))
-    return backed, outcome, duration
+    backed = [0.0]
+
+    def track_back_off(o) -> None:
+        backed[0] = max(backed[0], float(np.dot(start - o["v2/position"][:2], heading)))
+
+    outcome, duration, _ = _run_recovery(env, obs, config, selector, push, 0.1, config.timeout_steps + 5, rng,
+                                         after_step=track_back_off)
+    return backed[0], outcome, duration
 
 
 SIDEWALK_TOP_M = 0.14
@@ -130,16 +124,26 @@ def offroad_trial(env, seed: int, selector: str, config: RecoveryConfig
     if not bool(obs["v2/off_road"]):
         raise RuntimeError("off-road scene: V2 is not off the road")
     start = abs(float(obs["v2/lane_offset_m"]))
+    outcome, duration, obs = _run_recovery(env, obs, config, selector, ppo, 0.2, config.timeout_steps + 10, rng)
+    return start, abs(float(obs["v2/lane_offset_m"])), outcome, duration
+
+
+def _run_recovery(env, obs, config: RecoveryConfig, selector: str, ppo: np.ndarray, steer_noise: float,
+                  max_steps: int, rng: np.random.Generator, after_step=None) -> tuple[str | None, int, dict]:
+    """V2 under a fresh arbiter (``PreferReverseWhenBlocked`` risk) while PPO asks for ``ppo``
+    plus Gaussian steer noise, until the first recovery ends or ``max_steps`` pass. Returns
+    that recovery's outcome and duration (None, 0 if none ended) and the last observation;
+    ``after_step(obs)`` sees every observation after an env step."""
     arbiter = RecoveryArbiter(config, make_selector(selector, config), PreferReverseWhenBlocked())
-    outcome, duration = None, 0
-    for _ in range(config.timeout_steps + 10):
+    for _ in range(max_steps):
         blocked = arbiter.contact.active or bool(obs["v2/collision_impulse"] > 0)
         state = VehicleState.from_observation(obs, "v2", {"blocked": blocked})
-        out = arbiter.step(state, ppo + np.array([rng.normal(0.0, 0.2), 0.0]))
+        out = arbiter.step(state, ppo + np.array([rng.normal(0.0, steer_noise), 0.0]))
         ends = [e for e in out.events if e["event"] == "end"]
         if ends:
-            outcome, duration = ends[0]["outcome"], int(ends[0]["duration_steps"])
-            break
+            return ends[0]["outcome"], int(ends[0]["duration_steps"]), obs
         env.step(np.array([[0.0, 0.0], out.action]))
         obs = env._obs
-    return start, abs(float(obs["v2/lane_offset_m"])), outcome, duration
+        if after_step is not None:
+            after_step(obs)
+    return None, 0, obs
