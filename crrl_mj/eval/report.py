@@ -10,6 +10,8 @@ Layout of a run folder::
     episodes.csv         per-episode metrics, both vehicles (tables use V2)
     tables/<name>.md     the paper's tables, Markdown ...
     tables/<name>.csv    ... and CSV
+    tables/beside_paper.*      our numbers beside the paper's (crrl_mj.eval.paper)
+    tables/paper_agreement.*   per paper table, how many comparisons point the paper's way
     plots/<name>.png     the figures
     mcap/                one MCAP file per worker task (every step of every episode)
     report.md            all of it together, with the config and the versions used
@@ -33,6 +35,7 @@ import pandas as pd
 from .conditions import COMPARISON_PURPOSE, COMPARISONS, CONDITIONS
 from .config import SCENARIO_PLACEHOLDER, scenario_path
 from .metrics import CORE_METRICS, STALL_SPEED_KMH
+from .paper import agreement_lines, beside_the_paper
 from .plots import build_plots
 from .stats import compare
 from .tables import Table, build_tables, to_markdown
@@ -121,6 +124,8 @@ def build_report(
     stats = compare(ev, COMPARISONS, CORE_METRICS, scenarios, holm_family=holm_family)
     tables, skipped_tables = build_tables(ev, stats, scenarios, conditions)
     written = {t.name: t.write(tables_dir) for t in tables}
+    paper_tables = beside_the_paper(tables, scenarios)
+    written.update({t.name: t.write(tables_dir) for t in paper_tables})
     plots, skipped_plots = build_plots(ev, plots_dir, conditions, scenarios)
 
     recovery_lines, recovery_plots = _recovery_section(ev, plots_dir, conditions, vehicle)
@@ -129,7 +134,7 @@ def build_report(
     report_path.write_text(_report_text(
         run_dir, ev, tables, plots, skipped_tables + skipped_plots, config,
         dict(versions_used) if versions_used is not None else versions(), timing or {},
-        holm_family, vehicle, conditions, scenarios,
+        holm_family, vehicle, conditions, scenarios, agreement_lines(paper_tables),
     ) + "\n".join(recovery_lines))
     return ReportResult(report_path, written, plots, skipped_tables + skipped_plots, stats)
 
@@ -173,7 +178,8 @@ def _count_range(counts: pd.Series) -> str:
 def _report_text(run_dir: Path, ev: pd.DataFrame, tables: Sequence[Table], plots: Sequence[Path],
                  skipped: Sequence[str], config: Mapping[str, Any], versions_used: Mapping[str, str],
                  timing: Mapping[str, float], holm_family: str, vehicle: str,
-                 conditions: Sequence[str], scenarios: Sequence[str]) -> str:
+                 conditions: Sequence[str], scenarios: Sequence[str],
+                 paper_lines: Sequence[str] = ()) -> str:
     n_per = ev.groupby(["condition", "scenario"]).size()
     lines = [
         "# CRRL four-condition evaluation",
@@ -219,6 +225,7 @@ def _report_text(run_dir: Path, ev: pd.DataFrame, tables: Sequence[Table], plots
         lines.append(table.markdown("###"))
         lines.append(f"Files: `tables/{table.name}.md`, `tables/{table.name}.csv`")
         lines.append("")
+    lines += list(paper_lines)
     lines += ["## Plots", ""]
     for path in plots:
         lines += [f"### {path.stem.replace('_', ' ')}", "", f"![{path.stem}](plots/{path.name})", ""]
