@@ -37,6 +37,11 @@ of the executed actions; step 0 is the reset and only gives the start position):
 ``mean_recovery_duration`` mean ``duration_steps`` of the finished (success or timeout)
                            recoveries, steps; NaN when none finished
 ``zero_recovery``          no recovery started in the episode
+``max_speed_kmh``          highest finite ``speed_kmh`` of the steps
+``diverged``               the physics broke in the episode: a step flagged
+                           ``physics_diverged``, a non-finite speed, or a speed above
+                           :data:`MAX_PLAUSIBLE_SPEED_KMH`. Reports leave such episodes out
+                           (:func:`crrl_mj.eval.report.exclude_invalid`)
 ========================== ==================================================================
 """
 
@@ -53,6 +58,11 @@ from crrl_mj.telemetry import episode_table, recovery_events
 
 STALL_SPEED_KMH = 0.5
 """The paper's stalled speed: below 0.5 km/h."""
+
+MAX_PLAUSIBLE_SPEED_KMH = 150.0
+"""Faster than this is a physics blow-up (the car tops out at 60 km/h on full drive); the same
+bound as :data:`crrl_mj.envs.task.MAX_PLAUSIBLE_SPEED_KMH`, repeated so that the metrics need
+no simulator import. Logs written before the env flagged ``physics_diverged`` are caught by it."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +101,8 @@ METRICS: dict[str, Metric] = {
         Metric("reverse_actions", "Reverse recovery actions"),
         Metric("mean_recovery_duration", "Avg recovery duration", "steps", lower_is_better=True),
         Metric("zero_recovery", "Zero-recovery episode"),
+        Metric("max_speed_kmh", "Max speed", "km/h"),
+        Metric("diverged", "Diverged episode", lower_is_better=True),
     )
 }
 """Every per-episode metric, in the order of ``episodes.csv``."""
@@ -116,6 +128,10 @@ def _telemetry_metrics(table: pd.DataFrame) -> pd.DataFrame:
         collision = _bool_column(steps, "collision")
         onsets = collision & ~np.concatenate(([False], collision[:-1]))
         reward = _numeric(steps, "reward")
+        max_speed = float(finite_speed.max()) if len(finite_speed) else float("nan")
+        diverged = bool(_bool_column(steps, "physics_diverged").any()
+                        or ("speed_kmh" in steps and len(finite_speed) < n)  # null = non-finite
+                        or (len(finite_speed) and max_speed > MAX_PLAUSIBLE_SPEED_KMH))
         rows.append({
             "episode": int(episode),
             "vehicle": str(vehicle),
@@ -130,6 +146,8 @@ def _telemetry_metrics(table: pd.DataFrame) -> pd.DataFrame:
             "longest_contact": _longest_run(collision),
             "respawns": int(np.count_nonzero(_bool_column(steps, "respawned"))),
             "recovering_steps": int(np.count_nonzero(_bool_column(steps, "recovering"))),
+            "max_speed_kmh": max_speed,
+            "diverged": diverged,
         })
     return pd.DataFrame(rows)
 

@@ -34,7 +34,7 @@ import pandas as pd
 
 from .conditions import COMPARISON_PURPOSE, COMPARISONS, CONDITIONS
 from .config import SCENARIO_PLACEHOLDER, scenario_path
-from .metrics import CORE_METRICS, STALL_SPEED_KMH
+from .metrics import CORE_METRICS, MAX_PLAUSIBLE_SPEED_KMH, STALL_SPEED_KMH
 from .paper import agreement_lines, beside_the_paper
 from .plots import build_plots
 from .stats import compare
@@ -57,6 +57,48 @@ class ReportResult:
     plots: list[Path] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     statistics: pd.DataFrame | None = None
+    excluded: pd.DataFrame | None = None
+    """The episodes left out as invalid (:func:`exclude_invalid`), one row per episode."""
+
+
+EPISODE_KEYS = ("scenario", "episode", "train_seed")
+"""What names an episode across conditions (``train_seed`` only with several seeds)."""
+
+
+def exclude_invalid(episodes: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Leave out every episode whose physics diverged, in *every* condition.
+
+    An episode is invalid when any of its vehicles has ``diverged`` true (a step flagged
+    ``physics_diverged``, a non-finite or an implausible speed; see
+    :mod:`crrl_mj.eval.metrics`); frames from before that column existed are judged by
+    ``max_speed_kmh`` / ``mean_speed_kmh`` above :data:`MAX_PLAUSIBLE_SPEED_KMH`. The same
+    episode (scenario, episode index and training seed) is dropped from all conditions, so the
+    conditions keep equal, paired samples; a blow-up says nothing about any condition.
+
+    Returns ``(kept, excluded)``: ``excluded`` has one row per invalid (condition, episode key)
+    with the reason.
+    """
+    bad = pd.Series(False, index=episodes.index)
+    reasons = pd.Series("", index=episodes.index)
+    if "diverged" in episodes:
+        flag = episodes["diverged"].fillna(False).astype(bool)
+        bad |= flag
+        reasons[flag] = "physics diverged"
+    for column in ("max_speed_kmh", "mean_speed_kmh"):
+        if column in episodes:
+            fast = pd.to_numeric(episodes[column], errors="coerce") > MAX_PLAUSIBLE_SPEED_KMH
+            reasons[fast & ~bad] = f"{column} > {MAX_PLAUSIBLE_SPEED_KMH:g}"
+            bad |= fast
+    keys = [k for k in EPISODE_KEYS if k in episodes]
+    columns = ["condition", *keys, "vehicle", "reason"]
+    if not bad.any():
+        return episodes, pd.DataFrame(columns=columns)
+    offenders = episodes.loc[bad, keys].drop_duplicates()
+    hit = episodes[keys].merge(offenders.assign(_bad=True), on=keys, how="left")["_bad"]
+    drop = hit.fillna(False).astype(bool).to_numpy()
+    excluded = episodes.loc[bad].assign(reason=reasons[bad])
+    excluded = excluded[[c for c in columns if c in excluded]]
+    return episodes.loc[~drop], excluded.reset_index(drop=True)
 
 
 def versions() -> dict[str, str]:
@@ -111,6 +153,7 @@ def build_report(
         holm_family: ``"all"`` or ``"comparison"`` (see :func:`crrl_mj.eval.stats.compare`).
     """
     run_dir = Path(run_dir)
+    episodes, excluded = exclude_invalid(episodes)
     tables_dir, plots_dir = run_dir / "tables", run_dir / "plots"
     tables_dir.mkdir(parents=True, exist_ok=True)
     plots_dir.mkdir(parents=True, exist_ok=True)
@@ -135,8 +178,10 @@ def build_report(
         run_dir, ev, tables, plots, skipped_tables + skipped_plots, config,
         dict(versions_used) if versions_used is not None else versions(), timing or {},
         holm_family, vehicle, conditions, scenarios, agreement_lines(paper_tables),
+        excluded,
     ) + "\n".join(recovery_lines))
-    return ReportResult(report_path, written, plots, skipped_tables + skipped_plots, stats)
+    return ReportResult(report_path, written, plots, skipped_tables + skipped_plots, stats,
+                        excluded)
 
 
 def _recovery_section(ev: pd.DataFrame, plots_dir: Path, conditions: Sequence[str],
@@ -179,7 +224,7 @@ def _report_text(run_dir: Path, ev: pd.DataFrame, tables: Sequence[Table], plots
                  skipped: Sequence[str], config: Mapping[str, Any], versions_used: Mapping[str, str],
                  timing: Mapping[str, float], holm_family: str, vehicle: str,
                  conditions: Sequence[str], scenarios: Sequence[str],
-                 paper_lines: Sequence[str] = ()) -> str:
+                 paper_lines: Sequence[str] = (), excluded: pd.DataFrame | None = None) -> str:
     n_per = ev.groupby(["condition", "scenario"]).size()
     lines = [
         "# CRRL four-condition evaluation",
@@ -216,6 +261,15 @@ def _report_text(run_dir: Path, ev: pd.DataFrame, tables: Sequence[Table], plots
         f"Holm correction over {'every test of the statistics table' if holm_family == 'all' else 'each comparison'}.",
         "",
     ]
+    if excluded is not None and len(excluded):
+        keys = [k for k in EPISODE_KEYS if k in excluded]
+        n = len(excluded[keys].drop_duplicates())
+        lines += ["## Excluded episodes", "",
+                  f"{n} episode(s) left out of every table, plot and test, in every condition "
+                  "(the physics diverged; `exclude_invalid` in `crrl_mj/eval/report.py`). "
+                  "`episodes.csv` keeps them.", "", to_markdown(excluded), ""]
+    else:
+        lines += ["No episode was excluded (none diverged).", ""]
     if timing:
         lines += ["## Run", "", to_markdown(pd.DataFrame(
             [{"Figure": k, "Value": (f"{v:.3f}" if isinstance(v, float) else str(v))}

@@ -429,7 +429,7 @@ def run_evaluation(
     """
     from omegaconf import OmegaConf
 
-    from .report import build_report
+    from .report import build_report, exclude_invalid
 
     total_start = time.perf_counter()
     run_dir = fresh_dir(cfg.out)
@@ -470,7 +470,8 @@ def run_evaluation(
     if cfg.seeds:
         from .seeds_report import build_multiseed_report
 
-        build_multiseed_report(run_dir, episodes, config=config, conditions=cfg.conditions)
+        build_multiseed_report(run_dir, exclude_invalid(episodes)[0], config=config,
+                               conditions=cfg.conditions)
     timing["total_wall_s"] = time.perf_counter() - total_start
     (run_dir / "timing.json").write_text(json.dumps(timing, indent=2))
     return EvalResult(run_dir, report.report_path, episodes, timing)

@@ -137,6 +137,102 @@ def _models(config: Mapping[str, Any], seeds: Sequence[int], scenarios: Sequence
     return pd.DataFrame(rows)
 
 
+TRAINING_CURVE_WINDOW = 50
+"""Episodes in the trailing moving average of the training curves (the paper's figure: 50)."""
+
+
+def training_run_dir(checkpoint: str | Path | None) -> Path | None:
+    """The training run folder of a checkpoint ``<run>/checkpoints/<name>.pt`` (which holds the
+    per-episode ``episodes.json``), or None when ``checkpoint`` is not laid out that way."""
+    if not checkpoint:
+        return None
+    path = Path(checkpoint)
+    run = path.parent.parent if path.parent.name == "checkpoints" else path.parent
+    return run if (run / "episodes.json").is_file() else None
+
+
+def training_curves(config: Mapping[str, Any], seeds: Sequence[int], scenarios: Sequence[str], *,
+                    role: str = "causal_trained", window: int = TRAINING_CURVE_WINDOW
+                    ) -> pd.DataFrame:
+    """Per scenario and training episode: the V1 and V2 episode-reward moving averages of every
+    seed's training run (found from the ``role`` checkpoint paths), their mean over seeds and a
+    95 % t-interval over seeds. Long frame; empty when no seed's run folder has
+    ``episodes.json``. Seeds are cut to the shortest run of the scenario so every point
+    averages the same seeds."""
+    import json
+
+    from scipy import stats as sps
+
+    from crrl_mj.train.plots import moving_average
+
+    rows = []
+    for scenario in scenarios:
+        per_vehicle: dict[str, list[np.ndarray]] = {"v1": [], "v2": []}
+        used = []
+        for seed in seeds:
+            path = seed_path(config.get(role), seed)
+            run = training_run_dir(scenario_path(path, scenario) if path else None)
+            if run is None:
+                continue
+            episodes = [e for e in json.loads((run / "episodes.json").read_text())
+                        if e.get("scenario", scenario) == scenario]
+            if not episodes:
+                continue
+            used.append(seed)
+            for v in per_vehicle:
+                per_vehicle[v].append(moving_average([float(e.get(f"reward_{v}", np.nan)) for e in episodes],
+                                                     window))
+        if not used:
+            continue
+        n = min(len(c) for c in per_vehicle["v2"])
+        for v, curves in per_vehicle.items():
+            stack = np.stack([c[:n] for c in curves])
+            mean = stack.mean(axis=0)
+            if len(curves) > 1:
+                half = sps.t.ppf(0.975, len(curves) - 1) * stack.std(axis=0, ddof=1) / np.sqrt(len(curves))
+            else:
+                half = np.full(n, np.nan)
+            rows += [{"scenario": scenario, "vehicle": v, "episode": i + 1, "seeds": len(curves),
+                      "mean": float(mean[i]), "low": float(mean[i] - half[i]), "high": float(mean[i] + half[i]),
+                      **{f"seed_{s}": float(stack[k, i]) for k, s in enumerate(used)}}
+                     for i in range(n)]
+    return pd.DataFrame(rows)
+
+
+def plot_training_curves(curves: pd.DataFrame, path: str | Path, *, window: int = TRAINING_CURVE_WINDOW) -> Path:
+    """One panel per scenario: every seed's V2 curve (thin), the mean over seeds with its 95 %
+    band for V2 and V1."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = list(dict.fromkeys(curves["scenario"]))
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(5 * len(scenarios), 4), squeeze=False)
+    for ax, scenario in zip(axes[0], scenarios, strict=True):
+        for v, label, colour in (("v1", "V1 frozen pretrained", "tab:blue"), ("v2", "V2 causal training", "tab:red")):
+            c = curves[(curves["scenario"] == scenario) & (curves["vehicle"] == v)]
+            seed_cols = [k for k in c.columns if k.startswith("seed_") and c[k].notna().any()]
+            if v == "v2":
+                for k in seed_cols:
+                    ax.plot(c["episode"], c[k], color=colour, lw=0.6, alpha=0.35)
+            n_seeds = int(c["seeds"].iloc[0]) if len(c) else 0
+            ax.plot(c["episode"], c["mean"], color=colour, lw=2, label=f"{label}, mean of {n_seeds} seeds")
+            if n_seeds > 1:
+                ax.fill_between(c["episode"], c["low"], c["high"], color=colour, alpha=0.2)
+        ax.set_title(scenario)
+        ax.set_xlabel("training episode")
+        ax.set_ylabel(f"episode reward ({window}-episode moving average)")
+        ax.legend(fontsize=8)
+    fig.suptitle("Causal training over seeds (band: 95 % t-interval over seeds)")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def build_multiseed_report(run_dir: str | Path, episodes: pd.DataFrame, *, config: Mapping[str, Any],
                            conditions: Sequence[str] | None = None, vehicle: str = "v2",
                            reps: int = DEFAULT_REPS, boot_seed: int = 0) -> Path:
@@ -157,6 +253,20 @@ def build_multiseed_report(run_dir: str | Path, episodes: pd.DataFrame, *, confi
              "episodes are paired across conditions and seeds. Metrics are V2's.", ""]
     for table in tables:
         lines += [table.markdown("##"), f"Files: `tables/{table.name}.md`, `tables/{table.name}.csv`", ""]
+    curves = training_curves(config, seeds, scenarios)
+    if not curves.empty:
+        curves.to_csv(run_dir / "tables" / "training_curves_seeds.csv", index=False)
+        plot = plot_training_curves(curves, run_dir / "plots" / "training_curves_seeds.png")
+        last = curves.groupby(["scenario", "vehicle"]).tail(1)
+        lines += ["## Training curves over seeds", "",
+                  f"V1 and V2 episode reward during causal training, {TRAINING_CURVE_WINDOW}-episode moving "
+                  "average, mean over the seeds' runs with a 95 % t-interval (from each seed's "
+                  "`episodes.json` next to its `causal_trained` checkpoint). Last point:", "",
+                  to_markdown(pd.DataFrame({
+                      "scenario": last["scenario"], "vehicle": last["vehicle"], "episode": last["episode"],
+                      "seeds": last["seeds"], "mean [95% CI]": [f"{fmt(m)} [{fmt(lo)}, {fmt(hi)}]" for m, lo, hi in
+                                                             zip(last["mean"], last["low"], last["high"], strict=True)]})),
+                  "", f"![training curves over seeds](plots/{plot.name})", ""]
     models = _models(config, seeds, scenarios)
     if not models.empty:
         lines += ["## Models per seed", "", to_markdown(models), ""]
@@ -172,4 +282,5 @@ def build_multiseed_report(run_dir: str | Path, episodes: pd.DataFrame, *, confi
     return path
 
 
-__all__ = ["aggregate_table", "build_multiseed_report", "paired_table", "per_seed_table"]
+__all__ = ["aggregate_table", "build_multiseed_report", "paired_table", "per_seed_table",
+           "plot_training_curves", "training_curves", "training_run_dir"]

@@ -71,6 +71,31 @@ def test_two_seeds_aggregate_correctly_on_hand_made_inputs(tmp_path):
     assert "## Training seeds" in (tmp_path / "report.md").read_text()
 
 
+def test_training_curves_average_the_seeds_runs_with_a_band(tmp_path):
+    # three seeds' training runs on the T-junction: V2 rewards 1, 2, 3 (constant per seed, so the
+    # moving average is the constant); seed 2's run is longer and is cut to the others' length
+    for seed, length in ((0, 4), (1, 4), (2, 6)):
+        run = tmp_path / "train" / "tjunction" / f"seed_{seed}"
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "episodes.json").write_text(json.dumps(
+            [{"scenario": "tjunction", "reward_v1": 0.0, "reward_v2": float(seed + 1)}] * length))
+    episodes = _hand_made()
+    episodes = episodes[episodes["scenario"] == "tjunction"].copy()
+    episodes["train_seed"] = episodes["train_seed"].map({0: 0, 1: 1})
+    extra = episodes[episodes["train_seed"] == 1].assign(train_seed=2)
+    episodes = pd.concat([episodes, extra], ignore_index=True)
+    config = {"causal_trained": str(tmp_path / "train" / "{scenario}" / "seed_{seed}" / "checkpoints" / "last.pt")}
+    path = build_multiseed_report(tmp_path, episodes, config=config, reps=200)
+    curves = pd.read_csv(tmp_path / "tables" / "training_curves_seeds.csv")
+    v2 = curves[curves["vehicle"] == "v2"]
+    assert v2["episode"].tolist() == [1, 2, 3, 4]  # cut to the shortest run
+    assert v2["mean"].tolist() == pytest.approx([2.0] * 4) and set(v2["seeds"]) == {3}
+    half = 4.302652729911275 * 1.0 / np.sqrt(3)  # t(0.975, 2) x sd 1 / sqrt(3)
+    assert v2["high"].iloc[0] - 2.0 == pytest.approx(half)
+    assert (tmp_path / "plots" / "training_curves_seeds.png").stat().st_size > 0
+    assert "## Training curves over seeds" in path.read_text()
+
+
 def _seeded_models(tmp_path: Path, seeds=(0, 1)) -> dict[str, str]:
     for s in seeds:
         files = write_fake_checkpoints(tmp_path / "models" / f"seed_{s}")

@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from eval_fakes import ScriptedEnv, VehicleScript
 
@@ -192,3 +193,21 @@ def test_recovery_diagnostics_leave_out_unfinished_episodes(log: Path) -> None:
     assert d["vehicles"]["v2"]["episodes"] == 1  # the 4-step episode is not a finished one
     assert [e["episode"] for e in d["episodes"] if e["vehicle"] == "v2"] == [0]
     assert d["vehicles"]["v2"]["longest_contact"] == 2
+
+
+def test_a_blown_up_episode_is_flagged_diverged_by_its_logged_speed():
+    from crrl_mj.envs.task import MAX_PLAUSIBLE_SPEED_KMH as ENV_LIMIT
+    from crrl_mj.eval.metrics import MAX_PLAUSIBLE_SPEED_KMH, _telemetry_metrics
+
+    assert MAX_PLAUSIBLE_SPEED_KMH == ENV_LIMIT  # the metrics repeat the env's bound
+    rows = []
+    for episode, speeds, flags in ((0, [10.0, 12.0, 11.0], [False] * 3),
+                                   (1, [10.0, 7013.0, 9.0], [False] * 3),
+                                   (2, [10.0, 11.0, 9.0], [False, False, True]),
+                                   (3, [10.0, float("nan"), 9.0], [False] * 3)):
+        for step, (v, flag) in enumerate(zip([0.0, *speeds], [False, *flags], strict=True)):
+            rows.append({"episode": episode, "vehicle": "v2", "step": step, "speed_kmh": v,
+                         "physics_diverged": flag, "position_x": float(step), "position_y": 0.0})
+    out = _telemetry_metrics(pd.DataFrame(rows)).set_index("episode")
+    assert out["diverged"].tolist() == [False, True, True, True]
+    assert out.loc[1, "max_speed_kmh"] == 7013.0

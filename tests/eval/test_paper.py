@@ -7,7 +7,7 @@ import math
 
 import pandas as pd
 import pytest
-from test_report import synthetic_episodes
+from test_report import EPISODES, synthetic_episodes
 
 from crrl_mj.eval import paper
 from crrl_mj.eval.report import build_report
@@ -75,3 +75,18 @@ def test_the_report_puts_our_numbers_beside_the_papers(tmp_path):
     assert hit["paper"].iloc[0] == pytest.approx(16.20)
     text = result.report_path.read_text()
     assert "## Beside the paper" in text and "tab:stat_all" in text
+
+
+def test_a_diverged_episode_is_left_out_of_every_condition_and_reported(tmp_path):
+    episodes = synthetic_episodes()
+    blown = ((episodes["condition"] == "C") & (episodes["scenario"] == "roundabout")
+             & (episodes["episode"] == 2) & (episodes["vehicle"] == "v1"))
+    episodes.loc[blown, "diverged"] = True  # V1's physics broke: the world's episode is invalid
+    result = build_report(tmp_path, episodes, config={"conditions": ["A", "B", "C", "D"]})
+    assert result.excluded[["condition", "scenario", "episode"]].values.tolist() == [
+        ["C", "roundabout", 2]]
+    stats = result.statistics
+    n = stats[(stats["scenario"] == "roundabout")]["n_first"]
+    assert set(n) == {EPISODES - 1}  # dropped from A, B, C and D alike, pairs kept
+    assert set(stats[stats["scenario"] == "straight"]["n_first"]) == {EPISODES}
+    assert "## Excluded episodes" in result.report_path.read_text()

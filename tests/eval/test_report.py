@@ -58,6 +58,8 @@ def synthetic_episodes(seed: int = 0) -> pd.DataFrame:
                         "reverse_actions": 4 * recoveries,
                         "mean_recovery_duration": float(rng.uniform(5, 30)) if recoveries else np.nan,
                         "zero_recovery": recoveries == 0,
+                        "max_speed_kmh": float(rng.uniform(20, 40)),
+                        "diverged": False,
                     }
                     rows.append(row)
     return pd.DataFrame(rows)
