@@ -64,6 +64,16 @@ class EvalConfig:
                        "training default (RecoveryConfig.timeout_steps: a held reverse back-off takes "
                        "~64 steps, README 'Recovery rules'); the paper's literal value is 30"),
     )
+    recovery_rules: str = field(
+        default="default",
+        metadata=_help(
+            "recovery rules of B/C/D: default (the working rules: a held action per recovery, "
+            "success needs the car clear, respawns; README 'Recovery rules') or paper_literal "
+            "(RecoveryConfig.paper_literal: per-step triggers and cycling, success on speed alone, "
+            "no respawn), the sensitivity row of the paper comparison; the timeout is "
+            "recovery_timeout in both (30 is the paper's)"
+        ),
+    )
     pretrained: str | None = field(
         default=None,
         metadata=_help(
@@ -131,6 +141,8 @@ class EvalConfig:
         ),
     )
 
+
+RECOVERY_RULES: tuple[str, ...] = ("default", "paper_literal")
 
 OPTION_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(EvalConfig))
 
@@ -226,6 +238,8 @@ def validate(cfg: EvalConfig) -> EvalConfig:
         if maximum is not None and value > maximum:
             raise CliError(f"{key}={value}: must be <= {maximum}")
         setattr(cfg, key, value)
+    if cfg.recovery_rules not in RECOVERY_RULES:
+        raise CliError(f"recovery_rules={cfg.recovery_rules!r}: valid: {list(RECOVERY_RULES)}")
     if cfg.reward not in REWARD_MODES:
         raise CliError(f"reward={cfg.reward!r}: valid: {list(REWARD_MODES)}")
     if cfg.video not in EVAL_VIDEO_FORMATS:

@@ -74,6 +74,8 @@ class EpisodeTask:
     """The training seed whose models this task plays (``seeds=[...]``); None without seeds."""
     video_path: str | None = None
     """Record the task's first episode (both chase cameras) to this file (mp4 or gif)."""
+    recovery_rules: str = "default"
+    """``default`` or ``paper_literal`` (:meth:`RecoveryConfig.paper_literal`)."""
 
     @property
     def label(self) -> str:
@@ -88,7 +90,7 @@ class EpisodeTask:
                 "episode_ids": list(self.episode_ids), "episode_seeds": list(self.episode_seeds),
                 "policies": list(self.policies), "recovery": list(self.recovery),
                 "risk_model": self.risk_model, "recovery_timeout": self.recovery_timeout,
-                "reward": self.reward, "train_seed": self.train_seed,
+                "recovery_rules": self.recovery_rules, "reward": self.reward, "train_seed": self.train_seed,
             }),
         }
 
@@ -158,6 +160,7 @@ def _plan(cfg: EvalConfig, mcap_dir: Path, tasks: list[EpisodeTask], train_seed:
                     # shaping term is computed the same way wherever a recovery runs.
                     risk_model=risk_model,
                     recovery_timeout=int(cfg.recovery_timeout),
+                    recovery_rules=str(cfg.recovery_rules),
                     reward=cfg.reward,
                     log_images=bool(cfg.log_images),
                     train_seed=train_seed,
@@ -179,7 +182,9 @@ def make_env(task: EpisodeTask) -> Any:
         max_steps=task.max_steps,
         recovery=task.recovery,
         risk_model=task.risk_model,
-        recovery_config=RecoveryConfig(timeout_steps=task.recovery_timeout),
+        recovery_config=(RecoveryConfig.paper_literal(timeout_steps=task.recovery_timeout)
+                         if task.recovery_rules == "paper_literal"
+                         else RecoveryConfig(timeout_steps=task.recovery_timeout)),
         reward=task.reward,
         terminate_on=(),
         telemetry=task.mcap_path,

@@ -48,6 +48,7 @@ BAD_INPUTS = [
     (["recovery_timeout=0"], "recovery_timeout=0: must be >= 1"),
     (["scenarios=[moon]"], "scenarios: unknown ['moon']"),
     (["reward=money"], "reward='money'"),
+    (["recovery_rules=strict"], "recovery_rules='strict': valid: ['default', 'paper_literal']"),
 ]
 
 

@@ -154,3 +154,26 @@ def test_scenario_placeholder_picks_per_scenario_models(tmp_path: Path) -> None:
 
     with pytest.raises(CliError, match=r"roundabout/last.pt: no such file \(scenario roundabout\)"):
         validate(replace(cfg, scenarios=["straight", "roundabout"]))
+
+
+def test_literal_recovery_rules_reach_the_evaluation_env(tmp_path: Path) -> None:
+    from crrl_mj.eval.runner import make_env
+
+    cfg = _cfg(tmp_path, conditions=["B"], scenarios=["straight"], episodes=1,
+               recovery_rules="paper_literal", recovery_timeout=30)
+    (task,) = plan_tasks(cfg, tmp_path / "run")
+    task = replace(task, risk_model=None)  # the fake checkpoints' risk model is not a real one
+    env = make_env(replace(task, mcap_path=str(tmp_path / "b.mcap")))
+    try:
+        rc = env.recovery_config
+        # the paper's word: per-step cycling, success on speed alone, no respawn, timeout 30
+        assert (rc.trigger_mode, rc.recovery_hold, rc.success_requires_clear,
+                rc.respawn_after_failed_recovery, rc.timeout_steps) == ("per_step", 1, False, False, 30)
+    finally:
+        env.close()
+    default = make_env(replace(task, recovery_rules="default", mcap_path=str(tmp_path / "d.mcap")))
+    try:
+        assert default.recovery_config.trigger_mode == "event"
+        assert default.recovery_config.recovery_hold > 1
+    finally:
+        default.close()
