@@ -208,7 +208,7 @@ def plot_training_curves(curves: pd.DataFrame, path: str | Path, *, window: int 
     import matplotlib.pyplot as plt
 
     scenarios = list(dict.fromkeys(curves["scenario"]))
-    fig, axes = plt.subplots(1, len(scenarios), figsize=(5 * len(scenarios), 4), squeeze=False)
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(max(6.5, 5 * len(scenarios)), 4), squeeze=False)
     for ax, scenario in zip(axes[0], scenarios, strict=True):
         for v, label, colour in (("v1", "V1 frozen pretrained", "tab:blue"), ("v2", "V2 causal training", "tab:red")):
             c = curves[(curves["scenario"] == scenario) & (curves["vehicle"] == v)]

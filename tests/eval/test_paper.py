@@ -4,6 +4,9 @@ the right way round, and the report carries the comparison."""
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -90,3 +93,17 @@ def test_a_diverged_episode_is_left_out_of_every_condition_and_reported(tmp_path
     assert set(n) == {EPISODES - 1}  # dropped from A, B, C and D alike, pairs kept
     assert set(stats[stats["scenario"] == "straight"]["n_first"]) == {EPISODES}
     assert "## Excluded episodes" in result.report_path.read_text()
+
+
+@pytest.mark.parametrize("env, message", [
+    ({"STAGE": "report"}, "error: STAGE=report: expected all, train or eval"),
+    ({"EPISODES": "many"}, "error: EPISODES=many: expected a positive integer"),
+])
+def test_the_experiment_script_refuses_bad_settings_in_one_line(tmp_path, env, message):
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "paper_experiment.sh"
+    result = subprocess.run(["bash", str(script)], capture_output=True, text=True, timeout=60,
+                            env={**os.environ, **env, "OUT": str(tmp_path / "t"),
+                                 "EVAL_OUT": str(tmp_path / "e")})
+    assert result.returncode == 1
+    assert result.stderr.strip() == message
+    assert not (tmp_path / "t").exists() and not (tmp_path / "e").exists()  # nothing written
