@@ -67,6 +67,16 @@ class ObstacleSensor:
         # per ray: (along offset sign applied later, lateral offset, angle)
         a = np.radians(FAN_DEG)
         self._rays = [(half, 0.0, 0.0), (half, lat, 0.0), (half, -lat, 0.0), (half, 0.0, a), (half, 0.0, -a)]
+        # the fan of every direction as flat per-ray constants, in the cast order (front rays,
+        # then rear rays): the origins / directions of all rays of a step are computed in a
+        # few numpy operations with the same IEEE operations, in the same order, as one ray at
+        # a time (bit-identical; tests/envs/test_fast_paths.py)
+        fan = [(sign, along, lateral, angle) for sign in (1.0, -1.0) for along, lateral, angle in self._rays]
+        self._ray_along = np.array([sign * along for sign, along, _, _ in fan])
+        self._ray_lateral = np.array([lateral for _, _, lateral, _ in fan])
+        self._ray_base = np.array([0.0 if sign > 0 else np.pi for sign, _, _, _ in fan])
+        self._ray_angle = np.array([angle for _, _, _, angle in fan])
+        self._nfan = len(self._rays)
         self._prev_mocap: np.ndarray | None = None
         self._mocap_vel = np.zeros((model.nmocap, 3))
         self._geomid = np.zeros(1, dtype=np.int32)
@@ -84,6 +94,21 @@ class ObstacleSensor:
             self._mocap_vel = v
         self._prev_mocap = pos.copy()
 
+    def _ray_fans(self, pos: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Origins and unit directions (n_egos, 2 * rays, 3) of every ray of this step."""
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        along, lateral = self._ray_along, self._ray_lateral
+        n = len(yaw)
+        origins = np.empty((n, len(along), 3))
+        origins[:, :, 0] = pos[:, 0:1] + along * c - lateral * s
+        origins[:, :, 1] = pos[:, 1:2] + along * s + lateral * c
+        origins[:, :, 2] = RAY_HEIGHT_M
+        h = (yaw[:, None] + self._ray_base) + self._ray_angle
+        dirs = np.zeros((n, len(along), 3))
+        dirs[:, :, 0] = np.cos(h)
+        dirs[:, :, 1] = np.sin(h)
+        return origins, dirs
+
     def measure(self, physics, dt: float = 0.05) -> np.ndarray:
         m, d = physics.model.ptr, physics.data.ptr
         self._update_mocap_velocity(d, dt)
@@ -94,20 +119,18 @@ class ObstacleSensor:
         n = len(fleet.cars)
         out = np.zeros((n, 2, 3))
         gid = self._geomid
+        origins, dirs = self._ray_fans(pos, yaw)
+        nfan = self._nfan
+        ray = mujoco.mj_ray
         for k in range(n):
-            c, s = np.cos(yaw[k]), np.sin(yaw[k])
             body = fleet.cars[k].body_id
-            for j, sign in enumerate((1.0, -1.0)):
-                best, best_geom, best_dir = RANGE_M, -1, None
-                for along, lateral, angle in self._rays:
-                    ox = pos[k, 0] + sign * along * c - lateral * s
-                    oy = pos[k, 1] + sign * along * s + lateral * c
-                    h = yaw[k] + (0.0 if sign > 0 else np.pi) + angle
-                    direction = np.array([np.cos(h), np.sin(h), 0.0])
-                    dist = mujoco.mj_ray(m, d, np.array([ox, oy, RAY_HEIGHT_M]), direction,
-                                         _GEOMGROUP, 1, body, gid)
+            org_k, dir_k = origins[k], dirs[k]
+            for j in range(2):
+                best, best_geom, best_ray = RANGE_M, -1, -1
+                for r in range(j * nfan, (j + 1) * nfan):
+                    dist = ray(m, d, org_k[r], dir_k[r], _GEOMGROUP, 1, body, gid)
                     if 0.0 <= dist < best:
-                        best, best_geom, best_dir = dist, int(gid[0]), direction
+                        best, best_geom, best_ray = dist, int(gid[0]), r
                 if best_geom < 0:
                     out[k, j] = (RANGE_M, 0.0, NONE)
                     continue
@@ -119,6 +142,6 @@ class ObstacleSensor:
                     v_obs = self._mocap_vel[self._body_mocap[b]]
                 else:
                     v_obs = np.zeros(3)
-                closing = float(np.dot(vel[k] - v_obs, best_dir))
+                closing = float(np.dot(vel[k] - v_obs, dir_k[best_ray]))
                 out[k, j] = (best, closing, self._class[best_geom])
         return out

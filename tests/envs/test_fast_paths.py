@@ -317,3 +317,69 @@ def test_per_step_python_equals_the_numpy_reference_forms():
             ts = env.reset()
     assert failed_seen > 0, 'no lane failure: the terminal-reward branch was not compared'
     env.close()
+
+
+def _reference_obstacles(sensor, physics, dt):
+    """The obstacle sensor's original form: one ``mj_ray`` per ray, origin and direction built
+    one ray at a time (the contract the vectorised fan must reproduce bit for bit)."""
+    import mujoco
+
+    from crrl_mj.envs import obstacles as ob
+
+    m, d = physics.model.ptr, physics.data.ptr
+    sensor._update_mocap_velocity(d, dt)
+    fleet = sensor.fleet
+    pos, yaw, vel = fleet.position(d), fleet.yaw(d), fleet.velocity(d)
+    out = np.zeros((len(fleet.cars), 2, 3))
+    gid = np.zeros(1, dtype=np.int32)
+    for k in range(len(fleet.cars)):
+        c, s = np.cos(yaw[k]), np.sin(yaw[k])
+        body = fleet.cars[k].body_id
+        for j, sign in enumerate((1.0, -1.0)):
+            best, best_geom, best_dir = ob.RANGE_M, -1, None
+            for along, lateral, angle in sensor._rays:
+                ox = pos[k, 0] + sign * along * c - lateral * s
+                oy = pos[k, 1] + sign * along * s + lateral * c
+                h = yaw[k] + (0.0 if sign > 0 else np.pi) + angle
+                direction = np.array([np.cos(h), np.sin(h), 0.0])
+                dist = mujoco.mj_ray(m, d, np.array([ox, oy, ob.RAY_HEIGHT_M]), direction, ob._GEOMGROUP, 1, body, gid)
+                if 0.0 <= dist < best:
+                    best, best_geom, best_dir = dist, int(gid[0]), direction
+            if best_geom < 0:
+                out[k, j] = (ob.RANGE_M, 0.0, ob.NONE)
+                continue
+            b = sensor._geom_body[best_geom]
+            other = sensor._body_ego[b]
+            if other >= 0:
+                v_obs = vel[other]
+            elif sensor._body_mocap[b] >= 0:
+                v_obs = sensor._mocap_vel[sensor._body_mocap[b]]
+            else:
+                v_obs = np.zeros(3)
+            out[k, j] = (best, float(np.dot(vel[k] - v_obs, best_dir)), sensor._class[best_geom])
+    return out
+
+
+@pytest.mark.parametrize("scenario", envs.ALL_SCENARIOS)
+def test_obstacle_ray_fan_is_bit_identical_to_one_ray_at_a_time(scenario):
+    from crrl_mj.envs.obstacles import ObstacleSensor
+
+    env = envs.load(scenario, seed=1, camera=False, max_steps=10_000, terminate_on=())
+    ts = env.reset()
+    ref = ObstacleSensor(env.physics.model.ptr, env.physics.fleet)
+    np.testing.assert_array_equal(_reference_obstacles(ref, env.physics, 0.05),
+                                  np.stack([ts.observation[f"{v}/obstacles"] for v in ("v1", "v2")]))
+    drivers = pair_drivers(env)
+    classes = set()
+    rng = np.random.default_rng(0)
+    for k in range(500):
+        action = joint_action(drivers, ts.observation)
+        if k % 50 < 10:  # swerves: yaw angles and ray fans the lane follower alone never makes
+            action = np.column_stack([rng.uniform(-1, 1, 2), rng.uniform(0, 1, 2)])
+        ts = env.step(action)
+        got = np.stack([ts.observation[f"{v}/obstacles"] for v in ("v1", "v2")])
+        want = _reference_obstacles(ref, env.physics, 0.05)
+        np.testing.assert_array_equal(got, want)
+        classes.update(got[..., 2].ravel().tolist())
+    assert len(classes) >= 3  # misses and at least two kinds of hit were compared
+    env.close()
