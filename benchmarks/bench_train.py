@@ -23,7 +23,9 @@ what else runs on the machine) and the rate that CPU time allows on two free cor
 per-stage CPU breakdown per env step (physics, render, encode, recovery + causal reward,
 MCAP, policy, PPO, IPC; the first five measured in one process on the same configuration,
 policy/PPO in the main process of the training run, IPC as the AsyncVectorEnv round trip of
-no-op worlds with the same spaces), and the projected wall time of ``preset=paper``
+no-op worlds with the same spaces), the critical-path rate (the worlds step in parallel, then
+wait for the main process's actions and PPO update: their sum per step of all worlds bounds the
+wall rate on 2 free cores, which the total-CPU rate does not see), and the projected wall time of ``preset=paper``
 (2,000 episodes x 500 steps = 1 M env steps). ``--quick`` skips the pretraining-configuration
 run and the arbiter overhead; ``--encoder-error`` also prints the int8 / channels-last encoder
 and bf16 encoder error against the exact path (latent and the shipped driver's actions, 600
@@ -163,6 +165,7 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
         mem = sum(vm_hwm_kib(p) for p in pids) / 2**20
         return {"steps_per_s": steps / wall, "cpu_ms_per_step": 1e3 * cpu / steps,
                 "main_cpu_ms_per_step": 1e3 * used[0] / steps,
+                "world_cpu_ms_per_step": 1e3 * sum(used[1:]) / steps,
                 "collect_share": collect / wall, "update_s_per_it": update / args.iterations,
                 "ppo_ms_per_step": 1e3 * ppo.s / steps, "ppo_wall_ms_per_step": 1e3 * update / steps,
                 "policy_ms_per_step": 1e3 * sum(c.s for c in policy) / steps,
@@ -390,6 +393,16 @@ def main() -> None:
               + f"; sum {total:.2f} vs {med['cpu_ms_per_step']:.2f} measured over all processes (world stages in one "
               f"process, policy/PPO in the training run's main process, IPC: CPU of a no-op round trip; PPO wall "
               f"{med['ppo_wall_ms_per_step']:.2f})")
+        # the worlds step in parallel and then wait while the main process computes the next
+        # actions (and, once per iteration, the PPO update on its 2 threads): those two phases
+        # add up per step of all worlds, so the rate is bounded by their sum, not by total CPU
+        W = args.worlds
+        world_phase = med["world_cpu_ms_per_step"] * max(1.0, W / 2)  # ms per step of all worlds
+        main_phase = W * (med["main_cpu_ms_per_step"] - med["ppo_ms_per_step"] + med["ppo_wall_ms_per_step"])
+        crit = 1e3 * W / (world_phase + main_phase)
+        print(f"[{name}] critical path on 2 free cores: worlds {world_phase:.2f} ms (in parallel) + main process "
+              f"{main_phase:.2f} ms (actions, bookkeeping, PPO at its wall time) per step of all {W} worlds -> "
+              f"{crit:.0f} env steps/s; 150/s needs the sum <= {1e3 * W / 150:.1f} ms")
         print(f"[{name}] preset=paper: 2000 episodes x 500 steps = 1 M env steps -> {hours:.2f} h at the measured "
               f"wall rate, {PAPER_STEPS / free / 3600:.2f} h at the CPU-time rate on 2 free cores (target <= 2 h)")
     load1 = os.getloadavg()
