@@ -107,6 +107,20 @@ class StdSchedule:
         return self.start + (self.end - self.start) * frac
 
 
+@contextlib.contextmanager
+def _torch_threads(n: int | None):
+    """Run the block with ``n`` torch threads (``None``: unchanged), then restore."""
+    before = torch.get_num_threads()
+    if n is None or n == before:
+        yield
+        return
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def atomic_torch_save(payload: Any, path: Path) -> Path:
     """``torch.save`` through :func:`crrl_mj.fsutil.atomic_write`."""
     with atomic_write(path) as f:
@@ -116,7 +130,20 @@ def atomic_torch_save(payload: Any, path: Path) -> Path:
 
 class Trainer:
     """PPO on a :class:`~crrl_mj.train.vecenv.DrivingVecEnv` (or any VecEnv with
-    ``set_iteration`` and ``extras["episodes"]``); see the module docstring."""
+    ``set_iteration`` and ``extras["episodes"]``); see the module docstring.
+
+    ``rollout_threads`` (default 1; ``None`` leaves torch's setting): torch threads while the
+    rollout runs, used only when the env encodes its frames in its worker processes
+    (``env.encode_in_workers``); the update runs with the threads torch had before. Then the
+    rollout's tensors in this process are a few rows of the policy MLPs, which two OpenMP
+    threads only slow down (each op wakes the sleeping second thread): 0.45-0.69 -> 0.40 CPU ms
+    per V1 + V2 forward of 2 rows, more under load, on the critical path (the worlds wait for
+    the actions). The same numbers either way (tested with 2 worker worlds). Where this process
+    encodes the frames itself, the convolutions' results depend on the thread count, so the
+    setting is left alone there.
+    """
+
+    rollout_threads: int | None = 1
 
     def __init__(self, env, train_cfg: dict[str, Any], run_dir: str | Path | None, *, seed: int = 0,
                  std_schedule: Callable[[int], float] | None = None, critic_warmup: int = 0,
@@ -185,7 +212,8 @@ class Trainer:
         reward_sum = 0.0
         overridden = 0.0
         steps = int(self.train_cfg["num_steps_per_env"])
-        with torch.inference_mode():
+        threads = self.rollout_threads if getattr(env, "encode_in_workers", False) else None
+        with _torch_threads(threads), torch.inference_mode():
             for _ in range(steps):
                 actions = alg.act(obs)
                 obs, rewards, dones, extras = env.step(actions)

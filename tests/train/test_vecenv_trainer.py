@@ -267,3 +267,39 @@ def test_each_world_file_names_its_world(encoder_file, tmp_path):
     assert [p.name for p in paths] == ["world_0_straight.mcap", "world_1_straight.mcap"]
     assert [read_metadata(p)["world"] for p in paths] == ["0", "1"]
     assert [read_metadata(p)["seed"] for p in paths] == ["3", "4"]  # seed + world
+
+
+@pytest.mark.slow
+def test_single_thread_rollout_gives_the_same_training(encoder_file):
+    """The rollout's 1-thread default (issue 14; worlds encoding in their processes) changes no
+    number: weights, rewards and losses after two iterations equal those of a rollout on
+    torch's 2 threads."""
+    before = torch.get_num_threads()
+    try:
+        results = []
+        for rollout_threads in (1, None):
+            env = DrivingVecEnv("straight", num_worlds=2, encoder=ObservationEncoder(str(encoder_file)), seed=3,
+                                max_steps=50, rollout_steps=5, env_kwargs=dict(SMALL), vectorization="async",
+                                encode_in_workers=True)
+            torch.set_num_threads(2)
+            try:
+                assert env.encode_in_workers
+                cfg = default_train_cfg(stage="pretrain", num_steps_per_env=5, num_mini_batches=1)
+                trainer = Trainer(env, cfg, None, seed=7, tensorboard=False)
+                trainer.rollout_threads = rollout_threads
+                trainer.learn(2)
+                assert torch.get_num_threads() == 2  # restored for the update and after
+                hist = [{k: v for k, v in h.items() if not k.endswith("_s") and k != "env_steps_per_s"}
+                        for h in trainer.history]
+                results.append(({k: v.clone() for k, v in trainer.actor.state_dict().items()}, hist))
+            finally:
+                env.close()
+        (w1, h1), (w2, h2) = results
+        for a, b in zip(h1, h2, strict=True):
+            assert a.keys() == b.keys()
+            for k in a:
+                assert a[k] == b[k] or (np.isnan(a[k]) and np.isnan(b[k])), (k, a[k], b[k])
+        for k in w1:
+            assert torch.equal(w1[k], w2[k]), k
+    finally:
+        torch.set_num_threads(before)
