@@ -59,12 +59,17 @@ class TrainResult:
     #: held-out intersection over union per class present (in the frames or the decoding)
     per_class_iou: dict[str, float]
     #: one dict per epoch: train_loss, train_recon, train_kl, val_loss, val_class_accuracy,
-    #: val_recall (per class), lr_end
+    #: val_recall (per class), lr_end (and select_class_accuracy / select_recall with a
+    #: selection split)
     history: list[dict]
     n_train: int
     n_val: int
     seconds: float
     model: VAE = field(repr=False)
+    #: the epoch (1-based) whose weights were saved: the last, or the one ``select_epoch`` chose
+    epoch: int = 0
+    #: frames of the selection split (0 without ``select_epoch``)
+    n_select: int = 0
 
 
 def _git_revision() -> str:
@@ -275,6 +280,8 @@ def train_vae(
     config: VAEConfig | None = None,
     device: str | torch.device = "cpu",
     command: str | None = None,
+    select_epoch: str = "last",
+    select_fraction: float = 0.1,
 ) -> TrainResult:
     """Train a VAE on ``frames`` (N, 80, 160, 3) uint8 and save its frozen encoder.
 
@@ -306,6 +313,17 @@ def train_vae(
     the encoder has learned to represent them; ``None``: a fixed power). The held-out
     metrics are always unweighted. Besides
     the log and preview, ``per_class.md`` gets the held-out recall and IoU of every class.
+
+    Epoch selection: ``select_epoch="last"`` (default) saves the weights after the last
+    epoch. ``"criteria"`` carves a *selection split* out of the training frames
+    (``select_fraction`` of the training episodes, by a second seeded split; those frames are
+    not trained on and are disjoint from the reported held-out split, which stays the same
+    episodes as with ``"last"``), evaluates every epoch on it, and keeps the weights of the
+    epoch chosen by ``selection_key`` on the selection split's figures (see
+    ``SELECTION_BARS``). All reported metrics, the table and the preview are the held-out
+    split's at that epoch; the held-out figures never influence the choice. Why: with an
+    annealed weighting the rare classes' recall peaks mid-run while pixel accuracy still
+    rises, so the last epoch is not necessarily the best trade-off.
     """
     check_frames(frames)
     if epochs < 1 or batch_size < 1:
@@ -318,6 +336,12 @@ def train_vae(
         raise ValueError(
             f"class_weighting must be one of {', '.join(CLASS_WEIGHTINGS)}, got {class_weighting!r}"
         )
+    if select_epoch not in SELECT_EPOCHS:
+        raise ValueError(
+            f"select_epoch must be one of {', '.join(SELECT_EPOCHS)}, got {select_epoch!r}"
+        )
+    if select_epoch == "criteria" and not 0.0 < select_fraction < 1.0:
+        raise ValueError(f"select_fraction must be in (0, 1), got {select_fraction}")
     if weight_power_end is not None and not 0.0 <= weight_power_end <= 1.0:
         raise ValueError(f"weight_power_end must be in [0, 1], got {weight_power_end}")
     if lr_schedule not in LR_SCHEDULES or warmup_steps < 0:
@@ -337,10 +361,20 @@ def train_vae(
     started = time.perf_counter()
 
     train_idx, val_idx = split_indices(len(frames), val_fraction, seed, groups)
+    select_idx = np.zeros(0, np.int64)
+    if select_epoch == "criteria":
+        keep, pick = split_indices(
+            len(train_idx),
+            select_fraction,
+            seed + 3,
+            None if groups is None else np.asarray(groups)[train_idx],
+        )
+        train_idx, select_idx = train_idx[keep], train_idx[pick]
     # Targets once up front as uint8 class ids (1/3 of the frames' memory).
     all_ids = torch.from_numpy(frames_to_class_ids(frames))
     all_frames = torch.from_numpy(frames)  # shares memory; batches are gathered by index
     val_frames, val_ids = all_frames[val_idx], all_ids[val_idx]
+    select_frames, select_ids = all_frames[select_idx], all_ids[select_idx]
     weights = None
     counts = None
     powers = [0.0] * epochs
@@ -371,6 +405,7 @@ def train_vae(
     )
 
     history: list[dict[str, float]] = []
+    best: tuple | None = None  # (key, epoch, state_dict copy, held-out confusion, accuracy)
     epoch_bar = tqdm(range(epochs), desc="vae epochs", unit="epoch", disable=not progress)
     for epoch in epoch_bar:
         model.train()
@@ -420,10 +455,32 @@ def train_vae(
                 "weight_power": round(powers[epoch], 4),
             }
         )
+        if select_epoch == "criteria":
+            _, select_confusion = evaluate(
+                model,
+                select_frames,
+                select_ids,
+                beta=beta,
+                batch_size=max(batch_size, 64),
+                device=device,
+            )
+            select_accuracy = float(np.trace(select_confusion) / max(select_confusion.sum(), 1))
+            select_recall, _ = per_class_metrics(select_confusion)
+            history[-1]["select_class_accuracy"] = select_accuracy
+            history[-1]["select_recall"] = {k: round(v, 4) for k, v in select_recall.items()}
+            key = selection_key(select_accuracy, select_recall)
+            history[-1]["select_key"] = [round(float(k), 4) for k in key]
+            if best is None or key > best[0]:
+                state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                best = (key, epoch + 1, state, confusion.copy(), accuracy)
         epoch_bar.set_postfix(
             loss=f"{train_loss:.1f}", val=f"{val_loss:.1f}", acc=f"{accuracy:.3f}"
         )
 
+    chosen_epoch = epochs
+    if best is not None:
+        _, chosen_epoch, state, confusion, accuracy = best
+        model.load_state_dict(state)
     per_class, per_class_iou = per_class_metrics(confusion)
     mean_recall = float(np.mean(list(per_class.values())))
     model.eval()  # the returned model is for inspection / reconstruction, not more training
@@ -441,6 +498,8 @@ def train_vae(
         # the weights of the last epoch (the first epoch's differ when annealed)
         "class_weights": None if weights is None else [round(float(w), 4) for w in weights],
         "val_fraction": val_fraction,
+        "select_epoch": select_epoch,
+        "select_fraction": select_fraction if select_epoch == "criteria" else None,
         "split": "by group" if groups is not None else "by frame",
         "device": str(device),
         "torch_threads": torch.get_num_threads(),
@@ -450,12 +509,14 @@ def train_vae(
         "train_config": train_config,
         "seed": seed,
         "epochs": epochs,
+        "epoch": chosen_epoch,
         "class_accuracy": accuracy,
         "mean_class_recall": mean_recall,
         "per_class_recall": per_class,
         "per_class_iou": per_class_iou,
         "n_train": len(train_idx),
         "n_val": len(val_idx),
+        "n_select": len(select_idx),
         "input": "(N, 80, 160, 3) uint8 CityScapes colours, scaled to [0, 1], NCHW",
         "output": "posterior mean mu",
         "command": command or f"train_vae({_describe_call(frames, train_config)})",
@@ -477,7 +538,7 @@ def train_vae(
             confusion,
             accuracy=accuracy,
             title=f"Held-out per-class metrics ({len(val_idx)} frames, decoding z = mu, "
-            f"epoch {epochs}, class_weighting={class_weighting}"
+            f"epoch {chosen_epoch} of {epochs}, class_weighting={class_weighting}"
             + ("" if weight_power_end is None else f", power -> {weight_power_end}")
             + ")",
         )
@@ -498,7 +559,36 @@ def train_vae(
         n_val=len(val_idx),
         seconds=seconds,
         model=model,
+        epoch=chosen_epoch,
+        n_select=len(select_idx),
     )
+
+
+#: Epoch-selection rules of ``train_vae`` (see its docstring).
+SELECT_EPOCHS = ("last", "criteria")
+#: Bars of ``select_epoch="criteria"`` (issue 13's Show criteria): pixel accuracy and
+#: per-class recall on the selection split.
+SELECTION_BARS: dict[str, float] = {
+    "accuracy": 0.92,
+    "vehicle": 0.6,
+    "pedestrian": 0.4,
+    "road_line": 0.4,
+    "pole": 0.3,
+    "static": 0.3,
+}
+
+
+def selection_key(accuracy: float, recall: dict[str, float]) -> tuple[float, float]:
+    """Sort key of one epoch for ``select_epoch="criteria"`` (larger is better).
+
+    An epoch that meets every bar of ``SELECTION_BARS`` beats one that does not; among
+    epochs that meet them all, the higher pixel accuracy wins; among the others, the larger
+    worst ratio ``figure / bar`` (the epoch closest to meeting them all). A class absent from
+    the selection frames counts as met.
+    """
+    figures = {"accuracy": accuracy, **recall}
+    worst = min(figures.get(name, bar) / bar for name, bar in SELECTION_BARS.items())
+    return (1.0, accuracy) if worst >= 1.0 else (0.0, worst)
 
 
 #: Per-class loss weightings of ``train_vae`` (see its docstring).
@@ -584,6 +674,8 @@ class CliArgs:
     class_weighting: str = "sqrt_inverse"
     weight_power_end: float = -1.0  # < 0: no annealing
     val_fraction: float = 0.1
+    select_epoch: str = "last"
+    select_fraction: float = 0.1
     latent_dim: int = 95
     recon: str = "class"  # "class" (cross-entropy over classes) or "rgb" (BCE on pixels)
     threads: int = 2  # torch.set_num_threads
@@ -607,6 +699,10 @@ _HELP = {
     "weight_power_end": "anneal the weighting's power linearly to this value at the last "
     "epoch, in [0, 1] (e.g. 0.25); -1: no annealing",
     "val_fraction": "held-out fraction of frames (or of episodes), in (0, 1)",
+    "select_epoch": "last (save the last epoch) | criteria (save the epoch that best meets "
+    "the recall / accuracy bars on a selection split carved from the training episodes)",
+    "select_fraction": "with select_epoch=criteria: fraction of the training episodes held "
+    "out for the selection, in (0, 1)",
     "latent_dim": "latent size (the paper: 95)",
     "recon": "reconstruction loss: class | rgb",
     "threads": "torch CPU threads",
@@ -671,6 +767,8 @@ def parse_args(argv: Sequence[str]) -> CliArgs:
             "-1 or in [0, 1]",
         ),
         ("val_fraction", 0 < args.val_fraction < 1, "in (0, 1)"),
+        ("select_epoch", args.select_epoch in SELECT_EPOCHS, "one of " + ", ".join(SELECT_EPOCHS)),
+        ("select_fraction", 0 < args.select_fraction < 1, "in (0, 1)"),
         ("latent_dim", args.latent_dim >= 1, ">= 1"),
         ("recon", args.recon in ("class", "rgb"), "one of class, rgb"),
         ("threads", args.threads >= 1, ">= 1"),
@@ -766,6 +864,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=args.progress,
             val_fraction=args.val_fraction,
             groups=episodes,
+            select_epoch=args.select_epoch,
+            select_fraction=args.select_fraction,
             config=VAEConfig(latent_dim=args.latent_dim, recon=args.recon),  # type: ignore[arg-type]
             device=args.device,
             command=shlex.join(["python", "-m", "crrl_mj.perception.train_vae", *argv]),
@@ -781,6 +881,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "mean_class_recall": round(result.mean_class_recall, 4),
         "n_train": result.n_train,
         "n_val": result.n_val,
+        "n_select": result.n_select,
+        "epoch": result.epoch,
         "seconds": round(result.seconds, 1),
     }
     print(json.dumps(summary, indent=2, default=str))

@@ -14,6 +14,18 @@ Two phases, both recorded in the run folder:
    where the file has it. This
    replaces the paper's long PPO-from-scratch run, which does not fit a 2-core CPU; PPO then
    trains on top of it with the paper's reward and hyperparameters.
+
+   ``dagger_rounds=N`` (default 0: off) then runs DAgger (Ross et al. 2011) on the clone: each
+   round drives ``dagger_episodes`` episodes with the current actor (deterministic mean, both
+   egos, no terminations, in worlds ``dagger_world_base + i`` that neither the frames file nor
+   ``bench_driver`` uses), labels every ``dagger_every``-th visited state of each ego with the
+   scripted expert's action for that state (the same ``bc_target`` rule as the frames: the
+   lane follower's action, throttle capped for obstacles ahead with ``yield_action``),
+   aggregates the labels with everything so far and refits the actor for ``dagger_epochs``.
+   A clone only ever saw the expert's (perturbed) states; its own small errors take it to
+   states the expert never visited, where it errs more (compounding errors). DAgger
+   labels exactly those states. Per-round rollout figures (collisions, off-road, distance)
+   go into ``bc.json``.
 2. **PPO** on the driving task without recovery: SPEC 3 reward and terminations, both egos
    learn with the shared policy (two samples per rendered world step), action std decaying
    linearly 0.2 -> 0.05, the critic warmed up for ``critic_warmup`` iterations with the actor
@@ -55,6 +67,13 @@ class PretrainConfig:
                 "cars and pedestrians ahead; collect files since issue 13) | expert_action (the follower's, "
                 "which yields to the other ego only; what the driver before issue 13 cloned) | auto "
                 "(yield_action where the file has it, else expert_action)"})
+    dagger_rounds: int = field(default=0, metadata={"help": "DAgger rounds after behaviour cloning (0 = none; needs frames=)"})
+    dagger_episodes: int = field(default=12, metadata={"help": "learner episodes per DAgger round (cycling through scenarios=)"})
+    dagger_steps: int = field(default=500, metadata={"help": "control steps per DAgger episode"})
+    dagger_every: int = field(default=2, metadata={"help": "label every K-th visited state of each ego"})
+    dagger_epochs: int = field(default=15, metadata={"help": "refit epochs on the aggregate after each round"})
+    dagger_world_base: int = field(default=7000, metadata={"help": "DAgger episode i of all rounds runs in world dagger_world_base + i"})
+    dagger_workers: int = field(default=2, metadata={"help": "processes for the DAgger rollouts"})
     iterations: int = field(default=60, metadata={"help": "PPO iterations (0 = behaviour cloning only)"})
     steps_per_iteration: int = field(default=500, metadata={"help": "steps per world per PPO iteration (= episode limit)"})
     scenarios: tuple[str, ...] = field(default=("straight", "roundabout"), metadata={"help": "one world per entry, comma-separated"})
@@ -82,10 +101,12 @@ class PretrainConfig:
         for v in self.learners:
             if v not in ("v1", "v2"):
                 raise CliError(f"learners: {v!r} is not an ego; valid: v1, v2")
-        for name in ("bc_epochs", "iterations", "critic_warmup", "npcs", "pedestrians"):
+        for name in ("bc_epochs", "iterations", "critic_warmup", "npcs", "pedestrians", "dagger_rounds",
+                     "dagger_epochs", "dagger_world_base"):
             if getattr(self, name) < 0:
                 raise CliError(f"{name}={getattr(self, name)} must be >= 0")
-        for name in ("steps_per_iteration", "mini_batches"):
+        for name in ("steps_per_iteration", "mini_batches", "dagger_episodes", "dagger_steps", "dagger_every",
+                     "dagger_workers"):
             if getattr(self, name) < 1:
                 raise CliError(f"{name}={getattr(self, name)} must be >= 1")
         for name in ("std_start", "std_end", "lr", "bc_lr"):
@@ -95,6 +116,9 @@ class PretrainConfig:
             raise CliError(f"bc_target={self.bc_target!r}; valid: {', '.join(BC_TARGETS)}")
         if self.vectorization not in ("async", "sync"):
             raise CliError(f"vectorization={self.vectorization!r}; valid: async, sync")
+        if self.dagger_rounds and not (self.frames and self.bc_epochs > 0):
+            raise CliError(f"dagger_rounds={self.dagger_rounds} needs the behaviour-cloning warm start "
+                           "(frames=... and bc_epochs > 0)")
         if self.frames and not Path(self.frames).is_file():
             raise CliError(f"frames={self.frames!r}: no such file (make one with python -m crrl_mj.perception.collect)")
         if self.resume and not Path(self.resume).is_file():
@@ -182,6 +206,131 @@ def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, 
     return {"history": history, "n_train": int(tr.sum()), "n_val": int(va.sum())}
 
 
+# ---------------------------------------------------------------------- DAgger
+def expert_label(follower, raw_obs, traffic, k: int, target: str) -> np.ndarray:
+    """The scripted expert's (steer, throttle) for ego ``k``'s state in a raw env observation.
+
+    ``target`` as ``bc_target``: ``expert_action`` is the lane follower's action (yielding to the
+    other ego); ``yield_action`` also caps the throttle for NPC cars and pedestrians ahead, as
+    ``crrl_mj.perception.collect`` labels its frames.
+    """
+    from crrl_mj.perception.collect import yield_action
+
+    me, other = ("v1", "v2")[k], ("v1", "v2")[1 - k]
+    expert = np.asarray(follower.act(raw_obs, raw_obs[f"{other}/position"]), np.float64)
+    if target == "yield_action":
+        expert = yield_action(expert, raw_obs[f"{me}/position"], float(raw_obs[f"{me}/yaw"]),
+                              np.concatenate([traffic.xy[traffic.active], traffic.ped_xy]),
+                              follow_distance_m=follower.follow_distance_m)
+    return expert.astype(np.float32)
+
+
+def dagger_rollouts(actor_state: dict, train_cfg: dict, encoder_path: str | None, jobs: list[tuple[str, int]], *,
+                    steps: int, every: int, target: str, npcs: int, pedestrians: int) -> dict[str, Any]:
+    """Drive ``jobs`` ((scenario, world seed) per episode) with the actor; label visited states.
+
+    Returns ``obs`` (M, 100) (the policy's inputs), ``target`` (M, 2) expert labels, ``job``
+    (M,) the index into ``jobs`` of each row, and per-episode ``episodes`` figures of the
+    learner (collisions, off-road %, distance; pooled over both egos).
+    """
+    import torch
+
+    from crrl_mj.envs.drivers import LaneFollower
+    from crrl_mj.train.gym_env import DrivingGymEnv
+    from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder, build_actor
+
+    torch.set_num_threads(1)
+    actor = build_actor(train_cfg)
+    actor.load_state_dict(actor_state)
+    policy = DrivingPolicy(actor, ObservationEncoder(encoder_path))
+    obs_rows, labels, job_ids, episodes = [], [], [], []
+    for j, (scenario, world) in enumerate(jobs):
+        env = DrivingGymEnv(scenario, seed=world, max_steps=steps, terminate_on=(), reward="pretrain",
+                            num_npcs=npcs, num_pedestrians=pedestrians)
+        try:
+            # the adapter's raw observation and task: the expert needs positions, lanes, obstacles
+            base = env._base
+            followers = [LaneFollower(base.task.world.lanes, v) for v in ("v1", "v2")]
+            obs, _ = env.reset(seed=world)
+            info: dict[str, Any] = {}
+            for t in range(steps):
+                x = policy.observe(obs["segmentation"], obs["nav"])
+                if t % every == 0:
+                    raw = env._obs
+                    for k in range(2):
+                        obs_rows.append(x[k].numpy())
+                        labels.append(expert_label(followers[k], raw, base.task.traffic, k, target))
+                        job_ids.append(j)
+                act = np.clip(policy.act_obs(x).numpy(), -1.0, 1.0)
+                obs, _, term, trunc, info = env.step(act)
+                if term or trunc:
+                    break
+            ep = info.get("episode", env.episode_summary())
+            episodes.append({"scenario": scenario, "world": world,
+                             "collisions": float(np.mean([ep["collisions_v1"], ep["collisions_v2"]])),
+                             "off_road_pct": float(np.mean([ep["off_road_pct_v1"], ep["off_road_pct_v2"]])),
+                             "distance_m": float(np.mean([ep["distance_m_v1"], ep["distance_m_v2"]]))})
+        finally:
+            env.close()
+    return {"obs": np.asarray(obs_rows, np.float32).reshape(-1, 100), "target": np.asarray(labels, np.float32).reshape(-1, 2),
+            "job": np.asarray(job_ids, np.int64), "episodes": episodes}
+
+
+def run_dagger(cfg: PretrainConfig, actor, critic, data: dict[str, np.ndarray], train_cfg: dict,
+               encoder_path: str | None, *, progress: bool = True) -> list[dict[str, Any]]:
+    """``cfg.dagger_rounds`` DAgger rounds on top of the clone in ``actor`` (see the module docstring).
+
+    ``data`` (the behaviour-cloning set) grows by each round's labels (new episode ids, so
+    the held-out rule of ``behaviour_clone`` keeps whole episodes out). Returns one dict per
+    round: the learner's rollout figures before the refit and the refit's last epoch.
+    """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    rounds = []
+    # DAgger episode i (of all rounds) gets id first_id + i
+    first_id = int(np.max(data["episode"])) + 1 if len(data["episode"]) else 0
+    for r in range(cfg.dagger_rounds):
+        t0 = time.perf_counter()
+        first = cfg.dagger_world_base + r * cfg.dagger_episodes
+        jobs = [(cfg.scenarios[i % len(cfg.scenarios)], first + i) for i in range(cfg.dagger_episodes)]
+        chunks = [jobs[w::cfg.dagger_workers] for w in range(cfg.dagger_workers)]
+        state = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+        kwargs = {"steps": cfg.dagger_steps, "every": cfg.dagger_every, "target": data["target_name"],
+                  "npcs": cfg.npcs, "pedestrians": cfg.pedestrians}
+        if cfg.dagger_workers == 1:
+            parts = [dagger_rollouts(state, train_cfg, encoder_path, jobs, **kwargs)]
+            order = [jobs]
+        else:
+            with ProcessPoolExecutor(cfg.dagger_workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = [pool.submit(dagger_rollouts, state, train_cfg, encoder_path, c, **kwargs)
+                           for c in chunks if c]
+                parts = [f.result() for f in futures]
+            order = [c for c in chunks if c]
+        episodes = [e for p in parts for e in p["episodes"]]
+        for part, chunk in zip(parts, order, strict=True):
+            world = np.array([chunk[j][1] for j in part["job"]], np.int64)
+            data["obs"] = np.concatenate([data["obs"], part["obs"]])
+            data["target"] = np.concatenate([data["target"], part["target"]])
+            data["episode"] = np.concatenate([data["episode"], first_id + world - cfg.dagger_world_base])
+        t_roll = time.perf_counter() - t0
+        fit = behaviour_clone(actor, critic, data, epochs=cfg.dagger_epochs, lr=cfg.bc_lr, seed=cfg.seed + 1 + r)
+        row = {"round": r + 1, "episodes": len(episodes), "labels": int(sum(len(p["obs"]) for p in parts)),
+               "aggregate": int(len(data["obs"])),
+               "collisions_per_ego_episode": float(np.mean([e["collisions"] for e in episodes])),
+               "off_road_pct": float(np.mean([e["off_road_pct"] for e in episodes])),
+               "distance_m": float(np.mean([e["distance_m"] for e in episodes])),
+               "rollout_seconds": round(t_roll, 1), "refit_seconds": round(time.perf_counter() - t0 - t_roll, 1),
+               "refit": fit["history"][-1], "per_episode": episodes}
+        rounds.append(row)
+        if progress:
+            print(f"DAgger round {r + 1}/{cfg.dagger_rounds}: learner {row['collisions_per_ego_episode']:.2f} "
+                  f"collisions / ego episode, off-road {row['off_road_pct']:.1f} %, {row['distance_m']:.0f} m; "
+                  f"+{row['labels']} labels ({row['aggregate']} in all), refit val mse {fit['history'][-1]['val_mse']:.4f} "
+                  f"({row['rollout_seconds']:.0f} + {row['refit_seconds']:.0f} s)", flush=True)
+    return rounds
+
+
 # ---------------------------------------------------------------------- export
 def export_driver(checkpoint: str | Path, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
     """Copy a checkpoint without optimizer / RNG state (small, for shipping)."""
@@ -239,6 +388,10 @@ def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) ->
             bc["seconds"] = time.perf_counter() - t0
             bc["frames"] = cfg.frames
             bc["target"] = data["target_name"]
+            if cfg.dagger_rounds:
+                bc["dagger"] = run_dagger(cfg, trainer.actor, trainer.alg.critic, data, train_cfg,
+                                          str(encoder.path) if encoder.path else None, progress=progress)
+                bc["seconds_with_dagger"] = time.perf_counter() - t0
             (out / "bc.json").write_text(json.dumps(bc, indent=2))
             last = bc["history"][-1]
             print(f"behaviour cloning: {bc['n_train']} frames, val mse {last['val_mse']:.4f}, "

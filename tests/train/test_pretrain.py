@@ -78,3 +78,45 @@ def test_pretrain_refuses_an_unreadable_or_exported_resume_file_before_writing(t
         assert r.returncode == 1, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and "resume=" in r.stderr
         assert not out.exists()
+
+
+def test_dagger_labels_the_learners_own_states_with_the_expert(encoder_file, tmp_path):
+    """A DAgger round drives the clone, labels the states it visits with the scripted expert
+    (yield_action: the follower's steer, throttle never above it) and refits on the aggregate."""
+    from crrl_mj.cli import run_cli
+    from crrl_mj.envs.drivers import KMH_PER_THROTTLE
+    from crrl_mj.train.pretrain import dagger_rollouts
+
+    rng = np.random.default_rng(0)
+    n = 40
+    frames = tmp_path / "frames.npz"
+    np.savez(frames, classes=rng.integers(0, 5, (n, 80, 160)).astype(np.uint8),
+             nav=rng.normal(size=(n, 5)).astype(np.float32),
+             yield_action=rng.uniform(-1, 1, (n, 2)).astype(np.float32), episode=np.arange(n) // 4)
+    out = tmp_path / "dag"
+    code = run_cli(main, [f"out={out}", f"encoder={encoder_file}", f"frames={frames}", "bc_epochs=2",
+                          "iterations=0", "scenarios=straight", "npcs=1", "pedestrians=1", "dagger_rounds=1",
+                          "dagger_episodes=1", "dagger_steps=6", "dagger_every=2", "dagger_epochs=2",
+                          "dagger_workers=1", "vectorization=sync"])
+    assert code == 0
+    bc = json.loads((out / "bc.json").read_text())
+    (round1,) = bc["dagger"]
+    assert round1["labels"] == 6 and round1["aggregate"] == n + 6  # 3 labelled steps x 2 egos
+    assert round1["per_episode"][0]["world"] == 7000
+    assert DrivingPolicy.load(out / "driver.pt").act(np.zeros((2, 80, 160, 3), np.uint8),
+                                                     np.zeros((2, 5), np.float32)).shape == (2, 2)
+    # the labels are the expert's: a steer in [-1, 1], throttle at most the follower's 20 km/h
+    cfg = default_train_cfg(stage="pretrain")
+    part = dagger_rollouts(build_actor(cfg).state_dict(), cfg, str(encoder_file), [("straight", 7000)], steps=4,
+                           every=1, target="yield_action", npcs=1, pedestrians=1)
+    assert part["obs"].shape == (8, 100) and part["target"].shape == (8, 2)
+    assert np.all(np.abs(part["target"][:, 0]) <= 1.0)
+    assert np.all(part["target"][:, 1] <= 20.0 / KMH_PER_THROTTLE + 1e-6) and np.all(part["target"][:, 1] >= 0)
+
+
+def test_dagger_needs_the_clone(tmp_path, capsys):
+    from crrl_mj.cli import run_cli
+
+    assert run_cli(main, ["dagger_rounds=2", f"out={tmp_path / 'o'}"]) == 1
+    assert "dagger_rounds=2 needs the behaviour-cloning warm start" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
