@@ -324,3 +324,42 @@ def test_cli_rejects_a_bad_weight_power_end(frames_npz, tmp_path, capsys):
     argv = [f"frames={frames_npz}", f"out={tmp_path / 'out'}", "weight_power_end=1.5"]
     assert main(argv) == 1
     assert "weight_power_end=1.5 must be -1 or in [0, 1]" in capsys.readouterr().err
+
+
+def test_selection_key_prefers_epochs_that_meet_every_bar():
+    from crrl_mj.perception.train_vae import selection_key
+
+    good = {"vehicle": 0.9, "pedestrian": 0.6, "road_line": 0.7, "pole": 0.5, "static": 0.31}
+    missed = {**good, "static": 0.29}
+    # meeting every bar beats a higher accuracy that misses one; then accuracy decides
+    assert selection_key(0.921, good) > selection_key(0.95, missed)
+    assert selection_key(0.93, good) > selection_key(0.925, good)
+    # none met: the one closest to its worst bar wins (0.29 / 0.3 beats 0.2 / 0.3)
+    assert selection_key(0.93, missed) > selection_key(0.93, {**good, "static": 0.2})
+    assert selection_key(0.91, good)[0] == 0.0  # accuracy below 0.92 is a missed bar
+
+
+def test_criteria_selection_uses_its_own_split_and_saves_the_chosen_epoch(frames, tmp_path):
+    groups = np.repeat(np.arange(12), 4)
+    kwargs = {"epochs": 2, "seed": 0, "groups": groups, **FAST}
+    last = train_vae(frames, out_dir=tmp_path / "last", **kwargs)
+    chosen = train_vae(frames, out_dir=tmp_path / "sel", select_epoch="criteria", select_fraction=0.2, **kwargs)
+    log = json.loads(chosen.log_path.read_text())
+    # the reported held-out split is the same episodes; the selection frames come out of training
+    assert chosen.n_val == last.n_val and chosen.n_select == 8 and chosen.n_train == last.n_train - 8
+    keys = [tuple(h["select_key"]) for h in log["history"]]
+    assert chosen.epoch == 1 + keys.index(max(keys)) and log["epoch"] == chosen.epoch
+    assert "select_recall" in log["history"][0] and "select_recall" not in json.loads(
+        last.log_path.read_text())["history"][0]
+    # the saved encoder and the reported metrics are the chosen epoch's
+    assert chosen.class_accuracy == pytest.approx(log["history"][chosen.epoch - 1]["val_class_accuracy"])
+    meta = FrozenEncoder.load(chosen.encoder_path).metadata
+    assert meta["epoch"] == chosen.epoch and meta["train_config"]["select_epoch"] == "criteria"
+    with pytest.raises(ValueError, match="select_epoch"):
+        train_vae(frames, out_dir=tmp_path / "bad", select_epoch="best", **kwargs)
+
+
+def test_cli_rejects_a_bad_select_epoch(frames_npz, tmp_path, capsys):
+    argv = [f"frames={frames_npz}", f"out={tmp_path / 'out'}", "select_epoch=best"]
+    assert main(argv) == 1
+    assert "select_epoch='best' must be one of last, criteria" in capsys.readouterr().err
