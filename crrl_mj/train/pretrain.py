@@ -277,12 +277,14 @@ def dagger_rollouts(actor_state: dict, train_cfg: dict, encoder_path: str | None
 
 
 def run_dagger(cfg: PretrainConfig, actor, critic, data: dict[str, np.ndarray], train_cfg: dict,
-               encoder_path: str | None, *, progress: bool = True) -> list[dict[str, Any]]:
+               encoder_path: str | None, *, progress: bool = True, on_round=None) -> list[dict[str, Any]]:
     """``cfg.dagger_rounds`` DAgger rounds on top of the clone in ``actor`` (see the module docstring).
 
     ``data`` (the behaviour-cloning set) grows by each round's labels (new episode ids, so
     the held-out rule of ``behaviour_clone`` keeps whole episodes out). Returns one dict per
     round: the learner's rollout figures before the refit and the refit's last epoch.
+    ``on_round(r)`` (optional) is called with 0 before the first round and with ``r`` after
+    round ``r``'s refit (to keep each round's actor).
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -290,6 +292,8 @@ def run_dagger(cfg: PretrainConfig, actor, critic, data: dict[str, np.ndarray], 
     rounds = []
     # DAgger episode i (of all rounds) gets id first_id + i
     first_id = int(np.max(data["episode"])) + 1 if len(data["episode"]) else 0
+    if on_round is not None:
+        on_round(0)
     for r in range(cfg.dagger_rounds):
         t0 = time.perf_counter()
         first = cfg.dagger_world_base + r * cfg.dagger_episodes
@@ -323,6 +327,8 @@ def run_dagger(cfg: PretrainConfig, actor, critic, data: dict[str, np.ndarray], 
                "rollout_seconds": round(t_roll, 1), "refit_seconds": round(time.perf_counter() - t0 - t_roll, 1),
                "refit": fit["history"][-1], "per_episode": episodes}
         rounds.append(row)
+        if on_round is not None:
+            on_round(r + 1)
         if progress:
             print(f"DAgger round {r + 1}/{cfg.dagger_rounds}: learner {row['collisions_per_ego_episode']:.2f} "
                   f"collisions / ego episode, off-road {row['off_road_pct']:.1f} %, {row['distance_m']:.0f} m; "
@@ -389,8 +395,15 @@ def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) ->
             bc["frames"] = cfg.frames
             bc["target"] = data["target_name"]
             if cfg.dagger_rounds:
+                def keep_round(r: int) -> None:  # dagger/driver_round{r}.pt: 0 = the clone
+                    ckpt = trainer.save_checkpoint(out / "dagger" / f"round{r}.pt")
+                    export_driver(ckpt, out / "dagger" / f"driver_round{r}.pt",
+                                  {"command": "python -m crrl_mj.train.pretrain", "dagger_round": r})
+                    ckpt.unlink()
+
                 bc["dagger"] = run_dagger(cfg, trainer.actor, trainer.alg.critic, data, train_cfg,
-                                          str(encoder.path) if encoder.path else None, progress=progress)
+                                          str(encoder.path) if encoder.path else None, progress=progress,
+                                          on_round=keep_round)
                 bc["seconds_with_dagger"] = time.perf_counter() - t0
             (out / "bc.json").write_text(json.dumps(bc, indent=2))
             last = bc["history"][-1]

@@ -103,6 +103,11 @@ def test_dagger_labels_the_learners_own_states_with_the_expert(encoder_file, tmp
     (round1,) = bc["dagger"]
     assert round1["labels"] == 6 and round1["aggregate"] == n + 6  # 3 labelled steps x 2 egos
     assert round1["per_episode"][0]["world"] == 7000
+    # each round's actor is kept (round 0: the clone), the last one is the run's driver
+    last = DrivingPolicy.load(out / "dagger" / "driver_round1.pt").actor.state_dict()
+    final = DrivingPolicy.load(out / "driver.pt").actor.state_dict()
+    assert all(torch.equal(last[k], final[k]) for k in final)
+    assert (out / "dagger" / "driver_round0.pt").is_file()
     assert DrivingPolicy.load(out / "driver.pt").act(np.zeros((2, 80, 160, 3), np.uint8),
                                                      np.zeros((2, 5), np.float32)).shape == (2, 2)
     # the labels are the expert's: a steer in [-1, 1], throttle at most the follower's 20 km/h
