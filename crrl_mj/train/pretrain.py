@@ -72,7 +72,7 @@ class PretrainConfig:
     dagger_steps: int = field(default=500, metadata={"help": "control steps per DAgger episode"})
     dagger_every: int = field(default=2, metadata={"help": "label every K-th visited state of each ego"})
     dagger_epochs: int = field(default=15, metadata={"help": "refit epochs on the aggregate after each round"})
-    dagger_world_base: int = field(default=7000, metadata={"help": "DAgger episode i of all rounds runs in world dagger_world_base + i"})
+    dagger_world_base: int = field(default=8000, metadata={"help": "DAgger episode i of all rounds runs in world dagger_world_base + i"})
     dagger_workers: int = field(default=2, metadata={"help": "processes for the DAgger rollouts"})
     iterations: int = field(default=60, metadata={"help": "PPO iterations (0 = behaviour cloning only)"})
     steps_per_iteration: int = field(default=500, metadata={"help": "steps per world per PPO iteration (= episode limit)"})

@@ -102,7 +102,7 @@ def test_dagger_labels_the_learners_own_states_with_the_expert(encoder_file, tmp
     bc = json.loads((out / "bc.json").read_text())
     (round1,) = bc["dagger"]
     assert round1["labels"] == 6 and round1["aggregate"] == n + 6  # 3 labelled steps x 2 egos
-    assert round1["per_episode"][0]["world"] == 7000
+    assert round1["per_episode"][0]["world"] == 8000
     # each round's actor is kept (round 0: the clone), the last one is the run's driver
     last = DrivingPolicy.load(out / "dagger" / "driver_round1.pt").actor.state_dict()
     final = DrivingPolicy.load(out / "driver.pt").actor.state_dict()
@@ -112,7 +112,7 @@ def test_dagger_labels_the_learners_own_states_with_the_expert(encoder_file, tmp
                                                      np.zeros((2, 5), np.float32)).shape == (2, 2)
     # the labels are the expert's: a steer in [-1, 1], throttle at most the follower's 20 km/h
     cfg = default_train_cfg(stage="pretrain")
-    part = dagger_rollouts(build_actor(cfg).state_dict(), cfg, str(encoder_file), [("straight", 7000)], steps=4,
+    part = dagger_rollouts(build_actor(cfg).state_dict(), cfg, str(encoder_file), [("straight", 8000)], steps=4,
                            every=1, target="yield_action", npcs=1, pedestrians=1)
     assert part["obs"].shape == (8, 100) and part["target"].shape == (8, 2)
     assert np.all(np.abs(part["target"][:, 0]) <= 1.0)
