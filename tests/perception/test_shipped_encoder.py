@@ -103,10 +103,11 @@ def probe_sample(tmp_path_factory):
 def test_shipped_latent_tells_whether_a_car_or_person_is_close_ahead(shipped, probe_sample):
     """A linear probe on the 95-d latent predicts the simulator's 'obstacle < 15 m ahead' label.
 
-    On this sample (57 % positive, 4 folds: noisy) the encoder shipped before issue 13 (plain
-    cross-entropy, frames without extra obstacles) scores 0.77, the first issue 13 encoder
-    0.86, the current one (10 epochs, annealed weights) 0.80. On the benchmark's larger
-    unseen-world set (``benchmarks/bench_probe.py``, 2,368 frames) they score 0.82, 0.86, 0.86.
+    On this sample (240 frames, 49 % positive, 4 folds: noisy; rendered by the current code)
+    the shipped encoder scores 0.89, the second and first issue 13 encoders 0.89 and 0.92, the
+    one before issue 13 0.89 too: at this size the probe does not separate them (the recall
+    test below does). On the benchmark's larger unseen-world set
+    (``benchmarks/bench_probe.py``, 2,368 frames) they score 0.854, 0.856, 0.863, 0.819.
     """
     from crrl_mj.perception.probe import probe_auc, probe_labels
     from crrl_mj.semantics import PALETTE
@@ -117,7 +118,7 @@ def test_shipped_latent_tells_whether_a_car_or_person_is_close_ahead(shipped, pr
     latents = shipped.encode(PALETTE[d["classes"]])
     groups = d["episode"] * 100 + d["step"] // 60  # 5 s chunks: near-duplicates stay together
     aucs = probe_auc(latents, labels, groups, k=4)
-    assert np.mean(aucs) >= 0.79
+    assert np.mean(aucs) >= 0.85  # issue 13's bar
 
 
 def test_shipped_encoder_recorded_recall_of_the_small_classes(shipped):
