@@ -237,12 +237,32 @@ def kalman_ttc(
 OBSTACLE_CLASS_LABELS = ("none", "vehicle", "pedestrian", "static", "wall")
 
 
-def obstacle_state(obstacles: Sequence[Sequence[float]]) -> dict[str, object]:
+#: ``{v}/proximity`` gap meaning "nothing beside this half" (``crrl_mj.envs.proximity.MISS_M``).
+NEAR_MISS_M = 20.0
+
+
+def fold_near(dist, closing, cls, near_m, near_closing, near_cls):
+    """The obstacle a direction of travel reaches: the ray fan's hit ahead of (behind) the
+    bumper, or the party beside the front (rear) half of the footprint when that is nearer
+    (``crrl_mj.envs.proximity``: a pedestrian at the front corner that no ray sees). Works on
+    scalars and arrays; returns (gap_m, closing_mps, class)."""
+    dist, near_m = np.asarray(dist, dtype=float), np.asarray(near_m, dtype=float)
+    use = near_m < dist
+    return (np.where(use, near_m, dist), np.where(use, np.asarray(near_closing, dtype=float), closing),
+            np.where(use, np.asarray(near_cls, dtype=object), np.asarray(cls, dtype=object)))
+
+
+def obstacle_state(obstacles: Sequence[Sequence[float]],
+                   proximity: Sequence[Sequence[float]] | None = None) -> dict[str, object]:
     """Risk-model keys from a ``{v}/obstacles`` observation ((2, 3): rows front, rear;
-    columns distance_m, closing_mps, class index)."""
+    columns distance_m, closing_mps, class index) and, when given, the ``{v}/proximity``
+    observation of the same layout (rows front / rear half of the footprint): each side then
+    reports the nearer of the two (``fold_near``, as ``preprocess`` folds the logs)."""
     a = np.asarray(obstacles, dtype=float).reshape(2, 3)
+    near = None if proximity is None else np.asarray(proximity, dtype=float).reshape(2, 3)
     out: dict[str, object] = {}
-    for row, side in zip(a, ("front", "rear"), strict=True):
+    for i, side in enumerate(("front", "rear")):
+        row = a[i] if near is None or not near[i, 0] < a[i, 0] else near[i]
         out[f"{side}_obstacle_m"] = float(row[0])
         out[f"{side}_obstacle_closing_mps"] = float(row[1])
         out[f"{side}_obstacle_class"] = OBSTACLE_CLASS_LABELS[int(row[2])]

@@ -75,8 +75,12 @@ STATE_KEYS_DOC: dict[str, str] = {
     "ttc_s": "time to collision with the other car, >= 0; inf = not closing",
     "other_motion": "the other car seen from this one: stopped / toward / crossing / away",
     "in_contact": "bool: the car touches something this step (features.in_contact)",
+    "contact_moving": "bool, default False: that contact is with a vehicle moving > 1 m/s "
+                      "(crrl_mj.envs.proximity; True needs in_contact=True)",
     "contact_with": "what it touches: none / vehicle / pedestrian / static (not needed given in_contact)",
-    "front_obstacle_m": "gap from the front bumper to the nearest obstacle ahead, >= 0 (20 = none)",
+    "front_obstacle_m": "gap from the front bumper to the nearest obstacle ahead, >= 0 (20 = none); "
+                        "with proximity the nearer of it and the party beside the front half "
+                        "(features.obstacle_state)",
     "front_obstacle_closing_mps": "closing speed on it, > 0 = the gap shrinks",
     "front_obstacle_class": "none / vehicle / pedestrian / static / wall",
     "rear_obstacle_m": "the same behind the car",
@@ -224,6 +228,9 @@ class RiskModel:
         self._labels["direction"] = self._states(f"{self.vehicle}_direction")
         self._reverse_code = self._labels["direction"].index("reverse")
         self._forward_code = self._labels["direction"].index("forward")
+        # contact_now: 0 none, 1 touching, 2 a moving vehicle (a model fitted before the third
+        # level reads a moving-vehicle contact as touching)
+        self._moving_code = 1 if len(self._states(f"{self.vehicle}_contact_now")) > 2 else 0
         self._key_spec = self._build_key_spec()
         self._tables[self.vehicle] = self._compile(self.vehicle)
 
@@ -323,7 +330,7 @@ class RiskModel:
                 spec[key] = (5, set(features.CONTACT_CLASSES))
             elif kind in ("approaching", "recovering"):
                 spec[key] = (4, None)
-            elif kind == "in_contact":
+            elif kind in ("in_contact", "contact_moving"):
                 spec[key] = (6, None)
             elif kind == "obstacle_closing_mps":
                 spec[key] = (1, self._num_bins[kind].edges)
@@ -377,6 +384,11 @@ class RiskModel:
                     return codes, f"{key} must be finite, got {value!r}"
                 if kind == 1:
                     codes[key] = bisect_right(arg, x)
+        moving = codes.pop("contact_moving", 0)
+        if moving:
+            if not codes.get("in_contact"):
+                return codes, "contact_moving=True needs in_contact=True"
+            codes["in_contact"] += self._moving_code
         return codes, None
 
     def _action_codes(self, steer: float, throttle: float) -> tuple[int, int, int]:
@@ -477,6 +489,8 @@ class RiskModel:
         for key, (kind, arg) in self._key_spec.items():
             slot = -1 if key not in COMPILED_KEYS else (1 if key.startswith("front_") else
                                                          2 if key.startswith("rear_") else 0)
+            if key == "contact_moving":  # adds _moving_code to in_contact's code (checked after the loop)
+                slot = 3
             spec[key] = (kinds[kind], arg, slot, stride_of.get(key, 0))
         return spec
 
@@ -490,6 +504,7 @@ class RiskModel:
             spec = self._fast[v] = self._fast_spec(v)
         shared = front = rear = 0
         seen = 0
+        moving = False
         inf = math.inf
         for key, value in state.items():
             entry = spec.get(key)
@@ -529,6 +544,9 @@ class RiskModel:
                     return None
                 if kind == _BOOL:
                     continue
+                if slot == 3:
+                    moving = code == 1
+                    continue
             else:
                 if not (type(value) is str and value in arg):
                     return None
@@ -542,6 +560,10 @@ class RiskModel:
                 rear += code * stride
         if seen < len(COMPILED_KEYS):
             return None
+        if moving:
+            if state.get("in_contact") is not True:
+                return None  # the slow path says why (or handles numpy bools)
+            shared += self._moving_code * spec["in_contact"][3]
         return shared + front, shared + rear
 
     @staticmethod

@@ -172,7 +172,13 @@ VEHICLE_CATEGORICAL: dict[str, tuple[str, ...]] = {
     "path_class": OBSTACLE_CLASSES,
     "other_motion": OTHER_MOTIONS,
 }
-VEHICLE_BINARY = ("collision", "off_road", "respawned", "recovering", "failure", "contact_now")
+VEHICLE_BINARY = ("collision", "off_road", "respawned", "recovering", "failure")
+#: ``{v}_contact_now``: 0 no contact this step, 1 touching something (a prop, a wall, a
+#: pedestrian, a parked or slow car: such contacts mostly persist), 2 touching a vehicle that
+#: moves faster than 1 m/s (``contact_moving`` in the telemetry, ``crrl_mj.envs.proximity``:
+#: a passing car that grazes a stopped ego is usually gone 1 s later). Logs without the
+#: column read every contact as 1.
+CONTACT_STATES = (0, 1, 2)
 #: Bins of the shared (inter-vehicle) nodes.
 SHARED_BINS: dict[str, Bins] = {
     "distance_cat": DISTANCE_M_BINS,
@@ -207,6 +213,7 @@ def node_states() -> dict[str, list]:
             states[f"{v}_{suffix}"] = list(labels)
         for suffix in VEHICLE_BINARY:
             states[f"{v}_{suffix}"] = list(BINARY_STATES)
+        states[f"{v}_contact_now"] = list(CONTACT_STATES)
     for name, bins in SHARED_BINS.items():
         states[name] = list(bins.labels)
     for name, labels in SHARED_CATEGORICAL.items():
@@ -342,7 +349,8 @@ def vehicle_stream(df: pd.DataFrame, vehicle: str) -> pd.DataFrame:
     out["off_road_now"] = off_road_now
     # The node: in contact this step (the state the arbiter sees when it ranks actions; a
     # car stuck against something it cannot see ahead or behind is in contact now).
-    out["contact_now"] = collision_now
+    moving = _binary(d["contact_moving"]) if "contact_moving" in d.columns else np.zeros(len(d), dtype=np.int64)
+    out["contact_now"] = collision_now * (1 + moving)
     ep_arr = ep.to_numpy()
     collision = future_any(collision_now, ep_arr, respawned_flag, tail=OUTCOME_TAIL_STEPS)
     off_road = future_any(off_road_now, ep_arr, respawned_flag, tail=OUTCOME_TAIL_STEPS)
@@ -383,6 +391,11 @@ def vehicle_stream(df: pd.DataFrame, vehicle: str) -> pd.DataFrame:
         dist = pd.to_numeric(d[f"{side}_obstacle_m"], errors="coerce").astype(float).to_numpy()
         closing = pd.to_numeric(d[f"{side}_obstacle_closing_mps"], errors="coerce").astype(float).to_numpy()
         cls = d[f"{side}_obstacle_class"].to_numpy(dtype=object)
+        if f"{side}_near_m" in d.columns:  # the party beside this half of the car, if nearer
+            near = pd.to_numeric(d[f"{side}_near_m"], errors="coerce").astype(float).fillna(features.NEAR_MISS_M)
+            near_closing = pd.to_numeric(d[f"{side}_near_closing_mps"], errors="coerce").astype(float).fillna(0.0)
+            dist, closing, cls = features.fold_near(dist, closing, cls, near.to_numpy(), near_closing.to_numpy(),
+                                                    d[f"{side}_near_class"].to_numpy(dtype=object))
         cls = np.where(pd.Series(cls).isin(OBSTACLE_CLASSES).to_numpy(), cls, None)
         out[f"{side}_obstacle_m"] = dist
         out[f"{side}_obstacle_closing_mps"] = closing

@@ -124,6 +124,7 @@ def runtime_state(row: Mapping[str, object] | pd.Series, vehicle: str = "v2") ->
         "ttc_s": float(row["ttc_s"]),
         "other_motion": row[f"{vehicle}_other_motion"],
         "in_contact": bool(int(row[f"{vehicle}_contact_now"])),
+        "contact_moving": int(row[f"{vehicle}_contact_now"]) == 2,
     }
     for side in ("front", "rear"):
         s[f"{side}_obstacle_m"] = float(row[f"{vehicle}_{side}_obstacle_m"])

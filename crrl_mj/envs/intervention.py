@@ -70,8 +70,9 @@ def _risk_state(obs, k: int) -> dict[str, object]:
     party = int(obs.get(f"{me}/collision_with", 0))
     state["in_contact"] = in_contact(obs[f"{me}/collision_impulse"], party)
     state["contact_with"] = CONTACT_CLASSES[party]
+    state["contact_moving"] = state["in_contact"] and bool(obs.get(f"{me}/contact_moving", False))
     state["recovering"] = True
-    state.update(obstacle_state(obs[f"{me}/obstacles"]))
+    state.update(obstacle_state(obs[f"{me}/obstacles"], obs.get(f"{me}/proximity")))
     return state
 
 
@@ -96,7 +97,7 @@ def state_from_row(row) -> dict[str, object]:
         if isinstance(value, float) and math.isnan(value):
             continue
         key = str(col)[len(STATE_PREFIX):]
-        if key in ("in_contact", "recovering", "approaching"):
+        if key in ("in_contact", "contact_moving", "recovering", "approaching"):
             value = value if isinstance(value, bool) else str(value).strip().lower() in ("true", "1", "1.0")
         elif isinstance(value, (int, np.integer)) and not isinstance(value, bool):
             value = float(value)
@@ -153,6 +154,7 @@ class RestoredStateSimulator:
             "applied": p.fleet.applied.copy(), "brake": p.fleet.brake.copy(),
             "traffic": _state_of(t.traffic), "stalled": t.stalled_steps.copy(), "steps": t.steps,
             "obstacle_sensor": _state_of(t._obstacle_sensor),
+            "proximity_sensor": _state_of(t._proximity_sensor),
             "drivers": [_state_of(dr) for dr in self.drivers], "obs": self._obs,
         }  # fmt: skip
 
@@ -168,6 +170,7 @@ class RestoredStateSimulator:
         t.stalled_steps = snap["stalled"].copy()
         t.steps = snap["steps"]
         _set_state(t._obstacle_sensor, snap["obstacle_sensor"])
+        _set_state(t._proximity_sensor, snap["proximity_sensor"])
         for dr, st in zip(self.drivers, snap["drivers"], strict=True):
             _set_state(dr, st)
         p.forward()
@@ -183,8 +186,10 @@ class RestoredStateSimulator:
             self._obs = self.env.reset().observation
             self._steps = 0
 
-    def find_states(self, n: int, *, max_steps: int = 6000, spacing: int = 60) -> list[dict]:
-        """Up to ``n`` saved recovery states of V2, at least ``spacing`` steps apart."""
+    def find_states(self, n: int, *, max_steps: int | None = None, spacing: int = 60) -> list[dict]:
+        """Up to ``n`` saved recovery states of V2, at least ``spacing`` steps apart, within
+        ``max_steps`` driving steps (default ``max(6000, 1500 n)``)."""
+        max_steps = max(6000, 1500 * n) if max_steps is None else max_steps
         found, last = [], -spacing
         for _ in range(max_steps):
             self._drive()

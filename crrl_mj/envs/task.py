@@ -133,6 +133,11 @@ class DrivingTask(base.Task):
         # (distance_m, closing_mps, class index into OBSTACLE_CLASSES) ----
         for v in EGO_NAMES:
             spec[f"{v}/obstacles"] = specs.Array((2, 3), np.float64, f"{v}/obstacles")
+        # ---- proximity (crrl_mj.envs.proximity): rows front/rear footprint half, columns
+        # (gap_m, closing_mps, class index); whether this step's contact is with a moving car ----
+        for v in EGO_NAMES:
+            spec[f"{v}/proximity"] = specs.Array((2, 3), np.float64, f"{v}/proximity")
+            spec[f"{v}/contact_moving"] = specs.Array((), bool, f"{v}/contact_moving")
         spec["physics_diverged"] = specs.Array((), bool, "physics_diverged")
         return spec
 
@@ -405,8 +410,20 @@ class DrivingTask(base.Task):
         if self.steps == 0:  # a reset: no mocap velocities from the previous episode
             sensor.reset()
         obstacles = sensor.measure(physics, CONTROL_TIMESTEP_S)
+        prox_sensor = getattr(self, "_proximity_sensor", None)
+        if prox_sensor is None:
+            from crrl_mj.envs.proximity import ProximitySensor
+
+            prox_sensor = self._proximity_sensor = ProximitySensor(physics.model.ptr, d.ptr, fleet, self.traffic.num_npcs,
+                                                                     self.traffic.num_peds)
+        if self.steps == 0:
+            prox_sensor.reset()
+        proximity, contact_moving = prox_sensor.measure(physics, self.traffic, party_l, CONTROL_TIMESTEP_S, speed_l)
+        moving_l = contact_moving.tolist()
         for k, v in enumerate(EGO_NAMES):
             obs[f"{v}/obstacles"] = obstacles[k]
+            obs[f"{v}/proximity"] = proximity[k]
+            obs[f"{v}/contact_moving"] = b_(moving_l[k])
         obs["physics_diverged"] = np.bool_(self.diverged)
         self._last_obs = obs
         return obs

@@ -137,6 +137,14 @@ TELEMETRY_SCHEMA: dict[str, Any] = {
             ("closing_mps", {**_NUM_OR_NULL, "description": "positive when the gap shrinks, m/s"}),
             ("class", {"type": "string", "enum": list(OBSTACLE_CLASS_NAMES)}),
         )},
+        # nearest party beside the front / rear half of the footprint (crrl_mj.envs.proximity)
+        **{f"{d}_near_{k}": t for d in ("front", "rear") for k, t in (
+            ("m", {**_NUM_OR_NULL, "description": f"gap from the {d} half of the footprint to the nearest "
+                                                  "party within 3 m, m (20 = none or the car at >= 10 km/h)"}),
+            ("closing_mps", {**_NUM_OR_NULL, "description": "the gap's shrink rate since the last step, m/s"}),
+            ("class", {"type": "string", "enum": list(OBSTACLE_CLASS_NAMES)}),
+        )},
+        "contact_moving": {**_BOOL, "description": "this step's contact is with a vehicle moving faster than 1 m/s"},
     },
     "required": ["episode", "step", "vehicle"],
 }

@@ -312,6 +312,13 @@ class TelemetryWrapper(dm_env.Environment):
                     record[f"{side}_obstacle_m"] = _finite(row[0])
                     record[f"{side}_obstacle_closing_mps"] = _finite(row[1])
                     record[f"{side}_obstacle_class"] = schemas.OBSTACLE_CLASS_NAMES[int(row[2])]
+            proximity = get(prefix + "proximity")
+            if proximity is not None:  # nearest party beside each footprint half (crrl_mj.envs.proximity)
+                for row, side in zip(np.asarray(proximity, dtype=np.float64).reshape(2, 3), ("front", "rear"), strict=True):
+                    record[f"{side}_near_m"] = _finite(row[0])
+                    record[f"{side}_near_closing_mps"] = _finite(row[1])
+                    record[f"{side}_near_class"] = schemas.OBSTACLE_CLASS_NAMES[int(row[2])]
+                record["contact_moving"] = bool(get(prefix + "contact_moving", False))
             annotation = self._annotations.pop(vehicle, None)
             if annotation:
                 record.update(annotation)

@@ -449,8 +449,10 @@ class DrivingGymEnv(gym.Env):
         # touching something this step (crrl_mj.causal.features.in_contact: the telemetry's
         # collision flag, the risk model's contact_now node)
         state["in_contact"] = bool(float(obs[f"{me}/collision_impulse"]) > 0.0 or int(obs.get(f"{me}/collision_with", 0)) != 0)
-        if f"{me}/obstacles" in obs:  # nearest obstacle ahead / behind (crrl_mj.envs.obstacles)
-            state.update(obstacle_state(obs[f"{me}/obstacles"]))
+        # ... with a vehicle that moves (crrl_mj.envs.proximity: a passing car, usually gone in 1 s)
+        state["contact_moving"] = state["in_contact"] and bool(obs.get(f"{me}/contact_moving", False))
+        if f"{me}/obstacles" in obs:  # nearest obstacle ahead / behind (rays), or beside that half of the car
+            state.update(obstacle_state(obs[f"{me}/obstacles"], obs.get(f"{me}/proximity")))
         # the risk model is only asked while a recovery runs
         state["recovering"] = True
         return state

@@ -35,7 +35,12 @@ def _random_state(rng, keep: float = 0.7) -> dict:
         "in_contact": bool(rng.integers(2)),
         "contact_with": str(rng.choice(["none", "vehicle", "pedestrian", "static"])),
     }
-    return {k: v for k, v in full.items() if rng.random() < keep}
+    out = {k: v for k, v in full.items() if rng.random() < keep}
+    if out.get("in_contact") and rng.random() < 0.5:
+        out["contact_moving"] = True  # the contact is with a moving vehicle
+    elif rng.random() < keep:
+        out["contact_moving"] = False
+    return out
 
 
 def _full_state(rng) -> dict:
@@ -80,6 +85,12 @@ def test_the_hot_path_gives_the_slow_paths_numbers_for_any_value_types(fitted):
     touching = fitted.risk({**state, "in_contact": True}, POOL).collision
     free = fitted.risk({**state, "in_contact": False}, POOL).collision
     assert not np.array_equal(touching, free)
+    moving = fitted.risk({**state, "in_contact": True, "contact_moving": True}, POOL).collision
+    assert not np.array_equal(moving, touching)  # the third contact level is its own axis state
+    np.testing.assert_array_equal(fitted.risk({**state, "in_contact": True, "contact_moving": False}, POOL).collision,
+                                  touching)  # contact_moving defaults to False
+    bad = fitted.risk({**state, "in_contact": False, "contact_moving": True}, POOL)
+    assert not bad.valid.any() and fitted.last_error == "contact_moving=True needs in_contact=True"
     bad = fitted.risk({**state, "in_contact": "yes"}, POOL)
     assert not bad.valid.any() and "in_contact must be a bool" in fitted.last_error
     bad = fitted.risk({**state, "contact_with": "tree"}, POOL)
@@ -231,7 +242,7 @@ def test_do_query_equals_conditioning_when_actions_are_roots(fitted):
 
 def test_interventional_table_with_a_fake_simulator(fitted, table):
     states = validation.sample_states(table, 2, seed=0)
-    assert set(states[0]) == set(model.COMPILED_KEYS) and set(states[0]) <= set(RiskModel.STATE_KEYS)
+    assert set(states[0]) == {*model.COMPILED_KEYS, "contact_moving"} and set(states[0]) <= set(RiskModel.STATE_KEYS)
     rng = np.random.default_rng(0)
 
     def fake_simulator(state, action, n):

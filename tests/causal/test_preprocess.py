@@ -36,7 +36,7 @@ def test_nan_is_missing_not_a_bin():
 def test_every_cat_node_has_declared_states():
     states = pp.node_states()
     assert len(states) == 62
-    assert states["v2_contact_now"] == [0, 1]
+    assert states["v2_contact_now"] == [0, 1, 2]  # none / touching / a moving vehicle
     assert states["v1_path_closing_cat"] == ["receding", "steady", "closing", "closing_fast"]
     assert states["v2_direction"] == ["forward", "reverse"]
     assert states["v2_path_class"] == ["none", "vehicle", "pedestrian", "static", "wall"]
@@ -172,3 +172,25 @@ def test_contact_now_is_this_steps_contact_and_a_receding_obstacle_is_its_own_bi
     assert list(t["v1_contact_now"]) == [0, 0, 0]
     # the car ahead driving off (gap opening) is not the same evidence as one standing there
     assert list(t["v2_path_closing_cat"]) == ["receding", "steady", "closing"]
+
+
+def test_contact_kind_and_the_party_beside_the_car_fold_into_the_nodes():
+    rows = []
+    for s_ in range(4):
+        for v in ("v1", "v2"):
+            r = {"episode": 0, "step": s_, "vehicle": v, "speed_kmh": 0.5, "front_obstacle_m": 20.0,
+                 "front_obstacle_closing_mps": 0.0, "front_obstacle_class": "none", "rear_obstacle_m": 3.0,
+                 "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "static",
+                 "collision": s_ in (1, 2), "contact_moving": s_ == 2}
+            if s_ < 3:  # the last row is from an older log: no proximity columns there
+                r.update(front_near_m=0.3 if s_ else 20.0, front_near_closing_mps=0.5, front_near_class="pedestrian",
+                         rear_near_m=4.0, rear_near_closing_mps=0.0, rear_near_class="vehicle")
+            rows.append(r)
+    t = pp.table_from_telemetry(_long(rows))
+    assert list(t["v2_contact_now"]) == [0, 1, 2, 0]
+    # a pedestrian 0.3 m beside the front half and no ray hit ahead: the front obstacle is it
+    assert list(t["v2_front_class"]) == ["none", "pedestrian", "pedestrian", "none"]
+    assert list(t["v2_front_dist_cat"]) == ["clear", "contact", "contact", "clear"]
+    assert list(t["v2_front_closing_cat"]) == ["steady", "closing", "closing", "steady"]
+    # behind, the ray's prop at 3 m is nearer than the car beside the rear half at 4 m
+    assert list(t["v2_rear_class"]) == ["static"] * 4

@@ -1,14 +1,17 @@
 """The simulator side of interventional validation: restored states, forced actions."""
 
 import numpy as np
+import pytest
 
 from crrl_mj.envs.intervention import RestoredStateSimulator, _risk_state
 
 
-def test_restoring_a_saved_state_replays_the_same_future_and_forcing_differs():
-    sim = RestoredStateSimulator("straight", seed=0, horizon=10)
+@pytest.mark.parametrize("task", ["straight", "roundabout"])
+def test_restoring_a_saved_state_replays_the_same_future_and_forcing_differs(task):
+    # the roundabout with its NPC traffic and pedestrians: every party replays identically
+    sim = RestoredStateSimulator(task, seed=0, horizon=10)
     try:
-        for _ in range(30):
+        for _ in range(30 if task == "straight" else 120):
             sim._drive()
         snap = sim.snapshot()
         traces = []
@@ -19,11 +22,13 @@ def test_restoring_a_saved_state_replays_the_same_future_and_forcing_differs():
             obs = snap["obs"]
             for _ in range(10):
                 obs = sim.env.step(joint_action(sim.drivers, obs)).observation
-            traces.append(np.concatenate([obs["v1/position"], obs["v2/position"]]))
+            traffic = sim.env.task.traffic
+            traces.append(np.concatenate([obs["v1/position"], obs["v2/position"], traffic.xy.ravel(),
+                                          traffic.ped_xy.ravel(), obs["v2/proximity"].ravel()]))
         np.testing.assert_allclose(traces[0], traces[1], atol=1e-9)  # restore is complete
         state = _risk_state(snap["obs"], 1)
         assert {"front_obstacle_m", "rear_obstacle_class", "speed_kmh", "other_motion", "in_contact",
-                "contact_with"} <= set(state)
+                "contact_with", "contact_moving"} <= set(state)
         out = sim.rollouts(snap, (0.0, 0.4), 3)
         assert out.dtype == bool and out.shape == (3,)
         flag, impulse = sim.rollouts_both(snap, (0.0, 0.4), 3)
