@@ -1,12 +1,18 @@
 """Risk-query latency (compiled vs pgmpy VE) and fit time on ~100k synthetic rows.
 
     python benchmarks/bench_causal.py [rows=100000] [time_budget_s=60] [model=MODEL.npz]
+    python benchmarks/bench_causal.py proximity=straight,roundabout,tjunction [steps=400]
 
 Targets (issues 5, 12): <= 10 us per candidate for ``RiskModel.risk`` with the arbiter's full
 runtime state at the arbiter's K (3), measured as this thread's CPU time (``time.thread_time``:
 the figure that does not depend on what else the machine runs), exactly equal to variable
 elimination; fit < 60 s on 100k rows. ``model=`` times a fitted model file instead of fitting
 one on synthetic rows.
+
+``proximity=`` times the proximity sensor (``crrl_mj.envs.proximity``, issue 12) inside real
+scripted-driver rollouts instead: this thread's CPU per env step spent in
+``ProximitySensor.measure`` (both egos; zero-cost steps where both drive at >= 10 km/h
+included), per step where it measured, and the whole env step for scale.
 """
 
 from __future__ import annotations
@@ -28,13 +34,57 @@ STATE = {"speed_kmh": 0.3, "distance_m": 7.0, "ttc_s": 2.5, "closing_speed_mps":
          "heading_diff_rad": 3.0, "relative_position": "ahead", "approaching": True, "recovering": True,
          "front_obstacle_m": 1.2, "front_obstacle_closing_mps": 0.4, "front_obstacle_class": "vehicle",
          "rear_obstacle_m": 6.0, "rear_obstacle_closing_mps": 0.0, "rear_obstacle_class": "static",
-         "in_contact": True}  # fmt: skip
+         "in_contact": True, "contact_moving": False}  # fmt: skip
 #: The arbiter's K (``RecoveryConfig.candidates_per_query``).
 ARBITER_K = 3
 
 
+def bench_proximity(tasks: list[str], steps: int) -> None:
+    import crrl_mj.envs as envs
+    import crrl_mj.envs.proximity as prox
+    from crrl_mj.envs.drivers import joint_action, pair_drivers
+
+    measure = prox.ProximitySensor.measure
+    acc = {"cpu": 0.0, "calls": 0, "active": 0}
+
+    def timed(self, physics, traffic, party, dt=0.05, speed_kmh=None):
+        t0 = time.thread_time()
+        out = measure(self, physics, traffic, party, dt, speed_kmh)
+        acc["cpu"] += time.thread_time() - t0
+        acc["calls"] += 1
+        acc["active"] += speed_kmh is None or min(speed_kmh) < prox.ACTIVE_BELOW_KMH
+        return out
+
+    prox.ProximitySensor.measure = timed
+    try:
+        for task in tasks:
+            acc.update(cpu=0.0, calls=0, active=0)
+            env = envs.load(task, seed=2, camera=False, respawn=False)
+            obs = env.reset().observation
+            drivers = pair_drivers(env, perturb_prob=0.03, seed=2)
+            cpu0 = time.thread_time()
+            for _ in range(steps):
+                ts = env.step(joint_action(drivers, obs))
+                obs = ts.observation
+                if ts.last():
+                    obs = env.reset().observation
+            step_us = (time.thread_time() - cpu0) / steps * 1e6
+            per_call = acc["cpu"] / acc["calls"] * 1e6
+            per_active = acc["cpu"] / max(acc["active"], 1) * 1e6
+            print(f"{task}: proximity {per_call:.1f} us CPU per env step (both egos; {acc['active']} of "
+                  f"{acc['calls']} steps had an ego below {prox.ACTIVE_BELOW_KMH:g} km/h: {per_active:.1f} us "
+                  f"each), env step {step_us:.0f} us CPU ({100 * per_call / step_us:.1f} %)")
+            env.close()
+    finally:
+        prox.ProximitySensor.measure = measure
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+
+
 def main(argv: list[str]) -> None:
     opts = dict(a.split("=", 1) for a in argv)
+    if "proximity" in opts:
+        bench_proximity(opts["proximity"].split(","), int(opts.get("steps", 400)))
+        return
     rows = int(opts.get("rows", 100_000))
     budget = float(opts.get("time_budget_s", 60))
     steps = 250

@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 
 from crrl_mj.assets import vehicle as car
-from crrl_mj.envs.proximity import (ACTIVE_BELOW_KMH, MISS_M, PEDESTRIAN, VEHICLE, ProximitySensor,
-                                    _gaps_to_halves)
+from crrl_mj.envs.proximity import (
+    ACTIVE_BELOW_KMH,
+    MISS_M,
+    PEDESTRIAN,
+    VEHICLE,
+    ProximitySensor,
+    _gaps_to_halves,
+)
 
 HL, HW = car.LENGTH_M / 2, car.WIDTH_M / 2
 
@@ -109,3 +115,27 @@ def test_the_environment_reports_proximity_and_the_risk_state_folds_it(scene):
     assert (state["front_obstacle_m"], state["front_obstacle_class"]) == (0.4, "pedestrian")
     assert (state["rear_obstacle_m"], state["rear_obstacle_class"]) == (6.0, "vehicle")
     assert obstacle_state(rays) == obstacle_state(rays, None)  # the old form: the rays only
+
+
+def test_the_telemetry_logs_proximity_and_the_risk_model_reads_it(tmp_path):
+    import crrl_mj.envs as envs
+    from crrl_mj.causal import preprocess
+    from crrl_mj.telemetry.wrapper import TelemetryWrapper
+
+    env = envs.load("tjunction", seed=0, camera=False, respawn=False)
+    logged = TelemetryWrapper(env, tmp_path / "p.mcap", {"scenario": "tjunction", "seed": 0, "step_limit": 5},
+                              log_images=False)
+    try:
+        logged.reset()
+        for _ in range(4):
+            logged.step(np.zeros((2, 2)))
+    finally:
+        logged.close()
+    df = preprocess.read_log(tmp_path / "p.mcap")
+    for col in ("front_near_m", "front_near_closing_mps", "front_near_class", "rear_near_m", "rear_near_class",
+                "contact_moving"):
+        assert col in df.columns
+    assert (df["front_near_m"].astype(float) <= MISS_M).all()  # cars at rest: the sensor reads
+    assert set(df["front_near_class"]) <= {"none", "vehicle", "pedestrian", "static", "wall"}
+    t = preprocess.table_from_telemetry(df)
+    assert set(t["v2_contact_now"]) <= {0, 1, 2}
