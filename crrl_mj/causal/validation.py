@@ -313,9 +313,21 @@ def interventional_check(rows: pd.DataFrame) -> dict[str, object]:
 
     r_model, r_shuffled = rho("p_model"), rho("p_shuffled")
     enough = cells >= MIN_CELLS and int(rows["rollouts"].min()) >= 30
+    # diagnostics: states against each other (their mean rates) and actions within a state
+    # (both rates centred on their state's mean)
+    means = within = float("nan")
+    if "state_id" in rows.columns and cells >= 3:
+        g = rows.groupby("state_id")[["p_model", "measured_rate"]]
+        m = g.mean()
+        if len(m) >= 3 and m["p_model"].nunique() > 1 and m["measured_rate"].nunique() > 1:
+            means = float(spearmanr(m["p_model"], m["measured_rate"]).statistic)
+        c = rows[["p_model", "measured_rate"]] - g.transform("mean")
+        if c["p_model"].nunique() > 1 and c["measured_rate"].nunique() > 1:
+            within = float(spearmanr(c["p_model"], c["measured_rate"]).statistic)
     return {
         "rows": rows, "cells": cells, "min_rollouts": int(rows["rollouts"].min()) if cells else 0,
         "spearman_model": r_model, "spearman_shuffled": r_shuffled,
+        "spearman_state_means": means, "spearman_within_states": within,
         "model_passes": bool(enough and r_model >= SPEARMAN_CRITERION),
         "shuffled_passes": bool(enough and r_shuffled >= SPEARMAN_CRITERION),
     }  # fmt: skip
@@ -332,6 +344,9 @@ def format_interventions(check: Mapping[str, object]) -> str:
         f"{check['spearman_model']:.3f} ({'PASS' if check['model_passes'] else 'FAIL'}, criterion >= "
         f"{SPEARMAN_CRITERION} over >= {MIN_CELLS} cells); shuffled control {check['spearman_shuffled']:.3f} "
         f"({'passes: the check cannot tell' if check['shuffled_passes'] else 'fails, as it must'})",
+        *([f"  diagnostics: Spearman of the state means {check['spearman_state_means']:.3f}, within states "
+           f"(centred on each state's mean) {check['spearman_within_states']:.3f}"]
+          if "spearman_state_means" in check else []),
     ])  # fmt: skip
 
 

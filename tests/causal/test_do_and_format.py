@@ -162,6 +162,14 @@ def test_interventional_check_passes_a_tracking_model_and_fails_a_shuffled_one()
     assert "fails, as it must" in validation.format_interventions(check)
     few = validation.interventional_check(rows.head(10))
     assert not few["model_passes"]  # fewer than 20 cells never pass
+    # diagnostics: a model that ranks the actions within each state but not the states
+    state = np.repeat(np.arange(4), 6)
+    sim = np.tile(np.linspace(0, 0.5, 6), 4) + state * 0.1
+    wrong = pd.DataFrame({"state_id": state, "p_model": np.tile(np.linspace(0, 0.5, 6), 4) - state * 0.2,
+                          "p_shuffled": rng.permutation(sim), "rollouts": 30, "measured_rate": sim})
+    diag = validation.interventional_check(wrong)
+    assert diag["spearman_within_states"] > 0.95 and diag["spearman_state_means"] == pytest.approx(-1.0)
+    assert "Spearman of the state means -1.000" in validation.format_interventions(diag)
 
 
 def test_shuffled_model_keeps_the_numbers_but_not_their_states(fitted):
