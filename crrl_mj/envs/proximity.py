@@ -24,8 +24,14 @@ and the nearest vehicle is within ``CONTACT_GAP_M`` and moving faster than
 while a contact with a parked car, a prop or a pedestrian leaning on the car persists.
 
 Only egos below ``ACTIVE_BELOW_KMH`` are measured (parking-sensor style; faster ones read
-nothing). Cost: one prefilter over the moving parties' bounding circles (static props from a
-cache), then the exact gaps of the near ones, both egos in one vectorised pass.
+nothing). Cost: a per-axis reach test on the moving parties, the static props from a cache
+rebuilt when the ego has moved 1 m, then the exact gaps of the few near ones in plain Python
+(numpy's per-call overhead made two vectorised versions 4-8x slower here); 37-50 us of CPU per
+env step in scripted rollouts (``python benchmarks/bench_causal.py proximity=...``).
+
+Known limitation: the halves meet at the car's centre, so a party touching the front bumper is
+L/2 = 2.25 m from the rear half and is reported there too (unless the rear rays see something
+nearer); logs and runtime share the rule.
 """
 
 from __future__ import annotations
@@ -101,10 +107,9 @@ class ProximitySensor:
     (gap_m, closing_mps, class)], (n_egos,) contact_moving). One instance per environment;
     ``reset()`` at every episode start.
 
-    All parties sit in one table of rectangles (static boxes, static circles as zero-size
-    rectangles with a radius, NPC cars, pedestrians, the egos); a step refreshes the moving
-    rows, keeps the ones whose bounding circle is within reach of an ego (static props from
-    a cache) and measures those exactly."""
+    Every party is a rectangle grown by a radius (static boxes; static circles and
+    pedestrians as zero-size rectangles with a radius; NPC cars; the other ego); a step keeps
+    those within reach of a slow ego (static props from a cache) and measures them exactly."""
 
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, fleet, n_npc: int, n_ped: int) -> None:
         self.fleet = fleet
