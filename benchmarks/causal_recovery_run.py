@@ -12,7 +12,8 @@ stuck against an obstacle and the recovery manoeuvres, the states the arbiter ra
 
 ``live``: V2 runs the causal risk-ranked arbiter with the given model (V1 heuristic), scripted
 drivers, every scenario; every risk query is recorded. Prints the share of arbiter decisions
-whose lowest risk is an exact tie, and on the decisions made with the very-slow pool the
+whose lowest risk is an exact tie between different commands (and apart, the ties between
+identical commands: saturated lane seekers), and on the decisions made with the very-slow pool the
 median risk spread over the whole pool and how often reverse and forward candidates differ.
 """
 
@@ -92,7 +93,18 @@ def live(opts: dict[str, str]) -> None:
         finally:
             env.close()
     decisions = [(s, c, r) for s, c, r in rec.queries if len(c) > 1]
-    ties = sum(int(np.sum(r == r.min()) > 1) for _, _, r in decisions)
+    # A tie between different commands is the model failing to rank; a tie between identical
+    # commands is not (far from the lane the lane seekers' steers saturate, e.g. 45 and 30
+    # degrees both command [1.0, 0.45]; they differ only in how they steer later in the hold,
+    # which the model does not see), so the criterion counts the former and both are printed.
+    ties = identical = 0
+    for _, c, r in decisions:
+        lowest = c[r == r.min()]
+        if len(lowest) > 1:
+            if len(np.unique(lowest, axis=0)) > 1:
+                ties += 1
+            else:
+                identical += 1
     slow = [s for s, c, _ in decisions if s.get("speed_kmh", 99.0) < 1.0]
     reverse = VERY_SLOW_POOL[:, 1] < 0
     spreads, differ = [], 0
@@ -102,8 +114,11 @@ def live(opts: dict[str, str]) -> None:
         differ += abs(float(r[reverse].min()) - float(r[~reverse].min())) > 1e-9
     print(f"live run: {episodes} episodes x {len(SCENARIOS)} scenarios, {len(rec.queries)} risk queries, "
           f"{len(decisions)} risk-ranked decisions")
-    print(f"  exact ties for the lowest risk: {ties} of {len(decisions)} = "
+    print(f"  exact ties for the lowest risk between different commands: {ties} of {len(decisions)} = "
           f"{100 * ties / max(len(decisions), 1):.1f} % (criterion <= 20 %)")
+    print(f"  ties between identical commands only (saturated lane seekers): {identical} of "
+          f"{len(decisions)} = {100 * identical / max(len(decisions), 1):.1f} %; all ties "
+          f"{100 * (ties + identical) / max(len(decisions), 1):.1f} %")
     if slow:
         print(f"  {len(slow)} decisions with the very-slow pool: median risk spread over the pool "
               f"{np.median(spreads):.3f} (criterion >= 0.05); reverse and forward differ in "
