@@ -2,6 +2,7 @@
 
     python benchmarks/causal_recovery_run.py collect out=DIR [episodes=40 steps=500 seed=0 perturb=0.03]
     python benchmarks/causal_recovery_run.py live model=MODEL.npz [episodes=4 steps=500 seed=1000]
+    python benchmarks/causal_recovery_run.py ties run=runs/train/tjunction/seed_0 [vehicle=v2]
 
 ``collect``: the training pipeline's collect configuration (``crrl_mj.train.pipeline``: both egos
 in ``DrivingGymEnv`` with heuristic recovery, no terminations, traffic on) with the scripted lane
@@ -15,6 +16,10 @@ drivers, every scenario; every risk query is recorded. Prints the share of arbit
 whose lowest risk is an exact tie between different commands (and apart, the ties between
 identical commands: saturated lane seekers), and on the decisions made with the very-slow pool the
 median risk spread over the whole pool and how often reverse and forward candidates differ.
+``ties``: the same tie count on a training run's own MCAP logs (``train_logs/*.mcap``): every
+recovery ``action`` event that scored more than one candidate with a risk (a risk-ranked
+decision, not a held step) is one decision; the issue's "<= 20 % exact ties among risk-ranked
+decisions in a training run".
 """
 
 from __future__ import annotations
@@ -97,14 +102,7 @@ def live(opts: dict[str, str]) -> None:
     # commands is not (far from the lane the lane seekers' steers saturate, e.g. 45 and 30
     # degrees both command [1.0, 0.45]; they differ only in how they steer later in the hold,
     # which the model does not see), so the criterion counts the former and both are printed.
-    ties = identical = 0
-    for _, c, r in decisions:
-        lowest = c[r == r.min()]
-        if len(lowest) > 1:
-            if len(np.unique(lowest, axis=0)) > 1:
-                ties += 1
-            else:
-                identical += 1
+    ties, identical = _count_ties([(c, r) for _, c, r in decisions])
     slow = [s for s, c, _ in decisions if s.get("speed_kmh", 99.0) < 1.0]
     reverse = VERY_SLOW_POOL[:, 1] < 0
     spreads, differ = [], 0
@@ -125,12 +123,51 @@ def live(opts: dict[str, str]) -> None:
               f"{100 * differ / len(slow):.1f} % (criterion >= 50 %)")
 
 
+def _count_ties(decisions) -> tuple[int, int]:
+    """(ties between different commands, ties between identical commands only) for
+    ``(candidates, risks)`` pairs (see :func:`live`)."""
+    ties = identical = 0
+    for c, r in decisions:
+        lowest = c[r == r.min()]
+        if len(lowest) > 1:
+            if len(np.unique(lowest, axis=0)) > 1:
+                ties += 1
+            else:
+                identical += 1
+    return ties, identical
+
+
+def ties(opts: dict[str, str]) -> None:
+    from crrl_mj.telemetry import recovery_events
+
+    run = Path(opts["run"])
+    vehicle = opts.get("vehicle", "v2")
+    files = sorted((run / "train_logs").rglob("*.mcap")) if (run / "train_logs").is_dir() else [run]
+    files = [f for f in files if not f.name.startswith("metrics_")]
+    decisions = []
+    for path in files:
+        events = recovery_events(path)
+        if events.empty:
+            continue
+        acts = events[(events["event"] == "action") & (events["vehicle"] == vehicle)]
+        for pool, scored, risks in zip(acts["pool"], acts["candidates"], acts["risks"], strict=True):
+            if not isinstance(risks, list) or len(risks) < 2 or any(r is None for r in risks):
+                continue
+            decisions.append((np.asarray(pool, dtype=float)[list(scored)], np.asarray(risks, dtype=float)))
+    n = len(decisions)
+    t, identical = _count_ties(decisions)
+    print(f"{run}: {len(files)} MCAP files, {n} risk-ranked decisions of {vehicle}")
+    print(f"  exact ties for the lowest risk between different commands: {t} of {n} = "
+          f"{100 * t / max(n, 1):.1f} % (criterion <= 20 %)")
+    print(f"  ties between identical commands only: {identical} of {n} = {100 * identical / max(n, 1):.1f} %")
+
+
 def main(argv: list[str]) -> None:
-    if not argv or argv[0] not in ("collect", "live"):
+    if not argv or argv[0] not in ("collect", "live", "ties"):
         print(__doc__)
         raise SystemExit(1)
     opts = dict(a.split("=", 1) for a in argv[1:])
-    {"collect": collect, "live": live}[argv[0]](opts)
+    {"collect": collect, "live": live, "ties": ties}[argv[0]](opts)
 
 
 if __name__ == "__main__":

@@ -260,7 +260,10 @@ def test_no_single_bit_flip_returns_wrong_data(tmp_path: Path, cut: bool) -> Non
     assert len(good_messages) >= 3
     flipped = tmp_path / "flipped.mcap"
     offsets = range(0, len(original), 5)
-    refused = 0
+    # A cut file ends in a torn record that the reader drops as the cut; a flip in it cannot
+    # change what is read (asserted below). Every byte before it must be guarded.
+    guarded = _complete_records_end(original)
+    refused = refused_guarded = 0
     for offset in offsets:
         data = bytearray(original)
         data[offset] ^= 1 << (offset % 8)
@@ -271,13 +274,32 @@ def test_no_single_bit_flip_returns_wrong_data(tmp_path: Path, cut: bool) -> Non
                 messages, metadata = list(iter_messages(flipped)), read_metadata(flipped)
             except TelemetryFileError:
                 refused += 1
+                refused_guarded += offset < guarded
                 continue
         if cut:
             assert metadata in (good_metadata, {}), f"offset {offset}"
             assert messages == good_messages[: len(messages)], f"offset {offset}"
         else:
             assert (messages, metadata) == (good_messages, good_metadata), f"offset {offset}"
-    assert refused > (0.6 if cut else 0.95) * len(offsets)
+    if cut:
+        assert guarded < len(original)  # the cut does tear a record
+        assert refused_guarded > 0.95 * len(range(0, guarded, 5))
+    else:
+        assert guarded == len(original)
+        assert refused > 0.95 * len(offsets)
+
+
+def _complete_records_end(data: bytes) -> int:
+    """Byte offset where the MCAP records that fit wholly in ``data`` end (after the 8-byte
+    magic, each record is opcode u8 + length u64 little-endian + content; a complete file's
+    closing magic is not a record and is counted as complete)."""
+    pos = 8
+    while pos + 9 <= len(data):
+        end = pos + 9 + int.from_bytes(data[pos + 1:pos + 9], "little")
+        if end > len(data):
+            return pos
+        pos = end
+    return len(data) if data.endswith(b"\x89MCAP0\r\n") else pos
 
 
 # --------------------------------------------------------------- issue 17: cut short vs damaged
