@@ -40,7 +40,7 @@ ENCODER_FILENAME = "encoder.pt"
 REGENERATE_COMMANDS = (
     "python -m crrl_mj.perception.collect out=data/frames.npz seed=0 static_every=3",
     "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=10 "
-    "seed=0 threads=2 class_weighting=sqrt_inverse weight_power_end=0.4 select_epoch=criteria",
+    "seed=0 threads=2 class_weighting=sqrt_inverse weight_power_end=0.3",
     "cp runs/vae/encoder.pt crrl_mj/artifacts/encoder.pt",
 )
 

@@ -15,9 +15,9 @@ DRIVER_FILE = "driver.pt"
 
 REGENERATE_ENCODER = ("python -m crrl_mj.perception.collect out=data/frames.npz seed=0 static_every=3 && "
                       "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=10 seed=0 "
-                      "threads=2 class_weighting=sqrt_inverse weight_power_end=0.4 select_epoch=criteria")
+                      "class_weighting=sqrt_inverse weight_power_end=0.3")
 REGENERATE_DRIVER = ("python -m crrl_mj.train.pretrain frames=data/frames.npz encoder=crrl_mj/artifacts/encoder.pt "
-                     "iterations=0 scenarios=straight,roundabout,tjunction seed=0 bc_target=yield_action")
+                     "iterations=25 scenarios=straight,roundabout,tjunction seed=0 bc_target=yield_action")
 
 
 def shipped_encoder_path(check: bool = True) -> Path:
