@@ -179,31 +179,34 @@ def _single(name, frame, paper, scenarios):
     return rows
 
 
+def _pair_rows(name, scenario, metric, first, second, ours, paper):
+    """Both conditions' levels and the (second - first) direction row; ``ours``/``paper`` are
+    ``(first value, second value)``."""
+    (o_first, o_second), (p_first, p_second) = ours, paper
+    return [_row(name, scenario, metric, first, o_first, p_first, "level"),
+            _row(name, scenario, metric, second, o_second, p_second, "level"),
+            _row(name, scenario, metric, f"{second} - {first}", o_second - o_first,
+                 p_second - p_first, "direction")]
+
+
 def _paired(name, frame, paper, scenarios, first, second):
     rows = []
     for metric, per_scenario in paper.items():
         for scenario in scenarios:
-            p_first, p_second = per_scenario[SCENARIOS.index(scenario)]
-            o_first = _lookup(frame, metric, f"{scenario}_{first}")
-            o_second = _lookup(frame, metric, f"{scenario}_{second}")
-            rows.append(_row(name, scenario, metric, first, o_first, p_first, "level"))
-            rows.append(_row(name, scenario, metric, second, o_second, p_second, "level"))
-            rows.append(_row(name, scenario, metric, f"{second} - {first}", o_second - o_first,
-                             p_second - p_first, "direction"))
+            ours = (_lookup(frame, metric, f"{scenario}_{first}"),
+                    _lookup(frame, metric, f"{scenario}_{second}"))
+            rows += _pair_rows(name, scenario, metric, first, second, ours,
+                               per_scenario[SCENARIOS.index(scenario)])
     return rows
 
 
 def _zero(name, frame, paper, first, second):
-    rows = []
     scenario = "roundabout"  # the paper reports zero-recovery episodes on the roundabout only
     sub = frame[frame["scenario"] == scenario] if "scenario" in frame else frame.iloc[0:0]
-    for metric, (p_first, p_second) in paper.items():
-        o_first = _lookup(sub, metric, first)
-        o_second = _lookup(sub, metric, second)
-        rows.append(_row(name, scenario, metric, first, o_first, p_first, "level"))
-        rows.append(_row(name, scenario, metric, second, o_second, p_second, "level"))
-        rows.append(_row(name, scenario, metric, f"{second} - {first}", o_second - o_first,
-                         p_second - p_first, "direction"))
+    rows = []
+    for metric, values in paper.items():
+        ours = (_lookup(sub, metric, first), _lookup(sub, metric, second))
+        rows += _pair_rows(name, scenario, metric, first, second, ours, values)
     return rows
 
 

@@ -81,7 +81,6 @@ def test_training_curves_average_the_seeds_runs_with_a_band(tmp_path):
             [{"scenario": "tjunction", "reward_v1": 0.0, "reward_v2": float(seed + 1)}] * length))
     episodes = _hand_made()
     episodes = episodes[episodes["scenario"] == "tjunction"].copy()
-    episodes["train_seed"] = episodes["train_seed"].map({0: 0, 1: 1})
     extra = episodes[episodes["train_seed"] == 1].assign(train_seed=2)
     episodes = pd.concat([episodes, extra], ignore_index=True)
     config = {"causal_trained": str(tmp_path / "train" / "{scenario}" / "seed_{seed}" / "checkpoints" / "last.pt")}
