@@ -19,7 +19,7 @@ CLIS = [
     ("crrl_mj.train",), ("crrl_mj.eval",), ("crrl_mj.envs.rollout",), ("crrl_mj.telemetry", "inspect", "x.mcap"),
     ("crrl_mj.causal", "fit"), ("crrl_mj.perception.train_vae",), ("crrl_mj.perception.collect",),
     ("crrl_mj.train.pretrain",), ("crrl_mj.train.export",), ("crrl_mj.envs.intervention",),
-    ("crrl_mj.train.convert_checkpoint", "old.pt", "new.pt"),
+    ("crrl_mj.train.convert_checkpoint", "old.pt", "new.pt"), ("crrl_mj.eval.paper_report",),
 ]
 
 

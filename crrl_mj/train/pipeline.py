@@ -342,7 +342,28 @@ class Pipeline:
                       f"data: `{self.run_dir / 'recovery_diagnostics.json'}`"]
         text = "\n".join(lines) + "\n"
         (self.run_dir / "summary.md").write_text(text)
+        self._write_summary_json()
         print("\n" + text)
+
+    def _write_summary_json(self) -> None:
+        """``summary.json``: this session's stage times, their totals over every session of the
+        run (a resumed run adds to the earlier sessions'), the training and recovery figures.
+        Written atomically; read by ``crrl_mj.eval.paper_report``."""
+        path = self.run_dir / "summary.json"
+        total: dict[str, float] = {}
+        if path.is_file():
+            try:
+                total = {k: float(v) for k, v in json.loads(path.read_text()).get("stage_seconds_total", {}).items()}
+            except (ValueError, AttributeError, TypeError):
+                total = {}
+        for stage, seconds in self.times.items():
+            total[stage] = total.get(stage, 0.0) + seconds
+        train = {k: v for k, v in (self.summary.get("train") or {}).items() if isinstance(v, (int, float, str))}
+        rec = {k: v for k, v in (self.summary.get("recovery") or {}).items() if isinstance(v, (int, float))}
+        record = {"stage_seconds": self.times, "stage_seconds_total": total, "train": train, "recovery": rec}
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(record, indent=1, default=float, allow_nan=True))
+        tmp.replace(path)
 
 
 def _fresh_session(root: Path) -> Path:

@@ -103,3 +103,23 @@ def test_a_requeued_job_with_a_damaged_checkpoint_is_refused_not_restarted(tmp_p
     with pytest.raises(ValueError, match="cannot resume"):
         run_folder(cfg)
     assert main(["task=straight", "preset=smoke", f"out={tmp_path}"]) == 1
+
+
+def test_summary_json_adds_a_resumed_session_s_stage_times(tmp_path):
+    """``summary.json`` keeps each session's stage times and their total over the sessions of a
+    resumed run (what the paper experiment's report quotes as a run's cost)."""
+    from crrl_mj.train.config import TrainConfig
+    from crrl_mj.train.pipeline import Pipeline
+
+    first = Pipeline(TrainConfig(), tmp_path, progress=False)
+    first.times = {"collect": 5.0, "fit": 2.0, "train": 30.0}
+    first.summary = {"train": {"reward_last_v2": 500.0, "checkpoint": "c.pt", "curve": [1, 2]}}
+    first._write_summary_json()
+    data = json.loads((tmp_path / "summary.json").read_text())
+    assert data["train"] == {"reward_last_v2": 500.0, "checkpoint": "c.pt"}  # scalars kept, lists left out
+    second = Pipeline(TrainConfig(), tmp_path, progress=False)
+    second.times = {"train": 12.5}
+    second._write_summary_json()
+    data = json.loads((tmp_path / "summary.json").read_text())
+    assert data["stage_seconds"] == {"train": 12.5}
+    assert data["stage_seconds_total"] == {"collect": 5.0, "fit": 2.0, "train": 42.5}

@@ -1,0 +1,138 @@
+"""Issue 18's report assembler: it reads the experiment's files right and refuses bad inputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from crrl_mj.causal import model, preprocess, synthetic
+from crrl_mj.cli import CliError
+from crrl_mj.eval import paper_report
+from crrl_mj.eval.paper_report import PaperReportConfig, build, newest_complete, score_calibration
+
+METRICS = ["stalled_pct", "collisions", "reward"]
+
+
+def _run(root: Path, scenario: str, seed: int, reward: float) -> Path:
+    run = root / scenario / f"seed_{seed}"
+    run.mkdir(parents=True)
+    cfg = {"task": {"name": scenario}, "seed": seed, "episodes": 40, "max_steps": 500, "worlds": 2}
+    (run / "config.json").write_text(json.dumps({"config": cfg, "git_rev": "abc1234def", "argv": ["episodes=40"]}))
+    (run / "summary.json").write_text(json.dumps({
+        "stage_seconds": {"train": 10.0}, "stage_seconds_total": {"collect": 5.0, "fit": 2.0, "train": 30.0},
+        "train": {"reward_last_v2": reward, "collisions_last_v2": 1.5, "distance_last_v2": 90.0,
+                  "value_ev_last20": 0.7}}))
+    (run / "recovery_diagnostics.json").write_text(json.dumps({
+        "recoveries": 12, "one_step_share": 0.0, "median_duration": 17.0, "success_share": 0.6,
+        "timeout_share": 0.1, "reverse_action_share": 0.2}))
+    return run
+
+
+def _evaluation(folder: Path, d_vs_b: dict[str, tuple[float, float]], diverged: bool = False) -> Path:
+    (folder / "tables").mkdir(parents=True)
+    (folder / "report.md").write_text("# report\n")
+    rows = [{"metric": m, "straight_B": 0.0, "straight_D": 0.0, "tjunction_B": b, "tjunction_D": d}
+            for m, (b, d) in d_vs_b.items()]
+    pd.DataFrame(rows).to_csv(folder / "tables" / "d_vs_b.csv", index=False)
+    episodes = []
+    for cond in "BD":
+        for ep in range(3):
+            episodes.append({"condition": cond, "scenario": "tjunction", "episode": ep, "train_seed": 0,
+                             "vehicle": "v2", "diverged": diverged and ep == 1, "max_speed_kmh": 30.0})
+    pd.DataFrame(episodes).to_csv(folder / "episodes.csv", index=False)
+    return folder
+
+
+@pytest.fixture
+def experiment(tmp_path):
+    exp, ev = tmp_path / "exp", tmp_path / "eval"
+    _run(exp, "tjunction", 1, 400.0)
+    _run(exp, "straight", 0, 600.0)
+    _run(exp, "tjunction", 0, 500.0)
+    ablation = _evaluation(ev / "ablation", {"reward": (100.0, 140.0), "stalled_pct": (10.0, 6.0)}, diverged=True)
+    pd.DataFrame([{"table": "rq2", "paper_table": "Table 2: C vs A", "compared": 4, "agree": 3, "agree_pct": 75.0},
+                  {"table": "d_vs_b", "paper_table": "Table 6: D vs B", "compared": 2, "agree": 0,
+                   "agree_pct": 0.0}]).to_csv(ablation / "tables" / "paper_agreement.csv", index=False)
+    pd.DataFrame([{"table": "rq2", "kind": "direction", "agrees": a} for a in ["yes", "yes", "yes", "no", ""]]
+                 + [{"table": "d_vs_b", "kind": "direction", "agrees": a} for a in ["no", "no"]]
+                 + [{"table": "d_vs_b", "kind": "level", "agrees": ""}]).to_csv(
+        ablation / "tables" / "beside_paper.csv", index=False)
+    _evaluation(ev / "literal_tjunction", {"reward": (100.0, 90.0), "stalled_pct": (10.0, 12.0)})
+    (ev / "timing.txt").write_text("2026-12-15T09:00:00Z train_tjunction_seed_0 1200 s\n"
+                                   "2026-12-15T10:00:00Z ablation 3600 s\n")
+    return exp, ev, tmp_path / "report"
+
+
+def _build(exp, ev, out, **kw):
+    return build(PaperReportConfig(experiment=str(exp), evaluation=str(ev), out=str(out), calibration=False, **kw),
+                 progress=False)
+
+
+def test_report_puts_each_file_s_figures_in_its_section(experiment):
+    exp, ev, out = experiment
+    text = _build(exp, ev, out).read_text()
+    # the sensitivity row: D - B under both rule sets, from each evaluation's own d_vs_b table
+    sens = pd.read_csv(out / "tables" / "sensitivity_literal_rules.csv").set_index("metric")
+    assert sens.loc["reward", "D - B (default rules)"] == pytest.approx(40.0)
+    assert sens.loc["reward", "D - B (paper's literal rules)"] == pytest.approx(-10.0)
+    assert sens.loc["stalled_pct", "D - B (paper's literal rules)"] == pytest.approx(2.0)
+    # the diverged episode is listed, with its reason
+    excluded = pd.read_csv(out / "tables" / "excluded_episodes.csv")
+    assert set(excluded["episode"]) == {1} and set(excluded["reason"]) == {"physics diverged"}
+    # one sentence per paper table, counting agreements and the undetermined ones
+    assert "**Table 2: C vs A**: 3 of 4" in text and "(1 more undetermined): our result agrees" in text
+    assert "**Table 6: D vs B**: 0 of 2" in text and "disagrees with the paper" in text
+    # training runs in scenario order then seed, with their own figures
+    runs = pd.read_csv(out / "tables" / "training_runs.csv")
+    assert list(zip(runs["scenario"], runs["seed"], strict=True)) == [("straight", 0), ("tjunction", 0), ("tjunction", 1)]
+    assert list(runs["V2 reward, last 50"]) == [600.0, 500.0, 400.0]
+    assert list(runs["train s"]) == [30.0, 30.0, 30.0]  # the totals over resumed sessions
+    assert "Total: 4,800 s = 1.33 h." in text
+    assert "40 episodes x 500 steps per run" in text
+
+
+def test_report_refuses_to_replace_a_report_and_bad_folders(experiment, tmp_path):
+    exp, ev, out = experiment
+    _build(exp, ev, out)
+    with pytest.raises(CliError, match="holds a report already; pass force=true"):
+        _build(exp, ev, out)
+    _build(exp, ev, out, force=True)
+    with pytest.raises(CliError, match="no finished evaluation"):
+        _build(exp, tmp_path / "nowhere", tmp_path / "r2")
+    with pytest.raises(CliError, match="no such folder"):
+        _build(tmp_path / "nowhere", ev, tmp_path / "r3")
+
+
+def test_newest_complete_evaluation_is_used(tmp_path):
+    for name, done in (("ablation", True), ("ablation_1", True), ("ablation_2", False), ("ablation_old", True)):
+        (tmp_path / name).mkdir()
+        if done:
+            (tmp_path / name / "report.md").write_text("x")
+    assert newest_complete(tmp_path, "ablation") == tmp_path / "ablation_1"
+    assert newest_complete(tmp_path, "literal_tjunction") is None
+
+
+def test_calibration_scores_unseen_rows_against_the_fit_data_rate():
+    table = preprocess.table_from_telemetry(synthetic.synthetic_telemetry(n_episodes=16, steps=150, seed=3))
+    fit_rows, held = table[table["episode"] < 10], table[table["episode"] >= 10]
+    fitted = model.fit_risk_model(fit_rows, refine=False)
+    got = score_calibration(fitted, fit_rows, held)
+    p = np.asarray(fitted.table_risk(held, "v2"), dtype=float)
+    y = pd.to_numeric(held["v2_collision"], errors="coerce").to_numpy(float)
+    ok = np.isfinite(p) & np.isfinite(y)
+    p, y = p[ok], y[ok]
+    base = pd.to_numeric(fit_rows["v2_collision"], errors="coerce").mean()
+    assert 0.9 * len(held) < got["rows"] == len(y) and got["positives"] == int(y.sum()) > 0
+    assert got["fit_base_rate"] == pytest.approx(base)
+    assert got["brier_skill"] == pytest.approx(1 - np.mean((p - y) ** 2) / np.mean((base - y) ** 2))
+    assert 0.5 < got["auc"] <= 1.0  # the synthetic logs' risk is learnable
+
+
+def test_cli_bad_option_is_one_line(capsys):
+    assert paper_report.run_cli(paper_report.main, ["outt=x"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: unknown option 'outt'") and "\n" not in err
