@@ -12,7 +12,9 @@ For each inference path in ``--paths`` (run interleaved, A/B/A/B over ``--repeat
 
 - ``exact``: ``mujoco.Renderer`` segmentation, float32 NCHW encoder, reference traffic update;
 - ``fast``: the defaults (culled low-level rendering with the merged static meshes,
-  channels-last encoder, fast traffic);
+  channels-last ``mixed``-precision encoder, fast traffic);
+- ``fast32``: ``fast`` with the exact float32 encoder (the default before issue 14's fourth
+  session);
 - ``nomerge``: ``fast`` with one draw per static primitive (``CRRL_RENDER_MERGE=0``);
 - ``bf16``: ``fast`` + the encoder in bfloat16 (approximate, opt-in);
 - ``int8``: ``fast`` + dynamic int8 Linear layers in the encoder (approximate, opt-in);
@@ -46,8 +48,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 PATHS = {
     "exact": {"CRRL_RENDER_PATH": "renderer", "CRRL_ENCODER_CHANNELS_LAST": "0", "CRRL_ENCODER_PRECISION": "fp32",
               "CRRL_TRAFFIC_FAST": "0", "CRRL_RENDER_MERGE": "0"},
-    "fast": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
+    "fast": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "mixed",
              "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
+    "fast32": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
+               "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
     "nomerge": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
                 "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "0"},
     "bf16": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "bf16",
@@ -305,8 +309,8 @@ def encoder_error(per_scenario: int = 200) -> None:
                     navs.append(ts.observation[f"{v}/nav"])
         env.close()
     fr, nav = np.stack(frames), torch.from_numpy(np.stack(navs).astype(np.float32))
-    variants = {"exact": ("fp32", False), "channels_last": ("fp32", True), "bf16": ("bf16", True),
-                "int8": ("int8", True)}
+    variants = {"exact": ("fp32", False), "channels_last": ("fp32", True), "mixed (default)": ("mixed", True),
+                "bf16": ("bf16", True), "int8": ("int8", True)}
     encs = {k: ObservationEncoder(None, precision=pr, channels_last=c) for k, (pr, c) in variants.items()}
     drv = artifacts.shipped_driver_path(check=False)
     policy = DrivingPolicy.load(drv, encs["exact"]) if drv.is_file() else None

@@ -34,9 +34,11 @@ OBS_GROUP = "policy"
 
 #: Environment variables that set :class:`ObservationEncoder`'s defaults (they reach the vector
 #: env's worker processes and every place that builds an encoder): ``CRRL_ENCODER_PRECISION``
-#: (``fp32`` default | ``bf16`` | ``int8``), ``CRRL_ENCODER_CHANNELS_LAST`` (``1`` default | ``0``).
+#: (``mixed`` default | ``fp32`` exact | ``bf16`` | ``int8``), ``CRRL_ENCODER_CHANNELS_LAST``
+#: (``1`` default | ``0``). ``CRRL_ENCODER_PRECISION=fp32`` returns the exact float32 encoder.
 ENCODER_ENV_VARS = ("CRRL_ENCODER_PRECISION", "CRRL_ENCODER_CHANNELS_LAST")
-PRECISIONS = ("fp32", "bf16", "int8")
+PRECISIONS = ("mixed", "fp32", "bf16", "int8")
+DEFAULT_PRECISION = "mixed"
 
 
 def _env_flag(name: str, default: bool) -> bool:
@@ -53,21 +55,36 @@ class ObservationEncoder:
 
     Inference runs the BatchNorm-folded copy of the encoder (:func:`fuse_encoder`). Options
     (defaults from ``ENCODER_ENV_VARS``), measured against the exact float32 NCHW path on 600
-    rendered frames of the three scenarios (``python benchmarks/bench_train.py --encoder-error``;
-    CPU ms per frame at batch 2, one thread, 2-core Xeon with AVX-512 BF16/VNNI, loaded machine):
+    rendered frames of the three scenarios (200 each, both egos, the shipped encoder and driver;
+    ``python benchmarks/bench_train.py --encoder-error``). CPU ms per call of 2 frames (one world
+    step), one thread, medians, 2-core Xeon with AVX-512 BF16 / AMX, warm / with 64 MB touched
+    between calls as rendering does (``cold``):
 
+    - ``precision="mixed"`` (default, approximate): the first convolution in float32, the
+      other three in bfloat16 (oneDNN AMX / AVX-512 BF16 kernels), the 9,216 x 1,024 Linear with
+      int8 weights (per output row, scale = max |w| / 127) times bfloat16 activations
+      (``torch._weight_int8pack_mm``, a weight-only kernel: 9.4 MB of weights read per call
+      instead of 37.7 MB, no activation quantisation, so a frame's latent does not depend on the
+      other frames in its batch), its bias, LeakyReLU and the 1,024 -> 95 head in float32.
+      Relative latent error 3.2e-3 (max |err| 0.014), the shipped driver's actions within
+      0.0051 (mean 0.0004); 2.86 ms warm / 3.44 cold, against 4.47 / 5.68 for ``fp32``.
+      The first convolution stays float32 because it carries most of bfloat16's error
+      (4.7e-3 of the 5.8e-3 of ``bf16`` alone) for 0.03 ms of its gain. On a CPU without
+      AVX-512 BF16 the bfloat16 convolutions are emulated: same numbers, slower.
+    - ``precision="fp32"`` (exact): float32 throughout (the path every earlier run used).
     - ``channels_last`` (default True): convolutions in NHWC memory layout (the frames arrive
       as NHWC, so no transpose copy): the same numbers to float rounding (max |latent error|
-      1.4e-6, the shipped driver's actions identical), 4.55 -> 4.06 ms at batch 2.
-    - ``precision="bf16"`` (approximate, opt-in): the folded encoder in bfloat16 (oneDNN
-      AVX-512 BF16 kernels; do not use on CPUs without them, it is emulated there): relative
-      latent error 4.4e-3 (max 0.022), the shipped driver's actions within 0.0037 (mean
-      0.0005); 2.99 ms at batch 2, 1.75 at batch 4.
+      1.4e-6, the shipped driver's actions identical).
+    - ``precision="bf16"`` (approximate, opt-in): the whole folded encoder in bfloat16:
+      relative latent error 5.8e-3 (max 0.027), the driver's actions within 0.027 (mean
+      0.0014); 3.49 ms warm / 4.62 cold.
     - ``precision="int8"`` (approximate, opt-in): ``torch.ao`` dynamic int8 quantisation of
-      the two Linear layers (9,216 -> 1,024 -> 95): relative latent error 2.6e-2 (max 0.11),
-      the driver's actions within 0.025 (mean 0.0024); 3.12 ms at batch 2, 2.08 at batch 4.
+      the two Linear layers (weights per tensor, activations per batch, so a latent depends on
+      the batch it is in): relative latent error 2.0e-2 (max 0.087), the driver's actions
+      within 0.055 (mean 0.0029); 3.17 ms warm / 3.62 cold.
 
-    ``ObservationEncoder(path, precision="fp32", channels_last=False)`` is the exact path.
+    ``ObservationEncoder(path, precision="fp32", channels_last=False)`` is the exact path
+    (``CRRL_ENCODER_PRECISION=fp32 CRRL_ENCODER_CHANNELS_LAST=0`` in the environment).
     """
 
     def __init__(self, encoder: FrozenEncoder | str | os.PathLike[str] | None = None, *,
@@ -78,7 +95,7 @@ class ObservationEncoder:
             encoder = FrozenEncoder.load(encoder)
         if encoder.latent_dim != LATENT_DIM:
             raise ValueError(f"encoder latent_dim is {encoder.latent_dim}, the policy expects {LATENT_DIM}")
-        precision = precision or os.environ.get("CRRL_ENCODER_PRECISION") or "fp32"
+        precision = precision or os.environ.get("CRRL_ENCODER_PRECISION") or DEFAULT_PRECISION
         if precision not in PRECISIONS:
             raise ValueError(f"unknown encoder precision {precision!r} (CRRL_ENCODER_PRECISION); "
                              f"allowed: {', '.join(PRECISIONS)}")
@@ -92,6 +109,8 @@ class ObservationEncoder:
             fused = quantize_linear(fused)
         elif precision == "bf16":
             fused = fused.to(torch.bfloat16)
+        elif precision == "mixed":
+            fused = MixedPrecisionEncoder(fused)
         self.fused = fused
         self._dtype = torch.bfloat16 if precision == "bf16" else torch.float32
 
@@ -125,6 +144,52 @@ class ObservationEncoder:
             raise ValueError(f"segmentation {seg.shape} and nav {nav.shape} must be (B, 80, 160, 3) and (B, 5)")
         latent = self.latents(seg)
         return torch.cat([latent, torch.from_numpy(nav)], dim=1)
+
+
+class MixedPrecisionEncoder(torch.nn.Module):
+    """The ``precision="mixed"`` inference copy of a :func:`fuse_encoder` model (see
+    :class:`ObservationEncoder`): first convolution float32, the other convolutions bfloat16,
+    the first Linear after ``Flatten`` weight-only int8 (per output row) times bfloat16
+    activations, everything after it float32. Input: (B, 3, H, W) float32 (NCHW or
+    channels-last), output (B, latent) float32."""
+
+    def __init__(self, fused: torch.nn.Module) -> None:
+        import copy
+
+        from torch import nn
+
+        super().__init__()
+        if not hasattr(torch, "_weight_int8pack_mm"):
+            raise RuntimeError("encoder precision 'mixed' needs torch._weight_int8pack_mm (torch >= 2.3); "
+                               "set CRRL_ENCODER_PRECISION=fp32")
+        mods = [copy.deepcopy(m) for m in fused]
+        flat = next((i for i, m in enumerate(mods) if isinstance(m, nn.Flatten)), None)
+        if flat is None or flat < 2 or not isinstance(mods[0], nn.Conv2d):
+            raise ValueError("mixed precision expects convolutions, Flatten, then Linear layers")
+        tail: list[nn.Module] = []
+        for m in mods[flat + 1:]:
+            tail += list(m) if isinstance(m, nn.Sequential) else [m]
+        if not tail or not isinstance(tail[0], nn.Linear):
+            raise ValueError("mixed precision expects a Linear layer right after Flatten")
+        self.first = nn.Sequential(*mods[:2])  # conv + activation, float32
+        self.convs = nn.Sequential(*mods[2:flat]).to(torch.bfloat16).to(memory_format=torch.channels_last)
+        fc = tail[0]
+        w = fc.weight.detach().float()
+        scale = w.abs().amax(dim=1).clamp_min(torch.finfo(torch.float32).tiny) / 127.0
+        self.register_buffer("fc_weight", torch.round(w / scale[:, None]).clamp(-127, 127).to(torch.int8).contiguous())
+        self.register_buffer("fc_scale", scale.to(torch.bfloat16))
+        self.register_buffer("fc_bias", (fc.bias.detach().float() if fc.bias is not None
+                                         else torch.zeros(w.shape[0])))
+        self.rest = nn.Sequential(*tail[1:])  # activation, latent head: float32
+        self.eval()
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.convs(self.first(x).to(torch.bfloat16))
+        h = h.contiguous().flatten(1)  # NCHW order, as Flatten sees it in the exact path
+        y = torch._weight_int8pack_mm(h, self.fc_weight, self.fc_scale).float() + self.fc_bias
+        return self.rest(y)
 
 
 def quantize_linear(model: torch.nn.Module) -> torch.nn.Module:

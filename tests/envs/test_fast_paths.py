@@ -250,6 +250,47 @@ def test_encoder_options_agree_with_the_exact_encoder(frames):
     assert tuple(obs.shape) == (2, 100)
 
 
+def test_mixed_precision_encoder_is_the_default_and_agrees_with_the_exact_encoder(frames, monkeypatch):
+    """The default encoder path (issue 14): documented relative latent error 3.2e-3, the shipped
+    driver's actions within 0.0051; a frame's latent does not depend on its batch; fp32 is exact."""
+    torch = pytest.importorskip("torch")
+    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
+    from crrl_mj.train import artifacts
+    from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder
+
+    monkeypatch.delenv("CRRL_ENCODER_PRECISION", raising=False)
+    monkeypatch.delenv("CRRL_ENCODER_CHANNELS_LAST", raising=False)
+    seg, nav = frames
+    path = artifacts.shipped_encoder_path(check=False)
+    shipped = path.is_file()
+    base = path if shipped else FrozenEncoder(Encoder(VAEConfig()))
+    exact = ObservationEncoder(base, precision="fp32", channels_last=False)
+    mixed = ObservationEncoder(base)
+    assert mixed.options == {"precision": "mixed", "channels_last": True}
+    z = exact.latents(seg).numpy()
+    zm = mixed.latents(seg).numpy()
+    rel = np.linalg.norm(zm - z) / np.linalg.norm(z)
+    assert 0.0 < rel <= (0.01 if shipped else 0.03)
+    # batch-independent (weight-only int8: no per-batch activation scale), deterministic
+    one_by_one = np.concatenate([mixed.latents(seg[i:i + 1]).numpy() for i in range(6)])
+    np.testing.assert_allclose(one_by_one, zm[:6], rtol=0, atol=1e-4 * max(1.0, np.abs(z).max()))
+    np.testing.assert_array_equal(mixed.latents(seg).numpy(), zm)
+    # the NCHW input layout gives the same numbers
+    np.testing.assert_allclose(ObservationEncoder(base, channels_last=False).latents(seg).numpy(), zm,
+                               rtol=0, atol=1e-4 * max(1.0, np.abs(z).max()))
+    drv = artifacts.shipped_driver_path(check=False)
+    if shipped and drv.is_file():
+        policy = DrivingPolicy.load(drv, exact)
+        navt = torch.from_numpy(nav)
+        a = policy.act_obs(torch.cat([torch.from_numpy(z), navt], 1)).numpy()
+        am = policy.act_obs(torch.cat([torch.from_numpy(zm), navt], 1)).numpy()
+        assert np.abs(np.clip(am, -1, 1) - np.clip(a, -1, 1)).max() <= 0.02
+    # the flag that returns the exact path
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
+    monkeypatch.setenv("CRRL_ENCODER_CHANNELS_LAST", "0")
+    np.testing.assert_array_equal(ObservationEncoder(base).latents(seg).numpy(), z)
+
+
 def test_encoder_flags_from_the_environment(monkeypatch):
     pytest.importorskip("torch")
     from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig

@@ -22,7 +22,14 @@ def frames():
     return seg, nav
 
 
-def test_torchscript_export_matches_policy(tmp_path, frames):
+@pytest.fixture
+def exact_encoder(monkeypatch):
+    """The export holds the float32 encoder: compare with DrivingPolicy on the exact path (its
+    default is the mixed-precision path, see ObservationEncoder)."""
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
+
+
+def test_torchscript_export_matches_policy(tmp_path, frames, exact_encoder):
     seg, nav = frames
     path = export_driver(artifacts.shipped_driver_path(), tmp_path / "driver_ts.pt", "torchscript")
     module = torch.jit.load(str(path))
@@ -32,7 +39,7 @@ def test_torchscript_export_matches_policy(tmp_path, frames):
     assert np.all(np.abs(got) <= 1.0)
 
 
-def test_onnx_export_matches_policy(tmp_path, frames):
+def test_onnx_export_matches_policy(tmp_path, frames, exact_encoder):
     from onnx import reference as onnx_reference  # onnx comes with rsl-rl-lib
     seg, nav = frames
     path = export_driver(artifacts.shipped_driver_path(), tmp_path / "driver.onnx", "onnx")
