@@ -13,11 +13,14 @@ For each inference path in ``--paths`` (run interleaved, A/B/A/B over ``--repeat
 - ``exact``: ``mujoco.Renderer`` segmentation, float32 NCHW encoder, reference traffic update;
 - ``fast``: the defaults (culled low-level rendering with the merged static meshes,
   channels-last ``mixed``-precision encoder, fast traffic);
-- ``fast32``: ``fast`` with the exact float32 encoder (the default before issue 14's fourth
-  session);
+- ``fast32``: ``fast`` with the exact float32 encoder;
+- ``serial``: ``fast`` with the trainer's serial rollout loop (``Trainer.overlap_rollout =
+  False``; the same numbers, see ``Trainer._overlapped_rollout``);
+- ``prev``: the defaults before issue 14's fourth session (``fast32`` with the PPO update on
+  torch's thread count, ``CRRL_UPDATE_THREADS=0``, and the serial rollout);
 - ``nomerge``: ``fast`` with one draw per static primitive (``CRRL_RENDER_MERGE=0``);
-- ``bf16``: ``fast`` + the encoder in bfloat16 (approximate, opt-in);
-- ``int8``: ``fast`` + dynamic int8 Linear layers in the encoder (approximate, opt-in);
+- ``bf16``: ``fast`` with the whole encoder in bfloat16 (approximate, opt-in);
+- ``int8``: ``fast`` with dynamic int8 Linear layers in the encoder (approximate, opt-in);
 
 it prints env steps/s (world steps per wall second, PPO updates included), the CPU time all
 processes spent per env step (main + workers, from /proc: the figure that does not depend on
@@ -45,19 +48,18 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+_FAST = {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "mixed",
+         "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1", "CRRL_UPDATE_THREADS": "1", "CRRL_BENCH_OVERLAP": "1"}
 PATHS = {
-    "exact": {"CRRL_RENDER_PATH": "renderer", "CRRL_ENCODER_CHANNELS_LAST": "0", "CRRL_ENCODER_PRECISION": "fp32",
-              "CRRL_TRAFFIC_FAST": "0", "CRRL_RENDER_MERGE": "0"},
-    "fast": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "mixed",
-             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
-    "fast32": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
-               "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
-    "nomerge": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
-                "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "0"},
-    "bf16": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "bf16",
-             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
-    "int8": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "int8",
-             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
+    "exact": dict(_FAST, CRRL_RENDER_PATH="renderer", CRRL_ENCODER_CHANNELS_LAST="0", CRRL_ENCODER_PRECISION="fp32",
+                  CRRL_TRAFFIC_FAST="0", CRRL_RENDER_MERGE="0"),
+    "fast": dict(_FAST),
+    "fast32": dict(_FAST, CRRL_ENCODER_PRECISION="fp32"),
+    "serial": dict(_FAST, CRRL_BENCH_OVERLAP="0"),
+    "prev": dict(_FAST, CRRL_ENCODER_PRECISION="fp32", CRRL_UPDATE_THREADS="0", CRRL_BENCH_OVERLAP="0"),
+    "nomerge": dict(_FAST, CRRL_RENDER_MERGE="0"),
+    "bf16": dict(_FAST, CRRL_ENCODER_PRECISION="bf16"),
+    "int8": dict(_FAST, CRRL_ENCODER_PRECISION="int8"),
 }
 PAPER_STEPS = 2000 * 500
 _TICK = os.sysconf("SC_CLK_TCK")
@@ -125,7 +127,9 @@ def build(args, tmp: Path, *, pretrain: bool):
                         vectorization="async", encode_in_workers=args.encode == "workers")
     cfg = default_train_cfg(stage="pretrain" if pretrain else "causal", num_steps_per_env=args.steps)
     torch.set_num_threads(2)
-    return env, Trainer(env, cfg, None, tensorboard=False)
+    trainer = Trainer(env, cfg, None, tensorboard=False)
+    trainer.overlap_rollout = os.environ.get("CRRL_BENCH_OVERLAP", "1") == "1"
+    return env, trainer
 
 
 class _Clock:

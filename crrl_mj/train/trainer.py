@@ -2,7 +2,9 @@
 
 rsl-rl's ``OnPolicyRunner`` builds the algorithm from the 5.x config; this module runs the
 iterations itself (same calls as ``OnPolicyRunner.learn``: ``act`` -> ``env.step`` ->
-``process_env_step`` per step, ``compute_returns`` + ``update`` per iteration) so that it can:
+``process_env_step`` per step, ``compute_returns`` + ``update`` per iteration; by default the
+per-step calls are interleaved with the worlds' step, same operations and numbers:
+:meth:`Trainer._overlapped_rollout`) so that it can:
 
 - write checkpoints atomically (temp file + ``os.replace``) with the RNG states (torch, numpy,
   python), the env's iteration counter, the train config and the encoder path;
@@ -121,6 +123,20 @@ def _torch_threads(n: int | None):
         torch.set_num_threads(before)
 
 
+def update_threads_from_env() -> int | None:
+    """``CRRL_UPDATE_THREADS`` (default 1; ``0``: torch's own setting) as a thread count or None."""
+    raw = os.environ.get("CRRL_UPDATE_THREADS", "").strip()
+    if raw == "":
+        return 1
+    try:
+        n = int(raw)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise ValueError(f"CRRL_UPDATE_THREADS must be an integer >= 0 (0: torch's setting), got {raw!r}")
+    return None if n == 0 else n
+
+
 def atomic_torch_save(payload: Any, path: Path) -> Path:
     """``torch.save`` through :func:`crrl_mj.fsutil.atomic_write`."""
     with atomic_write(path) as f:
@@ -141,9 +157,25 @@ class Trainer:
     the actions). The same numbers either way (tested with 2 worker worlds). Where this process
     encodes the frames itself, the convolutions' results depend on the thread count, so the
     setting is left alone there.
+
+    ``update_threads`` (default 1, from ``CRRL_UPDATE_THREADS``; ``0`` or ``None``: leave torch's
+    setting, the behaviour before issue 14's fourth session): torch threads during the PPO
+    update (7 epochs of minibatches of a few hundred rows through 100-500-300-100 MLPs and
+    Adam). These ops are too small for two OpenMP threads: every op wakes the second thread,
+    and when the other core is busy the first one waits for it. Measured with
+    ``bench_train.py``'s configuration (2 worlds, 100 steps per iteration, 200 samples), main
+    process CPU per update, loaded machine (load 6.5): 0.50 s with 1 thread against 6.19 s
+    with 2, wall 4.2 s against 17.2 s per iteration. The worlds wait for the update, so it is
+    on the critical path. The update's float summation order depends on the thread count
+    (weights differ at ~1e-7 after one update), so a run with ``CRRL_UPDATE_THREADS=0`` on a
+    2-core machine does not reproduce a default run bit for bit; each setting is
+    deterministic and resumes exactly.
     """
 
     rollout_threads: int | None = 1
+    #: overlap the main process's per-step bookkeeping with the worlds' step (same numbers;
+    #: :meth:`_overlapped_rollout`); False: the serial loop
+    overlap_rollout: bool = True
 
     def __init__(self, env, train_cfg: dict[str, Any], run_dir: str | Path | None, *, seed: int = 0,
                  std_schedule: Callable[[int], float] | None = None, critic_warmup: int = 0,
@@ -152,6 +184,7 @@ class Trainer:
         if env.rollout_steps != train_cfg["num_steps_per_env"]:
             raise ValueError("env.rollout_steps must equal num_steps_per_env (iterations start at episode boundaries)")
         self.seed = int(seed)
+        self.update_threads: int | None = update_threads_from_env()  # an attribute: settable per trainer
         _seed_everything(self.seed)
         self.env = env
         self.train_cfg = copy.deepcopy(train_cfg)
@@ -213,25 +246,35 @@ class Trainer:
         overridden = 0.0
         steps = int(self.train_cfg["num_steps_per_env"])
         threads = self.rollout_threads if getattr(env, "encode_in_workers", False) else None
+        check = self.train_cfg.get("check_for_nan", True)
+
+        def record(obs, rewards, dones, extras) -> None:
+            nonlocal reward_sum, overridden
+            if check:
+                check_finite(obs, rewards)
+            # PPO learns from scaled rewards (critic targets of a size it can fit);
+            # every logged reward stays in the env's units
+            scaled = rewards * self.reward_scale if self.reward_scale != 1.0 else rewards
+            alg.process_env_step(obs, scaled, dones, extras)
+            reward_sum += float(rewards.sum())
+            overridden += float(getattr(alg, "overridden_fraction", 0.0))
+            for e in extras.get("episodes", ()):
+                episodes.append(dict(e, iteration=self.iteration))
+
         with _torch_threads(threads), torch.inference_mode():
-            for _ in range(steps):
-                actions = alg.act(obs)
-                obs, rewards, dones, extras = env.step(actions)
-                if self.train_cfg.get("check_for_nan", True):
-                    check_finite(obs, rewards)
-                # PPO learns from scaled rewards (critic targets of a size it can fit);
-                # every logged reward stays in the env's units
-                scaled = rewards * self.reward_scale if self.reward_scale != 1.0 else rewards
-                alg.process_env_step(obs, scaled, dones, extras)
-                reward_sum += float(rewards.sum())
-                overridden += float(getattr(alg, "overridden_fraction", 0.0))
-                for e in extras.get("episodes", ()):
-                    episodes.append(dict(e, iteration=self.iteration))
+            if self._can_overlap():
+                obs = self._overlapped_rollout(obs, steps, record, check)
+            else:
+                for _ in range(steps):
+                    actions = alg.act(obs)
+                    obs, rewards, dones, extras = env.step(actions)
+                    record(obs, rewards, dones, extras)
             alg.compute_returns(obs)
             explained_variance = value_explained_variance(alg.storage.values, alg.storage.returns)
         collect_s = time.perf_counter() - t0
         held = copy.deepcopy(self.actor.state_dict()) if self.iteration < self.critic_warmup else None
-        loss = alg.update()
+        with _torch_threads(self.update_threads):
+            loss = alg.update()
         if held is not None:
             self.actor.load_state_dict(held)
         self._obs = obs
@@ -265,6 +308,70 @@ class Trainer:
                                           "iteration": self.iteration}, time.time_ns())
             self.metrics_log.flush()
         return stats
+
+    def _can_overlap(self) -> bool:
+        """Whether :meth:`_overlapped_rollout` applies: asked for, an env with
+        ``step_async``/``step_wait_deferred``, rsl-rl's own ``PPO.act``, an MLP actor with a
+        Gaussian distribution (whose rollout-time distribution is restored, not recomputed)."""
+        from rsl_rl.algorithms import PPO
+        from rsl_rl.modules.distribution import GaussianDistribution
+
+        alg = self.alg
+        return (self.overlap_rollout and hasattr(self.env, "step_async") and hasattr(self.env, "step_wait_deferred")
+                and type(alg).act is PPO.act and not alg.actor.is_recurrent and not alg.critic.is_recurrent
+                and getattr(alg, "rnd", None) is None
+                and type(getattr(alg.actor, "distribution", None)) is GaussianDistribution)
+
+    def _overlapped_rollout(self, obs, steps: int, record, check: bool):
+        """The rollout with the main process's per-step work moved off the critical path.
+
+        The worlds step while this process would otherwise wait for them, so the work that does
+        not decide the next actions runs then: the critic's value and the sampled action's
+        log-probability of step t (after the actions are sent), and the bookkeeping of step t-1
+        (the env's rewards / extras, ``process_env_step``, the finiteness check of the rewards).
+        The operations are those of the serial loop (``PPO.act``, then ``env.step``, then
+        ``process_env_step``), on the same tensors, and no random number is drawn outside
+        ``PPO.act``'s actor call, so the stored rollout and the update are bit for bit the same
+        (tested). ``process_env_step`` of step t-1 runs after step t's actor call, so the actor's
+        distribution of step t-1 is put back around it (``ExecutedActionPPO`` reads the executed
+        action's log-probability from it).
+        """
+        alg, env = self.alg, self.env
+        actor, critic = alg.actor, alg.critic
+        transition_cls = type(alg.transition)
+        pending = None  # (transition, distribution, obs, finish) of the step in flight's predecessor
+
+        def finish(item) -> None:
+            tr, dist, nobs, done_fn = item
+            rewards, dones, extras = done_fn()
+            current, current_dist = alg.transition, actor.distribution._distribution
+            alg.transition, actor.distribution._distribution = tr, dist
+            try:
+                record(nobs, rewards, dones, extras)
+            finally:
+                alg.transition, actor.distribution._distribution = current, current_dist
+
+        for _ in range(steps):
+            # PPO.act, split: the actions first (they are what the worlds wait for)
+            tr = alg.transition
+            tr.hidden_states = (actor.get_hidden_state(), critic.get_hidden_state())
+            tr.actions = actor(obs, stochastic_output=True).detach()
+            env.step_async(tr.actions)
+            tr.values = critic(obs).detach()
+            tr.actions_log_prob = actor.get_output_log_prob(tr.actions).detach()
+            tr.distribution_params = tuple(p.detach() for p in actor.output_distribution_params)
+            tr.observations = obs
+            dist = actor.distribution._distribution
+            alg.transition = transition_cls()
+            if pending is not None:
+                finish(pending)
+            obs, done_fn = env.step_wait_deferred()
+            if check:  # the observations feed the next actions: checked now
+                check_finite(obs, torch.zeros(1))
+            pending = (tr, dist, obs, done_fn)
+        if pending is not None:
+            finish(pending)
+        return obs
 
     def learn(self, iterations: int, *, keep_every: int = 10,
               callback: Callable[[dict[str, float]], None] | None = None) -> int:

@@ -13,6 +13,12 @@ Observations are ``TensorDict({"policy": (num_envs, 100)})``: the frozen encoder
 posterior mean of the ego's segmentation frame + its 5 nav features. Frames of every world and
 ego are encoded in one batched call in the main process.
 
+``step`` is ``step_async`` (the frozen driver's actions, then the worlds start) followed by
+``step_wait_deferred`` (the worlds' results, iteration-boundary resets, the next observations)
+and the function it returns (rewards, dones, extras). The trainer's overlapped rollout calls
+them apart, so the main process's bookkeeping of one step runs while the worlds compute the
+next (:meth:`crrl_mj.train.trainer.Trainer._overlapped_rollout`; the same numbers).
+
 Iteration boundaries (``rollout_steps``): every ``rollout_steps`` steps all worlds are reset to
 fresh episodes seeded by ``(seed, iteration, world)``, and the step reports them done with
 ``time_outs`` set (a truncation, so PPO bootstraps). Each PPO iteration therefore starts from
@@ -28,7 +34,7 @@ recovery arbiter actually sent, for :class:`~crrl_mj.train.ppo.ExecutedActionPPO
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -175,6 +181,7 @@ class DrivingVecEnv(VecEnv):
                 meta.setdefault("world", w)
                 kw["telemetry_metadata"] = meta
             fns.append(kw)
+        self._sent: tuple[torch.Tensor, np.ndarray | None] | None = None  # a step sent, not collected
         self._closed = True  # until the worlds exist
         self.vec = self._make_vec(fns, vectorization)
         self._closed = False
@@ -199,9 +206,19 @@ class DrivingVecEnv(VecEnv):
         return self._learner_obs(self._obs_all)
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        self.step_async(actions)
+        obs, finish = self.step_wait_deferred()
+        rewards, dones, extras = finish()
+        return obs, rewards, dones, extras
+
+    def step_async(self, actions: torch.Tensor) -> None:
+        """Send the learners' ``actions`` (and the frozen driver's, computed here) to the worlds
+        without waiting for them; :meth:`step_wait_deferred` collects the step."""
         actions = actions.detach().to("cpu", torch.float32)
         if actions.shape != (self.num_envs, self.num_actions):
             raise ValueError(f"actions must have shape {(self.num_envs, self.num_actions)}, got {tuple(actions.shape)}")
+        if self._sent is not None:
+            raise RuntimeError("step_async called twice without step_wait_deferred")
         W, L = self.num_worlds, len(self.learner_idx)
         full = np.zeros((W, len(EGO_NAMES), 2), dtype=np.float32)
         full[:, self.learner_idx] = actions.numpy().reshape(W, L, 2)
@@ -209,30 +226,40 @@ class DrivingVecEnv(VecEnv):
             other_obs = self._obs_all[:, self.other_idx].reshape(-1, self._obs_all.shape[-1])
             other_act = self.other_policy.act_obs(other_obs).numpy()
             full[:, self.other_idx] = np.clip(other_act, -1.0, 1.0).reshape(W, len(self.other_idx), 2)
-        raw, _, term, trunc, infos = self.vec.step(full)
-        done_w = np.logical_or(term, trunc)
+        if isinstance(self.vec, AsyncVectorEnv):
+            self.vec.step_async(full)
+            self._sent = (actions, None)
+        else:  # in-process (or Ray) worlds: stepped in step_wait_deferred
+            self._sent = (actions, full)
+
+    def step_wait_deferred(self) -> tuple[TensorDict, Callable[[], tuple[torch.Tensor, torch.Tensor, dict]]]:
+        """Wait for the step :meth:`step_async` sent; return the next observations and a function
+        that returns ``(rewards, dones, extras)`` of that step (what :meth:`step` returns besides
+        the observations). The iteration-boundary resets and everything that talks to the worlds
+        happen here; the function only reads this step's results, so a caller may run it while
+        the worlds compute the next step (the trainer's overlapped rollout). Call it before the
+        next ``step_wait_deferred``."""
+        if self._sent is None:
+            raise RuntimeError("step_wait_deferred called without step_async")
+        actions, full = self._sent
+        self._sent = None
+        raw, _, term, trunc, infos = self.vec.step(full) if full is not None else self.vec.step_wait()
+        W, L = self.num_worlds, len(self.learner_idx)
+        ended = np.logical_or(term, trunc)
         final = infos.get("final_info", {})
-        rewards_w = self._merge(infos, final, "rewards", done_w, (W, len(EGO_NAMES)))
-        executed_w = self._merge(infos, final, "executed", done_w, (W, len(EGO_NAMES), 2))
-        recovering_w = self._merge(infos, final, "recovering", done_w, (W, len(EGO_NAMES))).astype(bool)
-        failed_w = self._merge(infos, final, "failed", done_w, (W, len(EGO_NAMES))).astype(bool)
-        episodes = self._episodes(final, done_w)
+        episodes = self._episodes(final, ended)
 
         self._t_in_iteration += 1
-        # per ego row: a terminated episode is terminal only for the ego whose failure ended
-        # it (the other ego was cut short: a truncation, PPO bootstraps its value)
-        timeout_e = np.logical_and(done_w[:, None], ~np.logical_and(term[:, None], failed_w))
-        if self.rollout_steps is not None and self._t_in_iteration >= self.rollout_steps:
+        boundary = self.rollout_steps is not None and self._t_in_iteration >= self.rollout_steps
+        running = ~ended
+        if boundary:
             # iteration boundary: every world restarts from its (seed, iteration) episode; the
             # worlds that just ended were already auto-reset with that seed (set_next_seed)
-            running = ~done_w
             summaries = self._summaries() if np.any(running) else []
             for w in np.flatnonzero(running):
                 summary = dict(summaries[w])
                 summary.update(world=int(w), scenario=self.scenarios[w], truncated_by_iteration=True)
                 episodes.append(summary)
-            timeout_e = np.logical_or(timeout_e, running[:, None])
-            done_w = np.ones(W, dtype=bool)
             self.iteration += 1
             self._t_in_iteration = 0
             if np.any(running):
@@ -245,25 +272,39 @@ class DrivingVecEnv(VecEnv):
             self._set_next_seeds(self._seeds(self.iteration + 1))
         self._obs_all = self._encode(raw)
 
-        rewards = torch.as_tensor(rewards_w[:, self.learner_idx].reshape(-1), dtype=torch.float32)
-        dones = torch.as_tensor(np.repeat(done_w, L), dtype=torch.long)
-        time_outs = torch.as_tensor(timeout_e[:, self.learner_idx].reshape(-1), dtype=torch.long)
-        self.episode_length_buf += 1
-        self.episode_length_buf[dones.bool()] = 0
-        mask = torch.as_tensor(recovering_w[:, self.learner_idx].reshape(-1))
-        executed = torch.as_tensor(executed_w[:, self.learner_idx].reshape(-1, 2), dtype=torch.float32)
-        extras: dict[str, Any] = {
-            "time_outs": time_outs,
-            # rows that were not overridden carry the policy's action bit for bit
-            "executed_actions": torch.where(mask.unsqueeze(-1), executed, actions),
-            "executed_mask": mask,
-            "episodes": episodes,
-        }
-        if episodes:
-            keys = [k for k, v in episodes[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)
-                    and k != "world"]
-            extras["log"] = {f"Episode/{k}": float(np.mean([e[k] for e in episodes if k in e])) for k in keys}
-        return self._learner_obs(self._obs_all), rewards, dones, extras
+        def finish() -> tuple[torch.Tensor, torch.Tensor, dict]:
+            rewards_w = self._merge(infos, final, "rewards", ended, (W, len(EGO_NAMES)))
+            executed_w = self._merge(infos, final, "executed", ended, (W, len(EGO_NAMES), 2))
+            recovering_w = self._merge(infos, final, "recovering", ended, (W, len(EGO_NAMES))).astype(bool)
+            failed_w = self._merge(infos, final, "failed", ended, (W, len(EGO_NAMES))).astype(bool)
+            # per ego row: a terminated episode is terminal only for the ego whose failure ended
+            # it (the other ego was cut short: a truncation, PPO bootstraps its value)
+            timeout_e = np.logical_and(ended[:, None], ~np.logical_and(term[:, None], failed_w))
+            done_w = ended
+            if boundary:
+                timeout_e = np.logical_or(timeout_e, running[:, None])
+                done_w = np.ones(W, dtype=bool)
+            rewards = torch.as_tensor(rewards_w[:, self.learner_idx].reshape(-1), dtype=torch.float32)
+            dones = torch.as_tensor(np.repeat(done_w, L), dtype=torch.long)
+            time_outs = torch.as_tensor(timeout_e[:, self.learner_idx].reshape(-1), dtype=torch.long)
+            self.episode_length_buf += 1
+            self.episode_length_buf[dones.bool()] = 0
+            mask = torch.as_tensor(recovering_w[:, self.learner_idx].reshape(-1))
+            executed = torch.as_tensor(executed_w[:, self.learner_idx].reshape(-1, 2), dtype=torch.float32)
+            extras: dict[str, Any] = {
+                "time_outs": time_outs,
+                # rows that were not overridden carry the policy's action bit for bit
+                "executed_actions": torch.where(mask.unsqueeze(-1), executed, actions),
+                "executed_mask": mask,
+                "episodes": episodes,
+            }
+            if episodes:
+                keys = [k for k, v in episodes[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)
+                        and k != "world"]
+                extras["log"] = {f"Episode/{k}": float(np.mean([e[k] for e in episodes if k in e])) for k in keys}
+            return rewards, dones, extras
+
+        return self._learner_obs(self._obs_all), finish
 
     # ------------------------------------------------------------------ control
     def set_iteration(self, iteration: int) -> None:

@@ -303,3 +303,65 @@ def test_single_thread_rollout_gives_the_same_training(encoder_file):
             assert torch.equal(w1[k], w2[k]), k
     finally:
         torch.set_num_threads(before)
+
+
+def _train_overlap(encoder_file, overlap: bool, **env_kw):
+    """Two causal-stage iterations (executed-action PPO, heuristic recovery on V2)."""
+    from crrl_mj.train.recovery import RecoveryConfig
+
+    kw = dict(num_worlds=1, vectorization="sync")
+    kw.update(env_kw)
+    # a 2-step stall window: the cars start at rest, so the arbiter overrides within the rollout
+    env_kwargs = dict(SMALL, terminate_on=(), reward="causal", recovery=("none", "heuristic"),
+                      recovery_config=RecoveryConfig(stall_steps=2))
+    env = DrivingVecEnv("straight", encoder=ObservationEncoder(str(encoder_file)), seed=3, max_steps=50,
+                        rollout_steps=12, env_kwargs=env_kwargs, **kw)
+    try:
+        cfg = default_train_cfg(stage="causal", num_steps_per_env=12, num_mini_batches=1)
+        trainer = Trainer(env, cfg, None, seed=7, tensorboard=False)
+        trainer.overlap_rollout = overlap
+        assert trainer._can_overlap() is overlap
+        trainer.learn(2)
+        hist = [{k: v for k, v in h.items() if not k.endswith("_s") and k != "env_steps_per_s"}
+                for h in trainer.history]
+        storage = {k: v.clone() for k, v in (("actions", trainer.alg.storage.actions),
+                                             ("log_prob", trainer.alg.storage.actions_log_prob),
+                                             ("values", trainer.alg.storage.values),
+                                             ("rewards", trainer.alg.storage.rewards))}
+        return {k: v.clone() for k, v in trainer.actor.state_dict().items()}, hist, storage, trainer.episodes
+    finally:
+        env.close()
+
+
+def _assert_same_training(a, b):
+    (w1, h1, s1, e1), (w2, h2, s2, e2) = a, b
+    for x, y in zip(h1, h2, strict=True):
+        assert x.keys() == y.keys()
+        for k in x:
+            assert x[k] == y[k] or (np.isnan(x[k]) and np.isnan(y[k])), (k, x[k], y[k])
+    for k in s1:
+        assert torch.equal(s1[k], s2[k]), k
+    for k in w1:
+        assert torch.equal(w1[k], w2[k]), k
+    assert len(e1) == len(e2) > 0
+    for x, y in zip(e1, e2, strict=True):
+        assert x.keys() == y.keys()
+        for k in x:  # NaN: no value (e.g. no recovery ended)
+            assert x[k] == y[k] or (isinstance(x[k], float) and np.isnan(x[k]) and np.isnan(y[k])), (k, x[k], y[k])
+
+
+def test_overlapped_rollout_gives_the_same_training(encoder_file):
+    """The default rollout sends the actions before it computes the critic's values and does
+    the previous step's bookkeeping (issue 14): the stored rollout, the losses and the weights
+    equal the serial loop's bit for bit, recovery overrides (executed-action log-probs) included."""
+    overlapped, serial = _train_overlap(encoder_file, True), _train_overlap(encoder_file, False)
+    assert max(h["recovery_action_share"] for h in overlapped[1]) > 0.0  # the arbiter did override
+    _assert_same_training(overlapped, serial)
+
+
+@pytest.mark.slow
+def test_overlapped_rollout_gives_the_same_training_with_worker_worlds(encoder_file):
+    """As above with 2 async worlds encoding their own frames (the training default)."""
+    runs = [_train_overlap(encoder_file, o, num_worlds=2, vectorization="async", encode_in_workers=True)
+            for o in (True, False)]
+    _assert_same_training(*runs)
