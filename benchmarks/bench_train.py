@@ -135,27 +135,61 @@ def build(args, tmp: Path, *, pretrain: bool):
 class _Clock:
     """Adds the CPU time of calls to ``obj.name`` to ``self.s``."""
 
-    def __init__(self, obj, name: str) -> None:
-        self.s, self.calls = 0.0, 0
+    def __init__(self, obj, name: str, skip=None) -> None:
+        self.s, self.calls, self.active = 0.0, 0, False
         fn = getattr(obj, name)
 
         def timed(*a, **kw):
+            if skip is not None and skip():
+                return fn(*a, **kw)
             t = time.process_time()
+            self.active = True
             try:
                 return fn(*a, **kw)
             finally:
+                self.active = False
                 self.s += time.process_time() - t
                 self.calls += 1
 
         setattr(obj, name, timed)
 
 
+def _wrap_finish(env, clock: list[float]) -> None:
+    """Add the CPU of the functions ``env.step_wait_deferred`` returns to ``clock[0]``."""
+    wait = env.step_wait_deferred
+
+    def timed_wait():
+        obs, finish = wait()
+
+        def timed_finish():
+            t = time.process_time()
+            try:
+                return finish()
+            finally:
+                clock[0] += time.process_time() - t
+
+        return obs, timed_finish
+
+    env.step_wait_deferred = timed_wait
+
+
 def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
     env, trainer = build(args, tmp, pretrain=pretrain)
     try:
         trainer.iterate()  # warm-up (first frames, allocator)
-        ppo = _Clock(trainer.alg, "update")  # CPU of the update (main process, all its threads)
-        policy = [_Clock(trainer.alg, "act")]
+        alg = trainer.alg
+        ppo = _Clock(alg, "update")  # CPU of the update (main process, all its threads)
+        overlap = trainer._can_overlap()
+        deferred, finish = [], [0.0]
+        if overlap:  # PPO.act is split there: the forwards of the rollout (not of the update)
+            policy = [_Clock(alg.actor, "forward", lambda: ppo.active)]
+            critic = _Clock(alg.critic, "forward", lambda: ppo.active)
+            policy.append(critic)
+            # what runs while the worlds step (Trainer._overlapped_rollout)
+            deferred = [critic, _Clock(alg, "process_env_step")]
+            _wrap_finish(env, finish)
+        else:
+            policy = [_Clock(alg, "act")]
         if env.other_policy is not None:
             policy.append(_Clock(env.other_policy, "act_obs"))
         pids = [os.getpid()] + [p.pid for p in getattr(env.vec, "processes", [])]
@@ -177,6 +211,7 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
                 "collect_share": collect / wall, "update_s_per_it": update / args.iterations,
                 "ppo_ms_per_step": 1e3 * ppo.s / steps, "ppo_wall_ms_per_step": 1e3 * update / steps,
                 "policy_ms_per_step": 1e3 * sum(c.s for c in policy) / steps,
+                "overlapped_ms_per_step": 1e3 * (sum(c.s for c in deferred) + finish[0]) / steps,
                 "peak_gib": mem, "samples_per_s": steps * len(env.learner_idx) / wall}
     finally:
         env.close()
@@ -404,13 +439,19 @@ def main() -> None:
         # the worlds step in parallel and then wait while the main process computes the next
         # actions (and, once per iteration, the PPO update on its 2 threads): those two phases
         # add up per step of all worlds, so the rate is bounded by their sum, not by total CPU
+        # with the overlapped rollout, the main process's work that runs while the worlds step
+        # (critic values, the previous step's bookkeeping) leaves the critical path but shares
+        # the 2 cores with the worlds: half of it is added to their phase
         W = args.worlds
         world_phase = med["world_cpu_ms_per_step"] * max(1.0, W / 2)  # ms per step of all worlds
         main_phase = W * (med["main_cpu_ms_per_step"] - med["ppo_ms_per_step"] + med["ppo_wall_ms_per_step"])
-        crit = 1e3 * W / (world_phase + main_phase)
+        hidden = W * med["overlapped_ms_per_step"]
+        crit = 1e3 * W / (world_phase + hidden / 2 + main_phase - hidden)
         print(f"[{name}] critical path on 2 free cores: worlds {world_phase:.2f} ms (in parallel) + main process "
-              f"{main_phase:.2f} ms (actions, bookkeeping, PPO at its wall time) per step of all {W} worlds -> "
-              f"{crit:.0f} env steps/s; 150/s needs the sum <= {1e3 * W / 150:.1f} ms")
+              f"{main_phase:.2f} ms (actions, bookkeeping, PPO at its wall time)"
+              + (f" of which {hidden:.2f} ms overlap the worlds' step (counted half)" if hidden else "")
+              + f" per step of all {W} worlds -> {crit:.0f} env steps/s; 150/s needs the sum <= "
+              f"{1e3 * W / 150:.1f} ms")
         print(f"[{name}] preset=paper: 2000 episodes x 500 steps = 1 M env steps -> {hours:.2f} h at the measured "
               f"wall rate, {PAPER_STEPS / free / 3600:.2f} h at the CPU-time rate on 2 free cores (target <= 2 h)")
     load1 = os.getloadavg()

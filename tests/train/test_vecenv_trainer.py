@@ -365,3 +365,20 @@ def test_overlapped_rollout_gives_the_same_training_with_worker_worlds(encoder_f
     runs = [_train_overlap(encoder_file, o, num_worlds=2, vectorization="async", encode_in_workers=True)
             for o in (True, False)]
     _assert_same_training(*runs)
+
+
+def test_update_threads_flag(monkeypatch):
+    """CRRL_UPDATE_THREADS: default 1 thread for the PPO update, 0 = torch's setting, bad values
+    are refused with a line naming them."""
+    from crrl_mj.train.trainer import update_threads_from_env
+
+    monkeypatch.delenv("CRRL_UPDATE_THREADS", raising=False)
+    assert update_threads_from_env() == 1
+    monkeypatch.setenv("CRRL_UPDATE_THREADS", "0")
+    assert update_threads_from_env() is None
+    monkeypatch.setenv("CRRL_UPDATE_THREADS", "2")
+    assert update_threads_from_env() == 2
+    for bad in ("two", "-1"):
+        monkeypatch.setenv("CRRL_UPDATE_THREADS", bad)
+        with pytest.raises(ValueError, match=f"CRRL_UPDATE_THREADS must be an integer >= 0.*{bad!r}"):
+            update_threads_from_env()
