@@ -150,7 +150,7 @@ class Trainer:
 
     ``rollout_threads`` (default 1; ``None`` leaves torch's setting): torch threads while the
     rollout runs, used only when the env encodes its frames in its worker processes
-    (``env.encode_in_workers``); the update runs with the threads torch had before. Then the
+    (``env.encode_in_workers``); the update has its own setting (``update_threads``). Then the
     rollout's tensors in this process are a few rows of the policy MLPs, which two OpenMP
     threads only slow down (each op wakes the sleeping second thread): 0.45-0.69 -> 0.40 CPU ms
     per V1 + V2 forward of 2 rows, more under load, on the critical path (the worlds wait for
