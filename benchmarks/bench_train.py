@@ -12,10 +12,15 @@ For each inference path in ``--paths`` (run interleaved, A/B/A/B over ``--repeat
 
 - ``exact``: ``mujoco.Renderer`` segmentation, float32 NCHW encoder, reference traffic update;
 - ``fast``: the defaults (culled low-level rendering with the merged static meshes,
-  channels-last encoder, fast traffic);
+  channels-last ``mixed``-precision encoder, fast traffic);
+- ``fast32``: ``fast`` with the exact float32 encoder;
+- ``serial``: ``fast`` with the trainer's serial rollout loop (``Trainer.overlap_rollout =
+  False``; the same numbers, see ``Trainer._overlapped_rollout``);
+- ``prev``: the defaults before issue 14's fourth session (``fast32`` with the PPO update on
+  torch's thread count, ``CRRL_UPDATE_THREADS=0``, and the serial rollout);
 - ``nomerge``: ``fast`` with one draw per static primitive (``CRRL_RENDER_MERGE=0``);
-- ``bf16``: ``fast`` + the encoder in bfloat16 (approximate, opt-in);
-- ``int8``: ``fast`` + dynamic int8 Linear layers in the encoder (approximate, opt-in);
+- ``bf16``: ``fast`` with the whole encoder in bfloat16 (approximate, opt-in);
+- ``int8``: ``fast`` with dynamic int8 Linear layers in the encoder (approximate, opt-in);
 
 it prints env steps/s (world steps per wall second, PPO updates included), the CPU time all
 processes spent per env step (main + workers, from /proc: the figure that does not depend on
@@ -43,17 +48,18 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+_FAST = {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "mixed",
+         "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1", "CRRL_UPDATE_THREADS": "1", "CRRL_BENCH_OVERLAP": "1"}
 PATHS = {
-    "exact": {"CRRL_RENDER_PATH": "renderer", "CRRL_ENCODER_CHANNELS_LAST": "0", "CRRL_ENCODER_PRECISION": "fp32",
-              "CRRL_TRAFFIC_FAST": "0", "CRRL_RENDER_MERGE": "0"},
-    "fast": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
-             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
-    "nomerge": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "fp32",
-                "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "0"},
-    "bf16": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "bf16",
-             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
-    "int8": {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "int8",
-             "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1"},
+    "exact": dict(_FAST, CRRL_RENDER_PATH="renderer", CRRL_ENCODER_CHANNELS_LAST="0", CRRL_ENCODER_PRECISION="fp32",
+                  CRRL_TRAFFIC_FAST="0", CRRL_RENDER_MERGE="0"),
+    "fast": dict(_FAST),
+    "fast32": dict(_FAST, CRRL_ENCODER_PRECISION="fp32"),
+    "serial": dict(_FAST, CRRL_BENCH_OVERLAP="0"),
+    "prev": dict(_FAST, CRRL_ENCODER_PRECISION="fp32", CRRL_UPDATE_THREADS="0", CRRL_BENCH_OVERLAP="0"),
+    "nomerge": dict(_FAST, CRRL_RENDER_MERGE="0"),
+    "bf16": dict(_FAST, CRRL_ENCODER_PRECISION="bf16"),
+    "int8": dict(_FAST, CRRL_ENCODER_PRECISION="int8"),
 }
 PAPER_STEPS = 2000 * 500
 _TICK = os.sysconf("SC_CLK_TCK")
@@ -121,33 +127,69 @@ def build(args, tmp: Path, *, pretrain: bool):
                         vectorization="async", encode_in_workers=args.encode == "workers")
     cfg = default_train_cfg(stage="pretrain" if pretrain else "causal", num_steps_per_env=args.steps)
     torch.set_num_threads(2)
-    return env, Trainer(env, cfg, None, tensorboard=False)
+    trainer = Trainer(env, cfg, None, tensorboard=False)
+    trainer.overlap_rollout = os.environ.get("CRRL_BENCH_OVERLAP", "1") == "1"
+    return env, trainer
 
 
 class _Clock:
     """Adds the CPU time of calls to ``obj.name`` to ``self.s``."""
 
-    def __init__(self, obj, name: str) -> None:
-        self.s, self.calls = 0.0, 0
+    def __init__(self, obj, name: str, skip=None) -> None:
+        self.s, self.calls, self.active = 0.0, 0, False
         fn = getattr(obj, name)
 
         def timed(*a, **kw):
+            if skip is not None and skip():
+                return fn(*a, **kw)
             t = time.process_time()
+            self.active = True
             try:
                 return fn(*a, **kw)
             finally:
+                self.active = False
                 self.s += time.process_time() - t
                 self.calls += 1
 
         setattr(obj, name, timed)
 
 
+def _wrap_finish(env, clock: list[float]) -> None:
+    """Add the CPU of the functions ``env.step_wait_deferred`` returns to ``clock[0]``."""
+    wait = env.step_wait_deferred
+
+    def timed_wait():
+        obs, finish = wait()
+
+        def timed_finish():
+            t = time.process_time()
+            try:
+                return finish()
+            finally:
+                clock[0] += time.process_time() - t
+
+        return obs, timed_finish
+
+    env.step_wait_deferred = timed_wait
+
+
 def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
     env, trainer = build(args, tmp, pretrain=pretrain)
     try:
         trainer.iterate()  # warm-up (first frames, allocator)
-        ppo = _Clock(trainer.alg, "update")  # CPU of the update (main process, all its threads)
-        policy = [_Clock(trainer.alg, "act")]
+        alg = trainer.alg
+        ppo = _Clock(alg, "update")  # CPU of the update (main process, all its threads)
+        overlap = trainer._can_overlap()
+        deferred, finish = [], [0.0]
+        if overlap:  # PPO.act is split there: the forwards of the rollout (not of the update)
+            policy = [_Clock(alg.actor, "forward", lambda: ppo.active)]
+            critic = _Clock(alg.critic, "forward", lambda: ppo.active)
+            policy.append(critic)
+            # what runs while the worlds step (Trainer._overlapped_rollout)
+            deferred = [critic, _Clock(alg, "process_env_step")]
+            _wrap_finish(env, finish)
+        else:
+            policy = [_Clock(alg, "act")]
         if env.other_policy is not None:
             policy.append(_Clock(env.other_policy, "act_obs"))
         pids = [os.getpid()] + [p.pid for p in getattr(env.vec, "processes", [])]
@@ -169,6 +211,7 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
                 "collect_share": collect / wall, "update_s_per_it": update / args.iterations,
                 "ppo_ms_per_step": 1e3 * ppo.s / steps, "ppo_wall_ms_per_step": 1e3 * update / steps,
                 "policy_ms_per_step": 1e3 * sum(c.s for c in policy) / steps,
+                "overlapped_ms_per_step": 1e3 * (sum(c.s for c in deferred) + finish[0]) / steps,
                 "peak_gib": mem, "samples_per_s": steps * len(env.learner_idx) / wall}
     finally:
         env.close()
@@ -305,8 +348,8 @@ def encoder_error(per_scenario: int = 200) -> None:
                     navs.append(ts.observation[f"{v}/nav"])
         env.close()
     fr, nav = np.stack(frames), torch.from_numpy(np.stack(navs).astype(np.float32))
-    variants = {"exact": ("fp32", False), "channels_last": ("fp32", True), "bf16": ("bf16", True),
-                "int8": ("int8", True)}
+    variants = {"exact": ("fp32", False), "channels_last": ("fp32", True), "mixed (default)": ("mixed", True),
+                "bf16": ("bf16", True), "int8": ("int8", True)}
     encs = {k: ObservationEncoder(None, precision=pr, channels_last=c) for k, (pr, c) in variants.items()}
     drv = artifacts.shipped_driver_path(check=False)
     policy = DrivingPolicy.load(drv, encs["exact"]) if drv.is_file() else None
@@ -396,13 +439,19 @@ def main() -> None:
         # the worlds step in parallel and then wait while the main process computes the next
         # actions (and, once per iteration, the PPO update on its 2 threads): those two phases
         # add up per step of all worlds, so the rate is bounded by their sum, not by total CPU
+        # with the overlapped rollout, the main process's work that runs while the worlds step
+        # (critic values, the previous step's bookkeeping) leaves the critical path but shares
+        # the 2 cores with the worlds: half of it is added to their phase
         W = args.worlds
         world_phase = med["world_cpu_ms_per_step"] * max(1.0, W / 2)  # ms per step of all worlds
         main_phase = W * (med["main_cpu_ms_per_step"] - med["ppo_ms_per_step"] + med["ppo_wall_ms_per_step"])
-        crit = 1e3 * W / (world_phase + main_phase)
+        hidden = W * med["overlapped_ms_per_step"]
+        crit = 1e3 * W / (world_phase + hidden / 2 + main_phase - hidden)
         print(f"[{name}] critical path on 2 free cores: worlds {world_phase:.2f} ms (in parallel) + main process "
-              f"{main_phase:.2f} ms (actions, bookkeeping, PPO at its wall time) per step of all {W} worlds -> "
-              f"{crit:.0f} env steps/s; 150/s needs the sum <= {1e3 * W / 150:.1f} ms")
+              f"{main_phase:.2f} ms (actions, bookkeeping, PPO at its wall time)"
+              + (f" of which {hidden:.2f} ms overlap the worlds' step (counted half)" if hidden else "")
+              + f" per step of all {W} worlds -> {crit:.0f} env steps/s; 150/s needs the sum <= "
+              f"{1e3 * W / 150:.1f} ms")
         print(f"[{name}] preset=paper: 2000 episodes x 500 steps = 1 M env steps -> {hours:.2f} h at the measured "
               f"wall rate, {PAPER_STEPS / free / 3600:.2f} h at the CPU-time rate on 2 free cores (target <= 2 h)")
     load1 = os.getloadavg()
