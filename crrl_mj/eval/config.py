@@ -64,6 +64,12 @@ class EvalConfig:
                        "training default (RecoveryConfig.timeout_steps: a held reverse back-off takes "
                        "~64 steps, README 'Recovery rules'); the paper's literal value is 30"),
     )
+    encoder_precision: str = field(
+        default="",
+        metadata=_help("encoder inference path: mixed (bf16 convolutions + int8 Linear; latent error 3.2e-3, "
+                       "actions within 0.005 of fp32) | fp32 (exact) | bf16 | int8; empty: "
+                       "CRRL_ENCODER_PRECISION, else mixed. The value used is saved in config.yaml"),
+    )
     recovery_rules: str = field(
         default="default",
         metadata=_help(
@@ -238,6 +244,15 @@ def validate(cfg: EvalConfig) -> EvalConfig:
         if maximum is not None and value > maximum:
             raise CliError(f"{key}={value}: must be <= {maximum}")
         setattr(cfg, key, value)
+    import os
+
+    from crrl_mj.train.policy import DEFAULT_PRECISION, PRECISIONS
+
+    precision = cfg.encoder_precision or os.environ.get("CRRL_ENCODER_PRECISION") or DEFAULT_PRECISION
+    if precision not in PRECISIONS:
+        source = "encoder_precision" if cfg.encoder_precision else "CRRL_ENCODER_PRECISION"
+        raise CliError(f"{source}={precision!r}: valid: {list(PRECISIONS)}")
+    cfg.encoder_precision = precision
     if cfg.recovery_rules not in RECOVERY_RULES:
         raise CliError(f"recovery_rules={cfg.recovery_rules!r}: valid: {list(RECOVERY_RULES)}")
     if cfg.reward not in REWARD_MODES:

@@ -437,6 +437,8 @@ def run_evaluation(
     from .report import build_report, exclude_invalid
 
     total_start = time.perf_counter()
+    if getattr(cfg, "encoder_precision", ""):  # the workers build their encoders from it
+        os.environ["CRRL_ENCODER_PRECISION"] = cfg.encoder_precision
     run_dir = fresh_dir(cfg.out)
     config = dataclasses.asdict(cfg)
     config["out"] = str(run_dir)

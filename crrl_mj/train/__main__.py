@@ -97,6 +97,9 @@ def finish(cfg, argv: list[str]):
         obj = resume_config(obj, argv)
         validate(obj)
         check_resume_folder(obj.resume)
+    from crrl_mj.train.config import resolve_runtime
+
+    obj = resolve_runtime(obj)
     import crrl_mj.envs as envs
 
     try:  # the scene's NPC / pedestrian capacity, before any folder exists

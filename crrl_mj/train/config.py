@@ -58,6 +58,8 @@ class TrainConfig:
     log_images: bool = field(default=False, metadata={"help": "log segmentation frames (every 5th step) to MCAP"})
     vectorization: str = field(default="async", metadata={"help": "async (processes) | sync (in-process) | ray (Ray actors, one per world; RAY_ADDRESS)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
+    encoder_precision: str = field(default="", metadata={"help": "encoder inference path: mixed (the default: bf16 convolutions + int8 Linear; latent error 3.2e-3, actions within 0.005 of fp32) | fp32 (exact) | bf16 | int8; empty: CRRL_ENCODER_PRECISION, else mixed. The value used is saved in config.json"})
+    update_threads: int = field(default=-1, metadata={"help": "torch threads in the PPO update: 1 (the default) | 0 (torch's own setting) | n; -1: CRRL_UPDATE_THREADS, else 1. Results differ at ~1e-7 between settings"})
     tb_video_every: int = field(default=10, metadata={"help": "every this many iterations, a 5 s clip of V2 driving the checkpoint just written goes to TensorBoard (Images tab; 0 = off)"})
 
 
@@ -89,6 +91,12 @@ def validate(cfg: TrainConfig) -> None:
             import ray  # noqa: F401
         except ImportError:
             raise ValueError("vectorization=ray needs ray: pip install 'crrl_mj[cluster]' (or pip install ray==2.60.0)") from None
+    from crrl_mj.train.policy import PRECISIONS
+
+    if cfg.encoder_precision not in ("", *PRECISIONS):
+        raise ValueError(f"encoder_precision={cfg.encoder_precision!r}; valid: {', '.join(PRECISIONS)}")
+    if cfg.update_threads < -1:
+        raise ValueError(f"update_threads={cfg.update_threads} must be >= 0 (0: torch's setting; -1: from CRRL_UPDATE_THREADS)")
     bad = [s for s in cfg.stages if s not in STAGE_NAMES]
     if bad or not cfg.stages:
         raise ValueError(f"stages={list(cfg.stages)}: valid stages are {', '.join(STAGE_NAMES)}")
@@ -189,3 +197,33 @@ def dataclass_missing():
     import dataclasses
 
     return dataclasses.MISSING
+
+
+def resolve_runtime(cfg: TrainConfig) -> TrainConfig:
+    """``encoder_precision`` / ``update_threads`` left to the environment made concrete
+    (``CRRL_ENCODER_PRECISION`` else ``mixed``; ``CRRL_UPDATE_THREADS`` else 1), so that the
+    run's saved config says which path it used and a resumed or repeated run takes the same."""
+    import dataclasses
+    import os
+
+    from crrl_mj.train.policy import DEFAULT_PRECISION, PRECISIONS
+    from crrl_mj.train.trainer import update_threads_from_env
+
+    precision = cfg.encoder_precision or os.environ.get("CRRL_ENCODER_PRECISION") or DEFAULT_PRECISION
+    if precision not in PRECISIONS:
+        raise ValueError(f"CRRL_ENCODER_PRECISION={precision!r}; valid: {', '.join(PRECISIONS)}")
+    threads = cfg.update_threads
+    if threads == -1:
+        threads = update_threads_from_env() or 0
+    return dataclasses.replace(cfg, encoder_precision=precision, update_threads=threads)
+
+
+def apply_runtime(cfg: TrainConfig) -> None:
+    """Export the resolved runtime settings to this process's environment, which the vector
+    env's worker processes inherit (they build their encoders from it)."""
+    import os
+
+    if cfg.encoder_precision:
+        os.environ["CRRL_ENCODER_PRECISION"] = cfg.encoder_precision
+    if cfg.update_threads >= 0:
+        os.environ["CRRL_UPDATE_THREADS"] = str(cfg.update_threads)

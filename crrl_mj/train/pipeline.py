@@ -47,6 +47,9 @@ class Pipeline:
     # ------------------------------------------------------------------ driver
     def run(self) -> int:
         from crrl_mj.telemetry.writer import git_revision
+        from crrl_mj.train.config import apply_runtime
+
+        apply_runtime(self.cfg)
 
         cfg_path = self.run_dir / "config.json"
         record = {"config": asdict(self.cfg), "git_rev": git_revision(), "argv": sys.argv[1:]}

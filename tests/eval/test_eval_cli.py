@@ -89,6 +89,7 @@ def test_good_run_through_hydra_leaves_cwd_alone(tmp_path: Path, monkeypatch, ca
     work = tmp_path / "cwd"
     work.mkdir()
     monkeypatch.chdir(work)
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")  # the variable decides where no option does
     rc = cli.main(["conditions=[A,B]", "scenarios=[straight]", "episodes=2", "max_steps=20",
                    "workers=0", "progress=false", f"pretrained={files['pretrained']}",
                    f"out={tmp_path / 'run'}"])
@@ -99,3 +100,4 @@ def test_good_run_through_hydra_leaves_cwd_alone(tmp_path: Path, monkeypatch, ca
     assert "report.md" in capsys.readouterr().out
     config = (tmp_path / "run" / "config.yaml").read_text()
     assert "max_steps: 20" in config and "- B" in config
+    assert "encoder_precision: fp32" in config  # the encoder path used is on record

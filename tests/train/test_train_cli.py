@@ -32,6 +32,8 @@ from crrl_mj.train.__main__ import main
         (["seed=-1"], "seed=-1 must be >= 0"),
         (["npcs=1000", "task=straight"], "npcs=1000: the straight scene holds at most 59 NPC cars"),
         (["seed=99999999999"], "seed=99999999999 must be >= 0 and <= 2147483647"),
+        (["encoder_precision=fp16"], "encoder_precision='fp16'; valid: mixed, fp32, bf16, int8"),
+        (["update_threads=-2"], "update_threads=-2 must be >= 0"),
     ],
 )
 def test_bad_input_exits_1_and_writes_nothing(args, message, tmp_path, capsys):
@@ -53,6 +55,33 @@ def test_help_lists_every_option(capsys):
     for f in fields(TrainConfig):
         assert f"  {f.name} " in text or f.name == "task"
     assert "preset" in text and "tjunction" in text
+
+
+@pytest.mark.parametrize("env, args, precision, threads", [
+    ({}, [], "mixed", 1),
+    ({"CRRL_ENCODER_PRECISION": "fp32", "CRRL_UPDATE_THREADS": "0"}, [], "fp32", 0),
+    ({"CRRL_ENCODER_PRECISION": "fp32"}, ["encoder_precision=int8", "update_threads=2"], "int8", 2),
+])
+def test_the_encoder_path_and_update_threads_used_are_in_the_saved_config(env, args, precision, threads,
+                                                                          monkeypatch):
+    """The run's config names the encoder path and the update's thread count it ran with (an
+    option beats the environment variable, which beats the default), and the run exports them
+    to the environment its worker processes inherit."""
+    import os
+
+    from crrl_mj.train.__main__ import compose
+    from crrl_mj.train.config import apply_runtime
+
+    for key in ("CRRL_ENCODER_PRECISION", "CRRL_UPDATE_THREADS"):
+        monkeypatch.delenv(key, raising=False)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    cfg = compose(["task=straight", *args])
+    assert (cfg.encoder_precision, cfg.update_threads) == (precision, threads)
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "bf16")
+    apply_runtime(cfg)
+    assert os.environ["CRRL_ENCODER_PRECISION"] == precision
+    assert os.environ["CRRL_UPDATE_THREADS"] == str(threads)
 
 
 def _still_driver(encoder_file, tmp_path):
