@@ -1,6 +1,9 @@
 """Quality of the pretrained driver: Condition-A style rollouts (no recovery).
 
-Run: ``python benchmarks/bench_driver.py [--driver PATH [--encoder PATH]] [--episodes 20] [--steps 500] [--workers 2]``
+Run: ``python benchmarks/bench_driver.py [--driver PATH [--encoder PATH] | --expert {yield_action,safe}] [--episodes 20] [--steps 500] [--workers 2]``
+
+``--expert`` drives both egos with a scripted expert from simulator truth (no camera, same
+worlds and seeds): the ceiling a clone of that expert can reach.
 
 ``--encoder`` pairs a driver with the encoder it was trained on (default: the one the driver file
 names, ``crrl_mj/artifacts/encoder.pt`` for the shipped driver); a driver from before an encoder
@@ -28,22 +31,31 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def run_episodes(scenario: str, seeds: list[int], driver: str, steps: int,
-                 encoder: str = "") -> list[dict[str, float]]:
+                 encoder: str = "", expert: str = "") -> list[dict[str, float]]:
     import numpy as np
     import torch
 
     torch.set_num_threads(1)
     from crrl_mj.train.gym_env import DrivingGymEnv
-    from crrl_mj.train.policy import DrivingPolicy
 
-    policy = DrivingPolicy.load(driver, encoder or None)
-    env = DrivingGymEnv(scenario, seed=0, max_steps=steps, terminate_on=(), reward="pretrain")
+    if expert:  # the scripted expert drives from simulator truth: no camera needed
+        from crrl_mj.perception.expert import make_expert
+
+        env = DrivingGymEnv(scenario, seed=0, max_steps=steps, terminate_on=(), reward="pretrain", camera=False)
+    else:
+        from crrl_mj.train.policy import DrivingPolicy
+
+        policy = DrivingPolicy.load(driver, encoder or None)
+        env = DrivingGymEnv(scenario, seed=0, max_steps=steps, terminate_on=(), reward="pretrain")
     rows = []
     try:
         for seed in seeds:
             obs, _ = env.reset(seed=seed)
+            if expert:
+                # the adapter's raw observation and task: the expert reads simulator truth
+                scripted = make_expert(expert, env._base)
             for _ in range(steps):
-                act = policy.act(obs["segmentation"], obs["nav"])
+                act = scripted.act(env._obs) if expert else policy.act(obs["segmentation"], obs["nav"])
                 obs, _, term, trunc, info = env.step(act)
                 if term or trunc:
                     break
@@ -70,6 +82,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--driver", default="", help="driver checkpoint (default: the shipped one)")
     p.add_argument("--encoder", default="", help="encoder for the driver (default: the one its file names)")
+    p.add_argument("--expert", default="", choices=("", "yield_action", "safe"),
+                   help="drive both egos with a scripted expert instead of a driver file: yield_action "
+                   "(the lane follower + yield_action labels the drivers were cloned from) | safe "
+                   "(crrl_mj.perception.expert.SafeExpert); simulator truth, no camera")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--steps", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
@@ -82,7 +98,9 @@ def main() -> None:
     if args.episodes < 1 or args.steps < 1 or args.seed_base < 0:
         p.error(f"need --episodes >= 1, --steps >= 1, --seed-base >= 0; got {args.episodes}, "
                 f"{args.steps}, {args.seed_base}")
-    driver = args.driver or str(shipped_driver_path())
+    if args.expert and (args.driver or args.encoder):
+        p.error("--expert drives without a driver file: drop --driver / --encoder")
+    driver = f"expert:{args.expert}" if args.expert else (args.driver or str(shipped_driver_path()))
     seeds = [args.seed_base + i for i in range(args.episodes)]
     jobs = []
     for s in args.scenarios.split(","):
@@ -92,7 +110,7 @@ def main() -> None:
     import multiprocessing
 
     with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(run_episodes, s, chunk, driver, args.steps, args.encoder) for s, chunk in jobs if chunk]
+        futures = [pool.submit(run_episodes, s, chunk, driver, args.steps, args.encoder, args.expert) for s, chunk in jobs if chunk]
         rows = [r for f in futures for r in f.result()]
     wall = time.perf_counter() - t0
     df = pd.DataFrame(rows)

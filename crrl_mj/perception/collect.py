@@ -53,6 +53,10 @@ never over an existing file unless ``overwrite=true``) holds, per kept frame:
                                            ahead, by the follower's own car-following rule
                                            (``yield_action``); the scripted follower yields to
                                            the other ego only
+    safe_action      (N, 2) float32        only with ``expert=safe``: the privileged
+                                           ``SafeExpert``'s action for that state (what
+                                           drove the car between perturbation bursts; its
+                                           throttle may be negative: braking)
 
 plus ``scenario_names``, ``perturbation_names`` (string arrays) and ``config`` (a JSON
 string with the command line, every key and the git revision). ``train_vae`` reads the file
@@ -78,6 +82,7 @@ from crrl_mj.perception.train_vae import _git_revision
 _ALL_SCENARIOS = ("straight", "roundabout", "tjunction")  # == crrl_mj.envs.ALL_SCENARIOS
 _ALL_KINDS = ("steer", "stop", "reverse", "drift", "chase")  # == drivers.PERTURBATION_KINDS
 _RESPAWN_ON = ("collision", "lane", "stall", "overspeed")  # == task.TERMINATIONS
+_EXPERTS = ("lane", "safe")
 
 #: An ego respawned on this many consecutive steps is stuck in a respawn loop (its spawn
 #: point is occupied, e.g. by an NPC that stopped there), and one slower than 1 km/h for this
@@ -237,6 +242,14 @@ class CollectConfig:
             + "; empty: never"
         },
     )
+    expert: str = field(
+        default="lane",
+        metadata={
+            "help": "who drives between perturbation bursts: lane (the scripted lane follower; "
+            "the frames of every encoder so far) | safe (crrl_mj.perception.expert.SafeExpert, "
+            "from simulator truth; also writes its labels as safe_action)"
+        },
+    )
     overwrite: bool = field(default=False, metadata={"help": "replace an existing output file"})
     progress: bool = field(default=True, metadata={"help": "show a tqdm progress bar"})
 
@@ -270,6 +283,8 @@ class CollectConfig:
                     f"{name}={','.join(values)!r}: each must be one of "
                     f"{', '.join(allowed)}" + ("" if may_be_empty else " (at least one)")
                 )
+        if self.expert not in _EXPERTS:
+            raise CliError(f"expert={self.expert!r}; valid: {', '.join(_EXPERTS)}")
         if self.steps < self.every:
             raise CliError(f"steps={self.steps} < every={self.every}: no frame would be kept")
         if Path(self.out).exists() and not self.overwrite:
@@ -286,7 +301,7 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
     from crrl_mj.semantics import SemanticClass
 
     assert envs.ALL_SCENARIOS == _ALL_SCENARIOS and PERTURBATION_KINDS == _ALL_KINDS
-    rows: dict[str, list] = {name: [] for name in FIELDS}
+    rows: dict[str, list] = {name: [] for name in FIELDS + ("safe_action",)}
     kind_index = {k: i for i, k in enumerate(PERTURBATION_KINDS)}
     total = cfg.episodes * cfg.steps
     cuts: list[dict] = []  # episodes cut short (see STUCK_*), for the file's config record
@@ -321,13 +336,23 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
                 )
                 ts, episode, step, respawn_run = env.reset(), next_episode, 0, np.zeros(2, int)
                 next_episode += 1
+                safe = None
+                if cfg.expert == "safe":
+                    from crrl_mj.perception.expert import SafeExpert
+
+                    safe = SafeExpert.for_env(env)
                 static_xy = np.asarray(physics.data.geom_xpos)[
                     geom_classes(physics.model.ptr) == SemanticClass.STATIC, :2
                 ].copy()
                 lo, hi = OBSTACLE_RANGE_M
                 for t in range(cfg.steps):
                     obs = ts.observation
-                    action = joint_action(drivers, obs)
+                    action = joint_action(drivers, obs)  # also advances the perturbation bursts
+                    if safe is not None:
+                        safe_action = safe.act(obs)
+                        for k, d in enumerate(drivers):
+                            if not d.last_perturbed:
+                                action[k] = safe_action[k]
                     regular = step % cfg.every == 0
                     ahead = None
                     obstacle_step = bool(cfg.obstacle_every) and step % cfg.obstacle_every == 0
@@ -363,6 +388,8 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
                             rows["ahead_pedestrian_m"].append(ahead[k, 1])
                             rows["ahead_static_m"].append(ahead[k, 2])
                             rows["obstacle_frame"].append(not regular)
+                            if safe is not None:
+                                rows["safe_action"].append(safe_action[k])
                             traffic = env.task.traffic
                             rows["yield_action"].append(
                                 yield_action(
@@ -402,6 +429,8 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
                         next_episode += 1
                         for d in drivers:
                             d.reset()
+                        if safe is not None:
+                            safe.reset()
                 bar.set_postfix(refresh=False, frames=len(rows["episode"]), scenario=name)
             finally:
                 camera.close()
@@ -429,6 +458,8 @@ def collect(cfg: CollectConfig, *, command: str | None = None) -> dict[str, np.n
         "yield_action": np.float32,
     }
     data = {name: np.asarray(rows[name], dtype=dtypes[name]) for name in FIELDS}
+    if cfg.expert == "safe":
+        data["safe_action"] = np.asarray(rows["safe_action"], np.float32).reshape(-1, 2)
     if len(data["classes"]) == 0:  # keeps the shapes right for an (impossible) empty run
         data["classes"] = np.zeros((0, 80, 160), np.uint8)
         data["yield_action"] = np.zeros((0, 2), np.float32)

@@ -10,8 +10,11 @@ Two phases, both recorded in the run folder:
    collected with perturbations, so it also shows how to steer back from off-lane states. With
    ``bc_target=yield_action`` the throttle of those actions is capped for NPC cars and
    pedestrians in the lane ahead as well (the follower itself yields only to the other ego), so
-   the clone learns to slow for what its latent shows (issue 13); ``auto`` (default) picks it
-   where the file has it. This
+   the clone learns to slow for what its latent shows (issue 13); ``bc_target=safe_action``
+   clones the privileged ``crrl_mj.perception.expert.SafeExpert`` (frames collected with
+   ``collect expert=safe``: it brakes with negative throttle, yields to crossing traffic and
+   pedestrians about to enter its path); ``auto`` (default) picks the first of safe_action,
+   yield_action, expert_action the file has. This
    replaces the paper's long PPO-from-scratch run, which does not fit a 2-core CPU; PPO then
    trains on top of it with the paper's reward and hyperparameters.
 
@@ -20,7 +23,8 @@ Two phases, both recorded in the run folder:
    egos, no terminations, in worlds ``dagger_world_base + i`` that neither the frames file nor
    ``bench_driver`` uses), labels every ``dagger_every``-th visited state of each ego with the
    scripted expert's action for that state (the same ``bc_target`` rule as the frames: the
-   lane follower's action, throttle capped for obstacles ahead with ``yield_action``),
+   lane follower's action, throttle capped for obstacles ahead with ``yield_action``; with
+   ``safe_action`` the privileged ``crrl_mj.perception.expert.SafeExpert``'s),
    aggregates the labels with everything so far and refits the actor for ``dagger_epochs``.
    A clone only ever saw the expert's (perturbed) states; its own small errors take it to
    states the expert never visited, where it errs more (compounding errors). DAgger
@@ -52,7 +56,7 @@ import numpy as np
 from crrl_mj.cli import CliError, fresh_dir, parse_key_values, run_cli
 
 PRETRAIN_TERMINATIONS = ("collision", "lane", "stall", "overspeed")
-BC_TARGETS = ("auto", "yield_action", "expert_action")
+BC_TARGETS = ("auto", "yield_action", "expert_action", "safe_action")
 
 
 @dataclass
@@ -65,8 +69,10 @@ class PretrainConfig:
     bc_target: str = field(default="auto", metadata={
         "help": "frames-file actions to clone: yield_action (the scripted follower's, also yielding to NPC "
                 "cars and pedestrians ahead; collect files since issue 13) | expert_action (the follower's, "
-                "which yields to the other ego only; what the driver before issue 13 cloned) | auto "
-                "(yield_action where the file has it, else expert_action)"})
+                "which yields to the other ego only; what the driver before issue 13 cloned) | safe_action "
+                "(crrl_mj.perception.expert.SafeExpert's: follows, yields to pedestrians and crossing "
+                "traffic, brakes, steers around props; collect expert=safe files) | auto "
+                "(safe_action, else yield_action, else expert_action, whichever the file has first)"})
     dagger_rounds: int = field(default=0, metadata={"help": "DAgger rounds after behaviour cloning (0 = none; needs frames=)"})
     dagger_episodes: int = field(default=12, metadata={"help": "learner episodes per DAgger round (cycling through scenarios=)"})
     dagger_steps: int = field(default=500, metadata={"help": "control steps per DAgger episode"})
@@ -143,11 +149,12 @@ def load_bc_dataset(path: str | Path, encoder, target: str = "expert_action") ->
 
     with np.load(path) as data:
         if target == "auto":
-            target = "yield_action" if "yield_action" in data.files else "expert_action"
+            target = next(t for t in ("safe_action", "yield_action", "expert_action") if t in data.files)
         missing = [k for k in ("classes", "nav", target) if k not in data.files]
         if missing:
             raise ValueError(f"{path}: lacks {missing} (not a crrl_mj.perception.collect file, or one "
-                             "collected before issue 13 for yield_action?)")
+                             "collected before issue 13 for yield_action, or without expert=safe for "
+                             "safe_action?)")
         classes = data["classes"]
         nav = data["nav"].astype(np.float32)
         target_name = target
@@ -207,15 +214,18 @@ def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, 
 
 
 # ---------------------------------------------------------------------- DAgger
-def expert_label(follower, raw_obs, traffic, k: int, target: str) -> np.ndarray:
+def expert_label(follower, raw_obs, traffic, k: int, target: str, safe=None) -> np.ndarray:
     """The scripted expert's (steer, throttle) for ego ``k``'s state in a raw env observation.
 
     ``target`` as ``bc_target``: ``expert_action`` is the lane follower's action (yielding to the
     other ego); ``yield_action`` also caps the throttle for NPC cars and pedestrians ahead, as
-    ``crrl_mj.perception.collect`` labels its frames.
+    ``crrl_mj.perception.collect`` labels its frames; ``safe_action`` is ``safe``'s (a
+    ``crrl_mj.perception.expert.SafeExpert`` of the same env) action.
     """
     from crrl_mj.perception.collect import yield_action
 
+    if target == "safe_action":
+        return np.asarray(safe.act_one(raw_obs, k), np.float32)
     me, other = ("v1", "v2")[k], ("v1", "v2")[1 - k]
     expert = np.asarray(follower.act(raw_obs, raw_obs[f"{other}/position"]), np.float64)
     if target == "yield_action":
@@ -252,6 +262,11 @@ def dagger_rollouts(actor_state: dict, train_cfg: dict, encoder_path: str | None
             base = env._base
             followers = [LaneFollower(base.task.world.lanes, v) for v in ("v1", "v2")]
             obs, _ = env.reset(seed=world)
+            safe = None
+            if target == "safe_action":
+                from crrl_mj.perception.expert import SafeExpert
+
+                safe = SafeExpert.for_env(base)
             info: dict[str, Any] = {}
             for t in range(steps):
                 x = policy.observe(obs["segmentation"], obs["nav"])
@@ -259,7 +274,7 @@ def dagger_rollouts(actor_state: dict, train_cfg: dict, encoder_path: str | None
                     raw = env._obs
                     for k in range(2):
                         obs_rows.append(x[k].numpy())
-                        labels.append(expert_label(followers[k], raw, base.task.traffic, k, target))
+                        labels.append(expert_label(followers[k], raw, base.task.traffic, k, target, safe))
                         job_ids.append(j)
                 act = np.clip(policy.act_obs(x).numpy(), -1.0, 1.0)
                 obs, _, term, trunc, info = env.step(act)
