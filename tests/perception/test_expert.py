@@ -16,7 +16,7 @@ STATIC_CODE, PED_CODE = 3, 2  # collision_with codes (task.py: 1 vehicle, 2 pede
 
 def _empty_straight(seed: int = 3, pedestrians: int = 0):
     return envs.load("straight", seed=seed, camera=False, num_npcs=0, num_pedestrians=pedestrians,
-                     terminate_on=())
+                     terminate_on=(), max_steps=1000)
 
 
 def test_prop_in_the_lane_is_passed_without_contact_or_stopped_for():

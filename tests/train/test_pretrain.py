@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from crrl_mj.train.policy import DrivingPolicy, build_actor
@@ -125,3 +126,27 @@ def test_dagger_needs_the_clone(tmp_path, capsys):
     assert run_cli(main, ["dagger_rounds=2", f"out={tmp_path / 'o'}"]) == 1
     assert "dagger_rounds=2 needs the behaviour-cloning warm start" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_dagger_with_safe_action_labels_with_the_privileged_expert(encoder_file, tmp_path):
+    """bc_target=safe_action: the frames file must carry safe_action (collect expert=safe), and
+    DAgger labels the learner's states with SafeExpert's action (it may brake: throttle < 0)."""
+    from crrl_mj.cli import run_cli
+    from crrl_mj.train.pretrain import dagger_rollouts, load_bc_dataset
+
+    rng = np.random.default_rng(1)
+    n = 12
+    frames = tmp_path / "frames.npz"
+    np.savez(frames, classes=rng.integers(0, 5, (n, 80, 160)).astype(np.uint8),
+             nav=rng.normal(size=(n, 5)).astype(np.float32),
+             yield_action=rng.uniform(-1, 1, (n, 2)).astype(np.float32), episode=np.arange(n) // 4)
+    with pytest.raises(ValueError, match="safe_action"):
+        load_bc_dataset(frames, lambda seg, nav: torch.zeros(len(seg), 100), "safe_action")
+    assert run_cli(main, [f"out={tmp_path / 'bad'}", "bc_target=safest"]) == 1
+    cfg = default_train_cfg(stage="pretrain")
+    part = dagger_rollouts(build_actor(cfg).state_dict(), cfg, str(encoder_file), [("straight", 8000)], steps=4,
+                           every=1, target="safe_action", npcs=1, pedestrians=1)
+    assert part["obs"].shape == (8, 100) and part["target"].shape == (8, 2)
+    assert np.all(np.abs(part["target"]) <= 1.0)
+    # at the start both egos stand and the road is empty: the expert sets off at its 20 km/h
+    assert np.allclose(part["target"][:2, 1], 20.0 / 24.0)
