@@ -3,9 +3,11 @@
 The lane follower the drivers were cloned from (``crrl_mj.envs.drivers.LaneFollower`` with
 ``crrl_mj.perception.collect.yield_action``) slows only for cars and pedestrians inside a
 straight 2.5 m corridor along its heading, 12 m deep; it never looks along a curve, never
-yields to crossing traffic and never steers around anything, so it collides 0.42 / 2.12 /
-1.65 times per ego episode on straight / roundabout / T-junction (``bench_driver --expert
-yield_action``, seeds 1000-1019) and a clone of it cannot do better (issue 13).
+yields to crossing traffic and never steers around anything, and it "slows" with a throttle
+>= 0, which only coasts (~0.5 m/s^2; braking needs a negative throttle). It collides 0.42 /
+2.17 / 1.55 times per ego episode on straight / roundabout / T-junction (``python
+benchmarks/bench_driver.py --expert yield_action --episodes 20``, seeds 1000-1019) and a
+clone of it cannot do better (issue 13). This expert: 0.00 / 0.70 / 0.15 (``--expert safe``).
 
 :class:`SafeExpert` uses simulator truth (read only): the lane graph, every NPC car's lane,
 arc length and speed, every pedestrian's position, heading and speed, the other ego's
