@@ -82,7 +82,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--driver", default="", help="driver checkpoint (default: the shipped one)")
     p.add_argument("--encoder", default="", help="encoder for the driver (default: the one its file names)")
-    p.add_argument("--expert", default="", choices=("", "yield_action", "safe"),
+    p.add_argument("--expert", default="", choices=("yield_action", "safe"),
                    help="drive both egos with a scripted expert instead of a driver file: yield_action "
                    "(the lane follower + yield_action labels the drivers were cloned from) | safe "
                    "(crrl_mj.perception.expert.SafeExpert); simulator truth, no camera")
