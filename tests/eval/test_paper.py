@@ -96,7 +96,7 @@ def test_a_diverged_episode_is_left_out_of_every_condition_and_reported(tmp_path
 
 
 @pytest.mark.parametrize("env, message", [
-    ({"STAGE": "report"}, "error: STAGE=report: expected all, train or eval"),
+    ({"STAGE": "bogus"}, "error: STAGE=bogus: expected all, train, eval or report"),
     ({"EPISODES": "many"}, "error: EPISODES=many: expected a positive integer"),
 ])
 def test_the_experiment_script_refuses_bad_settings_in_one_line(tmp_path, env, message):
