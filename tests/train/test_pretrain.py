@@ -81,6 +81,15 @@ def test_pretrain_refuses_an_unreadable_or_exported_resume_file_before_writing(t
         assert not out.exists()
 
 
+def _random_frames(path, n: int, *, seed: int):
+    """A frames file of ``n`` random segmentation frames, 4 per episode, with yield_action labels."""
+    rng = np.random.default_rng(seed)
+    np.savez(path, classes=rng.integers(0, 5, (n, 80, 160)).astype(np.uint8),
+             nav=rng.normal(size=(n, 5)).astype(np.float32),
+             yield_action=rng.uniform(-1, 1, (n, 2)).astype(np.float32), episode=np.arange(n) // 4)
+    return path
+
+
 def test_dagger_labels_the_learners_own_states_with_the_expert(encoder_file, tmp_path):
     """A DAgger round drives the clone, labels the states it visits with the scripted expert
     (yield_action: the follower's steer, throttle never above it) and refits on the aggregate."""
@@ -88,12 +97,7 @@ def test_dagger_labels_the_learners_own_states_with_the_expert(encoder_file, tmp
     from crrl_mj.envs.drivers import KMH_PER_THROTTLE
     from crrl_mj.train.pretrain import dagger_rollouts
 
-    rng = np.random.default_rng(0)
-    n = 40
-    frames = tmp_path / "frames.npz"
-    np.savez(frames, classes=rng.integers(0, 5, (n, 80, 160)).astype(np.uint8),
-             nav=rng.normal(size=(n, 5)).astype(np.float32),
-             yield_action=rng.uniform(-1, 1, (n, 2)).astype(np.float32), episode=np.arange(n) // 4)
+    frames = _random_frames(tmp_path / "frames.npz", 40, seed=0)
     out = tmp_path / "dag"
     code = run_cli(main, [f"out={out}", f"encoder={encoder_file}", f"frames={frames}", "bc_epochs=2",
                           "iterations=0", "scenarios=straight", "npcs=1", "pedestrians=1", "dagger_rounds=1",
@@ -102,7 +106,7 @@ def test_dagger_labels_the_learners_own_states_with_the_expert(encoder_file, tmp
     assert code == 0
     bc = json.loads((out / "bc.json").read_text())
     (round1,) = bc["dagger"]
-    assert round1["labels"] == 6 and round1["aggregate"] == n + 6  # 3 labelled steps x 2 egos
+    assert round1["labels"] == 6 and round1["aggregate"] == 40 + 6  # 3 labelled steps x 2 egos
     assert round1["per_episode"][0]["world"] == 8000
     # each round's actor is kept (round 0: the clone), the last one is the run's driver
     last = DrivingPolicy.load(out / "dagger" / "driver_round1.pt").actor.state_dict()
@@ -134,12 +138,7 @@ def test_dagger_with_safe_action_labels_with_the_privileged_expert(encoder_file,
     from crrl_mj.cli import run_cli
     from crrl_mj.train.pretrain import dagger_rollouts, load_bc_dataset
 
-    rng = np.random.default_rng(1)
-    n = 12
-    frames = tmp_path / "frames.npz"
-    np.savez(frames, classes=rng.integers(0, 5, (n, 80, 160)).astype(np.uint8),
-             nav=rng.normal(size=(n, 5)).astype(np.float32),
-             yield_action=rng.uniform(-1, 1, (n, 2)).astype(np.float32), episode=np.arange(n) // 4)
+    frames = _random_frames(tmp_path / "frames.npz", 12, seed=1)
     with pytest.raises(ValueError, match="safe_action"):
         load_bc_dataset(frames, lambda seg, nav: torch.zeros(len(seg), 100), "safe_action")
     assert run_cli(main, [f"out={tmp_path / 'bad'}", "bc_target=safest"]) == 1
