@@ -244,15 +244,12 @@ def validate(cfg: EvalConfig) -> EvalConfig:
         if maximum is not None and value > maximum:
             raise CliError(f"{key}={value}: must be <= {maximum}")
         setattr(cfg, key, value)
-    import os
+    from crrl_mj.train.policy import resolve_precision
 
-    from crrl_mj.train.policy import DEFAULT_PRECISION, PRECISIONS
-
-    precision = cfg.encoder_precision or os.environ.get("CRRL_ENCODER_PRECISION") or DEFAULT_PRECISION
-    if precision not in PRECISIONS:
-        source = "encoder_precision" if cfg.encoder_precision else "CRRL_ENCODER_PRECISION"
-        raise CliError(f"{source}={precision!r}: valid: {list(PRECISIONS)}")
-    cfg.encoder_precision = precision
+    try:
+        cfg.encoder_precision = resolve_precision(cfg.encoder_precision)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     if cfg.recovery_rules not in RECOVERY_RULES:
         raise CliError(f"recovery_rules={cfg.recovery_rules!r}: valid: {list(RECOVERY_RULES)}")
     if cfg.reward not in REWARD_MODES:

@@ -411,7 +411,6 @@ def build(cfg: PaperReportConfig, *, progress: bool = True) -> Path:
     if multiseed.is_file():
         text = multiseed.read_text()
         text = re.sub(r"^# .*\n", "", text, count=1)
-        text = text.replace("](plots/", "](plots/")
         lines += ["## Over training seeds", "", _demote(text.strip()), ""]
         for png in (ablation / "plots").glob("training_curves_seeds.png"):
             _copy(png, out / "plots" / png.name)

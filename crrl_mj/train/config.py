@@ -204,14 +204,11 @@ def resolve_runtime(cfg: TrainConfig) -> TrainConfig:
     (``CRRL_ENCODER_PRECISION`` else ``mixed``; ``CRRL_UPDATE_THREADS`` else 1), so that the
     run's saved config says which path it used and a resumed or repeated run takes the same."""
     import dataclasses
-    import os
 
-    from crrl_mj.train.policy import DEFAULT_PRECISION, PRECISIONS
+    from crrl_mj.train.policy import resolve_precision
     from crrl_mj.train.trainer import update_threads_from_env
 
-    precision = cfg.encoder_precision or os.environ.get("CRRL_ENCODER_PRECISION") or DEFAULT_PRECISION
-    if precision not in PRECISIONS:
-        raise ValueError(f"CRRL_ENCODER_PRECISION={precision!r}; valid: {', '.join(PRECISIONS)}")
+    precision = resolve_precision(cfg.encoder_precision)
     threads = cfg.update_threads
     if threads == -1:
         threads = update_threads_from_env() or 0

@@ -41,6 +41,16 @@ PRECISIONS = ("mixed", "fp32", "bf16", "int8")
 DEFAULT_PRECISION = "mixed"
 
 
+def resolve_precision(precision: str | None = None) -> str:
+    """The encoder path to use: ``precision`` if given, else ``CRRL_ENCODER_PRECISION``, else
+    :data:`DEFAULT_PRECISION`; ``ValueError`` naming the source for an unknown one."""
+    value = precision or os.environ.get("CRRL_ENCODER_PRECISION") or DEFAULT_PRECISION
+    if value not in PRECISIONS:
+        source = "encoder_precision" if precision else "CRRL_ENCODER_PRECISION"
+        raise ValueError(f"unknown encoder precision {value!r} ({source}); allowed: {', '.join(PRECISIONS)}")
+    return value
+
+
 def _env_flag(name: str, default: bool) -> bool:
     raw = os.environ.get(name)
     if raw is None or raw == "":
@@ -95,10 +105,7 @@ class ObservationEncoder:
             encoder = FrozenEncoder.load(encoder)
         if encoder.latent_dim != LATENT_DIM:
             raise ValueError(f"encoder latent_dim is {encoder.latent_dim}, the policy expects {LATENT_DIM}")
-        precision = precision or os.environ.get("CRRL_ENCODER_PRECISION") or DEFAULT_PRECISION
-        if precision not in PRECISIONS:
-            raise ValueError(f"unknown encoder precision {precision!r} (CRRL_ENCODER_PRECISION); "
-                             f"allowed: {', '.join(PRECISIONS)}")
+        precision = resolve_precision(precision)
         self.encoder = encoder
         self.precision = precision
         self.channels_last = _env_flag("CRRL_ENCODER_CHANNELS_LAST", True) if channels_last is None else bool(channels_last)
