@@ -2,6 +2,7 @@
 
     python benchmarks/bench_physics.py [--steps 1000]
     python benchmarks/bench_physics.py --steps 500 --camera-steps 100 --render   # issue 14 figures, ~2-3 min
+    python benchmarks/bench_physics.py --ratio-only --steps 500 --repeats 5      # env.step / mj_step only
 
 Prints, for each scenario with 2 egos, 30 NPC cars and 10 pedestrians:
 - scene build time (road + compose + compile), and env construction time;
@@ -10,7 +11,12 @@ Prints, for each scenario with 2 egos, 30 NPC cars and 10 pedestrians:
 - env.step() control steps/s with camera=False (physics + traffic + sensors + reward);
 - env.step() control steps/s with both segmentation cameras (EGL);
 - the ratio of env.step (camera=False) to bare mj_step CPU time per control step (issue 14
-  target <= 2.0), for the fast traffic update and the reference one (``CRRL_TRAFFIC_FAST=0``).
+  target <= 2.0) on three paths, interleaved with the bare mj_step runs (same load): "after"
+  (the defaults), "before" (``CRRL_STEP_FAST=0``: the reference forms of session 5's fast
+  paths) and "reference traffic" (also ``CRRL_TRAFFIC_FAST=0``); the paths are first checked
+  to give the same observations and rewards over the timed drive; then a per-stage CPU
+  breakdown (traffic, actuation, substeps, collision sensor, lane query, obstacle rays,
+  proximity, observation assembly) of "after" and "before".
 ``--render`` also prints, per scenario, CPU ms per segmentation frame of every render path /
 cull mode and the share of pixels that differ from the exact ``mujoco.Renderer`` path (frames
 every 10th step of a 400-step scripted drive, both cameras, medians).
@@ -55,51 +61,106 @@ def env_rate(name: str, steps: int, camera: bool, cpu: list | None = None) -> fl
     return rate
 
 
-def step_ratio(name: str, steps: int) -> tuple[float, float, float, float]:
-    """(bare CPU ms per control step, env.step CPU ms fast traffic, reference traffic, CPU ms of
-    the obstacle sensor inside the fast env.step)."""
-    out = []
-    sensor_ms = float("nan")
-    for fast in ("1", "0"):
-        os.environ["CRRL_TRAFFIC_FAST"] = fast
-        env = envs.load(name, seed=0, camera=False, max_steps=100_000, terminate_on=())
-        ts = env.reset()
-        drivers = pair_drivers(env)
-        actions = []
-        for _ in range(steps):
-            a = joint_action(drivers, ts.observation)
-            actions.append(a)
-            ts = env.step(a)
-        m, d = env.physics.model.ptr, env.physics.data.ptr
-        sensor = env.task._obstacle_sensor
-        measure, spent = sensor.measure, [0.0]
+#: The physics-only env.step paths compared by ``step_ratio`` (environment variables set while
+#: each env is built): "after" = the defaults; "before" = ``CRRL_STEP_FAST=0``, the reference forms
+#: of issue 14's session-5 fast paths (obstacle mocap velocities, shared ego read-outs,
+#: observation assembly); "reference traffic" also ``CRRL_TRAFFIC_FAST=0`` (session 2's
+#: per-agent traffic update). All three give the same observations and rewards (checked here).
+STEP_PATHS = {"after": {"CRRL_STEP_FAST": "1", "CRRL_TRAFFIC_FAST": "1"},
+              "before": {"CRRL_STEP_FAST": "0", "CRRL_TRAFFIC_FAST": "1"},
+              "reference traffic": {"CRRL_STEP_FAST": "0", "CRRL_TRAFFIC_FAST": "0"}}
+#: (label, object attribute path, method) timed by the per-stage breakdown; indented = inside the one above
+STAGES = (("before_step", "task", "before_step"), ("  traffic", "task.traffic", "step"),
+          ("  actuate", "physics.fleet", "actuate"), ("physics.step", "physics", "step"),
+          ("  collision sensor", "physics.collisions", "accumulate"), ("after_step", "task", "after_step"),
+          ("  lane query", "physics.lanes", "query"), ("get_reward", "task", "get_reward"),
+          ("get_observation", "task", "get_observation"), ("  obstacle rays", "task._obstacle_sensor", "measure"),
+          ("  proximity", "task._proximity_sensor", "measure"))
 
-        def timed(*a, _measure=measure, _spent=spent, **kw):
+
+def _build(name: str, path: str):
+    saved = {k: os.environ.get(k) for k in STEP_PATHS[path]}
+    os.environ.update(STEP_PATHS[path])
+    try:
+        return envs.load(name, seed=0, camera=False, max_steps=100_000, terminate_on=())
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _instrument(env) -> dict:
+    """Wrap the ``STAGES`` methods of one env with CPU-time accumulators; returns them."""
+    spent = {}
+    for label, owner, attr in STAGES:
+        obj = env
+        for part in owner.split("."):
+            obj = getattr(obj, part)
+        f = getattr(obj, attr)
+        spent[label] = 0.0
+
+        def timed(*a, _f=f, _label=label, **kw):
             t0 = time.process_time()
             try:
-                return _measure(*a, **kw)
+                return _f(*a, **kw)
             finally:
-                _spent[0] += time.process_time() - t0
+                spent[_label] += time.process_time() - t0
 
-        sensor.measure = timed
-        bare, step, obstacles = [], [], []
-        for _ in range(3):  # interleaved, medians
-            t = time.process_time()
-            mujoco.mj_step(m, d, 5 * steps)
-            bare.append((time.process_time() - t) / steps)
+        setattr(obj, attr, timed)
+    return spent
+
+
+def step_ratio(name: str, steps: int, repeats: int = 5) -> dict:
+    """CPU ms per control step of bare ``mj_step`` (5 substeps) and of ``env.step`` on every
+    ``STEP_PATHS`` path (same actions; bare and the paths interleaved, ``repeats`` rounds,
+    medians), plus each path's per-stage breakdown from one instrumented pass."""
+    src = _build(name, "after")
+    ts = src.reset()
+    drivers = pair_drivers(src)
+    actions = []
+    for _ in range(steps):  # the scripted drive's actions, replayed on every path
+        a = joint_action(drivers, ts.observation)
+        actions.append(a)
+        ts = src.step(a)
+    src.close()
+    built = {path: _build(name, path) for path in STEP_PATHS}
+    # the paths give the same observations and rewards
+    first = {path: env.reset() for path, env in built.items()}
+    for i, a in enumerate(actions):
+        out = {path: env.step(a) for path, env in built.items()}
+        ref = out["after"]
+        for path, t in out.items():
+            np.testing.assert_array_equal(t.reward, ref.reward, err_msg=f"{name} {path} step {i} reward")
+            for key, value in ref.observation.items():
+                np.testing.assert_array_equal(t.observation[key], value, err_msg=f"{name} {path} step {i} {key}")
+    del first
+    m, d = built["after"].physics.model.ptr, built["after"].physics.data.ptr
+    times = {"bare": [], **{path: [] for path in built}}
+    for _ in range(repeats):
+        t = time.process_time()
+        mujoco.mj_step(m, d, 5 * steps)
+        times["bare"].append((time.process_time() - t) / steps)
+        for path, env in built.items():
             env.reset()
-            spent[0] = 0.0
             t = time.process_time()
             for a in actions:
                 env.step(a)
-            step.append((time.process_time() - t) / steps)
-            obstacles.append(spent[0] / steps)
-        out.append((float(np.median(bare)), float(np.median(step))))
-        if fast == "1":
-            sensor_ms = 1e3 * float(np.median(obstacles))
+            times[path].append((time.process_time() - t) / steps)
+    result = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
+    stages = {}
+    for path, env in built.items():
+        env.reset()
+        spent = _instrument(env)
+        t = time.process_time()
+        for a in actions:
+            env.step(a)
+        total = (time.process_time() - t) / steps
+        stages[path] = {"instrumented total": 1e3 * total, **{k: 1e3 * v / steps for k, v in spent.items()}}
         env.close()
-    os.environ.pop("CRRL_TRAFFIC_FAST", None)
-    return 1e3 * out[0][0], 1e3 * out[0][1], 1e3 * out[1][1], sensor_ms
+    result["stages"] = stages
+    return result
 
 
 def render_check(name: str) -> None:
@@ -167,6 +228,9 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=1000, help="control steps per measurement")
     p.add_argument("--camera-steps", type=int, default=200, help="control steps with cameras")
+    p.add_argument("--repeats", type=int, default=5, help="interleaved rounds of the env.step / mj_step ratio")
+    p.add_argument("--ratio-only", action="store_true",
+                   help="only the physics-only env.step / mj_step ratio and its breakdown (no build / camera rates)")
     p.add_argument("--render", action="store_true", help="also compare the render paths / cull modes")
     p.add_argument("--side-by-side", type=int, default=0, metavar="STEPS",
                    help="also run two camera envs (tjunction) in parallel processes for STEPS steps each")
@@ -174,9 +238,10 @@ def main() -> None:
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} CPUs, load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1/5/15 min); "
           "CPU-time figures (process_time) below, wall rates depend on the load")
-    print(f"{'scenario':<11} {'build s':>8} {'env s':>6} {'sim s/s':>8} {'bare ctl/s':>10} "
-          f"{'env ctl/s':>10} {'env+cam ctl/s':>13}")
-    for name in envs.ALL_SCENARIOS:
+    if not args.ratio_only:
+        print(f"{'scenario':<11} {'build s':>8} {'env s':>6} {'sim s/s':>8} {'bare ctl/s':>10} "
+              f"{'env ctl/s':>10} {'env+cam ctl/s':>13}")
+    for name in () if args.ratio_only else envs.ALL_SCENARIOS:
         t = time.perf_counter()
         model, _ = compose(build_road(name, 0))
         build = time.perf_counter() - t
@@ -196,13 +261,28 @@ def main() -> None:
         rate = env_rate(name, args.steps, camera=False)
         cam = env_rate(name, args.camera_steps, camera=True)
         print(f"{name:<11} {build:8.3f} {env_build:6.2f} {sim_rate:8.1f} {bare:10.0f} {rate:10.0f} {cam:13.0f}")
-    print("physics-only env.step vs bare mj_step, CPU ms per control step (5 substeps), medians of 3 interleaved runs:")
+    print(f"physics-only env.step vs bare mj_step, CPU ms per control step (5 substeps), {args.repeats} interleaved "
+          f"rounds of {args.steps} steps, medians (target: env.step <= 2.0x bare, >= 2,500 control steps/s on "
+          "tjunction); 'before' = CRRL_STEP_FAST=0, 'after' = the defaults, same actions, same observations:")
+    breakdowns = {}
     for name in envs.ALL_SCENARIOS:
-        bare_ms, fast_ms, ref_ms, obst_ms = step_ratio(name, args.steps)
-        print(f"  {name:<11} bare {bare_ms:.3f}  env.step {fast_ms:.3f} ({fast_ms / bare_ms:.2f}x, target <= 2.0x, "
-              f"{1e3 / fast_ms:.0f} ctl/s)  reference traffic {ref_ms:.3f} ({ref_ms / bare_ms:.2f}x)  of which the "
-              f"obstacle ray sensor {obst_ms:.3f} (without it {(fast_ms - obst_ms) / bare_ms:.2f}x)")
-    if args.side_by_side:
+        r = step_ratio(name, args.steps, args.repeats)
+        bare = r["bare"]
+        print(f"  {name:<11} bare mj_step {bare:.3f} ms ({1e3 / bare:,.0f} ctl/s)")
+        for path in STEP_PATHS:
+            ms = r[path]
+            print(f"  {'':<11} {path:<18} env.step {ms:.3f} ms ({1e3 / ms:,.0f} ctl/s)  {ms / bare:.2f}x bare")
+        breakdowns[name] = r["stages"]
+    print("per-stage breakdown, CPU ms per control step (one instrumented pass per path; indented stages are "
+          "inside the one above):")
+    paths = list(STEP_PATHS)
+    print(f"  {'stage':<22}" + "".join(f"{name[:10] + ' ' + p[:6]:>19}" for name in envs.ALL_SCENARIOS
+                                          for p in ("after", "before")))
+    labels = ["instrumented total"] + [label for label, _, _ in STAGES]
+    for label in labels:
+        print(f"  {label:<22}" + "".join(f"{breakdowns[name][p][label]:19.3f}" for name in envs.ALL_SCENARIOS
+                                         for p in paths[:2]))
+    if args.side_by_side and not args.ratio_only:
         for path, merge in (("fast", "1"), ("fast", "0"), ("renderer", "0")):
             os.environ["CRRL_RENDER_PATH"], os.environ["CRRL_RENDER_MERGE"] = path, merge
             total, cpu_ms = side_by_side("tjunction", args.side_by_side)
@@ -212,7 +292,7 @@ def main() -> None:
                   "2 free cores")
         os.environ.pop("CRRL_RENDER_PATH", None)
         os.environ.pop("CRRL_RENDER_MERGE", None)
-    if args.render:
+    if args.render and not args.ratio_only:
         print("segmentation render paths, CPU per frame vs the exact path:")
         for name in envs.ALL_SCENARIOS:
             render_check(name)

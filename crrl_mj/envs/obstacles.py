@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 
 from crrl_mj.assets import vehicle as car
-from crrl_mj.envs.sensors import geom_classes
+from crrl_mj.envs.sensors import geom_classes, step_fast
 from crrl_mj.semantics import SemanticClass
 
 OBSTACLE_CLASSES = ("none", "vehicle", "pedestrian", "static", "wall")
@@ -53,8 +53,10 @@ class ObstacleSensor:
     """``measure(physics)`` -> (n_egos, 2, 3) array: [ego, front/rear, (distance_m, closing_mps,
     class)]. One instance per environment; call ``reset()`` at every episode start."""
 
-    def __init__(self, model: mujoco.MjModel, fleet) -> None:
+    def __init__(self, model: mujoco.MjModel, fleet, *, fast: bool | None = None) -> None:
         self.fleet = fleet
+        #: ``False`` (or ``CRRL_STEP_FAST=0``): :meth:`measure` is :meth:`measure_reference`
+        self.fast = step_fast(fast)
         self._class = _class_table(model)
         self._geom_body = np.asarray(model.geom_bodyid).copy()
         self._body_mocap = np.asarray(model.body_mocapid).copy()
@@ -80,10 +82,27 @@ class ObstacleSensor:
         self._prev_mocap: np.ndarray | None = None
         self._mocap_vel = np.zeros((model.nmocap, 3))
         self._geomid = np.zeros(1, dtype=np.int32)
+        # fast path: this call's and the previous call's mocap positions; a velocity is only
+        # computed for a mocap body a ray hit
+        self._last_mocap: np.ndarray | None = None
+        self._now_mocap: np.ndarray | None = None
 
     def reset(self) -> None:
         self._prev_mocap = None
         self._mocap_vel[:] = 0.0
+        self._last_mocap = None
+        self._now_mocap = None
+
+    def _mocap_velocity(self, i: int, dt: float) -> np.ndarray:
+        """Mocap body ``i``'s velocity as :meth:`_update_mocap_velocity` computes it (the same
+        operations on its row: bit-identical), for the one body a ray hit."""
+        prev = self._last_mocap
+        if prev is None:
+            return self._mocap_vel[i].copy()  # zeros: no previous call since the reset
+        v = (self._now_mocap[i] - prev[i]) / dt
+        if np.sqrt(np.add.reduce(v * v)) > 30.0:  # a parked or re-placed mocap body jumps
+            v[:] = 0.0
+        return v
 
     def _update_mocap_velocity(self, data, dt: float) -> None:
         pos = np.asarray(data.mocap_pos)
@@ -109,7 +128,53 @@ class ObstacleSensor:
         dirs[:, :, 1] = np.sin(h)
         return origins, dirs
 
-    def measure(self, physics, dt: float = 0.05) -> np.ndarray:
+    def measure(self, physics, dt: float = 0.05, readout: tuple | None = None) -> np.ndarray:
+        """This step's readings. ``readout``: the egos' (position, yaw, velocity) of the current
+        state when the caller already has them (``CarFleet`` read-outs, same arrays)."""
+        if not self.fast:
+            return self.measure_reference(physics, dt)
+        m, d = physics.model.ptr, physics.data.ptr
+        mocap = d.mocap_pos
+        self._last_mocap = self._now_mocap
+        self._now_mocap = np.array(mocap) if len(mocap) else None
+        fleet = self.fleet
+        if readout is None:
+            pos, yaw, vel = fleet.position(d), fleet.yaw(d), fleet.velocity(d)
+        else:
+            pos, yaw, vel = readout
+        n = len(fleet.cars)
+        out = np.zeros((n, 2, 3))
+        gid = self._geomid
+        origins, dirs = self._ray_fans(pos, yaw)
+        nfan = self._nfan
+        ray = mujoco.mj_ray
+        geom_body, body_ego, body_mocap, cls = self._geom_body, self._body_ego, self._body_mocap, self._class
+        for k in range(n):
+            body = fleet.cars[k].body_id
+            org_k, dir_k = origins[k], dirs[k]
+            for j in range(2):
+                best, best_geom, best_ray = RANGE_M, -1, -1
+                for r in range(j * nfan, (j + 1) * nfan):
+                    dist = ray(m, d, org_k[r], dir_k[r], _GEOMGROUP, 1, body, gid)
+                    if 0.0 <= dist < best:
+                        best, best_geom, best_ray = dist, int(gid[0]), r
+                if best_geom < 0:
+                    out[k, j] = (RANGE_M, 0.0, NONE)
+                    continue
+                b = geom_body[best_geom]
+                other = body_ego[b]
+                if other >= 0:
+                    v_obs = vel[other]
+                elif body_mocap[b] >= 0:
+                    v_obs = self._mocap_velocity(int(body_mocap[b]), dt)
+                else:
+                    v_obs = np.zeros(3)
+                closing = float(np.dot(vel[k] - v_obs, dir_k[best_ray]))
+                out[k, j] = (best, closing, cls[best_geom])
+        return out
+
+    def measure_reference(self, physics, dt: float = 0.05) -> np.ndarray:
+        """The reference form of :meth:`measure` (every mocap velocity each call)."""
         m, d = physics.model.ptr, physics.data.ptr
         self._update_mocap_velocity(d, dt)
         fleet = self.fleet

@@ -166,9 +166,12 @@ class ProximitySensor:
             cached = self._cache[k] = (px, py, [self._static_rows[j] for j in rows])
         return cached[2]
 
-    def measure(self, physics, traffic, party, dt: float = 0.05, speed_kmh=None) -> tuple[np.ndarray, np.ndarray]:
+    def measure(self, physics, traffic, party, dt: float = 0.05, speed_kmh=None,
+                readout: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
         """One step's readings. ``speed_kmh`` (per ego): egos at ``ACTIVE_BELOW_KMH`` or
-        faster read nothing (like parking sensors); ``None`` measures every ego."""
+        faster read nothing (like parking sensors); ``None`` measures every ego. ``readout``:
+        the egos' (position array, yaw list, velocity array) of the current state when the
+        caller already has them (the ``CarFleet`` read-outs, same numbers)."""
         n = self.n_ego
         out = np.zeros((n, 2, 3))
         out[:, :, 0] = MISS_M
@@ -179,8 +182,13 @@ class ProximitySensor:
             return out, moving
         d = physics.data.ptr if hasattr(physics.data, "ptr") else physics.data
         fleet = self.fleet
-        pos_l = fleet.position(d)[:, :2].tolist()
-        yaw_l = fleet.yaw(d).tolist()
+        if readout is None:
+            pos_l = fleet.position(d)[:, :2].tolist()
+            yaw_l = fleet.yaw(d).tolist()
+            vel = None
+        else:
+            pos, yaw_l, vel = readout
+            pos_l = pos[:, :2].tolist()
         npc_xy, npc_yaw, npc_on = traffic.xy.tolist(), traffic.yaw.tolist(), traffic.active.tolist()
         ped_xy = traffic.ped_xy.tolist()
         npc_hx, npc_hy = NPC_HALF_SIZE[0], NPC_HALF_SIZE[1]
@@ -215,7 +223,7 @@ class ProximitySensor:
                         if kind == 1:
                             speed = float(traffic.speed[j])
                         else:
-                            vx, vy = fleet.velocity(d)[j, :2].tolist()
+                            vx, vy = (fleet.velocity(d) if vel is None else vel)[j, :2].tolist()
                             speed = math.hypot(vx, vy)
                         moving[k] = speed > MOVING_SPEED_MPS
         # closing: the gap's shrink rate since the last step, same party class

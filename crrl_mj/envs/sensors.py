@@ -17,6 +17,19 @@ PARTY_NAMES = ("none", "vehicle", "pedestrian", "static")
 _GEOM_TYPE = int(mujoco.mjtObj.mjOBJ_GEOM)
 
 
+def step_fast(fast: bool | None = None) -> bool:
+    """Resolve the physics-step fast paths of issue 14 (collision sensor, obstacle rays, lane
+    query, observation assembly; all bit-identical to their reference forms, tested in
+    ``tests/envs/test_fast_paths.py``): the argument, else ``CRRL_STEP_FAST`` (``1`` default /
+    ``0``: the reference forms), else on."""
+    if fast is not None:
+        return bool(fast)
+    raw = os.environ.get("CRRL_STEP_FAST") or "1"
+    if raw not in ("0", "1"):
+        raise ValueError(f"CRRL_STEP_FAST must be 0 or 1, got {raw!r}")
+    return raw == "1"
+
+
 def geom_classes(model: mujoco.MjModel) -> np.ndarray:
     """Semantic class id per geom, from the class tag in each geom's name."""
     return np.array([class_of_name(model.geom(i).name) for i in range(model.ngeom)], dtype=np.int64)

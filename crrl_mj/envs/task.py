@@ -14,7 +14,7 @@ from crrl_mj.assets import vehicle as car
 from crrl_mj.assets.roads.common import RoadWorld
 from crrl_mj.assets.scene import SceneLayout, yaw_quat
 from crrl_mj.envs.physics import DrivingPhysics
-from crrl_mj.envs.sensors import SegmentationCamera
+from crrl_mj.envs.sensors import SegmentationCamera, step_fast
 from crrl_mj.envs.traffic import Traffic
 
 EGO_NAMES = ("v1", "v2")
@@ -43,6 +43,12 @@ RESPAWN_CLEARANCE_M = 7.0
 RESPAWN_MIN_CLEARANCE_M = 5.0
 RESPAWN_MIN_SHIFT_M = 8.0
 RESPAWN_SEARCH_M = 120.0
+
+
+#: per-ego observation keys (``{v}/{key}``), in the order get_observation writes them
+_OBS_KEYS = ("segmentation", "nav", "speed_kmh", "position", "yaw", "velocity", "controls", "lane_offset_m",
+             "heading_error_rad", "collision_impulse", "collision_with", "off_road", "stalled_steps", "respawned",
+             "obstacles", "proximity", "contact_moving")
 
 
 def speed_factor(v_kmh: np.ndarray) -> np.ndarray:
@@ -107,6 +113,10 @@ class DrivingTask(base.Task):
         self._spawn = {}
         self._lane = None
         self._lane_fresh = False
+        # issue 14's fast paths (CRRL_STEP_FAST=0: the reference forms; same numbers)
+        self._fast = step_fast()
+        self._readout: tuple | None = None  # (pos, yaw, speed) of after_step, valid with _lane_fresh
+        self._keys = {k: tuple(f"{v}/{k}" for v in EGO_NAMES) for k in _OBS_KEYS}
 
     # ---- dm_control Task API ------------------------------------------------------------
     def action_spec(self, physics):
@@ -281,7 +291,13 @@ class DrivingTask(base.Task):
     def after_step(self, physics: DrivingPhysics) -> None:
         self.steps += 1
         self.steps_since_spawn += 1
-        speed = physics.speed_kmh()
+        if self._fast:
+            # the egos' read-outs once per step (get_observation and the sensors reuse them)
+            d, fleet = physics.data.ptr, physics.fleet
+            pos, yaw = fleet.position(d), fleet.yaw(d)
+            speed = fleet.speed_kmh(d)
+        else:
+            speed = physics.speed_kmh()
         speed_l = speed.tolist()
         if not all(v <= MAX_PLAUSIBLE_SPEED_KMH for v in speed_l):  # also false for NaN
             from dm_control.rl import control
@@ -291,7 +307,11 @@ class DrivingTask(base.Task):
         slow = [v < STALL_SPEED_KMH for v in speed_l]
         self.stalled_steps = np.array([n + 1 if s else 0 for n, s in zip(self.stalled_steps.tolist(), slow, strict=True)],
                                       dtype=np.int32)
-        lane = physics.lane_state()
+        if self._fast:
+            lane = physics.lanes.query(pos[:, :2], yaw)  # = physics.lane_state()
+            self._readout = (pos, yaw, speed)
+        else:
+            lane = physics.lane_state()
         # the terminations in plain Python over the egos (same tests as the numpy form)
         t = self.options.terminate_on
         impulse = physics.collisions.impulse.tolist() if "collision" in t else None
@@ -362,6 +382,83 @@ class DrivingTask(base.Task):
         return None
 
     def get_observation(self, physics: DrivingPhysics) -> OrderedDict:
+        if not self._fast:
+            return self.get_observation_reference(physics)
+        d = physics.data
+        dp = d.ptr
+        fleet = physics.fleet
+        # after_step already read the egos and measured the lane state of this step; a reset has not
+        if self._lane_fresh:
+            lane = self._lane
+            pos, yaw, speed = self._readout
+        else:
+            pos, yaw, speed = fleet.position(dp), fleet.yaw(dp), fleet.speed_kmh(dp)
+            lane = physics.lanes.query(pos[:, :2], yaw)
+        vel = fleet.velocity(dp)
+        self._lane_fresh = False
+        applied, brake = fleet.applied, fleet.brake
+        obs = OrderedDict()
+        images = self.camera.render(dp) if self.camera is not None else None
+        # Python floats / numpy scalars built once per step (same values as indexing the arrays)
+        speed_l, yaw_l = speed.tolist(), yaw.tolist()
+        lat_l, head_l = lane.lateral_offset_m.tolist(), lane.heading_error_rad.tolist()
+        dist_l = lane.distance_m.tolist()
+        impulse_l, party_l = physics.collisions.impulse.tolist(), physics.collisions.party.tolist()
+        stalled_l, resp_l = self.stalled_steps.tolist(), self.respawned.tolist()
+        applied_l, brake_l = applied.tolist(), brake.tolist()
+        f64, i32, b_ = np.float64, np.int32, np.bool_
+        keys = self._keys
+        for k in range(len(EGO_NAMES)):
+            if images is not None:
+                obs[keys["segmentation"][k]] = images[k]
+            sp = speed_l[k]
+            steer, throttle = applied_l[k]
+            obs[keys["nav"][k]] = np.array([throttle, sp, sp / TARGET_SPEED_KMH,
+                                            abs(lat_l[k]) / MAX_LANE_DISTANCE_M,
+                                            abs(math.degrees(head_l[k])) / MAX_HEADING_DEG])
+            obs[keys["speed_kmh"][k]] = f64(sp)
+            obs[keys["position"][k]] = pos[k].copy()
+            obs[keys["yaw"][k]] = f64(yaw_l[k])
+            obs[keys["velocity"][k]] = vel[k].copy()
+            # = fleet.controls()[k]: applied steer, throttle, brake, reverse flag
+            obs[keys["controls"][k]] = np.array([steer, throttle, brake_l[k], 1.0 if throttle < 0.0 else 0.0])
+            obs[keys["lane_offset_m"][k]] = f64(lat_l[k])
+            obs[keys["heading_error_rad"][k]] = f64(head_l[k])
+            obs[keys["collision_impulse"][k]] = f64(impulse_l[k])
+            obs[keys["collision_with"][k]] = i32(party_l[k])
+            obs[keys["off_road"][k]] = b_(dist_l[k] > OFF_ROAD_DISTANCE_M)
+            obs[keys["stalled_steps"][k]] = i32(stalled_l[k])
+            obs[keys["respawned"][k]] = b_(resp_l[k])
+        # ---- obstacle features (crrl_mj.envs.obstacles; evidence of the causal risk model) ----
+        sensor = getattr(self, "_obstacle_sensor", None)
+        if sensor is None:
+            from crrl_mj.envs.obstacles import ObstacleSensor
+
+            sensor = self._obstacle_sensor = ObstacleSensor(physics.model.ptr, fleet, fast=self._fast)
+        if self.steps == 0:  # a reset: no mocap velocities from the previous episode
+            sensor.reset()
+        obstacles = sensor.measure(physics, CONTROL_TIMESTEP_S, (pos, yaw, vel))
+        prox_sensor = getattr(self, "_proximity_sensor", None)
+        if prox_sensor is None:
+            from crrl_mj.envs.proximity import ProximitySensor
+
+            prox_sensor = self._proximity_sensor = ProximitySensor(physics.model.ptr, dp, fleet, self.traffic.num_npcs,
+                                                                     self.traffic.num_peds)
+        if self.steps == 0:
+            prox_sensor.reset()
+        proximity, contact_moving = prox_sensor.measure(physics, self.traffic, party_l, CONTROL_TIMESTEP_S, speed_l,
+                                                        (pos, yaw_l, vel))
+        moving_l = contact_moving.tolist()
+        for k in range(len(EGO_NAMES)):
+            obs[keys["obstacles"][k]] = obstacles[k]
+            obs[keys["proximity"][k]] = proximity[k]
+            obs[keys["contact_moving"][k]] = b_(moving_l[k])
+        obs["physics_diverged"] = np.bool_(self.diverged)
+        self._last_obs = obs
+        return obs
+
+    def get_observation_reference(self, physics: DrivingPhysics) -> OrderedDict:
+        """The reference form of :meth:`get_observation` (``CRRL_STEP_FAST=0``)."""
         d = physics.data
         fleet = physics.fleet
         pos = fleet.position(d)
@@ -406,7 +503,7 @@ class DrivingTask(base.Task):
         if sensor is None:
             from crrl_mj.envs.obstacles import ObstacleSensor
 
-            sensor = self._obstacle_sensor = ObstacleSensor(physics.model.ptr, fleet)
+            sensor = self._obstacle_sensor = ObstacleSensor(physics.model.ptr, fleet, fast=self._fast)
         if self.steps == 0:  # a reset: no mocap velocities from the previous episode
             sensor.reset()
         obstacles = sensor.measure(physics, CONTROL_TIMESTEP_S)
