@@ -424,3 +424,70 @@ def test_obstacle_ray_fan_is_bit_identical_to_one_ray_at_a_time(scenario):
         classes.update(got[..., 2].ravel().tolist())
     assert len(classes) >= 3  # misses and at least two kinds of hit were compared
     env.close()
+
+
+def _step_path_env(scenario, fast, monkeypatch, **options):
+    monkeypatch.setenv("CRRL_STEP_FAST", "1" if fast else "0")
+    env = envs.load(scenario, seed=3, camera=False, **options)
+    monkeypatch.delenv("CRRL_STEP_FAST")
+    return env
+
+
+@pytest.mark.parametrize("scenario", envs.ALL_SCENARIOS)
+def test_step_fast_paths_give_the_reference_observations_and_rewards(scenario, monkeypatch):
+    """CRRL_STEP_FAST (default on: mocap velocities only for hit bodies, the egos' read-outs
+    shared by after_step, the observation and the sensors) against its reference forms
+    (CRRL_STEP_FAST=0): every observation, reward and step type bit for bit over 360 seeded
+    steps with swerves, failures, respawns and episode ends."""
+    options = dict(max_steps=120, respawn=True)
+    fast = _step_path_env(scenario, True, monkeypatch, **options)
+    ref = _step_path_env(scenario, False, monkeypatch, **options)
+    assert fast.task._fast and not ref.task._fast
+    tf, tr = fast.reset(), ref.reset()
+    assert fast.task._obstacle_sensor.fast and not ref.task._obstacle_sensor.fast
+    drivers = pair_drivers(fast)
+    rng = np.random.default_rng(7)
+    respawns = 0
+    sensor = fast.task._obstacle_sensor
+    mocap_hits = []  # the fast path's per-body mocap velocities (a ray hit an NPC or a pedestrian)
+    per_body = sensor._mocap_velocity
+
+    def counted(i, dt):
+        v = per_body(i, dt)
+        mocap_hits.append(bool(np.any(v != 0.0)))
+        return v
+
+    sensor._mocap_velocity = counted
+    for k in range(360):
+        for key, value in tr.observation.items():
+            np.testing.assert_array_equal(tf.observation[key], value, err_msg=f"step {k} {key}")
+        assert list(tf.observation) == list(tr.observation)
+        action = joint_action(drivers, tf.observation)
+        if k % 60 >= 50:  # random swerves: yaw angles and ray fans the lane follower never makes
+            action = np.column_stack([rng.uniform(-1, 1, 2), rng.uniform(-0.5, 1, 2)])
+        elif k % 60 >= 30:  # hard turns off the lane, into kerbs, props and traffic: failures, respawns
+            action = np.array([[1.0, 1.0], [-1.0, 1.0]])
+        tf, tr = fast.step(action), ref.step(action)
+        assert tf.step_type == tr.step_type and tf.discount == tr.discount
+        np.testing.assert_array_equal(tf.reward, tr.reward)
+        respawns += sum(bool(tf.observation[f"{v}/respawned"]) for v in ("v1", "v2")) if not tf.first() else 0
+        if tf.last():
+            tf, tr = fast.reset(), ref.reset()
+    assert respawns > 0, "no respawn: the read-out invalidation after a respawn was not compared"
+    assert sum(mocap_hits) > 0, "no moving mocap body was hit: the per-body velocity was not compared"
+    for key, value in tr.observation.items():
+        np.testing.assert_array_equal(tf.observation[key], value)
+    fast.close()
+    ref.close()
+
+
+def test_step_fast_flag_is_checked(monkeypatch):
+    from crrl_mj.envs.sensors import step_fast
+
+    assert step_fast() is True
+    assert step_fast(False) is False
+    monkeypatch.setenv("CRRL_STEP_FAST", "0")
+    assert step_fast() is False
+    monkeypatch.setenv("CRRL_STEP_FAST", "yes")
+    with pytest.raises(ValueError, match="CRRL_STEP_FAST must be 0 or 1, got 'yes'"):
+        step_fast()
