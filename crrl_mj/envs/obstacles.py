@@ -86,6 +86,15 @@ class ObstacleSensor:
         # computed for a mocap body a ray hit
         self._last_mocap: np.ndarray | None = None
         self._now_mocap: np.ndarray | None = None
+        # fast path: the origins / directions of every ray live in two arrays written in place
+        # each step, and the (3,) row view of every ray is made once; one tuple, so the arrays
+        # and their views are only ever replaced together (state snapshots copy arrays, not it)
+        n, nray = len(fleet.cars), len(fan)
+        org, dirs = np.empty((n, nray, 3)), np.zeros((n, nray, 3))
+        org[:, :, 2] = RAY_HEIGHT_M
+        self._fan_buffers = (org, dirs, [[org[k, r] for r in range(nray)] for k in range(n)],
+                             [[dirs[k, r] for r in range(nray)] for k in range(n)])
+        self._zero3 = np.zeros(3)
 
     def reset(self) -> None:
         self._prev_mocap = None
@@ -143,15 +152,23 @@ class ObstacleSensor:
         else:
             pos, yaw, vel = readout
         n = len(fleet.cars)
-        out = np.zeros((n, 2, 3))
         gid = self._geomid
-        origins, dirs = self._ray_fans(pos, yaw)
+        # the same operations as _ray_fans, into the persistent arrays (z: 0.5 and 0 stay)
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        along, lateral = self._ray_along, self._ray_lateral
+        org, dirs, org_rows, dir_rows = self._fan_buffers
+        org[:, :, 0] = pos[:, 0:1] + along * c - lateral * s
+        org[:, :, 1] = pos[:, 1:2] + along * s + lateral * c
+        h = (yaw[:, None] + self._ray_base) + self._ray_angle
+        dirs[:, :, 0] = np.cos(h)
+        dirs[:, :, 1] = np.sin(h)
         nfan = self._nfan
         ray = mujoco.mj_ray
         geom_body, body_ego, body_mocap, cls = self._geom_body, self._body_ego, self._body_mocap, self._class
+        rows = []
         for k in range(n):
             body = fleet.cars[k].body_id
-            org_k, dir_k = origins[k], dirs[k]
+            org_k, dir_k = org_rows[k], dir_rows[k]
             for j in range(2):
                 best, best_geom, best_ray = RANGE_M, -1, -1
                 for r in range(j * nfan, (j + 1) * nfan):
@@ -159,7 +176,7 @@ class ObstacleSensor:
                     if 0.0 <= dist < best:
                         best, best_geom, best_ray = dist, int(gid[0]), r
                 if best_geom < 0:
-                    out[k, j] = (RANGE_M, 0.0, NONE)
+                    rows.append((RANGE_M, 0.0, NONE))
                     continue
                 b = geom_body[best_geom]
                 other = body_ego[b]
@@ -168,10 +185,10 @@ class ObstacleSensor:
                 elif body_mocap[b] >= 0:
                     v_obs = self._mocap_velocity(int(body_mocap[b]), dt)
                 else:
-                    v_obs = np.zeros(3)
+                    v_obs = self._zero3
                 closing = float(np.dot(vel[k] - v_obs, dir_k[best_ray]))
-                out[k, j] = (best, closing, cls[best_geom])
-        return out
+                rows.append((best, closing, cls[best_geom]))
+        return np.array(rows, dtype=np.float64).reshape(n, 2, 3)
 
     def measure_reference(self, physics, dt: float = 0.05) -> np.ndarray:
         """The reference form of :meth:`measure` (every mocap velocity each call)."""

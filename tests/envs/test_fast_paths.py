@@ -467,6 +467,10 @@ def test_step_fast_paths_give_the_reference_observations_and_rewards(scenario, m
             action = np.column_stack([rng.uniform(-1, 1, 2), rng.uniform(-0.5, 1, 2)])
         elif k % 60 >= 30:  # hard turns off the lane, into kerbs, props and traffic: failures, respawns
             action = np.array([[1.0, 1.0], [-1.0, 1.0]])
+        if k == 100:  # a state snapshot round trip (crrl_mj.envs.intervention) keeps the fast sensor right
+            from crrl_mj.envs.intervention import _set_state, _state_of
+
+            _set_state(sensor, _state_of(sensor))
         tf, tr = fast.step(action), ref.step(action)
         assert tf.step_type == tr.step_type and tf.discount == tr.discount
         np.testing.assert_array_equal(tf.reward, tr.reward)
