@@ -10,7 +10,8 @@ heuristic cycling without), the causal reward, MCAP telemetry, and PPO updates (
 
 For each inference path in ``--paths`` (run interleaved, A/B/A/B over ``--repeats``; medians):
 
-- ``exact``: ``mujoco.Renderer`` segmentation, float32 NCHW encoder, reference traffic update;
+- ``exact``: ``mujoco.Renderer`` segmentation, float32 NCHW encoder, reference traffic update,
+  the reference forms of the physics step's bookkeeping (``CRRL_STEP_FAST=0``, same numbers);
 - ``fast``: the defaults (culled low-level rendering with the merged static meshes,
   channels-last ``mixed``-precision encoder, fast traffic);
 - ``fast32``: ``fast`` with the exact float32 encoder;
@@ -49,10 +50,11 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 _FAST = {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "mixed",
-         "CRRL_TRAFFIC_FAST": "1", "CRRL_RENDER_MERGE": "1", "CRRL_UPDATE_THREADS": "1", "CRRL_BENCH_OVERLAP": "1"}
+         "CRRL_TRAFFIC_FAST": "1", "CRRL_STEP_FAST": "1", "CRRL_RENDER_MERGE": "1", "CRRL_UPDATE_THREADS": "1",
+         "CRRL_BENCH_OVERLAP": "1"}
 PATHS = {
     "exact": dict(_FAST, CRRL_RENDER_PATH="renderer", CRRL_ENCODER_CHANNELS_LAST="0", CRRL_ENCODER_PRECISION="fp32",
-                  CRRL_TRAFFIC_FAST="0", CRRL_RENDER_MERGE="0"),
+                  CRRL_TRAFFIC_FAST="0", CRRL_STEP_FAST="0", CRRL_RENDER_MERGE="0"),
     "fast": dict(_FAST),
     "fast32": dict(_FAST, CRRL_ENCODER_PRECISION="fp32"),
     "serial": dict(_FAST, CRRL_BENCH_OVERLAP="0"),
