@@ -44,9 +44,16 @@ __all__ = [
     "candidate_pool",
     "lane_seek_steer",
     "make_selector",
+    "LANE_SEEK_POOL_THREE",
 ]
 
 Action = tuple[float, float]
+
+#: The lane seekers before the fifth session, ``(approach_deg, throttle)``: as good on the
+#: off-road scene as the default two, but with both steers saturated their first commands share
+#: one (steer, throttle) cell of the risk model, so risk-ranked selection tied between them
+#: (README "Recovery rules"). ``RecoveryConfig(lane_seek_pool=LANE_SEEK_POOL_THREE)``.
+LANE_SEEK_POOL_THREE: tuple[Action, ...] = ((45.0, 0.45), (30.0, 0.45), (60.0, 0.4))
 
 _EMPTY_MAPPING: Mapping[str, object] = MappingProxyType({})
 
@@ -198,12 +205,15 @@ class RecoveryConfig:
     for every other trigger; paper-literal)."""
     lane_seek_pool: tuple[Action, ...] = (
         (45.0, 0.45),
-        (30.0, 0.45),
-        (60.0, 0.4),
+        (30.0, 0.6),
     )
     """Lane seekers as ``(approach_deg, throttle)``: the heading, relative to the lane, at which
     the car is steered back towards it, and its throttle (our choice, measured on the off-road
-    scene, README "Recovery rules")."""
+    scene, README "Recovery rules"). The two throttles lie in different bins of the risk
+    model's ``throttle_cat`` (medium < 0.5 <= high, ``crrl_mj.causal.preprocess.THROTTLE_BINS``)
+    so that risk-ranked selection can tell them apart when both steers saturate, which they do
+    for most off-road states: the earlier three seekers (:data:`LANE_SEEK_POOL_THREE`) shared
+    one table cell there and tied in 18-32 % of a training run's risk-ranked decisions."""
     lane_seek_ramp_m: float = 2.0
     """Within this distance of the lane centre the target approach angle tapers linearly to 0
     (parallel to the lane), so the car does not overshoot to the other side."""

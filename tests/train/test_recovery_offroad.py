@@ -12,7 +12,9 @@ import math
 import numpy as np
 import pytest
 
+from crrl_mj.causal.preprocess import STEER_BINS, THROTTLE_BINS
 from crrl_mj.train.recovery import (
+    LANE_SEEK_POOL_THREE,
     RecoveryArbiter,
     RecoveryConfig,
     VehicleState,
@@ -118,6 +120,41 @@ def test_risk_ranked_ranks_the_lane_seekers_by_their_current_command() -> None:
     gentlest = int(np.argmin(np.abs(pool[:, 0])))
     np.testing.assert_allclose(action["chosen"], pool[gentlest])
     assert action["chosen"][0] < 0.0  # still towards the lane (left)
+
+
+class _CellRisk:
+    """Risk read from the (steer_cat, throttle_cat) cell of each candidate, as the fitted
+    Bayesian network reads it: candidates in one cell get the same risk."""
+
+    def risk(self, state, candidates):
+        c = np.asarray(candidates, dtype=float)
+        value = np.array([0.2 + 0.1 * STEER_BINS.code(s) + 0.03 * THROTTLE_BINS.code(abs(t))
+                          for s, t in c])
+
+        class R:
+            collision = value
+            failure = value
+            valid = np.ones(len(c), dtype=bool)
+
+        return R()
+
+
+def _first_decision(config: RecoveryConfig) -> dict:
+    arbiter = RecoveryArbiter(config, make_selector("causal_risk_ranked", config), _CellRisk())
+    # 6 m beside the lane, parallel to it: every seeker asks for full lock first
+    out = arbiter.step(off_road_state(-6.0, 0.0), [0.0, 0.5])
+    return [e for e in out.events if e["event"] == "action"][0]
+
+
+def test_risk_ranked_tells_the_default_lane_seekers_apart_when_their_steer_saturates() -> None:
+    action = _first_decision(RecoveryConfig())
+    pool, risks = np.asarray(action["pool"]), np.asarray(action["risks"])
+    assert np.all(np.abs(pool[:, 0]) == 1.0)  # saturated
+    assert len(np.unique(risks)) == len(risks)  # one cell each: no tie for the lowest risk
+    np.testing.assert_allclose(action["chosen"], pool[int(np.argmin(risks))])
+    # the seekers before: three saturated commands in one cell, so the lowest risk ties
+    old = _first_decision(RecoveryConfig(lane_seek_pool=LANE_SEEK_POOL_THREE))
+    assert np.sum(np.asarray(old["risks"]) == min(old["risks"])) == 3
 
 
 def test_lane_seek_config_is_checked() -> None:
