@@ -88,17 +88,20 @@ def offroad_table(trials: int = 10) -> None:
     from crrl_mj.train.recovery_scenes import offroad_trial, wall_scene_env
 
     env = wall_scene_env()
-    print(f"{'off-road candidates':22s} {'selector':20s} {'back <2 m + success':>19s} "
+    print(f"{'off-road candidates':28s} {'selector':20s} {'back <2 m + success':>19s} "
           f"{'start / final offset m (median)':>32s} {'duration (median, max)':>23s}")
     try:
-        for mode in ("lane_seek", "pool"):
-            config = RecoveryConfig(off_road_candidates=mode)
-            label = mode + (" (default)" if mode == "lane_seek" else " (paper)")
+        rows = [(mode + (" (default)" if mode == "lane_seek" else " (paper)"),
+                 RecoveryConfig(off_road_candidates=mode)) for mode in ("lane_seek", "pool")]
+        # a trial's first hold takes the pool's first seeker: each default seeker alone too
+        rows += [(f"seeker {a:.0f} deg, {t:.2f} alone", RecoveryConfig(lane_seek_pool=((a, t),)))
+                 for a, t in RecoveryConfig().lane_seek_pool]
+        for label, config in rows:
             for selector in ("heuristic_cycling", "causal_risk_ranked"):
                 res = [offroad_trial(env, seed, selector, config) for seed in range(trials)]
                 good = sum(o == "success" and f < 2.0 and d < config.timeout_steps for _, f, o, d in res)
                 durations = [d for *_, d in res]
-                print(f"{label:22s} {selector:20s} {good:>13d}/{trials:<5d} "
+                print(f"{label:28s} {selector:20s} {good:>13d}/{trials:<5d} "
                       f"{np.median([a for a, *_ in res]):>17.2f} / {np.median([f for _, f, *_ in res]):<12.2f} "
                       f"{np.median(durations):>14.1f}, {max(durations):<6d}")
     finally:
