@@ -14,7 +14,9 @@ Two phases, both recorded in the run folder:
    clones the privileged ``crrl_mj.perception.expert.SafeExpert`` (frames collected with
    ``collect expert=safe``: it brakes with negative throttle, yields to crossing traffic and
    pedestrians about to enter its path); ``auto`` (default) picks the first of safe_action,
-   yield_action, expert_action the file has. This
+   yield_action, expert_action the file has. ``bc_loss=l1`` fits the median action instead of
+   the mean (safe_action's throttle is bimodal, cruise or brake: a mean fit half-brakes
+   wherever the latent leaves it unsure, which slows the clone on free road too). This
    replaces the paper's long PPO-from-scratch run, which does not fit a 2-core CPU; PPO then
    trains on top of it with the paper's reward and hyperparameters.
 
@@ -57,6 +59,7 @@ from crrl_mj.cli import CliError, fresh_dir, parse_key_values, run_cli
 
 PRETRAIN_TERMINATIONS = ("collision", "lane", "stall", "overspeed")
 BC_TARGETS = ("auto", "yield_action", "expert_action", "safe_action")
+BC_LOSSES = ("mse", "l1")
 
 
 @dataclass
@@ -73,6 +76,10 @@ class PretrainConfig:
                 "(crrl_mj.perception.expert.SafeExpert's: follows, yields to pedestrians and crossing "
                 "traffic, brakes, steers around props; collect expert=safe files) | auto "
                 "(safe_action, else yield_action, else expert_action, whichever the file has first)"})
+    bc_loss: str = field(default="mse", metadata={
+        "help": "behaviour-cloning loss (also for the DAgger refits): mse (fits the mean action) | l1 (fits "
+                "the median: where the latent leaves it unsure whether the expert brakes, the mean is a "
+                "half-brake that slows the clone everywhere, the median is the usual action)"})
     dagger_rounds: int = field(default=0, metadata={"help": "DAgger rounds after behaviour cloning (0 = none; needs frames=)"})
     dagger_episodes: int = field(default=12, metadata={"help": "learner episodes per DAgger round (cycling through scenarios=)"})
     dagger_steps: int = field(default=500, metadata={"help": "control steps per DAgger episode"})
@@ -120,6 +127,8 @@ class PretrainConfig:
                 raise CliError(f"{name}={getattr(self, name)} must be > 0")
         if self.bc_target not in BC_TARGETS:
             raise CliError(f"bc_target={self.bc_target!r}; valid: {', '.join(BC_TARGETS)}")
+        if self.bc_loss not in BC_LOSSES:
+            raise CliError(f"bc_loss={self.bc_loss!r}; valid: {', '.join(BC_LOSSES)}")
         if self.vectorization not in ("async", "sync"):
             raise CliError(f"vectorization={self.vectorization!r}; valid: async, sync")
         if self.dagger_rounds and not (self.frames and self.bc_epochs > 0):
@@ -168,10 +177,12 @@ def load_bc_dataset(path: str | Path, encoder, target: str = "expert_action") ->
 
 
 def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, lr: float, seed: int,
-                    batch_size: int = 256) -> dict[str, Any]:
-    """Fit the actor's mean to the expert actions (MSE); set both normalisers from the data.
+                    batch_size: int = 256, loss: str = "mse") -> dict[str, Any]:
+    """Fit the actor's mean to the expert actions; set both normalisers from the data.
 
-    Held-out episodes (every 10th) measure the fit. Returns the loss history.
+    ``loss``: ``mse`` (the conditional mean) or ``l1`` (the conditional median, see
+    ``PretrainConfig.bc_loss``). Held-out episodes (every 10th) measure the fit (MSE whatever
+    the loss, plus the throttle's mean absolute error). Returns the loss history.
     """
     import torch
 
@@ -193,6 +204,9 @@ def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, 
     opt = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     xt, yt = x[tr], y[tr]
+    if loss not in BC_LOSSES:
+        raise ValueError(f"loss={loss!r}; valid: {', '.join(BC_LOSSES)}")
+    fit_loss = torch.nn.functional.mse_loss if loss == "mse" else torch.nn.functional.l1_loss
     history = []
     for epoch in range(epochs):
         perm = torch.randperm(len(xt), generator=gen)
@@ -200,16 +214,18 @@ def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, 
         for i in range(0, len(xt), batch_size):
             idx = perm[i:i + batch_size]
             pred = actor.mlp(actor.obs_normalizer(xt[idx]))
-            loss = torch.nn.functional.mse_loss(pred, yt[idx])
+            value = fit_loss(pred, yt[idx])
             opt.zero_grad()
-            loss.backward()
+            value.backward()
             opt.step()
-            total += float(loss.detach()) * len(idx)
+            total += float(value.detach()) * len(idx)
         with torch.no_grad():
             pv = actor.mlp(actor.obs_normalizer(x[va]))
             val = float(torch.nn.functional.mse_loss(pv, y[va]))
             steer_mae = float((pv[:, 0] - y[va][:, 0]).abs().mean())
-        history.append({"epoch": epoch + 1, "train_mse": total / len(xt), "val_mse": val, "val_steer_mae": steer_mae})
+            throttle_mae = float((pv[:, 1] - y[va][:, 1]).abs().mean())
+        history.append({"epoch": epoch + 1, f"train_{loss}": total / len(xt), "val_mse": val,
+                        "val_steer_mae": steer_mae, "val_throttle_mae": throttle_mae})
     return {"history": history, "n_train": int(tr.sum()), "n_val": int(va.sum())}
 
 
@@ -333,7 +349,8 @@ def run_dagger(cfg: PretrainConfig, actor, critic, data: dict[str, np.ndarray], 
             data["target"] = np.concatenate([data["target"], part["target"]])
             data["episode"] = np.concatenate([data["episode"], first_id + world - cfg.dagger_world_base])
         t_roll = time.perf_counter() - t0
-        fit = behaviour_clone(actor, critic, data, epochs=cfg.dagger_epochs, lr=cfg.bc_lr, seed=cfg.seed + 1 + r)
+        fit = behaviour_clone(actor, critic, data, epochs=cfg.dagger_epochs, lr=cfg.bc_lr, seed=cfg.seed + 1 + r,
+                              loss=cfg.bc_loss)
         row = {"round": r + 1, "episodes": len(episodes), "labels": int(sum(len(p["obs"]) for p in parts)),
                "aggregate": int(len(data["obs"])),
                "collisions_per_ego_episode": float(np.mean([e["collisions"] for e in episodes])),
@@ -405,7 +422,7 @@ def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) ->
             t0 = time.perf_counter()
             data = load_bc_dataset(cfg.frames, encoder, cfg.bc_target)
             bc = behaviour_clone(trainer.actor, trainer.alg.critic, data, epochs=cfg.bc_epochs, lr=cfg.bc_lr,
-                                 seed=cfg.seed)
+                                 seed=cfg.seed, loss=cfg.bc_loss)
             bc["seconds"] = time.perf_counter() - t0
             bc["frames"] = cfg.frames
             bc["target"] = data["target_name"]

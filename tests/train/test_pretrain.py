@@ -29,11 +29,36 @@ def test_behaviour_cloning_fits_a_learnable_expert():
     assert torch.allclose(actor.obs_normalizer.mean, torch.from_numpy(obs.mean(0)), atol=0.3)
 
 
+def test_l1_loss_clones_the_usual_action_where_mse_clones_a_half_brake():
+    """bc_loss=l1: where the inputs do not tell whether the expert brakes (here: 30 % of
+    random labels brake at -1, 70 % cruise at 20/24), the MSE fit predicts the mean, a
+    throttle that slows the car everywhere; the L1 fit predicts the cruise throttle."""
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(3000, 100)).astype(np.float32)
+    throttle = np.where(rng.random(3000) < 0.3, -1.0, 20.0 / 24.0).astype(np.float32)
+    target = np.stack([np.zeros(3000, np.float32), throttle], axis=1)
+    data = {"obs": obs, "target": target, "episode": np.arange(3000) // 30}
+    cfg = default_train_cfg(stage="pretrain")
+    preds = {}
+    for loss in ("mse", "l1"):
+        torch.manual_seed(0)
+        actor, critic = build_actor(cfg), build_actor(cfg)
+        hist = behaviour_clone(actor, critic, data, epochs=4, lr=1e-3, seed=0, loss=loss)["history"]
+        assert f"train_{loss}" in hist[-1] and "val_throttle_mae" in hist[-1]
+        with torch.no_grad():
+            preds[loss] = float(actor.mlp(actor.obs_normalizer(torch.from_numpy(obs[::10])))[:, 1].median())
+    assert abs(preds["mse"] - throttle.mean()) < 0.2
+    assert abs(preds["l1"] - 20.0 / 24.0) < 0.1
+    with pytest.raises(ValueError, match="loss='huber'"):
+        behaviour_clone(actor, critic, data, epochs=1, lr=1e-3, seed=0, loss="huber")
+
+
 def test_cli_rejects_bad_values(tmp_path, capsys):
     from crrl_mj.cli import run_cli
 
     for args, msg in ((["iterations=-1"], "iterations=-1"), (["scenarios=straight,moon"], "'moon'"),
-                      (["frames=/nope.npz"], "no such file"), (["lr=fast"], "expected float")):
+                      (["frames=/nope.npz"], "no such file"), (["lr=fast"], "expected float"),
+                      (["bc_loss=huber"], "bc_loss='huber'; valid: mse, l1")):
         assert run_cli(main, [*args, f"out={tmp_path / 'o'}"]) == 1
         assert msg in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
