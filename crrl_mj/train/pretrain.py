@@ -186,6 +186,8 @@ def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, 
     """
     import torch
 
+    if loss not in BC_LOSSES:  # before the normalisers below are overwritten
+        raise ValueError(f"loss={loss!r}; valid: {', '.join(BC_LOSSES)}")
     x = torch.from_numpy(data["obs"])
     y = torch.from_numpy(data["target"])
     held = (data["episode"] % 10) == 9
@@ -204,8 +206,6 @@ def behaviour_clone(actor, critic, data: dict[str, np.ndarray], *, epochs: int, 
     opt = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     xt, yt = x[tr], y[tr]
-    if loss not in BC_LOSSES:
-        raise ValueError(f"loss={loss!r}; valid: {', '.join(BC_LOSSES)}")
     fit_loss = torch.nn.functional.mse_loss if loss == "mse" else torch.nn.functional.l1_loss
     history = []
     for epoch in range(epochs):

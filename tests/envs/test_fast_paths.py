@@ -488,6 +488,7 @@ def test_step_fast_paths_give_the_reference_observations_and_rewards(scenario, m
 def test_step_fast_flag_is_checked(monkeypatch):
     from crrl_mj.envs.sensors import step_fast
 
+    monkeypatch.delenv("CRRL_STEP_FAST", raising=False)  # a benchmark shell may export it
     assert step_fast() is True
     assert step_fast(False) is False
     monkeypatch.setenv("CRRL_STEP_FAST", "0")
@@ -495,3 +496,34 @@ def test_step_fast_flag_is_checked(monkeypatch):
     monkeypatch.setenv("CRRL_STEP_FAST", "yes")
     with pytest.raises(ValueError, match="CRRL_STEP_FAST must be 0 or 1, got 'yes'"):
         step_fast()
+
+
+def test_step_fast_paths_survive_a_rewind_to_an_older_snapshot(monkeypatch):
+    """The restored-state simulator (crrl_mj.envs.intervention) rewinds 40 steps to a saved
+    state and drives on: the fast paths' per-step caches (shared read-outs, mocap history, ray
+    buffers) must not carry the later state over the rewind, so fast and reference agree bit
+    for bit after it."""
+    from crrl_mj.envs.intervention import RestoredStateSimulator
+
+    sims = {}
+    for fast in (True, False):
+        monkeypatch.setenv("CRRL_STEP_FAST", "1" if fast else "0")
+        sims[fast] = RestoredStateSimulator("tjunction", seed=5)
+    monkeypatch.delenv("CRRL_STEP_FAST")
+    assert sims[True].env.task._fast and not sims[False].env.task._fast
+    trace = {True: [], False: []}
+    for fast, sim in sims.items():
+        for _ in range(100):
+            sim._drive()
+        snap = sim.snapshot()
+        for _ in range(40):
+            sim._drive()
+        sim.restore(snap)
+        for _ in range(30):
+            sim._drive()
+            trace[fast].append(sim._obs)
+    for k, (got, want) in enumerate(zip(trace[True], trace[False], strict=True)):
+        for key, value in want.items():
+            np.testing.assert_array_equal(got[key], value, err_msg=f"step {k} after the rewind: {key}")
+    for sim in sims.values():
+        sim.env.close()
