@@ -152,7 +152,6 @@ class ObstacleSensor:
         else:
             pos, yaw, vel = readout
         n = len(fleet.cars)
-        gid = self._geomid
         # the same operations as _ray_fans, into the persistent arrays (z: 0.5 and 0 stay)
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         along, lateral = self._ray_along, self._ray_lateral
@@ -163,18 +162,13 @@ class ObstacleSensor:
         dirs[:, :, 0] = np.cos(h)
         dirs[:, :, 1] = np.sin(h)
         nfan = self._nfan
-        ray = mujoco.mj_ray
         geom_body, body_ego, body_mocap, cls = self._geom_body, self._body_ego, self._body_mocap, self._class
         rows = []
         for k in range(n):
             body = fleet.cars[k].body_id
             org_k, dir_k = org_rows[k], dir_rows[k]
             for j in range(2):
-                best, best_geom, best_ray = RANGE_M, -1, -1
-                for r in range(j * nfan, (j + 1) * nfan):
-                    dist = ray(m, d, org_k[r], dir_k[r], _GEOMGROUP, 1, body, gid)
-                    if 0.0 <= dist < best:
-                        best, best_geom, best_ray = dist, int(gid[0]), r
+                best, best_geom, best_ray = self._nearest_hit(m, d, org_k, dir_k, j * nfan, body)
                 if best_geom < 0:
                     rows.append((RANGE_M, 0.0, NONE))
                     continue
@@ -190,6 +184,17 @@ class ObstacleSensor:
                 rows.append((best, closing, cls[best_geom]))
         return np.array(rows, dtype=np.float64).reshape(n, 2, 3)
 
+    def _nearest_hit(self, m, d, org_k, dir_k, first: int, body: int) -> tuple[float, int, int]:
+        """(distance, geom id, ray index) of the nearest hit among one fan's rays
+        ``first .. first + nfan - 1``; ``(RANGE_M, -1, -1)`` when none hits within range."""
+        gid, ray = self._geomid, mujoco.mj_ray
+        best, best_geom, best_ray = RANGE_M, -1, -1
+        for r in range(first, first + self._nfan):
+            dist = ray(m, d, org_k[r], dir_k[r], _GEOMGROUP, 1, body, gid)
+            if 0.0 <= dist < best:
+                best, best_geom, best_ray = dist, int(gid[0]), r
+        return best, best_geom, best_ray
+
     def measure_reference(self, physics, dt: float = 0.05) -> np.ndarray:
         """The reference form of :meth:`measure` (every mocap velocity each call)."""
         m, d = physics.model.ptr, physics.data.ptr
@@ -200,19 +205,13 @@ class ObstacleSensor:
         vel = fleet.velocity(d)
         n = len(fleet.cars)
         out = np.zeros((n, 2, 3))
-        gid = self._geomid
         origins, dirs = self._ray_fans(pos, yaw)
         nfan = self._nfan
-        ray = mujoco.mj_ray
         for k in range(n):
             body = fleet.cars[k].body_id
             org_k, dir_k = origins[k], dirs[k]
             for j in range(2):
-                best, best_geom, best_ray = RANGE_M, -1, -1
-                for r in range(j * nfan, (j + 1) * nfan):
-                    dist = ray(m, d, org_k[r], dir_k[r], _GEOMGROUP, 1, body, gid)
-                    if 0.0 <= dist < best:
-                        best, best_geom, best_ray = dist, int(gid[0]), r
+                best, best_geom, best_ray = self._nearest_hit(m, d, org_k, dir_k, j * nfan, body)
                 if best_geom < 0:
                     out[k, j] = (RANGE_M, 0.0, NONE)
                     continue
