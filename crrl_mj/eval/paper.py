@@ -63,6 +63,8 @@ RQ3 = {
     "mean_recovery_duration": (11.67, 14.56, 25.05),
     "zero_recovery_episodes": (0, 9, 0),
 }
+RQ3_EPISODES = (20, 20, 20)
+"""The ``n`` of RQ3's ``k/n`` zero-recovery counts (``0/20``, ``9/20``, ``0/20``)."""
 # tab:d_vs_b -- (B, D) per scenario
 D_VS_B = {
     "stalled_pct": ((40.39, 40.84), (23.75, 30.07), (59.04, 34.00)),
@@ -345,7 +347,7 @@ def agreement_lines(tables: Sequence[Table]) -> list[str]:
 
 
 __all__ = [
-    "COHENS_D", "D_VS_B", "PAPER_TABLES", "RECOVERY_QUALITY", "RQ1", "RQ2", "RQ3", "RQ5",
+    "COHENS_D", "D_VS_B", "PAPER_TABLES", "RECOVERY_QUALITY", "RQ1", "RQ2", "RQ3", "RQ3_EPISODES", "RQ5",
     "ZERO_B_VS_D", "ZERO_C_VS_A", "agreement_lines", "agreement_summary", "beside_the_paper",
     "comparison_rows",
 ]

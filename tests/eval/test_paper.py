@@ -107,3 +107,134 @@ def test_the_experiment_script_refuses_bad_settings_in_one_line(tmp_path, env, m
     assert result.returncode == 1
     assert result.stderr.strip() == message
     assert not (tmp_path / "t").exists() and not (tmp_path / "e").exists()  # nothing written
+
+
+# ------------------------------------------------------------------ every value against the tex
+# The paper's table rows, quoted verbatim from crrl-paper.tex (checked against the file itself
+# below when it is on this machine), and the paper.py values each row must give, in its order.
+_TEX_ROWS = {
+    "tab:rq1": [
+        (r"Stalled time (\%) & 26.89 & 36.36 & 67.45 \\", paper.RQ1["stalled_pct"]),
+        (r"Off-road time (\%) & 45.51 & 0.25 & 37.04 \\", paper.RQ1["off_road_pct"]),
+        (r"Distance (m) & 36.09 & 30.45 & 16.20 \\", paper.RQ1["distance_m"]),
+        (r"Reward & 92.39 & 56.56 & $-$47.95 \\", paper.RQ1["reward"]),
+        (r"Collisions & 0.85 & 0.75 & 1.00 \\", paper.RQ1["collisions"]),
+    ],
+    "tab:rq2": [
+        (r"Stalled (\%) & 26.89 & 39.56 & 36.36 & 24.79 & 67.45 & 32.54 \\", paper.RQ2["stalled_pct"]),
+        (r"Off-road (\%) & 45.51 & 32.13 & 0.25 & 0.81 & 37.04 & 20.86 \\", paper.RQ2["off_road_pct"]),
+        (r"Distance (m) & 36.09 & 38.75 & 30.45 & 47.68 & 16.20 & 23.73 \\", paper.RQ2["distance_m"]),
+        (r"Reward & 92.39 & 50.68 & 56.56 & 98.57 & $-$47.95 & $-$4.26 \\", paper.RQ2["reward"]),
+        (r"Velocity (km/h) & 4.41 & 4.77 & 3.87 & 6.05 & 2.14 & 3.17 \\", paper.RQ2["mean_speed_kmh"]),
+    ],
+    "tab:rq3": [
+        (r"Recoveries/episode & 7.40 & 5.15 & 8.70 \\", paper.RQ3["recoveries"]),
+        (r"Successful recoveries & 3.75 & 0.35 & 1.65 \\", paper.RQ3["successful_recoveries"]),
+        (r"Success rate (\%) & 62.85 & 6.42 & 16.54 \\", paper.RQ3["success_rate_pct"]),
+        (r"Interventions (actions) & 109.10 & 136.20 & 202.35 \\", paper.RQ3["recovery_actions"]),
+        (r"Avg recovery duration (steps) & 11.67 & 14.56 & 25.05 \\", paper.RQ3["mean_recovery_duration"]),
+        (r"Zero-recovery episodes & 0/20 & 9/20 & 0/20 \\",
+         [(k, n) for k, n in zip(paper.RQ3["zero_recovery_episodes"], paper.RQ3_EPISODES, strict=True)]),
+    ],
+    "tab:zero_recovery": [
+        (r"Distance (m) & 36.36 & 66.53 & +83.0\% \\", paper.ZERO_C_VS_A["distance_m"]),
+        (r"Reward & 94.43 & 337.51 & +257.4\% \\", paper.ZERO_C_VS_A["reward"]),
+        (r"Stalled (\%) & 30.56 & 5.11 & $-$83.3\% \\", paper.ZERO_C_VS_A["stalled_pct"]),
+    ],
+    "tab:d_vs_b": [
+        (r"Stalled (\%) & 40.39 & 40.84 & 23.75 & 30.07 & 59.04 & 34.00 \\", paper.D_VS_B["stalled_pct"]),
+        (r"Off-road (\%) & 37.49 & 27.01 & 0.00 & 0.02 & 51.26 & 28.85 \\", paper.D_VS_B["off_road_pct"]),
+        (r"Distance (m) & 22.34 & 38.20 & 32.98 & 44.38 & 9.49 & 22.53 \\", paper.D_VS_B["distance_m"]),
+        (r"Reward & $-$44.33 & 34.06 & $-$3.89 & 69.92 & $-$66.67 & 31.69 \\", paper.D_VS_B["reward"]),
+        (r"Velocity (km/h) & 2.78 & 4.77 & 4.30 & 5.75 & 1.36 & 3.21 \\", paper.D_VS_B["mean_speed_kmh"]),
+    ],
+    "tab:recovery_quality": [
+        (r"Recoveries/ep & 10.25 & 7.30 & 5.05 & 5.30 & 12.70 & 7.75 \\", paper.RECOVERY_QUALITY["recoveries"]),
+        (r"Success rate (\%) & 30.27 & 46.89 & 1.67 & 5.65 & 31.44 & 26.27 \\",
+         paper.RECOVERY_QUALITY["success_rate_pct"]),
+        (r"Actions/ep & 232.65 & 131.30 & 140.75 & 142.80 & 293.80 & 164.90 \\",
+         paper.RECOVERY_QUALITY["recovery_actions"]),
+        (r"Avg duration (steps) & 21.07 & 15.77 & 20.52 & 16.32 & 20.72 & 19.15 \\",
+         paper.RECOVERY_QUALITY["mean_recovery_duration"]),
+    ],
+    "tab:zero_recovery_bd": [
+        (r"Distance (m) & 47.09 & 58.77 & +24.8\% \\", paper.ZERO_B_VS_D["distance_m"]),
+        (r"Reward & 209.57 & 341.80 & +63.1\% \\", paper.ZERO_B_VS_D["reward"]),
+        (r"Stalled (\%) & 7.73 & 6.40 & $-$17.2\% \\", paper.ZERO_B_VS_D["stalled_pct"]),
+    ],
+    "tab:rq5": [
+        (r"Straight & +364.7\% & $-$103.70 & Negative & +27.0\% & +58.39 & Positive \\", paper.RQ5["straight"]),
+        (r"Roundabout & +606.7\% & $-$48.99 & Negative & +4.7\% & +68.81 & Positive \\", paper.RQ5["roundabout"]),
+        (r"T-Junction & +155.0\% & +12.69 & Positive & +31.6\% & +92.36 & Positive \\", paper.RQ5["tjunction"]),
+    ],
+}
+_STAT_ALL = {  # tab:stat_all: columns B vs A (S, R, T), C vs B, D vs C, D vs A
+    "reward": r"Reward & $-$1.14$^{**}$ & $-$0.41 & $-$0.27 & 0.73$^{*}$ & 0.45 & 0.97$^{**}$ & $-$0.12 & $-$0.11 & 0.48$^{*}$ & $-$0.47 & 0.07 & 1.01$^{***}$ \\",
+    "distance_m": r"Distance & $-$0.89$^{**}$ & 0.16 & $-$0.75$^{*}$ & 1.20$^{***}$ & 0.76$^{*}$ & 1.59$^{***}$ & $-$0.04 & $-$0.15 & $-$0.11 & 0.14 & 0.73$^{*}$ & 0.57 \\",
+    "mean_speed_kmh": r"Velocity & $-$0.90$^{**}$ & 0.21 & $-$0.62$^{*}$ & 1.25$^{***}$ & 0.71$^{*}$ & 1.44$^{***}$ & $-$0.00 & $-$0.10 & 0.02 & 0.20 & 0.77$^{*}$ & 0.67 \\",
+    "stalled_pct": r"Stalled & 0.62 & $-$0.61 & $-$0.50$^{**}$ & $-$0.05 & 0.05 & $-$1.86$^{***}$ & 0.10 & 0.22 & 0.08 & 0.72$^{*}$ & $-$0.25 & $-$1.61$^{***}$ \\",
+    "off_road_pct": r"Off-road & $-$0.30 & $-$0.33 & 0.47 & $-$0.24 & 0.33$^{*}$ & $-$1.36$^{***}$ & $-$0.23 & $-$0.33 & 0.32 & $-$0.70$^{*}$ & $-$0.30 & $-$0.26 \\",
+}
+
+
+def _tex_cells(line: str) -> list:
+    """A LaTeX table row's value cells: floats, ``(k, n)`` for ``k/n``, ``(d, stars)`` for
+    ``d$^{**}$``; words (the verdicts) are dropped."""
+    import re
+
+    cells = []
+    for cell in line.rstrip("\\ ").split("&")[1:]:
+        cell = cell.strip().replace("$-$", "-").replace(r"\%", "")
+        if m := re.fullmatch(r"(\d+)/(\d+)", cell):
+            cells.append((int(m.group(1)), int(m.group(2))))
+        elif m := re.fullmatch(r"([-+]?\d+\.\d+)\$\^\{(\*+)\}\$", cell):
+            cells.append((float(m.group(1)), len(m.group(2))))
+        elif re.fullmatch(r"[-+]?\d+\.\d+", cell):
+            cells.append(float(cell))
+        else:
+            assert cell.isalpha(), f"unparsed cell {cell!r} in {line!r}"
+    return cells
+
+
+def _flat(values) -> list:
+    out = []
+    for v in values:
+        out += _flat(v) if isinstance(v, tuple | list) and not _is_count(v) else [v]
+    return out
+
+
+def _is_count(v) -> bool:
+    return isinstance(v, tuple) and len(v) == 2 and isinstance(v[1], int)
+
+
+def _paper_tex() -> Path | None:
+    here = Path(__file__).resolve().parents[2]
+    for candidate in (os.environ.get("CRRL_PAPER_TEX", ""), here / "shared" / "paper" / "crrl-paper.tex",
+                      "/work/shared/paper/crrl-paper.tex"):
+        if candidate and Path(candidate).is_file():
+            return Path(candidate)
+    return None
+
+
+def test_every_transcribed_value_is_the_tex_rows_value():
+    for label, rows in _TEX_ROWS.items():
+        for line, ours in rows:
+            cells = [c for c in _tex_cells(line)]
+            if label == "tab:zero_recovery" or label == "tab:zero_recovery_bd":
+                cells = cells[:2]  # the third cell is the printed improvement (checked above)
+            assert _flat(ours) == pytest.approx(_flat(cells), abs=0), (label, line)
+    for metric, line in _STAT_ALL.items():
+        cells = [c if isinstance(c, tuple) else (c, 0) for c in _tex_cells(line)]
+        ours = [paper.COHENS_D[pair][metric][k] for pair in paper.COHENS_D for k in range(3)]
+        assert list(paper.COHENS_D) == [("B", "A"), ("C", "B"), ("D", "C"), ("D", "A")]
+        assert ours == cells, metric
+
+
+def test_the_quoted_rows_are_the_papers_own_lines():
+    tex = _paper_tex()
+    if tex is None:
+        pytest.skip("crrl-paper.tex is not on this machine (set CRRL_PAPER_TEX)")
+    lines = {line.strip() for line in tex.read_text().splitlines()}
+    quoted = [line for rows in _TEX_ROWS.values() for line, _ in rows] + list(_STAT_ALL.values())
+    assert [q for q in quoted if q not in lines] == []
+
