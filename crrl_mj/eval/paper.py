@@ -20,9 +20,14 @@ second) / pooled sd): e.g. C vs B stalled at the T-junction is -1.86 where C sta
 (32.54 % vs 59.04 % in its Table 6). Ours (:func:`crrl_mj.eval.stats.cohens_d`) is the raw
 convention too, so the two compare directly.
 
-Where the paper is internally inconsistent we keep its printed numbers: Table RQ5's net reward
-for C vs A at the T-junction (+12.69) is not the difference of Table RQ2's rewards (-4.26 -
-(-47.95) = +43.69).
+Table RQ5's "net reward" is not the difference of the rewards (C vs A at the T-junction: -4.26 -
+(-47.95) = +43.69, printed +12.69): it charges the paper's -20 collision penalty once more per
+extra collision per episode (43.69 - 20 x 1.00 x 155.0 % = 12.69; every cell of the table fits),
+so ours is compared in the same form (``*_net_reward_charged`` of
+:func:`crrl_mj.eval.tables.rq5_collision_tradeoff`).
+
+RQ3's zero-recovery count (9 of 20 roundabout episodes) is compared as a share of the episodes,
+since ours pools every training seed's episodes (e.g. 60 for three seeds).
 """
 
 from __future__ import annotations
@@ -176,6 +181,12 @@ def _single(name, frame, paper, scenarios):
     for metric, values in paper.items():
         for scenario in scenarios:
             value = values[SCENARIOS.index(scenario)]
+            if metric == "zero_recovery_episodes":  # k of n: a share, n differs (pooled seeds)
+                n = _lookup(frame, "episodes", scenario)
+                ours = 100.0 * _lookup(frame, metric, scenario) / n if n > 0 else float("nan")
+                rows.append(_row(name, scenario, metric, "share of episodes %", ours,
+                                 100.0 * value / RQ3_EPISODES[SCENARIOS.index(scenario)], "level"))
+                continue
             rows.append(_row(name, scenario, metric, "value", _lookup(frame, metric, scenario),
                              value, "level"))
     return rows
@@ -219,7 +230,7 @@ def _rq5(name, frame, scenarios):
         (ca_delta, ca_net), (db_delta, db_net) = RQ5[scenario]
         for key, label, delta, net in (("c_vs_a", "C vs A", ca_delta, ca_net),
                                        ("d_vs_b", "D vs B", db_delta, db_net)):
-            col_delta, col_net = f"{key}_collision_delta_pct", f"{key}_net_reward"
+            col_delta, col_net = f"{key}_collision_delta_pct", f"{key}_net_reward_charged"
             o_delta = _num(sub[col_delta].iloc[0]) if col_delta in sub and len(sub) else float("nan")
             o_net = _num(sub[col_net].iloc[0]) if col_net in sub and len(sub) else float("nan")
             rows.append(_row(name, scenario, "collisions", f"{label} change %", o_delta, delta,

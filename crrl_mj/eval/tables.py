@@ -297,8 +297,16 @@ def zero_recovery_b_vs_d(episodes: pd.DataFrame, scenarios=None) -> Table | None
     )
 
 
+PAPER_COLLISION_CHARGE = -20.0
+"""The paper's ``R_collision`` (-20 per collision): its RQ5 "net reward" is the difference of
+mean episode rewards plus this charge per extra collision per episode (every cell of its
+tab:rq5 satisfies it, e.g. C vs A T-junction: 43.69 - 20 x 1.55 = 12.69)."""
+
+
 def rq5_collision_tradeoff(episodes: pd.DataFrame, scenarios=None) -> Table | None:
-    """Collision change (%) and net reward (mean difference) for C vs A and D vs B."""
+    """Collision change (%) and net reward for C vs A and D vs B: the plain difference of mean
+    rewards (``*_net_reward``) and the paper's collision-charged one (``*_net_reward_charged``,
+    :data:`PAPER_COLLISION_CHARGE` per extra collision), whose sign is the verdict."""
     pairs = [p for p in (("C", "A"), ("D", "B")) if _has(episodes, *p)]
     if not pairs:
         return None
@@ -307,26 +315,32 @@ def rq5_collision_tradeoff(episodes: pd.DataFrame, scenarios=None) -> Table | No
         row, shown = {"scenario": scenario}, {"Scenario": scenario_label(scenario)}
         for new, old in pairs:
             g_new, g_old = _group(episodes, new, scenario), _group(episodes, old, scenario)
-            delta = pct_change(_mean(g_new, "collisions"), _mean(g_old, "collisions"))
+            c_new, c_old = _mean(g_new, "collisions"), _mean(g_old, "collisions")
+            delta = pct_change(c_new, c_old)
             net = _mean(g_new, "reward") - _mean(g_old, "reward")
-            verdict = NA if not math.isfinite(net) else (
-                "Positive" if net > 0 else "Negative" if net < 0 else "Neutral")
+            charged = net + PAPER_COLLISION_CHARGE * (c_new - c_old)
+            verdict = NA if not math.isfinite(charged) else (
+                "Positive" if charged > 0 else "Negative" if charged < 0 else "Neutral")
             key = f"{new.lower()}_vs_{old.lower()}"
-            row.update({f"{key}_collisions_{new}": _mean(g_new, "collisions"),
-                        f"{key}_collisions_{old}": _mean(g_old, "collisions"),
+            row.update({f"{key}_collisions_{new}": c_new, f"{key}_collisions_{old}": c_old,
                         f"{key}_collision_delta_pct": delta, f"{key}_net_reward": net,
-                        f"{key}_verdict": verdict})
+                        f"{key}_net_reward_charged": charged, f"{key}_verdict": verdict})
             shown[f"{new} vs {old} collision Δ"] = (
                 fmt_pct_change(delta) + "%" if math.isfinite(delta) else NA)
-            shown[f"{new} vs {old} net reward"] = fmt_pct_change(net) if math.isfinite(net) else NA
+            shown[f"{new} vs {old} reward Δ"] = fmt_pct_change(net) if math.isfinite(net) else NA
+            shown[f"{new} vs {old} net reward"] = (fmt_pct_change(charged) if math.isfinite(charged)
+                                                   else NA)
             shown[f"{new} vs {old} verdict"] = verdict
         data_rows.append(row)
         display_rows.append(shown)
     return Table(
         "rq5_collision_tradeoff", "RQ5: Collision analysis and net reward trade-off",
         pd.DataFrame(data_rows), pd.DataFrame(display_rows),
-        ["Collision Δ: change of mean collisions per episode; net reward: difference of mean "
-         "episode rewards; n/a where the baseline had no collisions."],
+        ["Collision Δ: change of mean collisions per episode (n/a where the baseline had no "
+         "collisions); reward Δ: difference of mean episode rewards; net reward: the paper's, the "
+         f"reward Δ plus {PAPER_COLLISION_CHARGE:g} per extra collision per episode (our reward "
+         "already charges each collision onset, so this counts it twice, as the paper does); "
+         "verdict: the net reward's sign."],
     )
 
 

@@ -238,3 +238,48 @@ def test_the_quoted_rows_are_the_papers_own_lines():
     quoted = [line for rows in _TEX_ROWS.values() for line, _ in rows] + list(_STAT_ALL.values())
     assert [q for q in quoted if q not in lines] == []
 
+
+def test_the_papers_net_reward_charges_20_per_extra_collision():
+    # tab:rq5's C vs A net reward is RQ2's reward gain less 20 (the paper's R_collision) per
+    # extra collision, the collisions being RQ1's A times the printed change: all three cells
+    for k, scenario in enumerate(paper.SCENARIOS):
+        (a_reward, c_reward), a_coll = paper.RQ2["reward"][k], paper.RQ1["collisions"][k]
+        change_pct, net = paper.RQ5[scenario][0]
+        assert c_reward - a_reward - 20 * a_coll * change_pct / 100 == pytest.approx(net, abs=0.05)
+    # and D vs B's net reward is its reward gain less a whole multiple of 20
+    for k, scenario in enumerate(paper.SCENARIOS):
+        b_reward, d_reward = paper.D_VS_B["reward"][k]
+        charge = (d_reward - b_reward - paper.RQ5[scenario][1][1]) / 20
+        assert charge == pytest.approx(round(charge, 2), abs=1e-6) and charge > 0
+
+
+def test_our_net_reward_is_compared_with_the_papers_collision_charged_one():
+    data = [{"scenario": "tjunction", "c_vs_a_collision_delta_pct": 100.0, "c_vs_a_net_reward": 10.0,
+             "c_vs_a_net_reward_charged": -10.0, "d_vs_b_collision_delta_pct": 50.0,
+             "d_vs_b_net_reward": 30.0, "d_vs_b_net_reward_charged": 20.0}]
+    rows = paper.comparison_rows([_table("rq5_collision_tradeoff", data)], ["tjunction"])
+    net = rows[rows["metric"] == "reward"].set_index("quantity")
+    assert net.loc["C vs A net reward", "ours"] == pytest.approx(-10.0)  # 10 - 20 x 1 extra
+    assert net.loc["C vs A net reward", "agrees"] == "no"  # the paper's +12.69
+    assert net.loc["D vs B net reward", "ours"] == pytest.approx(20.0)
+
+
+def test_the_rq5_table_charges_20_per_extra_collision_like_the_paper():
+    from crrl_mj.eval.tables import rq5_collision_tradeoff
+
+    episodes = pd.DataFrame([
+        {"condition": c, "scenario": "straight", "episode": e, "reward": r, "collisions": n}
+        for c, r, n in (("A", 100.0, 1.0), ("C", 130.0, 3.0)) for e in range(2)])
+    table = rq5_collision_tradeoff(episodes).data.iloc[0]
+    assert table["c_vs_a_net_reward"] == pytest.approx(30.0)  # the plain difference, kept
+    assert table["c_vs_a_net_reward_charged"] == pytest.approx(30.0 - 20 * 2)
+
+
+def test_zero_recovery_episodes_compare_as_a_share_of_the_episodes():
+    # the paper: 9 of 20 roundabout episodes; ours pooled over 3 seeds: 27 of 60 is the same share
+    data = [{"metric": "zero_recovery_episodes", "roundabout": 27},
+            {"metric": "episodes", "roundabout": 60}]
+    rows = paper.comparison_rows([_table("rq3_recovery_utilisation", data)], ["roundabout"])
+    hit = rows[rows["metric"] == "zero_recovery_episodes"].iloc[0]
+    assert hit["quantity"] == "share of episodes %"
+    assert (hit["ours"], hit["paper"]) == (pytest.approx(45.0), pytest.approx(45.0))

@@ -144,7 +144,10 @@ def test_collision_tradeoff(built) -> None:
         assert table.loc[scenario, "c_vs_a_net_reward"] == pytest.approx(net)
         delta = 100 * (c["collisions"].mean() - a["collisions"].mean()) / a["collisions"].mean()
         assert table.loc[scenario, "c_vs_a_collision_delta_pct"] == pytest.approx(delta)
-        assert table.loc[scenario, "c_vs_a_verdict"] == ("Positive" if net > 0 else "Negative")
+        # the paper's net reward (and its verdict): -20 more per extra collision per episode
+        charged = net - 20 * (c["collisions"].mean() - a["collisions"].mean())
+        assert table.loc[scenario, "c_vs_a_net_reward_charged"] == pytest.approx(charged)
+        assert table.loc[scenario, "c_vs_a_verdict"] == ("Positive" if charged > 0 else "Negative")
 
 
 def test_cohens_d_table_matches_statistics(built) -> None:
