@@ -25,7 +25,8 @@
 #    tables beside ours, the seed statistics and curves, the training runs' recovery diagnostics,
 #    each risk model's calibration on its training logs, the sensitivity row and the excluded
 #    episodes; $NOTES (optional) is the hand-written reading inserted into it.
-# Wall times go to $EVAL_OUT/timing.txt. Nothing is overwritten: eval folders that exist get
+# Wall times go to $EVAL_OUT/timing.txt (a continued run as resume_train_<scenario>_seed_<k>;
+# the report sums each stage's sessions). Nothing is overwritten: eval folders that exist get
 # a fresh _1, _2, ... sibling (the eval CLI's rule).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -55,11 +56,13 @@ if [[ "$STAGE" == all || "$STAGE" == train ]]; then
       if [[ -f "$run/config.json" ]]; then
         echo "== continuing $run"
         python -m crrl_mj.train resume="$run"
+        stage="resume_train_${scenario}_seed_${seed}"  # a finished run: a ~30 s check
       else
         echo "== training $run"
         python -m crrl_mj.train task="$scenario" seed="$seed" preset="$PRESET" episodes="$EPISODES" out="$OUT"
+        stage="train_${scenario}_seed_${seed}"
       fi
-      log_time "train_${scenario}_seed_${seed}" $(( $(date +%s) - start ))
+      log_time "$stage" $(( $(date +%s) - start ))
     done
   done
 fi

@@ -107,18 +107,52 @@ def stage_times(run: Path) -> dict[str, float]:
     return times
 
 
+RESUME_PREFIX = "resume_"
+"""``timing.txt``'s name for a command that continued a run folder (``resume_train_<scenario>_seed_<k>``)."""
+
+
 def read_timing(path: Path) -> pd.DataFrame:
-    """``timing.txt`` of the script: ``<UTC time> <stage> <seconds> s`` per line."""
+    """``timing.txt`` of the script: ``<UTC time> <stage> <seconds> s`` per line.
+
+    Columns ``finished, stage, seconds, kind``: kind ``resumed`` for a ``resume_<stage>`` line
+    (the script continued an existing run folder) and, in files from before that name, for a
+    line whose stage already appeared above (the script logged its continuation under the
+    training's own name); such a line's stage is given the ``resume_`` name."""
     rows = []
+    seen: set[str] = set()
     if path.is_file():
         for line in path.read_text().splitlines():
             parts = line.split()
             if len(parts) >= 3:
                 try:
-                    rows.append({"finished": parts[0], "stage": parts[1], "seconds": float(parts[2])})
+                    seconds = float(parts[2])
                 except ValueError:
                     continue
-    return pd.DataFrame(rows, columns=["finished", "stage", "seconds"])
+                stage = parts[1]
+                resumed = stage.startswith(RESUME_PREFIX) or stage in seen
+                seen.add(stage)
+                if resumed and not stage.startswith(RESUME_PREFIX):
+                    stage = RESUME_PREFIX + stage
+                rows.append({"finished": parts[0], "stage": stage, "seconds": seconds,
+                             "kind": "resumed" if resumed else "run"})
+    return pd.DataFrame(rows, columns=["finished", "stage", "seconds", "kind"])
+
+
+def timing_totals(timing: pd.DataFrame) -> pd.DataFrame:
+    """Per stage (``resume_`` folded into the stage it continued), in first-seen order: the
+    seconds of its first run, of its resumed commands and their count, and the total."""
+    rows: dict[str, dict[str, Any]] = {}
+    for r in timing.itertuples(index=False):
+        base = r.stage[len(RESUME_PREFIX):] if r.stage.startswith(RESUME_PREFIX) else r.stage
+        row = rows.setdefault(base, {"stage": base, "run s": 0.0, "resumed s": 0.0, "resumed": 0})
+        if r.kind == "resumed":
+            row["resumed s"] += r.seconds
+            row["resumed"] += 1
+        else:
+            row["run s"] += r.seconds
+    out = pd.DataFrame(list(rows.values()), columns=["stage", "run s", "resumed s", "resumed"])
+    out["total s"] = out["run s"] + out["resumed s"]
+    return out
 
 
 # ---------------------------------------------------------------------------- calibration
@@ -391,9 +425,19 @@ def build(cfg: PaperReportConfig, *, progress: bool = True) -> Path:
              f"- Machine (this report's): {machine()}.",
              "- Versions: " + ", ".join(f"{k} {v}" for k, v in versions().items()) + ".", ""]
     if len(timing):
-        lines += ["Wall times (`timing.txt`, each command of the script):", "",
-                  to_markdown(timing.assign(seconds=[f"{s:,.0f}" for s in timing["seconds"]])), "",
-                  f"Total: {timing['seconds'].sum():,.0f} s = {timing['seconds'].sum() / 3600:.2f} h.", ""]
+        totals = timing_totals(timing)
+        shown = pd.DataFrame({"stage": totals["stage"],
+                              "first run s": [f"{v:,.0f}" for v in totals["run s"]],
+                              "resumed checks": [f"{n} ({v:,.0f} s)" if n else "-"
+                                                 for n, v in zip(totals["resumed"], totals["resumed s"], strict=True)],
+                              "total s": [f"{v:,.0f}" for v in totals["total s"]]})
+        lines += ["Wall times (`timing.txt`), per stage of the script: its first run and the commands that "
+                  "continued its run folder in a later session (`resume_<stage>`: for a finished run a ~30 s "
+                  "check that changes nothing):", "", to_markdown(shown), "",
+                  f"Total: {timing['seconds'].sum():,.0f} s = {timing['seconds'].sum() / 3600:.2f} h"
+                  + (f", of which {totals['resumed s'].sum():,.0f} s in {int(totals['resumed'].sum())} resumed "
+                     "commands" if totals["resumed"].sum() else "") + ". Every command: `tables/timing.csv`.", ""]
+        timing.to_csv(out / "tables" / "timing.csv", index=False)
 
     lines += ["## Beside the paper", "",
               "Our numbers beside the paper's for every table it reports (`tables/beside_paper.md`); a "
@@ -488,4 +532,4 @@ if __name__ == "__main__":
 
 
 __all__ = ["PaperReportConfig", "build", "newest_complete", "read_timing", "run_calibration", "sensitivity_table",
-           "stage_times", "training_runs"]
+           "stage_times", "timing_totals", "training_runs"]

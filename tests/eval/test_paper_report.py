@@ -136,3 +136,57 @@ def test_cli_bad_option_is_one_line(capsys):
     assert paper_report.run_cli(paper_report.main, ["outt=x"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: unknown option 'outt'") and "\n" not in err
+
+
+def test_timing_labels_continued_runs_in_old_and_new_files(tmp_path):
+    # a file from before the resume_ name: the second session's ~27 s checks repeat the stage
+    old = tmp_path / "old.txt"
+    old.write_text("2026-12-15T13:36:10Z train_straight_seed_0 456 s\n"
+                   "2026-12-15T13:44:42Z train_straight_seed_1 512 s\n"
+                   "2026-12-15T14:35:38Z train_straight_seed_0 27 s\n"
+                   "2026-12-15T14:36:05Z train_straight_seed_1 27 s\n"
+                   "2026-12-15T14:50:00Z train_tjunction_seed_0 600 s\n"
+                   "2026-12-15T16:00:00Z ablation 3600 s\n")
+    new = tmp_path / "new.txt"
+    new.write_text(old.read_text().replace("14:35:38Z train_", "14:35:38Z resume_train_")
+                   .replace("14:36:05Z train_", "14:36:05Z resume_train_"))
+    for path in (old, new):
+        timing = paper_report.read_timing(path)
+        assert list(timing["kind"]) == ["run", "run", "resumed", "resumed", "run", "run"]
+        assert list(timing["stage"])[2:4] == ["resume_train_straight_seed_0", "resume_train_straight_seed_1"]
+        totals = paper_report.timing_totals(timing).set_index("stage")
+        assert list(totals.index) == ["train_straight_seed_0", "train_straight_seed_1",
+                                      "train_tjunction_seed_0", "ablation"]  # each stage once
+        assert tuple(totals.loc["train_straight_seed_0", ["run s", "resumed s", "resumed", "total s"]]) == (
+            456.0, 27.0, 1, 483.0)
+        assert totals.loc["ablation", "resumed"] == 0
+
+
+def test_report_wall_times_list_each_stage_once_with_its_resumed_checks(experiment):
+    exp, ev, out = experiment
+    with (ev / "timing.txt").open("a") as f:
+        f.write("2026-12-15T11:00:00Z train_tjunction_seed_0 27 s\n")  # an old file's continuation
+    text = _build(exp, ev, out).read_text()
+    assert "| train_tjunction_seed_0 | 1,200 | 1 (27 s) | 1,227 |" in text
+    assert text.count("| train_tjunction_seed_0 |") == 1
+    assert "of which 27 s in 1 resumed commands" in text
+    assert pd.read_csv(out / "tables" / "timing.csv")["kind"].tolist() == ["run", "run", "resumed"]
+
+
+def test_the_script_logs_a_continued_run_under_a_resume_name(tmp_path):
+    import os
+    import subprocess
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "paper_experiment.sh"
+    shim = tmp_path / "bin"
+    shim.mkdir()
+    (shim / "python").write_text("#!/bin/sh\nexit 0\n")  # the training command, stubbed
+    (shim / "python").chmod(0o755)
+    out, ev = tmp_path / "t", tmp_path / "e"
+    (out / "straight" / "seed_0").mkdir(parents=True)
+    (out / "straight" / "seed_0" / "config.json").write_text("{}")  # a run folder that exists
+    env = {**os.environ, "PATH": f"{shim}:{os.environ['PATH']}", "STAGE": "train", "SEEDS": "0 1",
+           "SCENARIOS": "straight", "OUT": str(out), "EVAL_OUT": str(ev)}
+    subprocess.run(["bash", str(script)], env=env, check=True, capture_output=True, timeout=60)
+    stages = [line.split()[1] for line in (ev / "timing.txt").read_text().splitlines()]
+    assert stages == ["resume_train_straight_seed_0", "train_straight_seed_1"]
