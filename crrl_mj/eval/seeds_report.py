@@ -37,6 +37,9 @@ from .tables import Table, fmt, to_markdown
 
 SEED_COL = "train_seed"
 PAIR_KEYS = (SEED_COL, "scenario", "episode")
+EPISODE_SEED_COL = "seed"
+"""The episode's reset seed (``episodes.csv``): also a pair key where the frame has it, so a pair
+is the same episode seed, not only the same episode index."""
 
 
 def _v2(episodes: pd.DataFrame, vehicle: str) -> pd.DataFrame:
@@ -75,6 +78,7 @@ def aggregate_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS, *, 
 def paired_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS,
                  comparisons: Sequence[tuple[str, str]] = COMPARISONS) -> Table:
     present = set(ev["condition"])
+    keys = (*PAIR_KEYS, EPISODE_SEED_COL) if EPISODE_SEED_COL in ev.columns else PAIR_KEYS
     rows: list[dict[str, Any]] = []
     for a, b in comparisons:
         if a not in present or b not in present:
@@ -82,7 +86,7 @@ def paired_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS,
         first, second = ev[ev["condition"] == a], ev[ev["condition"] == b]
         for m in metrics:
             try:
-                w, p_w, n = paired_wilcoxon(first, second, m, keys=PAIR_KEYS)
+                w, p_w, n = paired_wilcoxon(first, second, m, keys=keys)
             except ValueError as exc:  # unpaired episodes: reported, not silently tested
                 w, p_w, n = float("nan"), float("nan"), 0
                 note = str(exc)

@@ -148,3 +148,15 @@ def test_eval_over_two_training_seeds_end_to_end(tmp_path):
     paired = pd.read_csv(run / "tables" / "multiseed_paired.csv")
     assert set(paired["comparison"]) == {"C vs B"} and (paired["pairs"] == 4).all()
     assert (run / "multiseed.md").is_file() and "## Training seeds" in (run / "report.md").read_text()
+
+
+def test_paired_tests_pair_only_episodes_with_the_same_episode_seed(tmp_path):
+    # same (training seed, scenario, episode index) but another reset seed: not the same episode
+    episodes = _hand_made()
+    other = (episodes["condition"] == "C") & (episodes["episode"] == 3)
+    episodes.loc[other, "seed"] = 7
+    (tmp_path / "report.md").write_text("# report\n")
+    build_multiseed_report(tmp_path, episodes, config={}, reps=50)
+    paired = pd.read_csv(tmp_path / "tables" / "multiseed_paired.csv", keep_default_na=False)
+    cb = paired[(paired.comparison == "C vs B") & (paired.metric == "reward")].iloc[0]
+    assert cb["pairs"] == 0 and "no partner" in cb["note"] and "seed" in cb["note"]
