@@ -171,7 +171,7 @@ def build_report(
     written.update({t.name: t.write(tables_dir) for t in paper_tables})
     plots, skipped_plots = build_plots(ev, plots_dir, conditions, scenarios)
 
-    recovery_lines, recovery_plots = _recovery_section(ev, plots_dir, conditions, vehicle)
+    recovery_lines, recovery_plots = _recovery_section(ev, plots_dir, conditions, vehicle, run_dir)
     plots = [*plots, *recovery_plots]
     report_path = run_dir / "report.md"
     report_path.write_text(_report_text(
@@ -185,11 +185,12 @@ def build_report(
 
 
 def _recovery_section(ev: pd.DataFrame, plots_dir: Path, conditions: Sequence[str],
-                      vehicle: str) -> tuple[list[str], list[Path]]:
+                      vehicle: str, run_dir: Path | None = None) -> tuple[list[str], list[Path]]:
     """Per condition, the recovery diagnostics of its MCAP logs (README "Recovery rules"):
     durations per trigger, outcomes, reverse usage, respawns, longest contact, reward vs
     contact steps; one plot each. Needs the ``mcap`` column (absent when the report is
-    rebuilt from a bare frame: then nothing)."""
+    rebuilt from a bare frame: then nothing); a relative path is the run folder's
+    (``episodes.csv`` names them so), not the working directory's."""
     if "mcap" not in ev:
         return [], []
     from crrl_mj.train.plots import plot_recovery_diagnostics
@@ -200,8 +201,9 @@ def _recovery_section(ev: pd.DataFrame, plots_dir: Path, conditions: Sequence[st
              f"From the MCAP logs of each condition ({vehicle}'s recoveries, both egos' contact)."]
     plots: list[Path] = []
     for condition in conditions:
-        files = sorted({str(p) for p in ev.loc[ev["condition"] == condition, "mcap"]
-                        if isinstance(p, str) and Path(p).is_file()})
+        paths = [Path(p) if run_dir is None or Path(p).is_absolute() else Path(run_dir) / p
+                 for p in ev.loc[ev["condition"] == condition, "mcap"] if isinstance(p, str)]
+        files = sorted({str(p) for p in paths if p.is_file()})
         if not files:
             continue
         diag = recovery_diagnostics(files, recovery_vehicles=[vehicle])

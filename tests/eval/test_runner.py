@@ -177,3 +177,13 @@ def test_literal_recovery_rules_reach_the_evaluation_env(tmp_path: Path) -> None
         assert default.recovery_config.recovery_hold > 1
     finally:
         default.close()
+
+
+def test_the_report_reads_the_recovery_diagnostics_from_the_runs_mcap_files(tiny) -> None:
+    # episodes.csv names the MCAP files relative to the run folder; the report must find them
+    # there whatever the working directory is
+    text = (tiny.run_dir / "report.md").read_text()
+    assert "## Recovery diagnostics" in text
+    for condition in "ABCD":
+        assert f"### Condition {condition}" in text
+        assert (tiny.run_dir / "plots" / f"recovery_{condition}.png").is_file()
