@@ -148,6 +148,15 @@ def test_eval_over_two_training_seeds_end_to_end(tmp_path):
     paired = pd.read_csv(run / "tables" / "multiseed_paired.csv")
     assert set(paired["comparison"]) == {"C vs B"} and (paired["pairs"] == 4).all()
     assert (run / "multiseed.md").is_file() and "## Training seeds" in (run / "report.md").read_text()
+    # the report rebuilds from the run's own files, the seed tables with it
+    from crrl_mj.eval.rebuild import rebuild
+
+    tables = {f.name: pd.read_csv(f) for f in (run / "tables").glob("multiseed_*.csv")}
+    (run / "multiseed.md").unlink()
+    text = rebuild(run).read_text()
+    assert text.count("## Training seeds") == 1 and (run / "multiseed.md").is_file()
+    for name, frame in tables.items():
+        pd.testing.assert_frame_equal(pd.read_csv(run / "tables" / name), frame, obj=name)
 
 
 def test_paired_tests_pair_only_episodes_with_the_same_episode_seed(tmp_path):

@@ -187,3 +187,25 @@ def test_the_report_reads_the_recovery_diagnostics_from_the_runs_mcap_files(tiny
     for condition in "ABCD":
         assert f"### Condition {condition}" in text
         assert (tiny.run_dir / "plots" / f"recovery_{condition}.png").is_file()
+
+
+def test_a_finished_evaluation_s_report_rebuilds_from_its_own_files(tiny, tmp_path) -> None:
+    import shutil
+
+    from crrl_mj.eval.rebuild import main as rebuild_main
+    from crrl_mj.eval.rebuild import rebuild
+
+    copy = tmp_path / "run"
+    shutil.copytree(tiny.run_dir, copy)
+    shutil.rmtree(copy / "tables")
+    shutil.rmtree(copy / "plots")
+    before = (copy / "episodes.csv").read_bytes()
+    text = rebuild(copy).read_text()
+    for csv in sorted((tiny.run_dir / "tables").glob("*.csv")):
+        pd.testing.assert_frame_equal(pd.read_csv(copy / "tables" / csv.name), pd.read_csv(csv), obj=csv.name)
+    assert (copy / "episodes.csv").read_bytes() == before  # read, never written
+    assert "| python | test |" in text  # the versions the episodes were played with
+    assert "report rebuilt at commit" in text and "## Recovery diagnostics" in text
+    with pytest.raises(Exception, match="no episodes.csv"):
+        rebuild(tmp_path / "nowhere")
+    assert rebuild_main([f"run={copy}"]) == 0
