@@ -128,6 +128,17 @@ _D = {
 }
 COHENS_D = _D
 
+# The training run's figures quoted in the text (sec:training_convergance, sec:Recovery_dynamics,
+# fig:recovery_dynamics): one 2,000-episode run; the recovery figures are the straight road's,
+# the reward figures name no scenario.
+TRAINING = {
+    "v2_reward": 260.6,  # "a mean episode reward of 260.6 ($\sigma = 139.7$) for V2"
+    "v1_reward": 57.9,  # "versus 57.9 ($\sigma = 97.7$) for V1"
+    "v2_over_v1": 4.5,  # "which is a $4.5\times$ improvement"
+    "recoveries_per_episode": 2.1,  # "V2 averages 2.1 recovery interventions per episode (range 0--10)"
+    "recovery_success_pct": 58.2,  # "The recovery success rate averages 58.2\% across all episodes"
+}
+
 PAPER_TABLES = {
     "rq1_baseline": ("tab:rq1", "condition A baseline"),
     "rq2_c_vs_a": ("tab:rq2", "C vs A"),
@@ -358,7 +369,7 @@ def agreement_lines(tables: Sequence[Table]) -> list[str]:
 
 
 __all__ = [
-    "COHENS_D", "D_VS_B", "PAPER_TABLES", "RECOVERY_QUALITY", "RQ1", "RQ2", "RQ3", "RQ3_EPISODES", "RQ5",
+    "COHENS_D", "D_VS_B", "PAPER_TABLES", "RECOVERY_QUALITY", "RQ1", "RQ2", "RQ3", "RQ3_EPISODES", "RQ5", "TRAINING",
     "ZERO_B_VS_D", "ZERO_C_VS_A", "agreement_lines", "agreement_summary", "beside_the_paper",
     "comparison_rows",
 ]

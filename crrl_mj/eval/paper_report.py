@@ -274,6 +274,46 @@ def runs_table(runs: list[dict[str, Any]], calib: dict[Path, dict[str, Any] | No
     return pd.DataFrame(rows)
 
 
+TRAINING_FIGURES = (
+    ("v2_reward", "V2 mean episode reward"),
+    ("v1_reward", "V1 mean episode reward"),
+    ("v2_over_v1", "V2 / V1 mean reward"),
+    ("recoveries_per_episode", "V2 recoveries per episode"),
+    ("recovery_success_pct", "V2 recovery success % (episodes with a recovery)"),
+    ("recovery_success_pooled_pct", "V2 recovery success % (all recoveries pooled)"),
+)
+
+
+def training_beside_paper(runs: list[dict[str, Any]]) -> pd.DataFrame:
+    """Per scenario, every seed's training episodes (``episodes.json``) pooled: the figures the
+    paper quotes for its one training run (:data:`crrl_mj.eval.paper.TRAINING`) beside ours."""
+    from .paper import TRAINING
+
+    by_scenario: dict[str, list[dict[str, Any]]] = {}
+    for r in runs:
+        path = r["dir"] / "episodes.json"
+        if path.is_file():
+            by_scenario.setdefault(r["scenario"], []).extend(json.loads(path.read_text()))
+    rows = []
+    for scenario, eps in by_scenario.items():
+        def col(key: str, eps: list[dict[str, Any]] = eps) -> np.ndarray:
+            return np.array([float(e.get(key, np.nan)) for e in eps], dtype=float)
+
+        v1, v2 = np.nanmean(col("reward_v1")), np.nanmean(col("reward_v2"))
+        recoveries, successes = col("recoveries_v2"), col("recovery_successes_v2")
+        had = recoveries > 0
+        ours = {"v2_reward": v2, "v1_reward": v1, "v2_over_v1": v2 / v1 if v1 > 0 else np.nan,
+                "recoveries_per_episode": np.nanmean(recoveries),
+                "recovery_success_pct": 100 * np.nanmean(successes[had] / recoveries[had]) if had.any() else np.nan,
+                "recovery_success_pooled_pct": (100 * np.nansum(successes) / np.nansum(recoveries)
+                                                if np.nansum(recoveries) > 0 else np.nan)}
+        for key, label in TRAINING_FIGURES:
+            paper = TRAINING.get(key, TRAINING["recovery_success_pct"] if key.startswith("recovery_success") else None)
+            rows.append({"scenario": scenario, "figure": label, "episodes": len(eps), "ours": ours[key],
+                         "paper": paper})
+    return pd.DataFrame(rows, columns=["scenario", "figure", "episodes", "ours", "paper"])
+
+
 def _display(frame: pd.DataFrame) -> pd.DataFrame:
     out = frame.copy()
     for col in out.columns:
@@ -468,6 +508,18 @@ def build(cfg: PaperReportConfig, *, progress: bool = True) -> Path:
               "(next section) and its stage wall times. File: `tables/training_runs.csv`.", "",
               to_markdown(_display(table)), ""]
 
+    beside = training_beside_paper(runs)
+    if len(beside):
+        beside.to_csv(out / "tables" / "training_beside_paper.csv", index=False)
+        lines += ["### Training beside the paper", "",
+                  "The figures the paper quotes for its one 2,000-episode training run (its recovery figures are "
+                  "the straight road's; its reward figures name no scenario; its success rate's averaging is not "
+                  "stated, so both of ours are shown) beside ours, every seed's training episodes of a scenario "
+                  "pooled. V2 / V1 is n/a where V1's mean reward is not positive. File: "
+                  "`tables/training_beside_paper.csv`.", "",
+                  to_markdown(beside.assign(ours=[fmt(v) for v in beside["ours"]],
+                                            paper=[fmt(v, 1) for v in beside["paper"]])), ""]
+
     scored = [c for c in calib.values() if c is not None]
     if scored:
         p = np.concatenate([c["p"] for c in scored])
@@ -532,4 +584,4 @@ if __name__ == "__main__":
 
 
 __all__ = ["PaperReportConfig", "build", "newest_complete", "read_timing", "run_calibration", "sensitivity_table",
-           "stage_times", "timing_totals", "training_runs"]
+           "stage_times", "timing_totals", "training_beside_paper", "training_runs"]

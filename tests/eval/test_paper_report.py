@@ -190,3 +190,21 @@ def test_the_script_logs_a_continued_run_under_a_resume_name(tmp_path):
     subprocess.run(["bash", str(script)], env=env, check=True, capture_output=True, timeout=60)
     stages = [line.split()[1] for line in (ev / "timing.txt").read_text().splitlines()]
     assert stages == ["resume_train_straight_seed_0", "train_straight_seed_1"]
+
+
+def test_training_figures_are_put_beside_the_papers_quoted_ones(experiment):
+    exp, ev, out = experiment
+    for seed, rewards in ((0, (100.0, 300.0)), (1, (50.0, 200.0))):  # (V1, V2) per episode
+        (exp / "tjunction" / f"seed_{seed}" / "episodes.json").write_text(json.dumps([
+            {"scenario": "tjunction", "reward_v1": rewards[0], "reward_v2": rewards[1],
+             "recoveries_v2": float(k), "recovery_successes_v2": float(k // 2)} for k in (0, 2, 4)]))
+    text = _build(exp, ev, out).read_text()
+    beside = pd.read_csv(out / "tables" / "training_beside_paper.csv").set_index("figure")
+    assert set(beside["scenario"]) == {"tjunction"} and set(beside["episodes"]) == {6}
+    assert beside.loc["V2 mean episode reward", "ours"] == pytest.approx(250.0)
+    assert beside.loc["V2 / V1 mean reward", "ours"] == pytest.approx(250.0 / 75.0)
+    assert beside.loc["V2 / V1 mean reward", "paper"] == pytest.approx(4.5)
+    assert beside.loc["V2 recoveries per episode", "ours"] == pytest.approx(2.0)
+    assert beside.loc["V2 recovery success % (episodes with a recovery)", "ours"] == pytest.approx(50.0)
+    assert beside.loc["V2 recovery success % (all recoveries pooled)", "paper"] == pytest.approx(58.2)
+    assert "### Training beside the paper" in text
