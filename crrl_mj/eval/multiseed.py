@@ -160,4 +160,45 @@ def paired_wilcoxon(first: pd.DataFrame, second: pd.DataFrame, metric: str, *,
     return float(result.statistic), float(result.pvalue), int(a.size)
 
 
-__all__ = ["Interval", "aggregate", "iqm", "mean_score", "paired_wilcoxon", "score_matrix", "stratified_bootstrap"]
+def seed_independent_conditions(config, conditions=None) -> set[str]:
+    """The conditions whose V2 plays the same policy for every training seed of ``config``
+    (``seeds=[...]``, V2's weights path without ``{seed}``): A and B when ``pretrained`` is one
+    file. Their episodes are one episode played once per seed (the same world and episode seeds,
+    the same deterministic policy; only B's reward can differ, through the seed's risk model's
+    shaping term), so they must count once in a test. Empty without seeds or a weights path."""
+    from .conditions import CONDITIONS
+    from .config import SEED_PLACEHOLDER
+
+    if not config or not config.get("seeds"):
+        return set()
+    out = set()
+    for name in conditions if conditions is not None else CONDITIONS:
+        path = config.get(CONDITIONS[name].policy) if name in CONDITIONS else None
+        if path and SEED_PLACEHOLDER not in str(path):
+            out.add(name)
+    return out
+
+
+def collapse_seed_replicates(episodes: pd.DataFrame, conditions, *, seed_col: str = "train_seed") -> pd.DataFrame:
+    """``episodes`` with each of ``conditions``' episodes counted once: its rows of the training
+    seeds merged into one (numeric metrics averaged over the seeds, which leaves every mean of
+    the condition unchanged; other columns from the first seed; ``seed_col`` NaN). Other
+    conditions' rows are kept as they are."""
+    conditions = set(conditions or ())
+    if not conditions or seed_col not in episodes.columns:
+        return episodes
+    mask = episodes["condition"].isin(conditions)
+    if not mask.any():
+        return episodes
+    keys = [k for k in ("condition", "scenario", "episode", "seed", "vehicle") if k in episodes.columns]
+    rep = episodes[mask].sort_values(seed_col, kind="stable")
+    agg = {c: ("mean" if pd.api.types.is_numeric_dtype(rep[c]) and not pd.api.types.is_bool_dtype(rep[c])
+               else "first") for c in rep.columns if c not in keys and c != seed_col}
+    merged = rep.groupby(keys, sort=False, dropna=False).agg(agg).reset_index()
+    merged[seed_col] = np.nan
+    out = pd.concat([episodes[~mask], merged[list(episodes.columns)]], ignore_index=True)
+    return out
+
+
+__all__ = ["Interval", "aggregate", "collapse_seed_replicates", "iqm", "mean_score", "paired_wilcoxon",
+           "score_matrix", "seed_independent_conditions", "stratified_bootstrap"]

@@ -35,6 +35,7 @@ import pandas as pd
 from .conditions import COMPARISON_PURPOSE, COMPARISONS, CONDITIONS
 from .config import SCENARIO_PLACEHOLDER, scenario_path
 from .metrics import CORE_METRICS, MAX_PLAUSIBLE_SPEED_KMH, STALL_SPEED_KMH
+from .multiseed import collapse_seed_replicates, seed_independent_conditions
 from .paper import agreement_lines, beside_the_paper
 from .plots import build_plots
 from .stats import compare
@@ -163,6 +164,10 @@ def build_report(
     conditions = [c for c in config.get("conditions", CONDITIONS) if c in set(ev["condition"])]
     scenarios = [s for s in config.get("scenarios", dict.fromkeys(ev["scenario"]))
                  if s in set(ev["scenario"])]
+    # with seeds=[...], a condition that plays one policy for every seed (the pretrained A and
+    # B) replays each episode once per seed: count it once in every table, plot and test
+    replayed = sorted(seed_independent_conditions(config, conditions))
+    ev = collapse_seed_replicates(ev, replayed)
 
     stats = compare(ev, COMPARISONS, CORE_METRICS, scenarios, holm_family=holm_family)
     tables, skipped_tables = build_tables(ev, stats, scenarios, conditions)
@@ -178,7 +183,7 @@ def build_report(
         run_dir, ev, tables, plots, skipped_tables + skipped_plots, config,
         dict(versions_used) if versions_used is not None else versions(), timing or {},
         holm_family, vehicle, conditions, scenarios, agreement_lines(paper_tables),
-        excluded,
+        excluded, replayed,
     ) + "\n".join(recovery_lines))
     return ReportResult(report_path, written, plots, skipped_tables + skipped_plots, stats,
                         excluded)
@@ -226,7 +231,8 @@ def _report_text(run_dir: Path, ev: pd.DataFrame, tables: Sequence[Table], plots
                  skipped: Sequence[str], config: Mapping[str, Any], versions_used: Mapping[str, str],
                  timing: Mapping[str, float], holm_family: str, vehicle: str,
                  conditions: Sequence[str], scenarios: Sequence[str],
-                 paper_lines: Sequence[str] = (), excluded: pd.DataFrame | None = None) -> str:
+                 paper_lines: Sequence[str] = (), excluded: pd.DataFrame | None = None,
+                 replayed: Sequence[str] = ()) -> str:
     n_per = ev.groupby(["condition", "scenario"]).size()
     lines = [
         "# CRRL four-condition evaluation",
@@ -247,6 +253,11 @@ def _report_text(run_dir: Path, ev: pd.DataFrame, tables: Sequence[Table], plots
         f"training); every metric is the evaluated vehicle's ({vehicle.upper()}). Episode *k* of a "
         "scenario starts from the same seed in every condition, so episodes are paired.",
         "",
+        *([f"Training seeds {', '.join(map(str, config.get('seeds') or []))}: condition(s) "
+           f"{', '.join(replayed)} play the same policy for every seed, so each of their episodes was "
+           "played once per seed; it counts once here (its metrics averaged over the seeds, which "
+           "leaves every mean unchanged), the other conditions' episodes once per seed.", ""]
+          if replayed else []),
         "Metric definitions (computed from the MCAP files): stalled % = share of steps below "
         f"{STALL_SPEED_KMH} km/h; off-road % = share of steps flagged off-road; distance = planar "
         "path length of the chassis; reward = sum of the logged per-step reward; velocity = mean "

@@ -31,7 +31,13 @@ import pandas as pd
 from .conditions import COMPARISON_PURPOSE, COMPARISONS
 from .config import MODEL_KEYS, SCENARIO_PLACEHOLDER, scenario_path, seed_path
 from .metrics import CORE_METRICS
-from .multiseed import DEFAULT_REPS, aggregate, paired_wilcoxon
+from .multiseed import (
+    DEFAULT_REPS,
+    aggregate,
+    collapse_seed_replicates,
+    paired_wilcoxon,
+    seed_independent_conditions,
+)
 from .stats import holm, mann_whitney
 from .tables import Table, fmt, to_markdown
 
@@ -76,14 +82,26 @@ def aggregate_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS, *, 
 
 
 def paired_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS,
-                 comparisons: Sequence[tuple[str, str]] = COMPARISONS) -> Table:
+                 comparisons: Sequence[tuple[str, str]] = COMPARISONS,
+                 seed_independent: Sequence[str] = ()) -> Table:
+    """Per comparison and metric, the paired Wilcoxon and the Mann-Whitney U. A comparison
+    with a ``seed_independent`` side (:func:`crrl_mj.eval.multiseed.seed_independent_conditions`:
+    the same episode played once per seed) pairs episodes, each side averaged over the training
+    seeds, so a replayed episode counts once; otherwise (D vs C) it pairs (training seed,
+    episode)."""
     present = set(ev["condition"])
-    keys = (*PAIR_KEYS, EPISODE_SEED_COL) if EPISODE_SEED_COL in ev.columns else PAIR_KEYS
+    with_seed = (*PAIR_KEYS, EPISODE_SEED_COL) if EPISODE_SEED_COL in ev.columns else PAIR_KEYS
     rows: list[dict[str, Any]] = []
     for a, b in comparisons:
         if a not in present or b not in present:
             continue
         first, second = ev[ev["condition"] == a], ev[ev["condition"] == b]
+        keys = with_seed
+        unit = "training seed x episode"
+        if a in seed_independent or b in seed_independent:
+            first, second = collapse_seed_replicates(first, {a}), collapse_seed_replicates(second, {b})
+            keys = tuple(k for k in with_seed if k != SEED_COL)
+            unit = "episode (mean over training seeds)"
         for m in metrics:
             try:
                 w, p_w, n = paired_wilcoxon(first, second, m, keys=keys)
@@ -94,20 +112,20 @@ def paired_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS,
                 note = ""
             u, p_u = mann_whitney(first[m], second[m])
             rows.append({"comparison": f"{a} vs {b}", "purpose": COMPARISON_PURPOSE.get((a, b), ""), "metric": m,
-                         "pairs": n, "mean_first": float(first[m].mean()),
+                         "unit": unit, "pairs": n, "mean_first": float(first[m].mean()),
                          "mean_second": float(second[m].mean()),
                          "mean_diff": float(first[m].mean() - second[m].mean()),
                          "wilcoxon_W": w, "wilcoxon_p": p_w, "mannwhitney_U": u, "mannwhitney_p": p_u,
                          "note": note})
     data = pd.DataFrame(rows)
     if data.empty:
-        data = pd.DataFrame(columns=["comparison", "purpose", "metric", "pairs", "mean_first", "mean_second",
+        data = pd.DataFrame(columns=["comparison", "purpose", "metric", "unit", "pairs", "mean_first", "mean_second",
                                      "mean_diff", "wilcoxon_W", "wilcoxon_p", "wilcoxon_p_holm",
                                      "mannwhitney_U", "mannwhitney_p", "note"])
     else:
         data.insert(data.columns.get_loc("wilcoxon_p") + 1, "wilcoxon_p_holm", holm(data["wilcoxon_p"].to_numpy()))
     display = pd.DataFrame({
-        "comparison": data["comparison"], "metric": data["metric"], "pairs": data["pairs"],
+        "comparison": data["comparison"], "metric": data["metric"], "pair unit": data["unit"], "pairs": data["pairs"],
         "first": [fmt(v) for v in data["mean_first"]], "second": [fmt(v) for v in data["mean_second"]],
         "Wilcoxon W": [fmt(v, 1) for v in data["wilcoxon_W"]], "Wilcoxon p": [_p(v) for v in data["wilcoxon_p"]],
         "Wilcoxon p (Holm)": [_p(v) for v in data["wilcoxon_p_holm"]],
@@ -115,8 +133,10 @@ def paired_table(ev: pd.DataFrame, metrics: Sequence[str] = CORE_METRICS,
     })
     return Table("multiseed_paired", "Paired test over seed-paired episodes (Wilcoxon) next to Mann-Whitney U",
                  data, display,
-                 ["pairs: the same (training seed, scenario, episode seed) under both conditions; two-sided "
-                  "tests; Holm over every Wilcoxon test of this table"])
+                 ["pairs: the same (training seed, scenario, episode seed) under both conditions, or where a "
+                  "condition plays the same policy for every seed (the pretrained A and B) the same (scenario, "
+                  "episode seed), each side averaged over the seeds, so a replayed episode counts once; the "
+                  "Mann-Whitney U on the same values; two-sided tests; Holm over every Wilcoxon test of this table"])
 
 
 def _p(value) -> str:
@@ -247,7 +267,9 @@ def build_multiseed_report(run_dir: str | Path, episodes: pd.DataFrame, *, confi
         ev = ev[ev["condition"].isin(conditions)]
     seeds = sorted(int(s) for s in ev[SEED_COL].unique())
     scenarios = list(dict.fromkeys(ev["scenario"]))
-    tables = [per_seed_table(ev), aggregate_table(ev, reps=reps, boot_seed=boot_seed), paired_table(ev)]
+    replayed = seed_independent_conditions(config, sorted(set(ev["condition"])))
+    tables = [per_seed_table(ev), aggregate_table(ev, reps=reps, boot_seed=boot_seed),
+              paired_table(ev, seed_independent=replayed)]
     (run_dir / "tables").mkdir(parents=True, exist_ok=True)
     for table in tables:
         table.write(run_dir / "tables")

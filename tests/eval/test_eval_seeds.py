@@ -146,7 +146,8 @@ def test_eval_over_two_training_seeds_end_to_end(tmp_path):
     got = per_seed[(per_seed.condition == "C") & (per_seed.train_seed == 1)]["distance_m"].item()
     assert got == pytest.approx(c1)
     paired = pd.read_csv(run / "tables" / "multiseed_paired.csv")
-    assert set(paired["comparison"]) == {"C vs B"} and (paired["pairs"] == 4).all()
+    # B plays the one pretrained policy for both seeds: its 2 episodes count once, C averaged
+    assert set(paired["comparison"]) == {"C vs B"} and (paired["pairs"] == 2).all()
     assert (run / "multiseed.md").is_file() and "## Training seeds" in (run / "report.md").read_text()
     # the report rebuilds from the run's own files, the seed tables with it
     from crrl_mj.eval.rebuild import rebuild
@@ -169,3 +170,62 @@ def test_paired_tests_pair_only_episodes_with_the_same_episode_seed(tmp_path):
     paired = pd.read_csv(tmp_path / "tables" / "multiseed_paired.csv", keep_default_na=False)
     cb = paired[(paired.comparison == "C vs B") & (paired.metric == "reward")].iloc[0]
     assert cb["pairs"] == 0 and "no partner" in cb["note"] and "seed" in cb["note"]
+
+
+def _replayed(seeds=(0, 1, 2)) -> pd.DataFrame:
+    """test_report's synthetic ablation once per training seed: A and B (the one pretrained
+    policy) the same numbers every time, C and D each seed's own model (other numbers)."""
+    from test_report import synthetic_episodes
+
+    base = synthetic_episodes(seed=0)
+    frames = []
+    for seed in seeds:
+        frame = base.copy()
+        own = synthetic_episodes(seed=10 + seed)
+        cd = frame["condition"].isin(["C", "D"])
+        frame.loc[cd] = own.loc[cd].to_numpy()
+        frames.append(frame.assign(train_seed=seed))
+    return pd.concat(frames, ignore_index=True)
+
+
+REPLAY_CONFIG = {"seeds": [0, 1, 2], "conditions": ["A", "B", "C", "D"], "pretrained": "models/pretrained.pt",
+                 "causal_trained": "models/seed_{seed}/causal.pt"}
+
+
+def test_an_episode_replayed_for_every_seed_counts_once_in_the_tests(tmp_path):
+    from scipy import stats as sps
+
+    from crrl_mj.eval.multiseed import seed_independent_conditions
+    from crrl_mj.eval.report import build_report
+
+    assert seed_independent_conditions(REPLAY_CONFIG) == {"A", "B"}
+    assert seed_independent_conditions({**REPLAY_CONFIG, "seeds": None}) == set()
+    episodes = _replayed()
+    result = build_report(tmp_path, episodes, config=REPLAY_CONFIG, versions_used={"python": "test"})
+    stats = result.statistics.set_index(["comparison", "metric"])
+    stats = stats[stats["scenario"] == "straight"]
+    ba = stats.loc[("B vs A", "reward")]
+    v2 = episodes[(episodes.vehicle == "v2") & (episodes.scenario == "straight")]
+    a = v2[(v2.condition == "A") & (v2.train_seed == 0)]["reward"]
+    b = v2[(v2.condition == "B") & (v2.train_seed == 0)]["reward"]
+    assert (ba["n_first"], ba["n_second"]) == (8, 8)  # not 24: the same 8 episodes, thrice
+    assert ba["p_value"] == pytest.approx(sps.mannwhitneyu(b, a, alternative="two-sided").pvalue)
+    cb = stats.loc[("C vs B", "reward")]
+    assert (cb["n_first"], cb["n_second"]) == (24, 8)  # C's three models' episodes, B's once
+    assert cb["mean_second"] == pytest.approx(b.mean())  # means unchanged
+    assert "counts once here" in result.report_path.read_text()
+    build_multiseed_report(tmp_path, episodes, config=REPLAY_CONFIG, reps=50)
+    paired = pd.read_csv(tmp_path / "tables" / "multiseed_paired.csv").set_index(["comparison", "metric"])
+    v2 = episodes[episodes.vehicle == "v2"]
+    a_all = v2[(v2.condition == "A") & (v2.train_seed == 0)].sort_values(["scenario", "episode"])["reward"]
+    b_all = v2[(v2.condition == "B") & (v2.train_seed == 0)].sort_values(["scenario", "episode"])["reward"]
+    assert paired.loc[("B vs A", "reward"), "pairs"] == 24  # not 72: each episode once
+    assert paired.loc[("B vs A", "reward"), "wilcoxon_p"] == pytest.approx(
+        sps.wilcoxon(b_all.to_numpy(), a_all.to_numpy()).pvalue)
+    # C vs B: each episode's C averaged over the seeds' models, against B's one play of it
+    c_mean = v2[v2.condition == "C"].groupby(["scenario", "episode"])["reward"].mean()
+    assert paired.loc[("C vs B", "reward"), "pairs"] == 24  # 3 scenarios x 8 episodes, once each
+    assert paired.loc[("C vs B", "reward"), "wilcoxon_p"] == pytest.approx(
+        sps.wilcoxon(c_mean.sort_index().to_numpy(), b_all.to_numpy()).pvalue)
+    assert paired.loc[("D vs C", "reward"), "pairs"] == 72  # both seed-dependent: seed x episode
+    assert paired.loc[("D vs C", "reward"), "unit"] == "training seed x episode"
