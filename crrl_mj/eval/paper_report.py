@@ -391,6 +391,13 @@ def _commit() -> str:
         return "unknown"
 
 
+def _eval_commit(folder: Path) -> str:
+    """The ``git_rev`` an evaluation's ``report.md`` recorded (``unknown`` without one)."""
+    from .rebuild import recorded_versions
+
+    return (recorded_versions(folder / "report.md") or {}).get("git_rev", "unknown")
+
+
 def _copy(src: Path, dst: Path) -> bool:
     if not src.is_file():
         return False
@@ -461,7 +468,10 @@ def build(cfg: PaperReportConfig, *, progress: bool = True) -> Path:
              f"- Evaluation: `{ablation}`"
              + (f" ({ev_cfg.get('episodes')} episodes per condition, scenario and seed, "
                 f"{ev_cfg.get('max_steps')} steps, recovery timeout {ev_cfg.get('recovery_timeout')})" if ev_cfg else "")
-             + (f"; literal-rules row: `{literal}`" if literal else "; literal-rules row: not run") + ".",
+             + (f"; literal-rules row: `{literal}`" if literal else "; literal-rules row: not run")
+             + "; evaluation commits (their reports' versions): "
+             + ", ".join(f"{label} {_eval_commit(folder)}" for label, folder in (("ablation", ablation), ("literal", literal))
+                         if folder is not None) + ".",
              f"- Machine (this report's): {machine()}.",
              "- Versions: " + ", ".join(f"{k} {v}" for k, v in versions().items()) + ".", ""]
     if len(timing):

@@ -54,6 +54,8 @@ def experiment(tmp_path):
     _run(exp, "straight", 0, 600.0)
     _run(exp, "tjunction", 0, 500.0)
     ablation = _evaluation(ev / "ablation", {"reward": (100.0, 140.0), "stalled_pct": (10.0, 6.0)}, diverged=True)
+    (ablation / "report.md").write_text("# report\n\n## Versions\n\n| Package | Version |\n|:---|---:|\n"
+                                        "| python | 3.11.7 |\n| git_rev | 1234abc |\n")
     pd.DataFrame([{"table": "rq2", "paper_table": "Table 2: C vs A", "compared": 4, "agree": 3, "agree_pct": 75.0},
                   {"table": "d_vs_b", "paper_table": "Table 6: D vs B", "compared": 2, "agree": 0,
                    "agree_pct": 0.0}]).to_csv(ablation / "tables" / "paper_agreement.csv", index=False)
@@ -93,6 +95,7 @@ def test_report_puts_each_file_s_figures_in_its_section(experiment):
     assert list(runs["train s"]) == [30.0, 30.0, 30.0]  # the totals over resumed sessions
     assert "Total: 4,800 s = 1.33 h." in text
     assert "40 episodes x 500 steps per run" in text
+    assert "evaluation commits (their reports' versions): ablation 1234abc, literal unknown." in text
 
 
 def test_report_refuses_to_replace_a_report_and_bad_folders(experiment, tmp_path):
