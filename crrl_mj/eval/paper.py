@@ -20,9 +20,14 @@ second) / pooled sd): e.g. C vs B stalled at the T-junction is -1.86 where C sta
 (32.54 % vs 59.04 % in its Table 6). Ours (:func:`crrl_mj.eval.stats.cohens_d`) is the raw
 convention too, so the two compare directly.
 
-Where the paper is internally inconsistent we keep its printed numbers: Table RQ5's net reward
-for C vs A at the T-junction (+12.69) is not the difference of Table RQ2's rewards (-4.26 -
-(-47.95) = +43.69).
+Table RQ5's "net reward" is not the difference of the rewards (C vs A at the T-junction: -4.26 -
+(-47.95) = +43.69, printed +12.69): it charges the paper's -20 collision penalty once more per
+extra collision per episode (43.69 - 20 x 1.00 x 155.0 % = 12.69; every cell of the table fits),
+so ours is compared in the same form (``*_net_reward_charged`` of
+:func:`crrl_mj.eval.tables.rq5_collision_tradeoff`).
+
+RQ3's zero-recovery count (9 of 20 roundabout episodes) is compared as a share of the episodes,
+since ours pools every training seed's episodes (e.g. 60 for three seeds).
 """
 
 from __future__ import annotations
@@ -63,6 +68,8 @@ RQ3 = {
     "mean_recovery_duration": (11.67, 14.56, 25.05),
     "zero_recovery_episodes": (0, 9, 0),
 }
+RQ3_EPISODES = (20, 20, 20)
+"""The ``n`` of RQ3's ``k/n`` zero-recovery counts (``0/20``, ``9/20``, ``0/20``)."""
 # tab:d_vs_b -- (B, D) per scenario
 D_VS_B = {
     "stalled_pct": ((40.39, 40.84), (23.75, 30.07), (59.04, 34.00)),
@@ -121,6 +128,17 @@ _D = {
 }
 COHENS_D = _D
 
+# The training run's figures quoted in the text (sec:training_convergance, sec:Recovery_dynamics,
+# fig:recovery_dynamics): one 2,000-episode run; the recovery figures are the straight road's,
+# the reward figures name no scenario.
+TRAINING = {
+    "v2_reward": 260.6,  # "a mean episode reward of 260.6 ($\sigma = 139.7$) for V2"
+    "v1_reward": 57.9,  # "versus 57.9 ($\sigma = 97.7$) for V1"
+    "v2_over_v1": 4.5,  # "which is a $4.5\times$ improvement"
+    "recoveries_per_episode": 2.1,  # "V2 averages 2.1 recovery interventions per episode (range 0--10)"
+    "recovery_success_pct": 58.2,  # "The recovery success rate averages 58.2\% across all episodes"
+}
+
 PAPER_TABLES = {
     "rq1_baseline": ("tab:rq1", "condition A baseline"),
     "rq2_c_vs_a": ("tab:rq2", "C vs A"),
@@ -174,6 +192,12 @@ def _single(name, frame, paper, scenarios):
     for metric, values in paper.items():
         for scenario in scenarios:
             value = values[SCENARIOS.index(scenario)]
+            if metric == "zero_recovery_episodes":  # k of n: a share, n differs (pooled seeds)
+                n = _lookup(frame, "episodes", scenario)
+                ours = 100.0 * _lookup(frame, metric, scenario) / n if n > 0 else float("nan")
+                rows.append(_row(name, scenario, metric, "share of episodes %", ours,
+                                 100.0 * value / RQ3_EPISODES[SCENARIOS.index(scenario)], "level"))
+                continue
             rows.append(_row(name, scenario, metric, "value", _lookup(frame, metric, scenario),
                              value, "level"))
     return rows
@@ -217,7 +241,7 @@ def _rq5(name, frame, scenarios):
         (ca_delta, ca_net), (db_delta, db_net) = RQ5[scenario]
         for key, label, delta, net in (("c_vs_a", "C vs A", ca_delta, ca_net),
                                        ("d_vs_b", "D vs B", db_delta, db_net)):
-            col_delta, col_net = f"{key}_collision_delta_pct", f"{key}_net_reward"
+            col_delta, col_net = f"{key}_collision_delta_pct", f"{key}_net_reward_charged"
             o_delta = _num(sub[col_delta].iloc[0]) if col_delta in sub and len(sub) else float("nan")
             o_net = _num(sub[col_net].iloc[0]) if col_net in sub and len(sub) else float("nan")
             rows.append(_row(name, scenario, "collisions", f"{label} change %", o_delta, delta,
@@ -345,7 +369,7 @@ def agreement_lines(tables: Sequence[Table]) -> list[str]:
 
 
 __all__ = [
-    "COHENS_D", "D_VS_B", "PAPER_TABLES", "RECOVERY_QUALITY", "RQ1", "RQ2", "RQ3", "RQ5",
+    "COHENS_D", "D_VS_B", "PAPER_TABLES", "RECOVERY_QUALITY", "RQ1", "RQ2", "RQ3", "RQ3_EPISODES", "RQ5", "TRAINING",
     "ZERO_B_VS_D", "ZERO_C_VS_A", "agreement_lines", "agreement_summary", "beside_the_paper",
     "comparison_rows",
 ]

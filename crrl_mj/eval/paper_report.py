@@ -107,18 +107,52 @@ def stage_times(run: Path) -> dict[str, float]:
     return times
 
 
+RESUME_PREFIX = "resume_"
+"""``timing.txt``'s name for a command that continued a run folder (``resume_train_<scenario>_seed_<k>``)."""
+
+
 def read_timing(path: Path) -> pd.DataFrame:
-    """``timing.txt`` of the script: ``<UTC time> <stage> <seconds> s`` per line."""
+    """``timing.txt`` of the script: ``<UTC time> <stage> <seconds> s`` per line.
+
+    Columns ``finished, stage, seconds, kind``: kind ``resumed`` for a ``resume_<stage>`` line
+    (the script continued an existing run folder) and, in files from before that name, for a
+    line whose stage already appeared above (the script logged its continuation under the
+    training's own name); such a line's stage is given the ``resume_`` name."""
     rows = []
+    seen: set[str] = set()
     if path.is_file():
         for line in path.read_text().splitlines():
             parts = line.split()
             if len(parts) >= 3:
                 try:
-                    rows.append({"finished": parts[0], "stage": parts[1], "seconds": float(parts[2])})
+                    seconds = float(parts[2])
                 except ValueError:
                     continue
-    return pd.DataFrame(rows, columns=["finished", "stage", "seconds"])
+                stage = parts[1]
+                resumed = stage.startswith(RESUME_PREFIX) or stage in seen
+                seen.add(stage)
+                if resumed and not stage.startswith(RESUME_PREFIX):
+                    stage = RESUME_PREFIX + stage
+                rows.append({"finished": parts[0], "stage": stage, "seconds": seconds,
+                             "kind": "resumed" if resumed else "run"})
+    return pd.DataFrame(rows, columns=["finished", "stage", "seconds", "kind"])
+
+
+def timing_totals(timing: pd.DataFrame) -> pd.DataFrame:
+    """Per stage (``resume_`` folded into the stage it continued), in first-seen order: the
+    seconds of its first run, of its resumed commands and their count, and the total."""
+    rows: dict[str, dict[str, Any]] = {}
+    for r in timing.itertuples(index=False):
+        base = r.stage[len(RESUME_PREFIX):] if r.stage.startswith(RESUME_PREFIX) else r.stage
+        row = rows.setdefault(base, {"stage": base, "run s": 0.0, "resumed s": 0.0, "resumed": 0})
+        if r.kind == "resumed":
+            row["resumed s"] += r.seconds
+            row["resumed"] += 1
+        else:
+            row["run s"] += r.seconds
+    out = pd.DataFrame(list(rows.values()), columns=["stage", "run s", "resumed s", "resumed"])
+    out["total s"] = out["run s"] + out["resumed s"]
+    return out
 
 
 # ---------------------------------------------------------------------------- calibration
@@ -240,6 +274,46 @@ def runs_table(runs: list[dict[str, Any]], calib: dict[Path, dict[str, Any] | No
     return pd.DataFrame(rows)
 
 
+TRAINING_FIGURES = (
+    ("v2_reward", "V2 mean episode reward"),
+    ("v1_reward", "V1 mean episode reward"),
+    ("v2_over_v1", "V2 / V1 mean reward"),
+    ("recoveries_per_episode", "V2 recoveries per episode"),
+    ("recovery_success_pct", "V2 recovery success % (episodes with a recovery)"),
+    ("recovery_success_pooled_pct", "V2 recovery success % (all recoveries pooled)"),
+)
+
+
+def training_beside_paper(runs: list[dict[str, Any]]) -> pd.DataFrame:
+    """Per scenario, every seed's training episodes (``episodes.json``) pooled: the figures the
+    paper quotes for its one training run (:data:`crrl_mj.eval.paper.TRAINING`) beside ours."""
+    from .paper import TRAINING
+
+    by_scenario: dict[str, list[dict[str, Any]]] = {}
+    for r in runs:
+        path = r["dir"] / "episodes.json"
+        if path.is_file():
+            by_scenario.setdefault(r["scenario"], []).extend(json.loads(path.read_text()))
+    rows = []
+    for scenario, eps in by_scenario.items():
+        def col(key: str, eps: list[dict[str, Any]] = eps) -> np.ndarray:
+            return np.array([float(e.get(key, np.nan)) for e in eps], dtype=float)
+
+        v1, v2 = np.nanmean(col("reward_v1")), np.nanmean(col("reward_v2"))
+        recoveries, successes = col("recoveries_v2"), col("recovery_successes_v2")
+        had = recoveries > 0
+        ours = {"v2_reward": v2, "v1_reward": v1, "v2_over_v1": v2 / v1 if v1 > 0 else np.nan,
+                "recoveries_per_episode": np.nanmean(recoveries),
+                "recovery_success_pct": 100 * np.nanmean(successes[had] / recoveries[had]) if had.any() else np.nan,
+                "recovery_success_pooled_pct": (100 * np.nansum(successes) / np.nansum(recoveries)
+                                                if np.nansum(recoveries) > 0 else np.nan)}
+        for key, label in TRAINING_FIGURES:
+            paper = TRAINING.get(key, TRAINING["recovery_success_pct"] if key.startswith("recovery_success") else None)
+            rows.append({"scenario": scenario, "figure": label, "episodes": len(eps), "ours": ours[key],
+                         "paper": paper})
+    return pd.DataFrame(rows, columns=["scenario", "figure", "episodes", "ours", "paper"])
+
+
 def _display(frame: pd.DataFrame) -> pd.DataFrame:
     out = frame.copy()
     for col in out.columns:
@@ -317,6 +391,13 @@ def _commit() -> str:
         return "unknown"
 
 
+def _eval_commit(folder: Path) -> str:
+    """The ``git_rev`` an evaluation's ``report.md`` recorded (``unknown`` without one)."""
+    from .rebuild import recorded_versions
+
+    return (recorded_versions(folder / "report.md") or {}).get("git_rev", "unknown")
+
+
 def _copy(src: Path, dst: Path) -> bool:
     if not src.is_file():
         return False
@@ -387,13 +468,26 @@ def build(cfg: PaperReportConfig, *, progress: bool = True) -> Path:
              f"- Evaluation: `{ablation}`"
              + (f" ({ev_cfg.get('episodes')} episodes per condition, scenario and seed, "
                 f"{ev_cfg.get('max_steps')} steps, recovery timeout {ev_cfg.get('recovery_timeout')})" if ev_cfg else "")
-             + (f"; literal-rules row: `{literal}`" if literal else "; literal-rules row: not run") + ".",
+             + (f"; literal-rules row: `{literal}`" if literal else "; literal-rules row: not run")
+             + "; evaluation commits (their reports' versions): "
+             + ", ".join(f"{label} {_eval_commit(folder)}" for label, folder in (("ablation", ablation), ("literal", literal))
+                         if folder is not None) + ".",
              f"- Machine (this report's): {machine()}.",
              "- Versions: " + ", ".join(f"{k} {v}" for k, v in versions().items()) + ".", ""]
     if len(timing):
-        lines += ["Wall times (`timing.txt`, each command of the script):", "",
-                  to_markdown(timing.assign(seconds=[f"{s:,.0f}" for s in timing["seconds"]])), "",
-                  f"Total: {timing['seconds'].sum():,.0f} s = {timing['seconds'].sum() / 3600:.2f} h.", ""]
+        totals = timing_totals(timing)
+        shown = pd.DataFrame({"stage": totals["stage"],
+                              "first run s": [f"{v:,.0f}" for v in totals["run s"]],
+                              "resumed checks": [f"{n} ({v:,.0f} s)" if n else "-"
+                                                 for n, v in zip(totals["resumed"], totals["resumed s"], strict=True)],
+                              "total s": [f"{v:,.0f}" for v in totals["total s"]]})
+        lines += ["Wall times (`timing.txt`), per stage of the script: its first run and the commands that "
+                  "continued its run folder in a later session (`resume_<stage>`: for a finished run a ~30 s "
+                  "check that changes nothing):", "", to_markdown(shown), "",
+                  f"Total: {timing['seconds'].sum():,.0f} s = {timing['seconds'].sum() / 3600:.2f} h"
+                  + (f", of which {totals['resumed s'].sum():,.0f} s in {int(totals['resumed'].sum())} resumed "
+                     "commands" if totals["resumed"].sum() else "") + ". Every command: `tables/timing.csv`.", ""]
+        timing.to_csv(out / "tables" / "timing.csv", index=False)
 
     lines += ["## Beside the paper", "",
               "Our numbers beside the paper's for every table it reports (`tables/beside_paper.md`); a "
@@ -423,6 +517,18 @@ def build(cfg: PaperReportConfig, *, progress: bool = True) -> Path:
               "diagnostics of its training logs (`recovery_diagnostics.json`), its risk model's calibration "
               "(next section) and its stage wall times. File: `tables/training_runs.csv`.", "",
               to_markdown(_display(table)), ""]
+
+    beside = training_beside_paper(runs)
+    if len(beside):
+        beside.to_csv(out / "tables" / "training_beside_paper.csv", index=False)
+        lines += ["### Training beside the paper", "",
+                  "The figures the paper quotes for its one 2,000-episode training run (its recovery figures are "
+                  "the straight road's; its reward figures name no scenario; its success rate's averaging is not "
+                  "stated, so both of ours are shown) beside ours, every seed's training episodes of a scenario "
+                  "pooled. V2 / V1 is n/a where V1's mean reward is not positive. File: "
+                  "`tables/training_beside_paper.csv`.", "",
+                  to_markdown(beside.assign(ours=[fmt(v) for v in beside["ours"]],
+                                            paper=[fmt(v, 1) for v in beside["paper"]])), ""]
 
     scored = [c for c in calib.values() if c is not None]
     if scored:
@@ -488,4 +594,4 @@ if __name__ == "__main__":
 
 
 __all__ = ["PaperReportConfig", "build", "newest_complete", "read_timing", "run_calibration", "sensitivity_table",
-           "stage_times", "training_runs"]
+           "stage_times", "timing_totals", "training_beside_paper", "training_runs"]

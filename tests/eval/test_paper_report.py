@@ -54,6 +54,8 @@ def experiment(tmp_path):
     _run(exp, "straight", 0, 600.0)
     _run(exp, "tjunction", 0, 500.0)
     ablation = _evaluation(ev / "ablation", {"reward": (100.0, 140.0), "stalled_pct": (10.0, 6.0)}, diverged=True)
+    (ablation / "report.md").write_text("# report\n\n## Versions\n\n| Package | Version |\n|:---|---:|\n"
+                                        "| python | 3.11.7 |\n| git_rev | 1234abc |\n")
     pd.DataFrame([{"table": "rq2", "paper_table": "Table 2: C vs A", "compared": 4, "agree": 3, "agree_pct": 75.0},
                   {"table": "d_vs_b", "paper_table": "Table 6: D vs B", "compared": 2, "agree": 0,
                    "agree_pct": 0.0}]).to_csv(ablation / "tables" / "paper_agreement.csv", index=False)
@@ -93,6 +95,7 @@ def test_report_puts_each_file_s_figures_in_its_section(experiment):
     assert list(runs["train s"]) == [30.0, 30.0, 30.0]  # the totals over resumed sessions
     assert "Total: 4,800 s = 1.33 h." in text
     assert "40 episodes x 500 steps per run" in text
+    assert "evaluation commits (their reports' versions): ablation 1234abc, literal unknown." in text
 
 
 def test_report_refuses_to_replace_a_report_and_bad_folders(experiment, tmp_path):
@@ -136,3 +139,75 @@ def test_cli_bad_option_is_one_line(capsys):
     assert paper_report.run_cli(paper_report.main, ["outt=x"]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: unknown option 'outt'") and "\n" not in err
+
+
+def test_timing_labels_continued_runs_in_old_and_new_files(tmp_path):
+    # a file from before the resume_ name: the second session's ~27 s checks repeat the stage
+    old = tmp_path / "old.txt"
+    old.write_text("2026-12-15T13:36:10Z train_straight_seed_0 456 s\n"
+                   "2026-12-15T13:44:42Z train_straight_seed_1 512 s\n"
+                   "2026-12-15T14:35:38Z train_straight_seed_0 27 s\n"
+                   "2026-12-15T14:36:05Z train_straight_seed_1 27 s\n"
+                   "2026-12-15T14:50:00Z train_tjunction_seed_0 600 s\n"
+                   "2026-12-15T16:00:00Z ablation 3600 s\n")
+    new = tmp_path / "new.txt"
+    new.write_text(old.read_text().replace("14:35:38Z train_", "14:35:38Z resume_train_")
+                   .replace("14:36:05Z train_", "14:36:05Z resume_train_"))
+    for path in (old, new):
+        timing = paper_report.read_timing(path)
+        assert list(timing["kind"]) == ["run", "run", "resumed", "resumed", "run", "run"]
+        assert list(timing["stage"])[2:4] == ["resume_train_straight_seed_0", "resume_train_straight_seed_1"]
+        totals = paper_report.timing_totals(timing).set_index("stage")
+        assert list(totals.index) == ["train_straight_seed_0", "train_straight_seed_1",
+                                      "train_tjunction_seed_0", "ablation"]  # each stage once
+        assert tuple(totals.loc["train_straight_seed_0", ["run s", "resumed s", "resumed", "total s"]]) == (
+            456.0, 27.0, 1, 483.0)
+        assert totals.loc["ablation", "resumed"] == 0
+
+
+def test_report_wall_times_list_each_stage_once_with_its_resumed_checks(experiment):
+    exp, ev, out = experiment
+    with (ev / "timing.txt").open("a") as f:
+        f.write("2026-12-15T11:00:00Z train_tjunction_seed_0 27 s\n")  # an old file's continuation
+    text = _build(exp, ev, out).read_text()
+    assert "| train_tjunction_seed_0 | 1,200 | 1 (27 s) | 1,227 |" in text
+    assert text.count("| train_tjunction_seed_0 |") == 1
+    assert "of which 27 s in 1 resumed commands" in text
+    assert pd.read_csv(out / "tables" / "timing.csv")["kind"].tolist() == ["run", "run", "resumed"]
+
+
+def test_the_script_logs_a_continued_run_under_a_resume_name(tmp_path):
+    import os
+    import subprocess
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "paper_experiment.sh"
+    shim = tmp_path / "bin"
+    shim.mkdir()
+    (shim / "python").write_text("#!/bin/sh\nexit 0\n")  # the training command, stubbed
+    (shim / "python").chmod(0o755)
+    out, ev = tmp_path / "t", tmp_path / "e"
+    (out / "straight" / "seed_0").mkdir(parents=True)
+    (out / "straight" / "seed_0" / "config.json").write_text("{}")  # a run folder that exists
+    env = {**os.environ, "PATH": f"{shim}:{os.environ['PATH']}", "STAGE": "train", "SEEDS": "0 1",
+           "SCENARIOS": "straight", "OUT": str(out), "EVAL_OUT": str(ev)}
+    subprocess.run(["bash", str(script)], env=env, check=True, capture_output=True, timeout=60)
+    stages = [line.split()[1] for line in (ev / "timing.txt").read_text().splitlines()]
+    assert stages == ["resume_train_straight_seed_0", "train_straight_seed_1"]
+
+
+def test_training_figures_are_put_beside_the_papers_quoted_ones(experiment):
+    exp, ev, out = experiment
+    for seed, rewards in ((0, (100.0, 300.0)), (1, (50.0, 200.0))):  # (V1, V2) per episode
+        (exp / "tjunction" / f"seed_{seed}" / "episodes.json").write_text(json.dumps([
+            {"scenario": "tjunction", "reward_v1": rewards[0], "reward_v2": rewards[1],
+             "recoveries_v2": float(k), "recovery_successes_v2": float(k // 2)} for k in (0, 2, 4)]))
+    text = _build(exp, ev, out).read_text()
+    beside = pd.read_csv(out / "tables" / "training_beside_paper.csv").set_index("figure")
+    assert set(beside["scenario"]) == {"tjunction"} and set(beside["episodes"]) == {6}
+    assert beside.loc["V2 mean episode reward", "ours"] == pytest.approx(250.0)
+    assert beside.loc["V2 / V1 mean reward", "ours"] == pytest.approx(250.0 / 75.0)
+    assert beside.loc["V2 / V1 mean reward", "paper"] == pytest.approx(4.5)
+    assert beside.loc["V2 recoveries per episode", "ours"] == pytest.approx(2.0)
+    assert beside.loc["V2 recovery success % (episodes with a recovery)", "ours"] == pytest.approx(50.0)
+    assert beside.loc["V2 recovery success % (all recoveries pooled)", "paper"] == pytest.approx(58.2)
+    assert "### Training beside the paper" in text
