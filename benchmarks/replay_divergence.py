@@ -108,6 +108,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, required=True, help="the episode's reset seed (episodes.csv)")
     ap.add_argument("--scenario", default="roundabout")
     ap.add_argument("--substeps", type=int, default=0, help="trace every substep of the first N control steps")
+    ap.add_argument("--quiet", action="store_true", help="only the summary line")
     ap.add_argument("--policy", action="store_true", help="replay the policies (closed loop), not the actions")
     ap.add_argument("--condition", default="A", help=argparse.SUPPRESS)
     ap.add_argument("--pretrained", default="crrl_mj/artifacts/driver.pt")
@@ -148,22 +149,30 @@ def main() -> None:
 
         mujoco.mj_step = traced
     start = time.perf_counter()
+    worst, first_diff, top = 0.0, None, np.zeros(2)
     for t, a in enumerate(actions):
         if args.substeps and t >= args.substeps:
             mujoco.mj_step = real_step
         _, _, term, trunc, info = env.step(a)
         pos = physics.ego_positions()
         err = np.abs(pos - logged[t + 1]).max()
+        worst = max(worst, err)
+        if err > 0 and first_diff is None:
+            first_diff = t + 1
         con = contacts_of(m, d, roots)
         deep = max(con, key=lambda c: c[2]) if con else None
         speed = info["speed_kmh"]
-        print(f"step {t + 1:3d} v1 {speed[0]:6.1f} v2 {speed[1]:6.1f} km/h z2={pos[1, 2]:6.2f} "
-              f"log_err={err:.2g} ncon={len(con)} "
-              + (f"deepest {deep[0]}|{deep[1]} pen={deep[2]:.3f} m f={deep[3]:.3g} N" if deep else "")
-              + (" DIVERGED" if info["diverged"] else ""))
+        top = np.maximum(top, speed)
+        if not args.quiet:
+            print(f"step {t + 1:3d} v1 {speed[0]:6.1f} v2 {speed[1]:6.1f} km/h z2={pos[1, 2]:6.2f} "
+                  f"log_err={err:.2g} ncon={len(con)} "
+                  + (f"deepest {deep[0]}|{deep[1]} pen={deep[2]:.3f} m f={deep[3]:.3g} N" if deep else "")
+                  + (" DIVERGED" if info["diverged"] else ""))
         if term or trunc:
             break
-    print(f"{t + 1} steps in {time.perf_counter() - start:.2f} s; diverged={info['diverged']}")
+    print(f"{t + 1} steps in {time.perf_counter() - start:.2f} s; diverged={info['diverged']}; max speed "
+          f"v1 {top[0]:.1f} v2 {top[1]:.1f} km/h; poses vs log: max |dx| {worst:.3g} m, first differing step "
+          f"{first_diff}")
     env.close()
 
 

@@ -173,7 +173,9 @@ class DrivingTask(base.Task):
                 yaw += np.deg2rad(rng.uniform(-2.0, 2.0))
             self._spawn[k] = (x, y, yaw)
             self._place_ego(physics, k)
-        self.traffic.reset(np.random.default_rng(rng.randint(0, 2**31 - 1)), self.world.keep_clear)
+        # the egos' jittered spawn poses: no NPC is placed overlapping one (issue 18)
+        self.traffic.reset(np.random.default_rng(rng.randint(0, 2**31 - 1)), self.world.keep_clear,
+                           np.array([self._spawn[k] for k in range(len(EGO_NAMES))], dtype=float))
         self._write_traffic(physics)
         physics.fleet.reset()
         physics.collisions.clear()

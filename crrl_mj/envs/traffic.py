@@ -26,8 +26,10 @@ import os
 
 import numpy as np
 
+from crrl_mj.assets import vehicle as car
 from crrl_mj.assets.roads.common import RoadWorld
 from crrl_mj.assets.roads.lanes import LaneGraph
+from crrl_mj.assets.scene import NPC_HALF_SIZE
 
 NPC_LENGTH_M = 4.5
 CORRIDOR_HALF_WIDTH_M = 1.6
@@ -37,6 +39,37 @@ COMFORT_DECEL = 3.0  # m/s^2, braking-distance rule
 MAX_ACCEL = 1.5
 MAX_DECEL = 7.0
 SPAWN_CLEARANCE_M = 12.0
+# An NPC whose footprint (grown by this margin, 0: the boxes themselves) overlaps an ego's
+# spawn footprint is not placed there. The roundabout's keep-clear discs cover only the ring, not the ego spawns (the other
+# scenes' do), so ~45 % of its resets put an NPC *inside* an ego (issue 18): MuJoCo then pushes
+# the free car out of the infinite-mass mocap box with ~7e7 N, and once (episode seed
+# 1547171385) launched it 65 m up, where its free-spinning driven wheels made the tumbling
+# chassis diverge. The test runs after the existing ones, so a reset with no such overlap
+# draws the same random numbers and places the same traffic as before.
+EGO_SPAWN_MARGIN_M = 0.0
+
+
+def footprints_overlap(npc_xy: np.ndarray, npc_yaw: float, ego_poses: np.ndarray,
+                       margin_m: float = EGO_SPAWN_MARGIN_M) -> np.ndarray:
+    """Whether an NPC box at (``npc_xy``, ``npc_yaw``) overlaps each ego footprint in
+    ``ego_poses`` ((k, 3) x, y, yaw), both rectangles grown by ``margin_m`` (separating axes)."""
+    ego_half = np.array([car.LENGTH_M / 2, car.WIDTH_M / 2]) + margin_m
+    npc_half = np.array(NPC_HALF_SIZE[:2]) + margin_m
+    out = np.zeros(len(ego_poses), dtype=bool)
+    cn, sn = np.cos(npc_yaw), np.sin(npc_yaw)
+    for k, (x, y, yaw) in enumerate(np.asarray(ego_poses, dtype=float)):
+        ce, se = np.cos(yaw), np.sin(yaw)
+        d = np.array([npc_xy[0] - x, npc_xy[1] - y])
+        axes = ((ce, se), (-se, ce), (cn, sn), (-sn, cn))
+        separated = False
+        for ax, ay in axes:
+            reach = (ego_half[0] * abs(ce * ax + se * ay) + ego_half[1] * abs(-se * ax + ce * ay)
+                     + npc_half[0] * abs(cn * ax + sn * ay) + npc_half[1] * abs(-sn * ax + cn * ay))
+            if abs(d[0] * ax + d[1] * ay) > reach:
+                separated = True
+                break
+        out[k] = not separated
+    return out
 
 
 class LaneTable:
@@ -100,9 +133,16 @@ class Traffic:
         self._path_yaw = np.arctan2(self._path_dir[:, 1], self._path_dir[:, 0]) if paths else np.zeros(0)
 
     # ---- episode setup -------------------------------------------------------------------
-    def reset(self, rng: np.random.Generator, keep_clear: list[tuple[float, float, float]]) -> None:
-        """Place NPCs on random lanes (no overlaps, clear of the ego spawns) and pedestrians."""
+    def reset(self, rng: np.random.Generator, keep_clear: list[tuple[float, float, float]],
+              ego_poses: np.ndarray | None = None) -> None:
+        """Place NPCs on random lanes (no overlaps, clear of the ego spawns) and pedestrians.
+
+        ``ego_poses``: the egos' (x, y, yaw) spawn poses of this episode; a candidate NPC pose
+        whose footprint overlaps one of them (:func:`footprints_overlap`) is redrawn like one
+        too close to another NPC. None: no such check (the behaviour before issue 18).
+        """
         self._rng = rng
+        egos = None if ego_poses is None else np.asarray(ego_poses, dtype=float).reshape(-1, 3)
         t = self.table
         weights = t.length / t.length.sum()
         placed: list[np.ndarray] = []
@@ -116,6 +156,8 @@ class Traffic:
                 if any(np.hypot(*(p - q)) < SPAWN_CLEARANCE_M for q in placed):
                     continue
                 if any(np.hypot(p[0] - x, p[1] - y) < r + 10.0 for x, y, r in keep_clear):
+                    continue
+                if egos is not None and footprints_overlap(p, float(h[0]), egos).any():
                     continue
                 placed.append(p)
                 self.lane[i], self.s[i], self.active[i] = lane, s, True
