@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 from eval_fakes import load_fake_policy, make_fake_env, write_fake_checkpoints
@@ -209,3 +210,38 @@ def test_a_finished_evaluation_s_report_rebuilds_from_its_own_files(tiny, tmp_pa
     with pytest.raises(Exception, match="no episodes.csv"):
         rebuild(tmp_path / "nowhere")
     assert rebuild_main([f"run={copy}"]) == 0
+
+
+def test_merge_replaces_one_scenario_and_keeps_the_others_row_for_row(tiny, tmp_path) -> None:
+    """Issue 18: a scenario re-run after a fix that changed only it supersedes that scenario's
+    episodes; every other row is the base evaluation's, in its order, and the report rebuilds."""
+    import yaml
+
+    from crrl_mj.eval.merge import merge
+
+    same = {"pretrained": yaml.safe_load((tiny.run_dir / "config.yaml").read_text())["pretrained"]}
+    again = _run(_cfg(tmp_path / "again", scenarios=["roundabout"], **same))
+    changed = pd.read_csv(again.run_dir / "episodes.csv")
+    changed["reward"] += 1000.0  # stands for the re-run's different outcomes
+    changed.to_csv(again.run_dir / "episodes.csv", index=False)
+    base = pd.read_csv(tiny.run_dir / "episodes.csv")
+
+    out = tmp_path / "merged"
+    merged = pd.read_csv(merge(tiny.run_dir, again.run_dir, out))
+    assert len(merged) == len(base)
+    keys = ["condition", "scenario", "episode", "vehicle"]
+    assert merged[keys].equals(base[keys])  # the base's row order
+    rb = merged["scenario"] == "roundabout"
+    pd.testing.assert_frame_equal(merged[~rb].reset_index(drop=True), base[base["scenario"] != "roundabout"]
+                                  .reset_index(drop=True))
+    assert np.allclose(merged.loc[rb, "reward"].to_numpy(), changed["reward"].to_numpy())
+    assert all((out / p).is_file() for p in merged["mcap"])
+    assert (out / "report.md").is_file()
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert set(cfg["scenarios"]) == set(base["scenario"])
+    assert cfg["merged_from"]["replaced_scenarios"] == ["roundabout"]
+    with pytest.raises(Exception, match="exists already"):
+        merge(tiny.run_dir, again.run_dir, out)
+    other = _run(_cfg(tmp_path / "other", scenarios=["roundabout"], recovery_timeout=7, **same))
+    with pytest.raises(Exception, match="differ in recovery_timeout"):
+        merge(tiny.run_dir, other.run_dir, tmp_path / "merged2")
