@@ -4,9 +4,7 @@ conditions:
 - C
 - D
 scenarios:
-- straight
 - roundabout
-- tjunction
 episodes: 20
 max_steps: 500
 seed: 0
@@ -15,9 +13,9 @@ recovery_timeout: 30
 encoder_precision: mixed
 recovery_rules: default
 pretrained: /work/main/crrl_mj/artifacts/driver.pt
-causal_trained: runs/paper_experiment/{scenario}/seed_{seed}/checkpoints/last.pt
-risk_model: runs/paper_experiment/{scenario}/seed_{seed}/causal_model.npz
-out: runs/paper_experiment_eval/ablation
+causal_trained: runs/paper_experiment2/{scenario}/seed_{seed}/checkpoints/last.pt
+risk_model: runs/paper_experiment2/{scenario}/seed_{seed}/causal_model.npz
+out: runs/paper_experiment2_eval/ablation
 reward: causal
 episodes_per_task: 0
 holm_family: all
