@@ -23,11 +23,12 @@ import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import pandas as pd
 
 from crrl_mj.cli import CliError, parse_key_values, run_cli
+
+from .rebuild import load_evaluation
 
 PROG = "python -m crrl_mj.eval.merge"
 
@@ -40,15 +41,6 @@ class MergeConfig:
     base: str = field(default="", metadata={"help": "the evaluation folder whose other scenarios are kept"})
     replace: str = field(default="", metadata={"help": "the evaluation folder whose scenarios supersede base's"})
     out: str = field(default="", metadata={"help": "the new evaluation folder (must not exist)"})
-
-
-def _load(folder: Path) -> tuple[dict[str, Any], pd.DataFrame]:
-    import yaml
-
-    for name in ("episodes.csv", "config.yaml"):
-        if not (folder / name).is_file():
-            raise CliError(f"{folder}: no {name} there (an evaluation folder of python -m crrl_mj.eval)")
-    return yaml.safe_load((folder / "config.yaml").read_text()) or {}, pd.read_csv(folder / "episodes.csv")
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -66,8 +58,8 @@ def merge(base: str | Path, replace: str | Path, out: str | Path, *, rebuild_rep
     base, replace, out = Path(base), Path(replace), Path(out)
     if out.exists():
         raise CliError(f"out={out}: exists already; choose a new folder (nothing is overwritten)")
-    cfg_b, ep_b = _load(base)
-    cfg_r, ep_r = _load(replace)
+    cfg_b, ep_b = load_evaluation(base, "base")
+    cfg_r, ep_r = load_evaluation(replace, "replace")
     differ = sorted(k for k in set(cfg_b) | set(cfg_r)
                     if k not in _MAY_DIFFER and cfg_b.get(k) != cfg_r.get(k))
     if differ:
@@ -80,13 +72,10 @@ def merge(base: str | Path, replace: str | Path, out: str | Path, *, rebuild_rep
     kept = ep_b[~ep_b["scenario"].isin(replaced)]
     order = list(dict.fromkeys(ep_b["scenario"]))
     merged = pd.concat([kept.assign(_src=0), ep_r.assign(_src=1)], ignore_index=True)
-    key = ["condition", "scenario", "train_seed", "episode", "vehicle"]
-    key = [k for k in key if k in merged.columns]
+    rest = [k for k in ("train_seed", "episode", "vehicle") if k in merged.columns]
     merged["_scen"] = merged["scenario"].map({s: i for i, s in enumerate(order)})
-    cond_order = {c: i for i, c in enumerate(dict.fromkeys(ep_b["condition"]))}
-    merged["_cond"] = merged["condition"].map(cond_order)
-    merged = merged.sort_values(["_cond", "_scen"] + [k for k in key if k not in ("condition", "scenario")],
-                                kind="stable")
+    merged["_cond"] = merged["condition"].map({c: i for i, c in enumerate(dict.fromkeys(ep_b["condition"]))})
+    merged = merged.sort_values(["_cond", "_scen", *rest], kind="stable")
     src = merged.pop("_src").to_numpy()
     merged = merged.drop(columns=["_scen", "_cond"]).reset_index(drop=True)
 
@@ -99,7 +88,7 @@ def merge(base: str | Path, replace: str | Path, out: str | Path, *, rebuild_rep
                     _link_or_copy(origin, out / path)
     merged.to_csv(out / "episodes.csv", index=False)
     config = dict(cfg_r)
-    config["scenarios"] = [s for s in cfg_b.get("scenarios", order)]
+    config["scenarios"] = list(cfg_b.get("scenarios", order))
     config["out"] = str(out)
     config["merged_from"] = {"base": str(base), "replace": str(replace), "replaced_scenarios": replaced,
                              "base_models": {k: cfg_b.get(k) for k in ("causal_trained", "risk_model")}}

@@ -274,13 +274,14 @@ def runs_table(runs: list[dict[str, Any]], calib: dict[Path, dict[str, Any] | No
     return pd.DataFrame(rows)
 
 
+# (our figure, the paper.TRAINING figure it is compared with, label)
 TRAINING_FIGURES = (
-    ("v2_reward", "V2 mean episode reward"),
-    ("v1_reward", "V1 mean episode reward"),
-    ("v2_over_v1", "V2 / V1 mean reward"),
-    ("recoveries_per_episode", "V2 recoveries per episode"),
-    ("recovery_success_pct", "V2 recovery success % (episodes with a recovery)"),
-    ("recovery_success_pooled_pct", "V2 recovery success % (all recoveries pooled)"),
+    ("v2_reward", "v2_reward", "V2 mean episode reward"),
+    ("v1_reward", "v1_reward", "V1 mean episode reward"),
+    ("v2_over_v1", "v2_over_v1", "V2 / V1 mean reward"),
+    ("recoveries_per_episode", "recoveries_per_episode", "V2 recoveries per episode"),
+    ("recovery_success_pct", "recovery_success_pct", "V2 recovery success % (episodes with a recovery)"),
+    ("recovery_success_pooled_pct", "recovery_success_pct", "V2 recovery success % (all recoveries pooled)"),
 )
 
 
@@ -307,10 +308,9 @@ def training_beside_paper(runs: list[dict[str, Any]]) -> pd.DataFrame:
                 "recovery_success_pct": 100 * np.nanmean(successes[had] / recoveries[had]) if had.any() else np.nan,
                 "recovery_success_pooled_pct": (100 * np.nansum(successes) / np.nansum(recoveries)
                                                 if np.nansum(recoveries) > 0 else np.nan)}
-        for key, label in TRAINING_FIGURES:
-            paper = TRAINING.get(key, TRAINING["recovery_success_pct"] if key.startswith("recovery_success") else None)
+        for key, paper_key, label in TRAINING_FIGURES:
             rows.append({"scenario": scenario, "figure": label, "episodes": len(eps), "ours": ours[key],
-                         "paper": paper})
+                         "paper": TRAINING[paper_key]})
     return pd.DataFrame(rows, columns=["scenario", "figure", "episodes", "ours", "paper"])
 
 

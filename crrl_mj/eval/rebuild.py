@@ -42,20 +42,26 @@ def recorded_versions(report: Path) -> dict[str, str] | None:
     return out or None
 
 
+def load_evaluation(folder: Path, name: str = "run") -> tuple[dict[str, Any], pd.DataFrame]:
+    """An evaluation folder's ``config.yaml`` and ``episodes.csv``; a one-line error naming
+    ``name=folder`` when either is missing."""
+    import yaml
+
+    for file in ("episodes.csv", "config.yaml"):
+        if not (folder / file).is_file():
+            raise CliError(f"{name}={folder}: no {file} there (an evaluation folder of python -m crrl_mj.eval)")
+    return yaml.safe_load((folder / "config.yaml").read_text()) or {}, pd.read_csv(folder / "episodes.csv")
+
+
 def rebuild(run: str | Path) -> Path:
     """Rewrite ``run``'s report from its ``episodes.csv`` and ``config.yaml``; ``report.md``'s path."""
-    import yaml
 
     from crrl_mj.telemetry import git_revision
 
     from .report import build_report, exclude_invalid, versions
 
     run = Path(run)
-    for name in ("episodes.csv", "config.yaml"):
-        if not (run / name).is_file():
-            raise CliError(f"run={run}: no {name} there (an evaluation folder of python -m crrl_mj.eval)")
-    config: dict[str, Any] = yaml.safe_load((run / "config.yaml").read_text()) or {}
-    episodes = pd.read_csv(run / "episodes.csv")
+    config, episodes = load_evaluation(run, "run")
     timing = json.loads((run / "timing.json").read_text()) if (run / "timing.json").is_file() else {}
     used = recorded_versions(run / "report.md") or versions()
     timing = {**timing, "report rebuilt at commit": git_revision()}
@@ -81,4 +87,4 @@ if __name__ == "__main__":
     raise SystemExit(run_cli(main))
 
 
-__all__ = ["RebuildConfig", "rebuild", "recorded_versions"]
+__all__ = ["RebuildConfig", "load_evaluation", "rebuild", "recorded_versions"]
