@@ -13,7 +13,9 @@ For each inference path in ``--paths`` (run interleaved, A/B/A/B over ``--repeat
 - ``exact``: ``mujoco.Renderer`` segmentation, float32 NCHW encoder, reference traffic update,
   the reference forms of the physics step's bookkeeping (``CRRL_STEP_FAST=0``, same numbers);
 - ``fast``: the defaults (culled low-level rendering with the merged static meshes,
-  channels-last ``mixed``-precision encoder, fast traffic);
+  channels-last encoder at ``auto`` precision: ``mixed`` on a CPU with native bfloat16, else
+  ``int8fc``, fast traffic);
+- ``mixed`` / ``int8fc``: ``fast`` with that encoder precision (whatever the CPU);
 - ``fast32``: ``fast`` with the exact float32 encoder;
 - ``serial``: ``fast`` with the trainer's serial rollout loop (``Trainer.overlap_rollout =
   False``; the same numbers, see ``Trainer._overlapped_rollout``);
@@ -49,7 +51,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-_FAST = {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "mixed",
+_FAST = {"CRRL_RENDER_PATH": "fast", "CRRL_ENCODER_CHANNELS_LAST": "1", "CRRL_ENCODER_PRECISION": "auto",
          "CRRL_TRAFFIC_FAST": "1", "CRRL_STEP_FAST": "1", "CRRL_RENDER_MERGE": "1", "CRRL_UPDATE_THREADS": "1",
          "CRRL_BENCH_OVERLAP": "1"}
 PATHS = {
@@ -57,6 +59,8 @@ PATHS = {
                   CRRL_TRAFFIC_FAST="0", CRRL_STEP_FAST="0", CRRL_RENDER_MERGE="0"),
     "fast": dict(_FAST),
     "fast32": dict(_FAST, CRRL_ENCODER_PRECISION="fp32"),
+    "mixed": dict(_FAST, CRRL_ENCODER_PRECISION="mixed"),
+    "int8fc": dict(_FAST, CRRL_ENCODER_PRECISION="int8fc"),
     "serial": dict(_FAST, CRRL_BENCH_OVERLAP="0"),
     "prev": dict(_FAST, CRRL_ENCODER_PRECISION="fp32", CRRL_UPDATE_THREADS="0", CRRL_BENCH_OVERLAP="0"),
     "nomerge": dict(_FAST, CRRL_RENDER_MERGE="0"),
@@ -350,8 +354,12 @@ def encoder_error(per_scenario: int = 200) -> None:
                     navs.append(ts.observation[f"{v}/nav"])
         env.close()
     fr, nav = np.stack(frames), torch.from_numpy(np.stack(navs).astype(np.float32))
-    variants = {"exact": ("fp32", False), "channels_last": ("fp32", True), "mixed (default)": ("mixed", True),
-                "bf16": ("bf16", True), "int8": ("int8", True)}
+    from crrl_mj.train.policy import auto_precision
+
+    auto = auto_precision()
+    variants = {"exact": ("fp32", False), "channels_last": ("fp32", True), "mixed": ("mixed", True),
+                "int8fc": ("int8fc", True), "bf16": ("bf16", True), "int8": ("int8", True)}
+    variants = {(f"{k} (auto)" if pr == auto and c else k): (pr, c) for k, (pr, c) in variants.items()}
     encs = {k: ObservationEncoder(None, precision=pr, channels_last=c) for k, (pr, c) in variants.items()}
     drv = artifacts.shipped_driver_path(check=False)
     policy = DrivingPolicy.load(drv, encs["exact"]) if drv.is_file() else None
@@ -401,6 +409,10 @@ def main() -> None:
     load0 = os.getloadavg()
     print(f"machine: {os.cpu_count()} CPUs, load average at start {load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f} "
           "(1/5/15 min); wall rates depend on it, the CPU-time projections much less", flush=True)
+    from crrl_mj.train.policy import auto_precision, cpu_has_native_bf16
+
+    print(f"CPU: native bfloat16 {'yes' if cpu_has_native_bf16() else 'no'} -> encoder precision auto = "
+          f"{auto_precision()}", flush=True)
     if args.encoder_error:
         use_path("fast")
         encoder_error()

@@ -66,9 +66,12 @@ class EvalConfig:
     )
     encoder_precision: str = field(
         default="",
-        metadata=_help("encoder inference path: mixed (bf16 convolutions + int8 Linear; latent error 3.2e-3, "
-                       "actions within 0.005 of fp32) | fp32 (exact) | bf16 | int8; empty: "
-                       "CRRL_ENCODER_PRECISION, else mixed. The value used is saved in config.yaml"),
+        metadata=_help("encoder inference path: auto (the default: mixed on a CPU with native bfloat16, "
+                       "AVX-512 BF16 / AMX, else int8fc) | mixed (bf16 convolutions + int8 Linear; latent "
+                       "error 3.2e-3, actions within 0.005 of fp32) | int8fc (fp32 convolutions + int8 x int8 "
+                       "Linear per frame; latent error 1.2e-2, actions within 0.016) | fp32 (exact) | bf16 | "
+                       "int8; empty: CRRL_ENCODER_PRECISION, else auto. The concrete value used is saved in "
+                       "config.yaml"),
     )
     recovery_rules: str = field(
         default="default",

@@ -58,7 +58,7 @@ class TrainConfig:
     log_images: bool = field(default=False, metadata={"help": "log segmentation frames (every 5th step) to MCAP"})
     vectorization: str = field(default="async", metadata={"help": "async (processes) | sync (in-process) | ray (Ray actors, one per world; RAY_ADDRESS)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
-    encoder_precision: str = field(default="", metadata={"help": "encoder inference path: mixed (the default: bf16 convolutions + int8 Linear; latent error 3.2e-3, actions within 0.005 of fp32) | fp32 (exact) | bf16 | int8; empty: CRRL_ENCODER_PRECISION, else mixed. The value used is saved in config.json"})
+    encoder_precision: str = field(default="", metadata={"help": "encoder inference path: auto (the default: mixed on a CPU with native bfloat16, AVX-512 BF16 / AMX, else int8fc) | mixed (bf16 convolutions + int8 Linear; latent error 3.2e-3, actions within 0.005 of fp32) | int8fc (fp32 convolutions + int8 x int8 Linear per frame; latent error 1.2e-2, actions within 0.016) | fp32 (exact) | bf16 | int8; empty: CRRL_ENCODER_PRECISION, else auto. The concrete value used is saved in config.json"})
     update_threads: int = field(default=-1, metadata={"help": "torch threads in the PPO update: 1 (the default) | 0 (torch's own setting) | n; -1: CRRL_UPDATE_THREADS, else 1. Results differ at ~1e-7 between settings"})
     tb_video_every: int = field(default=10, metadata={"help": "every this many iterations, a 5 s clip of V2 driving the checkpoint just written goes to TensorBoard (Images tab; 0 = off)"})
 
@@ -201,7 +201,8 @@ def dataclass_missing():
 
 def resolve_runtime(cfg: TrainConfig) -> TrainConfig:
     """``encoder_precision`` / ``update_threads`` left to the environment made concrete
-    (``CRRL_ENCODER_PRECISION`` else ``mixed``; ``CRRL_UPDATE_THREADS`` else 1), so that the
+    (``CRRL_ENCODER_PRECISION`` else ``auto``, made concrete for this CPU; ``CRRL_UPDATE_THREADS``
+    else 1), so that the
     run's saved config says which path it used and a resumed or repeated run takes the same."""
     import dataclasses
 

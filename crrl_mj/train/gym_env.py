@@ -160,8 +160,8 @@ class DrivingGymEnv(gym.Env):
             here) instead of the frames. Vector envs use it to encode inside the worker
             processes, so rendering and encoding of different worlds overlap (imports torch).
         latent_options: keyword options of that encoder's inference path
-            (:class:`~crrl_mj.train.policy.ObservationEncoder`: ``precision`` (``mixed``
-            default, ``fp32`` exact, ``bf16``, ``int8``), ``channels_last``; default: its
+            (:class:`~crrl_mj.train.policy.ObservationEncoder`: ``precision`` (``auto``
+            default, ``mixed``, ``int8fc``, ``fp32`` exact, ``bf16``, ``int8``), ``channels_last``; default: its
             defaults). The vector env passes its own encoder's options.
     """
 

@@ -34,21 +34,49 @@ OBS_GROUP = "policy"
 
 #: Environment variables that set :class:`ObservationEncoder`'s defaults (they reach the vector
 #: env's worker processes and every place that builds an encoder): ``CRRL_ENCODER_PRECISION``
-#: (``mixed`` default | ``fp32`` exact | ``bf16`` | ``int8``), ``CRRL_ENCODER_CHANNELS_LAST``
-#: (``1`` default | ``0``). ``CRRL_ENCODER_PRECISION=fp32`` returns the exact float32 encoder.
+#: (``auto`` default | ``mixed`` | ``int8fc`` | ``fp32`` exact | ``bf16`` | ``int8``),
+#: ``CRRL_ENCODER_CHANNELS_LAST`` (``1`` default | ``0``). ``CRRL_ENCODER_PRECISION=fp32``
+#: returns the exact float32 encoder.
 ENCODER_ENV_VARS = ("CRRL_ENCODER_PRECISION", "CRRL_ENCODER_CHANNELS_LAST")
-PRECISIONS = ("mixed", "fp32", "bf16", "int8")
-DEFAULT_PRECISION = "mixed"
+PRECISIONS = ("auto", "mixed", "int8fc", "fp32", "bf16", "int8")
+DEFAULT_PRECISION = "auto"
+#: CPU flags (``/proc/cpuinfo``) with native bfloat16 arithmetic, which ``mixed`` needs to be fast
+BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def cpu_has_native_bf16(cpuinfo: str | None = None) -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX-512 BF16 or AMX; ``/proc/cpuinfo``
+    flags, or ``cpuinfo``'s text). False where the file cannot be read (not Linux)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+    flags = {f for line in cpuinfo.splitlines() if line.startswith("flags") for f in line.split(":", 1)[-1].split()}
+    return any(f in flags for f in BF16_CPU_FLAGS)
+
+
+def auto_precision(cpuinfo: str | None = None) -> str:
+    """What ``precision="auto"`` resolves to on this machine: ``mixed`` on a CPU with native
+    bfloat16 (its bfloat16 convolutions are emulated, 3.7x slower than ``fp32``, elsewhere),
+    else ``int8fc`` where torch has an x86 int8 engine (fbgemm), else the exact ``fp32``."""
+    if cpu_has_native_bf16(cpuinfo):
+        return "mixed"
+    import torch
+
+    engines = set(torch.backends.quantized.supported_engines)
+    return "int8fc" if engines & {"fbgemm", "x86"} else "fp32"
 
 
 def resolve_precision(precision: str | None = None) -> str:
     """The encoder path to use: ``precision`` if given, else ``CRRL_ENCODER_PRECISION``, else
-    :data:`DEFAULT_PRECISION`; ``ValueError`` naming the source for an unknown one."""
+    :data:`DEFAULT_PRECISION`, with ``auto`` made concrete (:func:`auto_precision`; runs save
+    the concrete value); ``ValueError`` naming the source for an unknown one."""
     value = precision or os.environ.get("CRRL_ENCODER_PRECISION") or DEFAULT_PRECISION
     if value not in PRECISIONS:
         source = "encoder_precision" if precision else "CRRL_ENCODER_PRECISION"
         raise ValueError(f"unknown encoder precision {value!r} ({source}); allowed: {', '.join(PRECISIONS)}")
-    return value
+    return auto_precision() if value == "auto" else value
 
 
 def _env_flag(name: str, default: bool) -> bool:
@@ -70,7 +98,14 @@ class ObservationEncoder:
     step), one thread, medians, 2-core Xeon with AVX-512 BF16 / AMX, warm / with 64 MB touched
     between calls as rendering does (``cold``):
 
-    - ``precision="mixed"`` (default, approximate): the first convolution in float32, the
+    - ``precision="auto"`` (default): ``mixed`` on a CPU with native bfloat16 (AVX-512 BF16 or
+      AMX flags in ``/proc/cpuinfo``), else ``int8fc`` (x86 with fbgemm), else ``fp32``
+      (:func:`auto_precision`). ``mixed`` was the default of every CPU until the seventh
+      session, which ran on an AVX2-only Xeon: there its bfloat16 convolutions are emulated and
+      the encoder took 17.6 ms per 2 frames against 4.7 for ``fp32`` (end-to-end training 65
+      env steps/s against 105; ``python benchmarks/bench_train.py --paths fast,mixed,fast32``).
+      Runs save the concrete value.
+    - ``precision="mixed"`` (approximate): the first convolution in float32, the
       other three in bfloat16 (oneDNN AMX / AVX-512 BF16 kernels), the 9,216 x 1,024 Linear with
       int8 weights (per output row, scale = max |w| / 127) times bfloat16 activations
       (``torch._weight_int8pack_mm``, a weight-only kernel: 9.4 MB of weights read per call
@@ -81,6 +116,15 @@ class ObservationEncoder:
       The first convolution stays float32 because it carries most of bfloat16's error
       (4.7e-3 of the 5.8e-3 of ``bf16`` alone) for 0.03 ms of its gain. On a CPU without
       AVX-512 BF16 the bfloat16 convolutions are emulated: same numbers, slower.
+    - ``precision="int8fc"`` (approximate; ``auto`` on CPUs without native bfloat16): the
+      convolutions in float32, the 9,216 x 1,024 Linear as fbgemm's int8 x int8 product
+      (weights per output row; activations quantised per frame with 7-bit range, one call per
+      frame, so a latent does not depend on its batch), the head in float32
+      (:class:`Int8LinearEncoder`). Measured on the AVX2-only Xeon (600 frames, one thread):
+      relative latent error 1.16e-2 (max |err| 0.049), the shipped driver's actions within
+      0.0155 (mean 0.0015); 1.56 / 1.50 / 1.46 ms per frame at batch 2 / 4 / 8 against 2.49 /
+      2.19 / 1.69 for ``fp32`` and 8.8 for ``mixed`` there. Almost all of its error is the
+      activation quantisation (per-row weights alone: 1.2e-2 with or without them).
     - ``precision="fp32"`` (exact): float32 throughout (the path every earlier run used).
     - ``channels_last`` (default True): convolutions in NHWC memory layout (the frames arrive
       as NHWC, so no transpose copy): the same numbers to float rounding (max |latent error|
@@ -118,6 +162,8 @@ class ObservationEncoder:
             fused = fused.to(torch.bfloat16)
         elif precision == "mixed":
             fused = MixedPrecisionEncoder(fused)
+        elif precision == "int8fc":
+            fused = Int8LinearEncoder(fused)
         self.fused = fused
         self._dtype = torch.bfloat16 if precision == "bf16" else torch.float32
 
@@ -196,6 +242,53 @@ class MixedPrecisionEncoder(torch.nn.Module):
         h = self.convs(self.first(x).to(torch.bfloat16))
         h = h.contiguous().flatten(1)  # NCHW order, as Flatten sees it in the exact path
         y = torch._weight_int8pack_mm(h, self.fc_weight, self.fc_scale).float() + self.fc_bias
+        return self.rest(y)
+
+
+class Int8LinearEncoder(torch.nn.Module):
+    """The ``precision="int8fc"`` inference copy of a :func:`fuse_encoder` model (see
+    :class:`ObservationEncoder`): the convolutions in float32 (channels-last), the first Linear
+    after ``Flatten`` (9,216 -> 1,024, 94 % of the encoder's weights) as an int8 x int8
+    product (fbgemm dynamic quantisation: weights per output row, scale = max |w| / 127;
+    activations quantised per frame, each frame its own call, so a frame's latent does not
+    depend on the other frames in its batch), everything after it in float32. For CPUs
+    without native bfloat16, where it is the ``auto`` default."""
+
+    def __init__(self, fused: torch.nn.Module) -> None:
+        import copy
+        import warnings
+
+        from torch import nn
+
+        super().__init__()
+        mods = [copy.deepcopy(m) for m in fused]
+        flat = next((i for i, m in enumerate(mods) if isinstance(m, nn.Flatten)), None)
+        if flat is None or flat < 1:
+            raise ValueError("int8fc expects convolutions, Flatten, then Linear layers")
+        tail: list[nn.Module] = []
+        for m in mods[flat + 1:]:
+            tail += list(m) if isinstance(m, nn.Sequential) else [m]
+        if not tail or not isinstance(tail[0], nn.Linear):
+            raise ValueError("int8fc expects a Linear layer right after Flatten")
+        self.convs = nn.Sequential(*mods[:flat])
+        fc = tail[0]
+        w = fc.weight.detach().float()
+        scale = (w.abs().amax(dim=1).clamp_min(torch.finfo(torch.float32).tiny) / 127.0).double()
+        with warnings.catch_warnings():  # torch.ao's deprecation notices (the kernels are current)
+            warnings.simplefilter("ignore")
+            qw = torch.quantize_per_channel(w, scale, torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
+            bias = fc.bias.detach().float() if fc.bias is not None else torch.zeros(w.shape[0])
+            self._packed = torch.ops.quantized.linear_prepack(qw, bias)
+        self.rest = nn.Sequential(*tail[1:])  # activation, latent head: float32
+        self.eval()
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.convs(x).contiguous().flatten(1)  # NCHW order, as Flatten sees it in the exact path
+        linear = torch.ops.quantized.linear_dynamic
+        # reduce_range: 7-bit activations, so fbgemm's AVX2 u8 x s8 pair sums cannot saturate
+        y = torch.cat([linear(h[i:i + 1], self._packed, True) for i in range(h.shape[0])])
         return self.rest(y)
 
 

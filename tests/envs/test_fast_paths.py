@@ -250,9 +250,67 @@ def test_encoder_options_agree_with_the_exact_encoder(frames):
     assert tuple(obs.shape) == (2, 100)
 
 
-def test_mixed_precision_encoder_is_the_default_and_agrees_with_the_exact_encoder(frames, monkeypatch):
-    """The default encoder path (issue 14): documented relative latent error 3.2e-3, the shipped
-    driver's actions within 0.0051; a frame's latent does not depend on its batch; fp32 is exact."""
+_CPUINFO = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma {}\nbogomips\t: 4000\n"
+
+
+def test_auto_precision_picks_mixed_only_on_a_cpu_with_native_bf16(monkeypatch):
+    """``auto`` (the default): ``mixed`` where bfloat16 is native (AVX-512 BF16 or AMX), else
+    ``int8fc`` (its bf16 convolutions are emulated elsewhere: 3.7x slower than fp32 on AVX2)."""
+    pytest.importorskip("torch")
+    from crrl_mj.train import policy
+
+    assert policy.cpu_has_native_bf16(_CPUINFO.format("avx512f avx512_bf16"))
+    assert policy.cpu_has_native_bf16(_CPUINFO.format("amx_tile amx_bf16"))
+    assert not policy.cpu_has_native_bf16(_CPUINFO.format("avx512f avx512bw"))
+    assert not policy.cpu_has_native_bf16("")
+    assert policy.auto_precision(_CPUINFO.format("avx512_bf16")) == "mixed"
+    assert policy.auto_precision(_CPUINFO.format("")) == "int8fc"
+    monkeypatch.delenv("CRRL_ENCODER_PRECISION", raising=False)
+    monkeypatch.setattr(policy, "auto_precision", lambda cpuinfo=None: "mixed")
+    assert policy.resolve_precision() == "mixed"
+    assert policy.resolve_precision("auto") == "mixed"
+    monkeypatch.setattr(policy, "auto_precision", lambda cpuinfo=None: "int8fc")
+    assert policy.resolve_precision() == "int8fc"
+    assert policy.resolve_precision("fp32") == "fp32"  # an explicit path is never replaced
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "auto")
+    assert policy.resolve_precision() == "int8fc"
+
+
+def test_int8fc_encoder_agrees_with_the_exact_encoder_and_ignores_its_batch(frames, monkeypatch):
+    """``int8fc`` (``auto`` without native bf16): documented relative latent error 1.2e-2, the
+    shipped driver's actions within 0.016; a frame's latent does not depend on its batch."""
+    torch = pytest.importorskip("torch")
+    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
+    from crrl_mj.train import artifacts
+    from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder
+
+    seg, nav = frames
+    path = artifacts.shipped_encoder_path(check=False)
+    shipped = path.is_file()
+    base = path if shipped else FrozenEncoder(Encoder(VAEConfig()))
+    exact = ObservationEncoder(base, precision="fp32", channels_last=False)
+    enc = ObservationEncoder(base, precision="int8fc")
+    assert enc.options == {"precision": "int8fc", "channels_last": True}
+    z, zq = exact.latents(seg).numpy(), enc.latents(seg).numpy()
+    rel = np.linalg.norm(zq - z) / np.linalg.norm(z)
+    assert 0.0 < rel <= (0.03 if shipped else 0.06)
+    one_by_one = np.concatenate([enc.latents(seg[i:i + 1]).numpy() for i in range(6)])
+    np.testing.assert_allclose(one_by_one, zq[:6], rtol=0, atol=1e-4 * max(1.0, np.abs(z).max()))
+    np.testing.assert_array_equal(enc.latents(seg).numpy(), zq)
+    drv = artifacts.shipped_driver_path(check=False)
+    if shipped and drv.is_file():
+        policy = DrivingPolicy.load(drv, exact)
+        navt = torch.from_numpy(nav)
+        a = policy.act_obs(torch.cat([torch.from_numpy(z), navt], 1)).numpy()
+        aq = policy.act_obs(torch.cat([torch.from_numpy(zq), navt], 1)).numpy()
+        assert np.abs(np.clip(aq, -1, 1) - np.clip(a, -1, 1)).max() <= 0.04
+    assert tuple(enc(seg[:3], nav[:3]).shape) == (3, 100)
+
+
+def test_mixed_precision_encoder_agrees_with_the_exact_encoder(frames, monkeypatch):
+    """The ``mixed`` path (issue 14; ``auto`` on CPUs with native bf16): documented relative
+    latent error 3.2e-3, the shipped driver's actions within 0.0051; a frame's latent does not
+    depend on its batch; fp32 is exact."""
     torch = pytest.importorskip("torch")
     from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
     from crrl_mj.train import artifacts
@@ -265,7 +323,7 @@ def test_mixed_precision_encoder_is_the_default_and_agrees_with_the_exact_encode
     shipped = path.is_file()
     base = path if shipped else FrozenEncoder(Encoder(VAEConfig()))
     exact = ObservationEncoder(base, precision="fp32", channels_last=False)
-    mixed = ObservationEncoder(base)
+    mixed = ObservationEncoder(base, precision="mixed")
     assert mixed.options == {"precision": "mixed", "channels_last": True}
     z = exact.latents(seg).numpy()
     zm = mixed.latents(seg).numpy()
@@ -275,9 +333,13 @@ def test_mixed_precision_encoder_is_the_default_and_agrees_with_the_exact_encode
     one_by_one = np.concatenate([mixed.latents(seg[i:i + 1]).numpy() for i in range(6)])
     np.testing.assert_allclose(one_by_one, zm[:6], rtol=0, atol=1e-4 * max(1.0, np.abs(z).max()))
     np.testing.assert_array_equal(mixed.latents(seg).numpy(), zm)
-    # the NCHW input layout gives the same numbers
-    np.testing.assert_allclose(ObservationEncoder(base, channels_last=False).latents(seg).numpy(), zm,
-                               rtol=0, atol=1e-4 * max(1.0, np.abs(z).max()))
+    # the NCHW input layout gives the same numbers to float rounding where bf16 is native; where
+    # oneDNN emulates bf16 (AVX2) the two layouts round differently (seen: up to 9.5e-4)
+    from crrl_mj.train.policy import cpu_has_native_bf16
+
+    layout_tol = 1e-4 if cpu_has_native_bf16() else 3e-3
+    np.testing.assert_allclose(ObservationEncoder(base, precision="mixed", channels_last=False).latents(seg).numpy(), zm,
+                               rtol=0, atol=layout_tol * max(1.0, np.abs(z).max()))
     drv = artifacts.shipped_driver_path(check=False)
     if shipped and drv.is_file():
         policy = DrivingPolicy.load(drv, exact)

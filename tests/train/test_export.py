@@ -25,7 +25,7 @@ def frames():
 @pytest.fixture
 def exact_encoder(monkeypatch):
     """The export holds the float32 encoder: compare with DrivingPolicy on the exact path (its
-    default is the mixed-precision path, see ObservationEncoder)."""
+    default is an approximate path, see ObservationEncoder)."""
     monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
 
 

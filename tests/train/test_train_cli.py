@@ -32,7 +32,7 @@ from crrl_mj.train.__main__ import main
         (["seed=-1"], "seed=-1 must be >= 0"),
         (["npcs=1000", "task=straight"], "npcs=1000: the straight scene holds at most 59 NPC cars"),
         (["seed=99999999999"], "seed=99999999999 must be >= 0 and <= 2147483647"),
-        (["encoder_precision=fp16"], "encoder_precision='fp16'; valid: mixed, fp32, bf16, int8"),
+        (["encoder_precision=fp16"], "encoder_precision='fp16'; valid: auto, mixed, int8fc, fp32, bf16, int8"),
         (["update_threads=-2"], "update_threads=-2 must be >= 0"),
     ],
 )
@@ -58,7 +58,8 @@ def test_help_lists_every_option(capsys):
 
 
 @pytest.mark.parametrize("env, args, precision, threads", [
-    ({}, [], "mixed", 1),
+    ({}, [], "auto", 1),
+    ({"CRRL_ENCODER_PRECISION": "auto"}, [], "auto", 1),
     ({"CRRL_ENCODER_PRECISION": "fp32", "CRRL_UPDATE_THREADS": "0"}, [], "fp32", 0),
     ({"CRRL_ENCODER_PRECISION": "fp32"}, ["encoder_precision=int8", "update_threads=2"], "int8", 2),
 ])
@@ -77,6 +78,10 @@ def test_the_encoder_path_and_update_threads_used_are_in_the_saved_config(env, a
     for key, value in env.items():
         monkeypatch.setenv(key, value)
     cfg = compose(["task=straight", *args])
+    if precision == "auto":  # saved as what it resolved to on this CPU
+        from crrl_mj.train.policy import auto_precision
+
+        precision = auto_precision()
     assert (cfg.encoder_precision, cfg.update_threads) == (precision, threads)
     monkeypatch.setenv("CRRL_ENCODER_PRECISION", "bf16")
     apply_runtime(cfg)

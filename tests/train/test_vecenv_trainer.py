@@ -167,7 +167,7 @@ def test_fused_encoder_matches_the_frozen_encoder():
             m.weight.data.normal_()
             m.bias.data.normal_()
     frozen = FrozenEncoder(enc)
-    obs_enc = ObservationEncoder(frozen, precision="fp32")  # the exact path (the default is mixed precision)
+    obs_enc = ObservationEncoder(frozen, precision="fp32")  # the exact path (the default auto path is approximate)
     frames = np.random.default_rng(0).integers(0, 256, (5, 80, 160, 3)).astype(np.uint8)
     nav = np.arange(25, dtype=np.float32).reshape(5, 5)
     out = obs_enc(frames, nav).numpy()
