@@ -100,11 +100,11 @@ class ObservationEncoder:
 
     - ``precision="auto"`` (default): ``mixed`` on a CPU with native bfloat16 (AVX-512 BF16 or
       AMX flags in ``/proc/cpuinfo``), else ``int8fc`` (x86 with fbgemm), else ``fp32``
-      (:func:`auto_precision`). ``mixed`` was the default of every CPU until the seventh
-      session, which ran on an AVX2-only Xeon: there its bfloat16 convolutions are emulated and
-      the encoder took 17.6 ms per 2 frames against 4.7 for ``fp32`` (end-to-end training 65
-      env steps/s against 105; ``python benchmarks/bench_train.py --paths fast,mixed,fast32``).
-      Runs save the concrete value.
+      (:func:`auto_precision`). Until the seventh session ``mixed`` was the default on every
+      CPU; that session's machine, a 2-core AMD EPYC with AVX2 and no AVX-512, emulates its
+      bfloat16 convolutions: 17.6 ms per 2 frames against 4.7 for ``fp32``, and end-to-end
+      training at 65 env steps/s against 105 (``python benchmarks/bench_train.py --paths
+      mixed,fast32``). Runs save the concrete value, so a repeat takes the same path.
     - ``precision="mixed"`` (approximate): the first convolution in float32, the
       other three in bfloat16 (oneDNN AMX / AVX-512 BF16 kernels), the 9,216 x 1,024 Linear with
       int8 weights (per output row, scale = max |w| / 127) times bfloat16 activations
@@ -120,11 +120,11 @@ class ObservationEncoder:
       convolutions in float32, the 9,216 x 1,024 Linear as fbgemm's int8 x int8 product
       (weights per output row; activations quantised per frame with 7-bit range, one call per
       frame, so a latent does not depend on its batch), the head in float32
-      (:class:`Int8LinearEncoder`). Measured on the AVX2-only Xeon (600 frames, one thread):
+      (:class:`Int8LinearEncoder`). Measured on the AVX2 EPYC (600 frames, one thread):
       relative latent error 1.16e-2 (max |err| 0.049), the shipped driver's actions within
       0.0155 (mean 0.0015); 1.56 / 1.50 / 1.46 ms per frame at batch 2 / 4 / 8 against 2.49 /
-      2.19 / 1.69 for ``fp32`` and 8.8 for ``mixed`` there. Almost all of its error is the
-      activation quantisation (per-row weights alone: 1.2e-2 with or without them).
+      2.19 / 1.69 for ``fp32`` and 8.8 for ``mixed`` there. The error is the activation
+      quantisation's: per-tensor weight scales give the same 1.2e-2.
     - ``precision="fp32"`` (exact): float32 throughout (the path every earlier run used).
     - ``channels_last`` (default True): convolutions in NHWC memory layout (the frames arrive
       as NHWC, so no transpose copy): the same numbers to float rounding (max |latent error|
