@@ -1,6 +1,6 @@
 """End-to-end training throughput, per-stage breakdown and peak memory (issues 4, 6, 14).
 
-Run: ``python benchmarks/bench_train.py [--worlds 2] [--iterations 3] [--steps 100] [--model M.npz]
+Run: ``python benchmarks/bench_train.py [--worlds 2] [--iterations 2] [--steps 500] [--model M.npz]
 [--paths fast,int8,exact] [--quick] [--encoder-error]``
 
 Measures the causal-training loop as ``python -m crrl_mj.train`` runs it: ``--worlds`` worker
@@ -390,8 +390,10 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--worlds", type=int, default=2)
-    p.add_argument("--iterations", type=int, default=3)
-    p.add_argument("--steps", type=int, default=100, help="steps per world per iteration")
+    p.add_argument("--iterations", type=int, default=2)
+    p.add_argument("--steps", type=int, default=500,
+                   help="steps per world per iteration (500: the training default, one episode per world per "
+                        "PPO update; fewer steps overweight the iteration-boundary resets)")
     p.add_argument("--model", default="", help="fitted causal model (.npz) for risk-ranked recovery")
     p.add_argument("--paths", default="fast", help=f"comma-separated inference paths from {list(PATHS)}")
     p.add_argument("--repeats", type=int, default=1, help="interleaved end-to-end runs per path")
