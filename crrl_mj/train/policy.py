@@ -62,8 +62,6 @@ def auto_precision(cpuinfo: str | None = None) -> str:
     else ``int8fc`` where torch has an x86 int8 engine (fbgemm), else the exact ``fp32``."""
     if cpu_has_native_bf16(cpuinfo):
         return "mixed"
-    import torch
-
     engines = set(torch.backends.quantized.supported_engines)
     return "int8fc" if engines & {"fbgemm", "x86"} else "fp32"
 
