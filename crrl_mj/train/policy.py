@@ -197,6 +197,26 @@ class ObservationEncoder:
         return torch.cat([latent, torch.from_numpy(nav)], dim=1)
 
 
+def _split_fused(fused: torch.nn.Module, what: str, *, min_conv_modules: int):
+    """A :func:`fuse_encoder` model's copied modules as (the convolution part before ``Flatten``,
+    the first Linear after it, the modules after that); ``ValueError`` naming ``what`` when the
+    model is not convolutions, ``Flatten``, then Linear layers."""
+    import copy
+
+    from torch import nn
+
+    mods = [copy.deepcopy(m) for m in fused]
+    flat = next((i for i, m in enumerate(mods) if isinstance(m, nn.Flatten)), None)
+    if flat is None or flat < min_conv_modules or not isinstance(mods[0], nn.Conv2d):
+        raise ValueError(f"{what} expects convolutions, Flatten, then Linear layers")
+    tail: list[nn.Module] = []
+    for m in mods[flat + 1:]:
+        tail += list(m) if isinstance(m, nn.Sequential) else [m]
+    if not tail or not isinstance(tail[0], nn.Linear):
+        raise ValueError(f"{what} expects a Linear layer right after Flatten")
+    return mods[:flat], tail[0], tail[1:]
+
+
 class MixedPrecisionEncoder(torch.nn.Module):
     """The ``precision="mixed"`` inference copy of a :func:`fuse_encoder` model (see
     :class:`ObservationEncoder`): first convolution float32, the other convolutions bfloat16,
@@ -205,7 +225,6 @@ class MixedPrecisionEncoder(torch.nn.Module):
     channels-last), output (B, latent) float32."""
 
     def __init__(self, fused: torch.nn.Module) -> None:
-        import copy
 
         from torch import nn
 
@@ -213,25 +232,16 @@ class MixedPrecisionEncoder(torch.nn.Module):
         if not hasattr(torch, "_weight_int8pack_mm"):
             raise RuntimeError("encoder precision 'mixed' needs torch._weight_int8pack_mm (torch >= 2.3); "
                                "set CRRL_ENCODER_PRECISION=fp32")
-        mods = [copy.deepcopy(m) for m in fused]
-        flat = next((i for i, m in enumerate(mods) if isinstance(m, nn.Flatten)), None)
-        if flat is None or flat < 2 or not isinstance(mods[0], nn.Conv2d):
-            raise ValueError("mixed precision expects convolutions, Flatten, then Linear layers")
-        tail: list[nn.Module] = []
-        for m in mods[flat + 1:]:
-            tail += list(m) if isinstance(m, nn.Sequential) else [m]
-        if not tail or not isinstance(tail[0], nn.Linear):
-            raise ValueError("mixed precision expects a Linear layer right after Flatten")
-        self.first = nn.Sequential(*mods[:2])  # conv + activation, float32
-        self.convs = nn.Sequential(*mods[2:flat]).to(torch.bfloat16).to(memory_format=torch.channels_last)
-        fc = tail[0]
+        convs, fc, rest = _split_fused(fused, "mixed precision", min_conv_modules=2)
+        self.first = nn.Sequential(*convs[:2])  # conv + activation, float32
+        self.convs = nn.Sequential(*convs[2:]).to(torch.bfloat16).to(memory_format=torch.channels_last)
         w = fc.weight.detach().float()
         scale = w.abs().amax(dim=1).clamp_min(torch.finfo(torch.float32).tiny) / 127.0
         self.register_buffer("fc_weight", torch.round(w / scale[:, None]).clamp(-127, 127).to(torch.int8).contiguous())
         self.register_buffer("fc_scale", scale.to(torch.bfloat16))
         self.register_buffer("fc_bias", (fc.bias.detach().float() if fc.bias is not None
                                          else torch.zeros(w.shape[0])))
-        self.rest = nn.Sequential(*tail[1:])  # activation, latent head: float32
+        self.rest = nn.Sequential(*rest)  # activation, latent head: float32
         self.eval()
         for p in self.parameters():
             p.requires_grad_(False)
@@ -253,23 +263,13 @@ class Int8LinearEncoder(torch.nn.Module):
     without native bfloat16, where it is the ``auto`` default."""
 
     def __init__(self, fused: torch.nn.Module) -> None:
-        import copy
         import warnings
 
         from torch import nn
 
         super().__init__()
-        mods = [copy.deepcopy(m) for m in fused]
-        flat = next((i for i, m in enumerate(mods) if isinstance(m, nn.Flatten)), None)
-        if flat is None or flat < 1:
-            raise ValueError("int8fc expects convolutions, Flatten, then Linear layers")
-        tail: list[nn.Module] = []
-        for m in mods[flat + 1:]:
-            tail += list(m) if isinstance(m, nn.Sequential) else [m]
-        if not tail or not isinstance(tail[0], nn.Linear):
-            raise ValueError("int8fc expects a Linear layer right after Flatten")
-        self.convs = nn.Sequential(*mods[:flat])
-        fc = tail[0]
+        convs, fc, rest = _split_fused(fused, "int8fc", min_conv_modules=1)
+        self.convs = nn.Sequential(*convs)
         w = fc.weight.detach().float()
         scale = (w.abs().amax(dim=1).clamp_min(torch.finfo(torch.float32).tiny) / 127.0).double()
         with warnings.catch_warnings():  # torch.ao's deprecation notices (the kernels are current)
@@ -277,7 +277,7 @@ class Int8LinearEncoder(torch.nn.Module):
             qw = torch.quantize_per_channel(w, scale, torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
             bias = fc.bias.detach().float() if fc.bias is not None else torch.zeros(w.shape[0])
             self._packed = torch.ops.quantized.linear_prepack(qw, bias)
-        self.rest = nn.Sequential(*tail[1:])  # activation, latent head: float32
+        self.rest = nn.Sequential(*rest)  # activation, latent head: float32
         self.eval()
         for p in self.parameters():
             p.requires_grad_(False)
