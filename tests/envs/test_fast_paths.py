@@ -276,9 +276,11 @@ def test_auto_precision_picks_mixed_only_on_a_cpu_with_native_bf16(monkeypatch):
     assert policy.resolve_precision() == "int8fc"
 
 
-def test_int8fc_encoder_agrees_with_the_exact_encoder_and_ignores_its_batch(frames, monkeypatch):
-    """``int8fc`` (``auto`` without native bf16): documented relative latent error 1.2e-2, the
-    shipped driver's actions within 0.016; a frame's latent does not depend on its batch."""
+def _check_approximate_encoder(frames, precision: str, rel_bound: tuple[float, float], action_bound: float):
+    """An approximate encoder path against the exact one on rendered frames: relative latent
+    error within ``rel_bound`` (shipped encoder, random weights), a frame's latent independent
+    of its batch, deterministic, the shipped driver's actions within ``action_bound``.
+    Returns (encoder source, exact latents, this path's latents)."""
     torch = pytest.importorskip("torch")
     from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
     from crrl_mj.train import artifacts
@@ -289,11 +291,11 @@ def test_int8fc_encoder_agrees_with_the_exact_encoder_and_ignores_its_batch(fram
     shipped = path.is_file()
     base = path if shipped else FrozenEncoder(Encoder(VAEConfig()))
     exact = ObservationEncoder(base, precision="fp32", channels_last=False)
-    enc = ObservationEncoder(base, precision="int8fc")
-    assert enc.options == {"precision": "int8fc", "channels_last": True}
+    enc = ObservationEncoder(base, precision=precision)
+    assert enc.options == {"precision": precision, "channels_last": True}
     z, zq = exact.latents(seg).numpy(), enc.latents(seg).numpy()
     rel = np.linalg.norm(zq - z) / np.linalg.norm(z)
-    assert 0.0 < rel <= (0.03 if shipped else 0.06)
+    assert 0.0 < rel <= rel_bound[0 if shipped else 1]
     one_by_one = np.concatenate([enc.latents(seg[i:i + 1]).numpy() for i in range(6)])
     np.testing.assert_allclose(one_by_one, zq[:6], rtol=0, atol=1e-4 * max(1.0, np.abs(z).max()))
     np.testing.assert_array_equal(enc.latents(seg).numpy(), zq)
@@ -303,50 +305,32 @@ def test_int8fc_encoder_agrees_with_the_exact_encoder_and_ignores_its_batch(fram
         navt = torch.from_numpy(nav)
         a = policy.act_obs(torch.cat([torch.from_numpy(z), navt], 1)).numpy()
         aq = policy.act_obs(torch.cat([torch.from_numpy(zq), navt], 1)).numpy()
-        assert np.abs(np.clip(aq, -1, 1) - np.clip(a, -1, 1)).max() <= 0.04
+        assert np.abs(np.clip(aq, -1, 1) - np.clip(a, -1, 1)).max() <= action_bound
     assert tuple(enc(seg[:3], nav[:3]).shape) == (3, 100)
+    return base, z, zq
+
+
+def test_int8fc_encoder_agrees_with_the_exact_encoder_and_ignores_its_batch(frames):
+    """``int8fc`` (``auto`` without native bf16): documented relative latent error 1.2e-2, the
+    shipped driver's actions within 0.016; a frame's latent does not depend on its batch."""
+    _check_approximate_encoder(frames, "int8fc", (0.03, 0.06), 0.04)
 
 
 def test_mixed_precision_encoder_agrees_with_the_exact_encoder(frames, monkeypatch):
     """The ``mixed`` path (issue 14; ``auto`` on CPUs with native bf16): documented relative
     latent error 3.2e-3, the shipped driver's actions within 0.0051; a frame's latent does not
-    depend on its batch; fp32 is exact."""
-    torch = pytest.importorskip("torch")
-    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
-    from crrl_mj.train import artifacts
-    from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder
+    depend on its batch (weight-only int8: no per-batch activation scale); fp32 is exact."""
+    from crrl_mj.train.policy import ObservationEncoder, cpu_has_native_bf16
 
     monkeypatch.delenv("CRRL_ENCODER_PRECISION", raising=False)
     monkeypatch.delenv("CRRL_ENCODER_CHANNELS_LAST", raising=False)
-    seg, nav = frames
-    path = artifacts.shipped_encoder_path(check=False)
-    shipped = path.is_file()
-    base = path if shipped else FrozenEncoder(Encoder(VAEConfig()))
-    exact = ObservationEncoder(base, precision="fp32", channels_last=False)
-    mixed = ObservationEncoder(base, precision="mixed")
-    assert mixed.options == {"precision": "mixed", "channels_last": True}
-    z = exact.latents(seg).numpy()
-    zm = mixed.latents(seg).numpy()
-    rel = np.linalg.norm(zm - z) / np.linalg.norm(z)
-    assert 0.0 < rel <= (0.01 if shipped else 0.03)
-    # batch-independent (weight-only int8: no per-batch activation scale), deterministic
-    one_by_one = np.concatenate([mixed.latents(seg[i:i + 1]).numpy() for i in range(6)])
-    np.testing.assert_allclose(one_by_one, zm[:6], rtol=0, atol=1e-4 * max(1.0, np.abs(z).max()))
-    np.testing.assert_array_equal(mixed.latents(seg).numpy(), zm)
+    base, z, zm = _check_approximate_encoder(frames, "mixed", (0.01, 0.03), 0.02)
+    seg, _ = frames
     # the NCHW input layout gives the same numbers to float rounding where bf16 is native; where
     # oneDNN emulates bf16 (AVX2) the two layouts round differently (seen: up to 9.5e-4)
-    from crrl_mj.train.policy import cpu_has_native_bf16
-
     layout_tol = 1e-4 if cpu_has_native_bf16() else 3e-3
     np.testing.assert_allclose(ObservationEncoder(base, precision="mixed", channels_last=False).latents(seg).numpy(), zm,
                                rtol=0, atol=layout_tol * max(1.0, np.abs(z).max()))
-    drv = artifacts.shipped_driver_path(check=False)
-    if shipped and drv.is_file():
-        policy = DrivingPolicy.load(drv, exact)
-        navt = torch.from_numpy(nav)
-        a = policy.act_obs(torch.cat([torch.from_numpy(z), navt], 1)).numpy()
-        am = policy.act_obs(torch.cat([torch.from_numpy(zm), navt], 1)).numpy()
-        assert np.abs(np.clip(am, -1, 1) - np.clip(a, -1, 1)).max() <= 0.02
     # the flag that returns the exact path
     monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
     monkeypatch.setenv("CRRL_ENCODER_CHANNELS_LAST", "0")
