@@ -257,10 +257,17 @@ class Int8LinearEncoder(torch.nn.Module):
     """The ``precision="int8fc"`` inference copy of a :func:`fuse_encoder` model (see
     :class:`ObservationEncoder`): the convolutions in float32 (channels-last), the first Linear
     after ``Flatten`` (9,216 -> 1,024, 94 % of the encoder's weights) as an int8 x int8
-    product (fbgemm dynamic quantisation: weights per output row, scale = max |w| / 127;
-    activations quantised per frame, each frame its own call, so a frame's latent does not
-    depend on the other frames in its batch), everything after it in float32. For CPUs
-    without native bfloat16, where it is the ``auto`` default."""
+    product (fbgemm: weights per output row, scale = max |w| / 127), everything after it in
+    float32. For CPUs without native bfloat16, where it is the ``auto`` default.
+
+    Activations are quantised per frame (7-bit, asymmetric, zero on the grid: torch's dynamic
+    scheme applied to each frame alone), so a frame's latent does not depend on the other
+    frames in its batch, yet all frames go through one GEMM, which reads the 9.4 MB of int8
+    weights once per call instead of once per frame: each frame's codes ``q`` (0..127) are
+    passed as ``q / 127`` with a padding row spanning [0, 1], so fbgemm's own per-batch
+    quantisation (scale 1/127, zero point 0) recovers exactly those codes, and its output is
+    mapped back with the frame's scale and zero point: ``y = 127 s (W_q q/127) - z s W_q 1 + b``.
+    Equal to one fbgemm call per frame to 1e-7 relative (checked in the tests)."""
 
     def __init__(self, fused: torch.nn.Module) -> None:
         import warnings
@@ -275,8 +282,12 @@ class Int8LinearEncoder(torch.nn.Module):
         with warnings.catch_warnings():  # torch.ao's deprecation notices (the kernels are current)
             warnings.simplefilter("ignore")
             qw = torch.quantize_per_channel(w, scale, torch.zeros(w.shape[0], dtype=torch.long), 0, torch.qint8)
-            bias = fc.bias.detach().float() if fc.bias is not None else torch.zeros(w.shape[0])
-            self._packed = torch.ops.quantized.linear_prepack(qw, bias)
+            self._packed = torch.ops.quantized.linear_prepack(qw, None)
+        self.register_buffer("fc_bias", fc.bias.detach().float() if fc.bias is not None else torch.zeros(w.shape[0]))
+        self.register_buffer("fc_row_sums", qw.dequantize().sum(dim=1))  # W_q 1
+        pad = torch.zeros(1, w.shape[1])
+        pad[0, 1::2] = 1.0  # spans [0, 1]: the batch's quantisation grid is the codes' own
+        self.register_buffer("_pad", pad)
         self.rest = nn.Sequential(*rest)  # activation, latent head: float32
         self.eval()
         for p in self.parameters():
@@ -284,10 +295,18 @@ class Int8LinearEncoder(torch.nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.convs(x).contiguous().flatten(1)  # NCHW order, as Flatten sees it in the exact path
-        linear = torch.ops.quantized.linear_dynamic
+        return self.rest(self.linear_int8(h))
+
+    def linear_int8(self, h: torch.Tensor) -> torch.Tensor:
+        """The first Linear of (B, 9,216) activations, each row quantised on its own."""
+        lo = h.amin(dim=1, keepdim=True).clamp_(max=0.0)
+        hi = h.amax(dim=1, keepdim=True).clamp_(min=0.0)
+        scale = ((hi - lo) / 127.0).clamp_(min=float(torch.finfo(torch.float32).eps))
+        zero = torch.round(-lo / scale).clamp_(0.0, 127.0)
+        codes = torch.round(h / scale).add_(zero).clamp_(0.0, 127.0).div_(127.0)
         # reduce_range: 7-bit activations, so fbgemm's AVX2 u8 x s8 pair sums cannot saturate
-        y = torch.cat([linear(h[i:i + 1], self._packed, True) for i in range(h.shape[0])])
-        return self.rest(y)
+        core = torch.ops.quantized.linear_dynamic(torch.cat([codes, self._pad]), self._packed, True)[:-1]
+        return core.mul_(127.0 * scale).sub_((zero * scale) * self.fc_row_sums).add_(self.fc_bias)
 
 
 def quantize_linear(model: torch.nn.Module) -> torch.nn.Module:

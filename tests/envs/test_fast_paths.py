@@ -316,6 +316,28 @@ def test_int8fc_encoder_agrees_with_the_exact_encoder_and_ignores_its_batch(fram
     _check_approximate_encoder(frames, "int8fc", (0.03, 0.06), 0.04)
 
 
+def test_int8fc_one_gemm_equals_one_fbgemm_call_per_frame():
+    """int8fc quantises each frame's activations on its own but runs all frames through one
+    GEMM (the padding-row construction of ``Int8LinearEncoder.linear_int8``): the result equals
+    fbgemm's dynamic int8 Linear called on each frame alone."""
+    torch = pytest.importorskip("torch")
+    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
+    from crrl_mj.train.policy import ObservationEncoder
+
+    torch.manual_seed(0)
+    enc = ObservationEncoder(FrozenEncoder(Encoder(VAEConfig())), precision="int8fc").fused
+    # activations like the convolutions' (LeakyReLU outputs), rows of different ranges
+    h = torch.nn.functional.leaky_relu(torch.randn(5, 9216) * torch.tensor([[0.5], [1.0], [3.0], [0.1], [8.0]]), 0.01)
+    got = enc.linear_int8(h)
+    ref = torch.cat([torch.ops.quantized.linear_dynamic(h[i:i + 1], enc._packed, True) for i in range(5)]) + enc.fc_bias
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5 * float(ref.abs().max()))
+    torch.testing.assert_close(enc.linear_int8(h[2:3]), got[2:3], rtol=0, atol=1e-6 * float(ref.abs().max()))
+    # and it is an approximation of the float Linear, not a copy of it
+    exact = h @ enc._packed.unpack()[0].dequantize().T + enc.fc_bias
+    rel = float((got - exact).norm() / exact.norm())
+    assert 1e-4 < rel < 0.05
+
+
 def test_mixed_precision_encoder_agrees_with_the_exact_encoder(frames, monkeypatch):
     """The ``mixed`` path (issue 14; ``auto`` on CPUs with native bf16): documented relative
     latent error 3.2e-3, the shipped driver's actions within 0.0051; a frame's latent does not
