@@ -76,7 +76,9 @@ def replay_policy(args, logged: np.ndarray) -> None:
 
     from crrl_mj.eval.runner import EpisodeTask, run_task
 
-    os.environ.setdefault("CRRL_ENCODER_PRECISION", "mixed")  # the evaluation config's
+    # the replayed evaluation (issue 18, sixth session) ran with mixed (its config.yaml); set
+    # CRRL_ENCODER_PRECISION to what another evaluation's config.yaml names
+    os.environ.setdefault("CRRL_ENCODER_PRECISION", "mixed")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{args.condition}_{args.scenario}_ep{args.episode}.mcap"

@@ -56,13 +56,15 @@ def cpu_has_native_bf16(cpuinfo: str | None = None) -> bool:
     return any(f in flags for f in BF16_CPU_FLAGS)
 
 
-def auto_precision(cpuinfo: str | None = None) -> str:
+def auto_precision(cpuinfo: str | None = None, engines: list[str] | None = None) -> str:
     """What ``precision="auto"`` resolves to on this machine: ``mixed`` on a CPU with native
     bfloat16 (its bfloat16 convolutions are emulated, 3.7x slower than ``fp32``, elsewhere),
-    else ``int8fc`` where torch has an x86 int8 engine (fbgemm), else the exact ``fp32``."""
+    else ``int8fc`` where torch has an x86 int8 engine (fbgemm), else the exact ``fp32``.
+    ``cpuinfo`` / ``engines``: this machine's ``/proc/cpuinfo`` text and
+    ``torch.backends.quantized.supported_engines`` unless given."""
     if cpu_has_native_bf16(cpuinfo):
         return "mixed"
-    engines = set(torch.backends.quantized.supported_engines)
+    engines = set(torch.backends.quantized.supported_engines if engines is None else engines)
     return "int8fc" if engines & {"fbgemm", "x86"} else "fp32"
 
 
@@ -116,13 +118,13 @@ class ObservationEncoder:
       AVX-512 BF16 the bfloat16 convolutions are emulated: same numbers, slower.
     - ``precision="int8fc"`` (approximate; ``auto`` on CPUs without native bfloat16): the
       convolutions in float32, the 9,216 x 1,024 Linear as fbgemm's int8 x int8 product
-      (weights per output row; activations quantised per frame with 7-bit range, one call per
-      frame, so a latent does not depend on its batch), the head in float32
+      (weights per output row; activations quantised per frame with 7-bit range, all frames in
+      one GEMM, so a latent does not depend on its batch), the head in float32
       (:class:`Int8LinearEncoder`). Measured on the AVX2 EPYC (600 frames, one thread):
       relative latent error 1.16e-2 (max |err| 0.049), the shipped driver's actions within
-      0.0155 (mean 0.0015); 1.56 / 1.50 / 1.46 ms per frame at batch 2 / 4 / 8 against 2.49 /
-      2.19 / 1.69 for ``fp32`` and 8.8 for ``mixed`` there. The error is the activation
-      quantisation's: per-tensor weight scales give the same 1.2e-2.
+      0.0155 (mean 0.0015); 1.94 / 1.41 ms per frame at batch 2 / 4 against 3.23 / 2.52 for
+      ``fp32``, 9.05 / 8.83 for ``mixed`` and 2.09 / 1.70 for ``int8`` in the same run. The
+      error is the activation quantisation's: per-tensor weight scales give the same 1.2e-2.
     - ``precision="fp32"`` (exact): float32 throughout (the path every earlier run used).
     - ``channels_last`` (default True): convolutions in NHWC memory layout (the frames arrive
       as NHWC, so no transpose copy): the same numbers to float rounding (max |latent error|

@@ -37,7 +37,8 @@ Two phases, both recorded in the run folder:
    linearly 0.2 -> 0.05, the critic warmed up for ``critic_warmup`` iterations with the actor
    held, checkpoints atomic and resumable (``resume=<run>/checkpoints/last.pt``).
 
-Outputs in a fresh folder (never overwritten): ``config.json`` (this config + git revision),
+Outputs in a fresh folder (never overwritten): ``config.json`` (this config, git revision and
+the encoder's resolved inference path),
 ``bc.json``, ``checkpoints/``, ``tensorboard/``, ``history.json``, ``driver.pt`` (the final
 actor + critic without optimizer state: what ``ship=true`` copies to
 ``crrl_mj/artifacts/driver.pt``). Run ``--help`` for every key.
@@ -400,9 +401,10 @@ def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) ->
 
     torch.set_num_threads(2)
     t_start = time.perf_counter()
-    config = {"pretrain": asdict(cfg), "git_rev": git_revision()}
-    (out / "config.json").write_text(json.dumps(config, indent=2, default=list))
     encoder = ObservationEncoder(cfg.encoder or None)
+    # the encoder's inference path as resolved on this CPU (CRRL_ENCODER_PRECISION, else auto)
+    config = {"pretrain": asdict(cfg), "git_rev": git_revision(), "encoder_options": encoder.options}
+    (out / "config.json").write_text(json.dumps(config, indent=2, default=list))
     train_cfg = default_train_cfg(stage="pretrain", num_steps_per_env=cfg.steps_per_iteration,
                                   num_mini_batches=cfg.mini_batches, learning_rate=cfg.lr, init_std=cfg.std_start)
     env = DrivingVecEnv(list(cfg.scenarios), learners=tuple(cfg.learners), encoder=encoder, seed=cfg.seed,

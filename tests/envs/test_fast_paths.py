@@ -263,17 +263,32 @@ def test_auto_precision_picks_mixed_only_on_a_cpu_with_native_bf16(monkeypatch):
     assert policy.cpu_has_native_bf16(_CPUINFO.format("amx_tile amx_bf16"))
     assert not policy.cpu_has_native_bf16(_CPUINFO.format("avx512f avx512bw"))
     assert not policy.cpu_has_native_bf16("")
-    assert policy.auto_precision(_CPUINFO.format("avx512_bf16")) == "mixed"
-    assert policy.auto_precision(_CPUINFO.format("")) == "int8fc"
+    assert policy.auto_precision(_CPUINFO.format("avx512_bf16"), ["none", "qnnpack"]) == "mixed"
+    assert policy.auto_precision(_CPUINFO.format(""), ["none", "onednn", "x86", "fbgemm"]) == "int8fc"
+    assert policy.auto_precision(_CPUINFO.format(""), ["none", "qnnpack"]) == "fp32"  # e.g. aarch64
     monkeypatch.delenv("CRRL_ENCODER_PRECISION", raising=False)
-    monkeypatch.setattr(policy, "auto_precision", lambda cpuinfo=None: "mixed")
+    real_auto = policy.auto_precision
+    monkeypatch.setattr(policy, "auto_precision", lambda cpuinfo=None, engines=None: "mixed")
     assert policy.resolve_precision() == "mixed"
     assert policy.resolve_precision("auto") == "mixed"
-    monkeypatch.setattr(policy, "auto_precision", lambda cpuinfo=None: "int8fc")
+    monkeypatch.setattr(policy, "auto_precision", lambda cpuinfo=None, engines=None: "int8fc")
     assert policy.resolve_precision() == "int8fc"
     assert policy.resolve_precision("fp32") == "fp32"  # an explicit path is never replaced
     monkeypatch.setenv("CRRL_ENCODER_PRECISION", "auto")
     assert policy.resolve_precision() == "int8fc"
+    # an encoder built with no option runs what auto resolves to on this machine, never "auto"
+    from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
+
+    monkeypatch.setattr(policy, "auto_precision", real_auto)
+    monkeypatch.delenv("CRRL_ENCODER_PRECISION", raising=False)
+    built = policy.ObservationEncoder(FrozenEncoder(Encoder(VAEConfig())))
+    assert built.options["precision"] == real_auto() != "auto"
+
+
+def _needs_fbgemm():
+    torch = pytest.importorskip("torch")
+    if not {"fbgemm", "x86"} & set(torch.backends.quantized.supported_engines):
+        pytest.skip("int8fc needs torch's x86 int8 engine (fbgemm)")
 
 
 def _check_approximate_encoder(frames, precision: str, rel_bound: tuple[float, float], action_bound: float):
@@ -313,6 +328,7 @@ def _check_approximate_encoder(frames, precision: str, rel_bound: tuple[float, f
 def test_int8fc_encoder_agrees_with_the_exact_encoder_and_ignores_its_batch(frames):
     """``int8fc`` (``auto`` without native bf16): documented relative latent error 1.2e-2, the
     shipped driver's actions within 0.016; a frame's latent does not depend on its batch."""
+    _needs_fbgemm()
     _check_approximate_encoder(frames, "int8fc", (0.03, 0.06), 0.04)
 
 
@@ -320,6 +336,7 @@ def test_int8fc_one_gemm_equals_one_fbgemm_call_per_frame():
     """int8fc quantises each frame's activations on its own but runs all frames through one
     GEMM (the padding-row construction of ``Int8LinearEncoder.linear_int8``): the result equals
     fbgemm's dynamic int8 Linear called on each frame alone."""
+    _needs_fbgemm()
     torch = pytest.importorskip("torch")
     from crrl_mj.perception import Encoder, FrozenEncoder, VAEConfig
     from crrl_mj.train.policy import ObservationEncoder
