@@ -79,6 +79,11 @@ def test_tiny_pretraining_run_writes_a_loadable_driver(encoder_file, tmp_path):
                           "vectorization=sync", "critic_warmup=1"])
     assert code == 0
     assert json.loads((out / "bc.json").read_text())["history"]
+    # the encoder's inference path is recorded as resolved on this CPU, never "auto"
+    from crrl_mj.train.policy import resolve_precision
+
+    options = json.loads((out / "config.json").read_text())["encoder_options"]
+    assert options["precision"] == resolve_precision() != "auto"
     hist = json.loads((out / "history.json").read_text())
     assert [round(h["action_std"], 6) for h in hist] == [0.2, 0.05]
     policy = DrivingPolicy.load(out / "driver.pt")
