@@ -357,9 +357,8 @@ def encoder_error(per_scenario: int = 200) -> None:
     from crrl_mj.train.policy import auto_precision
 
     auto = auto_precision()
-    variants = {"exact": ("fp32", False), "channels_last": ("fp32", True), "mixed": ("mixed", True),
-                "int8fc": ("int8fc", True), "bf16": ("bf16", True), "int8": ("int8", True)}
-    variants = {(f"{k} (auto)" if pr == auto and c else k): (pr, c) for k, (pr, c) in variants.items()}
+    variants = {"exact": ("fp32", False), "channels_last": ("fp32", True),
+                **{(f"{pr} (auto)" if pr == auto else pr): (pr, True) for pr in ("mixed", "int8fc", "bf16", "int8")}}
     encs = {k: ObservationEncoder(None, precision=pr, channels_last=c) for k, (pr, c) in variants.items()}
     drv = artifacts.shipped_driver_path(check=False)
     policy = DrivingPolicy.load(drv, encs["exact"]) if drv.is_file() else None

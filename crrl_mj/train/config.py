@@ -202,8 +202,8 @@ def dataclass_missing():
 def resolve_runtime(cfg: TrainConfig) -> TrainConfig:
     """``encoder_precision`` / ``update_threads`` left to the environment made concrete
     (``CRRL_ENCODER_PRECISION`` else ``auto``, made concrete for this CPU; ``CRRL_UPDATE_THREADS``
-    else 1), so that the
-    run's saved config says which path it used and a resumed or repeated run takes the same."""
+    else 1), so that the run's saved config says which path it used and a resumed or repeated
+    run takes the same."""
     import dataclasses
 
     from crrl_mj.train.policy import resolve_precision

@@ -15,6 +15,7 @@ Checkpoint files are what :class:`crrl_mj.train.trainer.Trainer` writes: rsl-rl'
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 from typing import Any
@@ -61,11 +62,21 @@ def auto_precision(cpuinfo: str | None = None, engines: list[str] | None = None)
     bfloat16 (its bfloat16 convolutions are emulated, 3.7x slower than ``fp32``, elsewhere),
     else ``int8fc`` where torch has an x86 int8 engine (fbgemm), else the exact ``fp32``.
     ``cpuinfo`` / ``engines``: this machine's ``/proc/cpuinfo`` text and
-    ``torch.backends.quantized.supported_engines`` unless given."""
+    ``torch.backends.quantized.supported_engines`` unless given (then the answer is read
+    once per process)."""
+    if cpuinfo is None and engines is None:
+        return _machine_auto_precision()
     if cpu_has_native_bf16(cpuinfo):
         return "mixed"
     engines = set(torch.backends.quantized.supported_engines if engines is None else engines)
     return "int8fc" if engines & {"fbgemm", "x86"} else "fp32"
+
+
+@functools.cache
+def _machine_auto_precision() -> str:
+    """:func:`auto_precision` of this machine (every encoder built resolves it; read once)."""
+    return auto_precision(Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else "",
+                          list(torch.backends.quantized.supported_engines))
 
 
 def resolve_precision(precision: str | None = None) -> str:
@@ -227,7 +238,6 @@ class MixedPrecisionEncoder(torch.nn.Module):
     channels-last), output (B, latent) float32."""
 
     def __init__(self, fused: torch.nn.Module) -> None:
-
         from torch import nn
 
         super().__init__()
@@ -253,6 +263,9 @@ class MixedPrecisionEncoder(torch.nn.Module):
         h = h.contiguous().flatten(1)  # NCHW order, as Flatten sees it in the exact path
         y = torch._weight_int8pack_mm(h, self.fc_weight, self.fc_scale).float() + self.fc_bias
         return self.rest(y)
+
+
+_FLOAT32_EPS = float(torch.finfo(torch.float32).eps)
 
 
 class Int8LinearEncoder(torch.nn.Module):
@@ -303,7 +316,7 @@ class Int8LinearEncoder(torch.nn.Module):
         """The first Linear of (B, 9,216) activations, each row quantised on its own."""
         lo = h.amin(dim=1, keepdim=True).clamp_(max=0.0)
         hi = h.amax(dim=1, keepdim=True).clamp_(min=0.0)
-        scale = ((hi - lo) / 127.0).clamp_(min=float(torch.finfo(torch.float32).eps))
+        scale = ((hi - lo) / 127.0).clamp_(min=_FLOAT32_EPS)
         zero = torch.round(-lo / scale).clamp_(0.0, 127.0)
         codes = torch.round(h / scale).add_(zero).clamp_(0.0, 127.0).div_(127.0)
         # reduce_range: 7-bit activations, so fbgemm's AVX2 u8 x s8 pair sums cannot saturate
