@@ -26,11 +26,17 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from crrl_mj.perception.encoder import ENCODER_FILENAME, save_frozen_encoder
+from crrl_mj.perception.encoder import (
+    ENCODER_FILENAME,
+    EncoderFileError,
+    FrozenEncoder,
+    save_frozen_encoder,
+)
 from crrl_mj.perception.vae import (
     FRAME_HW,
     VAE,
     VAEConfig,
+    VAEOutput,
     check_frames,
     frames_to_class_ids,
     frames_to_tensor,
@@ -70,6 +76,8 @@ class TrainResult:
     epoch: int = 0
     #: frames of the selection split (0 without ``select_epoch``)
     n_select: int = 0
+    #: with ``test_frames``: their pixel accuracy, per-class recall and IoU at the saved epoch
+    test: dict[str, Any] | None = None
 
 
 def _git_revision() -> str:
@@ -282,6 +290,8 @@ def train_vae(
     command: str | None = None,
     select_epoch: str = "last",
     select_fraction: float = 0.1,
+    frozen_encoder: str | os.PathLike[str] | None = None,
+    test_frames: np.ndarray | None = None,
 ) -> TrainResult:
     """Train a VAE on ``frames`` (N, 80, 160, 3) uint8 and save its frozen encoder.
 
@@ -324,8 +334,25 @@ def train_vae(
     split's at that epoch; the held-out figures never influence the choice. Why: with an
     annealed weighting the rare classes' recall peaks mid-run while pixel accuracy still
     rises, so the last epoch is not necessarily the best trade-off.
+
+    Decoder only: ``frozen_encoder`` (a file written by ``train_vae``) loads that encoder,
+    freezes it (weights, and BatchNorm's running statistics: it stays in eval mode) and
+    trains a fresh decoder from its posterior means (z = mu, the latent the policy reads and
+    the metrics decode). The latent is bit-identical to the file's, so a driver trained on
+    that encoder, and the latent probe, stay valid; what changes is how much of what the
+    latent holds a decoder draws, i.e. the per-class table. The saved ``encoder.pt`` has the
+    same weights and this run's metrics (``frozen_encoder`` in its metadata names the source
+    file, its sha256 and its own training command). It is the decoder fine-tuning of Stable
+    Diffusion's VAE (ft-EMA / ft-MSE), which froze the encoder so the latent space stayed that
+    of the trained model. ``beta`` does not matter then (the KL is a constant).
+
+    ``test_frames`` (e.g. frames of worlds that ``frames`` does not contain) are evaluated
+    once, at the saved epoch: a second table in ``per_class.md`` and ``test`` in the log and
+    metadata. They never enter training or the epoch choice.
     """
     check_frames(frames)
+    if test_frames is not None:
+        check_frames(test_frames, name="test_frames")
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"epochs and batch_size must be >= 1, got {epochs}, {batch_size}")
     if not 0.0 < val_fraction < 1.0:
@@ -356,6 +383,10 @@ def train_vae(
             f"{encoder_path} already exists; choose another out dir or delete it first"
         )
     out_dir.mkdir(parents=True, exist_ok=True)
+    source = None
+    if frozen_encoder is not None:
+        source = _load_frozen_source(frozen_encoder, config)
+        config = source["config"]
     config = config or VAEConfig()
     device = torch.device(device)
     started = time.perf_counter()
@@ -388,7 +419,14 @@ def train_vae(
         torch.manual_seed(seed)
         # channels-last convolutions train ~1.3x faster on CPU (oneDNN) than NCHW; same model
         model = VAE(config).to(device, memory_format=torch.channels_last)
-    optimiser = torch.optim.Adam(model.parameters(), lr=lr)
+    latents = None
+    if source is not None:
+        model.encoder.load_state_dict(source["state_dict"], strict=True)
+        model.encoder.requires_grad_(False)
+        # posterior (mu, logvar) of every frame, once: the frozen encoder never changes
+        latents = _posteriors(model.encoder, all_frames, device)
+    trained = model.decoder if source is not None else model
+    optimiser = torch.optim.Adam(trained.parameters(), lr=lr)
     noise = torch.Generator(device=device).manual_seed(seed + 1)
     shuffle = torch.Generator().manual_seed(seed + 2)
     # The loader yields index batches only: indexing the uint8 tensor with a whole batch is
@@ -409,6 +447,8 @@ def train_vae(
     epoch_bar = tqdm(range(epochs), desc="vae epochs", unit="epoch", disable=not progress)
     for epoch in epoch_bar:
         model.train()
+        if source is not None:
+            model.encoder.eval()  # keep BatchNorm's running statistics as loaded
         if counts is not None:
             weights = torch.from_numpy(
                 class_weights_from_frequencies(counts, power=powers[epoch])
@@ -423,11 +463,17 @@ def train_vae(
             disable=not progress,
         )
         for idx in batch_bar:
-            x = frames_to_tensor(all_frames[idx], device).contiguous(
-                memory_format=torch.channels_last
-            )
             target = all_ids[idx].to(device).long()
-            terms = vae_loss(model(x, generator=noise), x, target, beta=beta, class_weights=weights)
+            if latents is not None:
+                mu, logvar = latents[0][idx], latents[1][idx]
+                out = VAEOutput(model.decoder(mu), mu, logvar)
+                terms = vae_loss(out, mu, target, beta=beta, class_weights=weights)
+            else:
+                x = frames_to_tensor(all_frames[idx], device).contiguous(
+                    memory_format=torch.channels_last
+                )
+                out = model(x, generator=noise)
+                terms = vae_loss(out, x, target, beta=beta, class_weights=weights)
             optimiser.zero_grad(set_to_none=True)
             terms.total.backward()
             optimiser.step()
@@ -483,6 +529,23 @@ def train_vae(
         model.load_state_dict(state)
     per_class, per_class_iou = per_class_metrics(confusion)
     mean_recall = float(np.mean(list(per_class.values())))
+    test = test_confusion = None
+    if test_frames is not None:
+        _, test_confusion = evaluate(
+            model,
+            torch.from_numpy(test_frames),
+            torch.from_numpy(frames_to_class_ids(test_frames)),
+            beta=beta,
+            batch_size=max(batch_size, 64),
+            device=device,
+        )
+        test_recall, test_iou = per_class_metrics(test_confusion)
+        test = {
+            "n": len(test_frames),
+            "class_accuracy": float(np.trace(test_confusion) / max(test_confusion.sum(), 1)),
+            "per_class_recall": test_recall,
+            "per_class_iou": test_iou,
+        }
     model.eval()  # the returned model is for inspection / reconstruction, not more training
     seconds = time.perf_counter() - started
     train_config = {
@@ -503,6 +566,7 @@ def train_vae(
         "split": "by group" if groups is not None else "by frame",
         "device": str(device),
         "torch_threads": torch.get_num_threads(),
+        "decoder_only": source is not None,
     }
     metadata: dict[str, Any] = {
         "vae_config": config.to_dict(),
@@ -525,9 +589,15 @@ def train_vae(
         "train_seconds": round(seconds, 1),
         "torch_version": str(torch.__version__),
     }
+    if source is not None:
+        metadata["frozen_encoder"] = source["record"]
+    if test is not None:
+        metadata["test"] = test
     preview_path = save_preview(model, frames[val_idx], out_dir / PREVIEW_FILENAME)
     log_path = out_dir / LOG_FILENAME
     log = {**metadata, "confusion": confusion.tolist(), "history": history}
+    if test_confusion is not None:
+        log["test_confusion"] = test_confusion.tolist()
     tmp = log_path.with_name(f".{log_path.name}.tmp")
     tmp.write_text(json.dumps(log, indent=2) + "\n")
     os.replace(tmp, log_path)
@@ -540,7 +610,19 @@ def train_vae(
             title=f"Held-out per-class metrics ({len(val_idx)} frames, decoding z = mu, "
             f"epoch {chosen_epoch} of {epochs}, class_weighting={class_weighting}"
             + ("" if weight_power_end is None else f", power -> {weight_power_end}")
+            + ("" if source is None else f", decoder only on the frozen {source['record']['path']}")
             + ")",
+        )
+        + (
+            ""
+            if test_confusion is None
+            else "\n"
+            + per_class_table(
+                test_confusion,
+                accuracy=test["class_accuracy"],
+                title=f"Test frames ({len(test_frames)} frames of test_frames=, evaluated once "
+                f"at the saved epoch, decoding z = mu)",
+            )
         )
     )
     os.replace(tmp, table_path)
@@ -561,7 +643,59 @@ def train_vae(
         model=model,
         epoch=chosen_epoch,
         n_select=len(select_idx),
+        test=test,
     )
+
+
+def _load_frozen_source(path: str | os.PathLike[str], config: VAEConfig | None) -> dict[str, Any]:
+    """The encoder of ``train_vae(frozen_encoder=path)``: config, fp32 weights, a record.
+
+    ``ValueError`` if ``config`` (when given) differs from the file's architecture or is not
+    class-mode reconstruction (the decoder-only loss needs class targets).
+    """
+    import hashlib
+
+    path = Path(path)
+    loaded = FrozenEncoder.load(path)  # FileNotFoundError / EncoderFileError name the path
+    if config is not None and config.to_dict() != loaded.config.to_dict():
+        raise ValueError(
+            f"frozen_encoder {path} has config {loaded.config.to_dict()}, "
+            f"which differs from the requested {config.to_dict()}"
+        )
+    if loaded.config.recon != "class":
+        raise ValueError(f"frozen_encoder {path} has recon={loaded.config.recon!r}; need 'class'")
+    meta = loaded.metadata
+    record = {
+        "path": str(path),
+        "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+        **{k: meta.get(k) for k in ("command", "git_rev", "created", "epochs", "epoch")},
+        "class_accuracy": meta.get("class_accuracy"),
+        "per_class_recall": meta.get("per_class_recall"),
+    }
+    return {
+        "config": loaded.config,
+        "state_dict": loaded.module.state_dict(),
+        "record": record,
+    }
+
+
+@torch.inference_mode()
+def _posteriors(
+    encoder: torch.nn.Module, frames: torch.Tensor, device: torch.device, batch_size: int = 256
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mu, logvar) of every frame under ``encoder`` in eval mode (fp32, on ``device``)."""
+    was_training = encoder.training
+    encoder.eval()
+    mus, logvars = [], []
+    try:
+        for start in range(0, len(frames), batch_size):
+            x = frames_to_tensor(frames[start : start + batch_size], device)
+            mu, logvar = encoder(x)
+            mus.append(mu)
+            logvars.append(logvar)
+    finally:
+        encoder.train(was_training)
+    return torch.cat(mus).clone(), torch.cat(logvars).clone()
 
 
 #: Epoch-selection rules of ``train_vae`` (see its docstring).
@@ -681,6 +815,8 @@ class CliArgs:
     threads: int = 2  # torch.set_num_threads
     device: str = "cpu"
     progress: bool = True
+    frozen_encoder: str = ""  # train only a decoder on this encoder file's latents
+    test_frames: str = ""  # extra frames (e.g. unseen worlds) evaluated once at the end
 
 
 _HELP = {
@@ -708,6 +844,11 @@ _HELP = {
     "threads": "torch CPU threads",
     "device": "torch device, e.g. cpu or cuda",
     "progress": "show tqdm progress bars (true/false)",
+    "frozen_encoder": "an encoder.pt: keep it frozen (the same latents, so drivers trained on "
+    "it stay valid) and train only a new decoder from its posterior means; empty: train both",
+    "test_frames": "a second frames file (e.g. collect seed=1000: worlds the training never "
+    "saw), evaluated once at the saved epoch into per_class.md; never used for training or "
+    "selection",
 }
 
 
@@ -725,7 +866,7 @@ def _usage() -> str:
     ]
     for f in fields(CliArgs):
         default = "required" if f.name in ("frames", "out") else repr(f.default)
-        lines.append(f"  {f.name:<13} {_HELP[f.name]} ({default})")
+        lines.append(f"  {f.name:<14} {_HELP[f.name]} ({default})")
     return "\n".join(lines)
 
 
@@ -782,6 +923,8 @@ def parse_args(argv: Sequence[str]) -> CliArgs:
         raise CliError(f"device={args.device!r} is not a torch device (e.g. cpu, cuda)") from None
     if device.type == "cuda" and not torch.cuda.is_available():
         raise CliError(f"device={args.device!r} but CUDA is not available here")
+    if args.frozen_encoder and not Path(args.frozen_encoder).is_file():
+        raise CliError(f"frozen_encoder={args.frozen_encoder!r}: no such file")
     return args
 
 
@@ -848,6 +991,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if encoder_path.exists():  # check before the (slow) load and training
             raise CliError(f"{encoder_path} already exists; choose another out= or delete it")
         frames, episodes = load_frames(args.frames)
+        test_frames = load_frames(args.test_frames)[0] if args.test_frames else None
         torch.set_num_threads(args.threads)
         result = train_vae(
             frames,
@@ -868,9 +1012,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             select_fraction=args.select_fraction,
             config=VAEConfig(latent_dim=args.latent_dim, recon=args.recon),  # type: ignore[arg-type]
             device=args.device,
+            frozen_encoder=args.frozen_encoder or None,
+            test_frames=test_frames,
             command=shlex.join(["python", "-m", "crrl_mj.perception.train_vae", *argv]),
         )
-    except (CliError, FileExistsError, ValueError) as exc:
+    except (CliError, FileExistsError, ValueError, EncoderFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     summary = {
@@ -883,6 +1029,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "n_val": result.n_val,
         "n_select": result.n_select,
         "epoch": result.epoch,
+        **({} if result.test is None else {"test_class_accuracy": round(result.test["class_accuracy"], 4)}),
         "seconds": round(result.seconds, 1),
     }
     print(json.dumps(summary, indent=2, default=str))

@@ -363,3 +363,61 @@ def test_cli_rejects_a_bad_select_epoch(frames_npz, tmp_path, capsys):
     argv = [f"frames={frames_npz}", f"out={tmp_path / 'out'}", "select_epoch=best"]
     assert main(argv) == 1
     assert "select_epoch='best' must be one of last, criteria" in capsys.readouterr().err
+
+
+# ------------------------------------- decoder only, on a frozen encoder (issue 13)
+
+
+def test_decoder_only_keeps_the_encoder_and_its_latents(short_run, frames, tmp_path):
+    """``frozen_encoder=``: a new decoder learns, the encoder's weights and latents do not move."""
+    import hashlib
+
+    source = FrozenEncoder.load(short_run.encoder_path)
+    result = train_vae(
+        frames[:44], epochs=3, seed=2, out_dir=tmp_path, frozen_encoder=short_run.encoder_path, **FAST
+    )
+    again = FrozenEncoder.load(result.encoder_path)
+    before, after = source.module.state_dict(), again.module.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)  # incl. BatchNorm statistics
+    np.testing.assert_array_equal(again.encode(frames[:6]), source.encode(frames[:6]))
+    losses = [h["train_loss"] for h in result.history]
+    assert losses[-1] < losses[0]
+    record = again.metadata["frozen_encoder"]
+    assert record["sha256"] == hashlib.sha256(short_run.encoder_path.read_bytes()).hexdigest()
+    assert record["command"] == source.metadata["command"]
+    assert again.metadata["train_config"]["decoder_only"] is True
+    # the decoder is new: it differs from the joint run's, and the reported figures are its own
+    assert not torch.equal(
+        result.model.decoder.fc[0].weight, short_run.model.decoder.fc[0].weight
+    )
+    assert again.metadata["class_accuracy"] == pytest.approx(result.class_accuracy)
+
+
+def test_decoder_only_refuses_a_different_architecture(short_run, frames, tmp_path, capsys):
+    with pytest.raises(ValueError, match="differs from the requested"):
+        train_vae(
+            frames[:12],
+            epochs=1,
+            out_dir=tmp_path,
+            frozen_encoder=short_run.encoder_path,
+            config=VAEConfig(latent_dim=16),
+            **FAST,
+        )
+    np.save(tmp_path / "f.npy", frames[:12])
+    args = [f"frames={tmp_path / 'f.npy'}", f"out={tmp_path / 'o'}"]
+    assert main([*args, f"frozen_encoder={tmp_path / 'missing.pt'}"]) == 1
+    assert "frozen_encoder=" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_test_frames_are_evaluated_once_and_never_trained_on(frames, tmp_path):
+    kwargs = dict(epochs=2, seed=3, **FAST)
+    plain = train_vae(frames[:20], out_dir=tmp_path / "a", **kwargs)
+    tested = train_vae(frames[:20], out_dir=tmp_path / "b", test_frames=frames[30:40], **kwargs)
+    a, b = plain.model.state_dict(), tested.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)  # the test frames changed nothing
+    assert tested.test["n"] == 10 and 0.0 <= tested.test["class_accuracy"] <= 1.0
+    assert set(tested.test["per_class_recall"]) <= set(tested.test["per_class_iou"])
+    table = (tmp_path / "b" / "per_class.md").read_text()
+    assert "Test frames (10 frames" in table and table.count("| class |") == 2
+    meta = FrozenEncoder.load(tested.encoder_path).metadata
+    assert meta["test"]["class_accuracy"] == pytest.approx(tested.test["class_accuracy"])
