@@ -37,11 +37,18 @@ ENCODER_FILENAME = "encoder.pt"
 
 
 #: Commands that rebuild the shipped encoder (details: ``crrl_mj/artifacts/PROVENANCE.md``).
+#: The joint VAE run makes the encoder's weights; the decoder-only run on it (same weights)
+#: makes the file's per-class figures.
 REGENERATE_COMMANDS = (
     "python -m crrl_mj.perception.collect out=data/frames.npz seed=0 static_every=3",
     "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=10 "
     "seed=0 threads=2 class_weighting=sqrt_inverse weight_power_end=0.3",
-    "cp runs/vae/encoder.pt crrl_mj/artifacts/encoder.pt",
+    "python -m crrl_mj.perception.collect out=data/frames_test.npz seed=1000 episodes=15 "
+    "static_every=3",
+    "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae_dec "
+    "frozen_encoder=runs/vae/encoder.pt test_frames=data/frames_test.npz epochs=8 seed=0 "
+    "threads=2 class_weighting=sqrt_inverse weight_power_end=0.4 select_epoch=criteria",
+    "cp runs/vae_dec/encoder.pt crrl_mj/artifacts/encoder.pt",
 )
 
 

@@ -342,9 +342,16 @@ def train_vae(
     that encoder, and the latent probe, stay valid; what changes is how much of what the
     latent holds a decoder draws, i.e. the per-class table. The saved ``encoder.pt`` has the
     same weights and this run's metrics (``frozen_encoder`` in its metadata names the source
-    file, its sha256 and its own training command). It is the decoder fine-tuning of Stable
-    Diffusion's VAE (ft-EMA / ft-MSE), which froze the encoder so the latent space stayed that
-    of the trained model. ``beta`` does not matter then (the KL is a constant).
+    file, its sha256 and its own training command, nested when that file was itself made by a
+    decoder-only run). It is like the decoder fine-tuning of Stable Diffusion's VAE (ft-EMA /
+    ft-MSE), which froze the encoder so the latent space stayed that of the trained model
+    (here the decoder is trained afresh). ``beta`` only scales the constant KL in the logged
+    losses. The held-out split is this run's (from ``seed``, ``val_fraction`` and ``frames``);
+    it holds out the same frames as the encoder's own run only if those are the same, which
+    nothing checks (the record keeps that run's seed and split sizes), so pass ``test_frames``
+    of worlds the encoder never saw for a clean figure. Raises ``FileNotFoundError`` /
+    ``EncoderFileError`` for a missing / unusable file and ``ValueError`` when its
+    architecture differs from ``config`` (before anything is written).
 
     ``test_frames`` (e.g. frames of worlds that ``frames`` does not contain) are evaluated
     once, at the saved epoch: a second table in ``per_class.md`` and ``test`` in the log and
@@ -382,11 +389,11 @@ def train_vae(
         raise FileExistsError(
             f"{encoder_path} already exists; choose another out dir or delete it first"
         )
-    out_dir.mkdir(parents=True, exist_ok=True)
     source = None
     if frozen_encoder is not None:
         source = _load_frozen_source(frozen_encoder, config)
         config = source["config"]
+    out_dir.mkdir(parents=True, exist_ok=True)
     config = config or VAEConfig()
     device = torch.device(device)
     started = time.perf_counter()
@@ -650,8 +657,8 @@ def train_vae(
 def _load_frozen_source(path: str | os.PathLike[str], config: VAEConfig | None) -> dict[str, Any]:
     """The encoder of ``train_vae(frozen_encoder=path)``: config, fp32 weights, a record.
 
-    ``ValueError`` if ``config`` (when given) differs from the file's architecture or is not
-    class-mode reconstruction (the decoder-only loss needs class targets).
+    ``ValueError`` if ``config`` (when given) differs from the file's architecture, or if the
+    file's reconstruction mode is not ``class`` (the decoder-only loss needs class targets).
     """
     import hashlib
 
@@ -669,8 +676,12 @@ def _load_frozen_source(path: str | os.PathLike[str], config: VAEConfig | None) 
         "path": str(path),
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
         **{k: meta.get(k) for k in ("command", "git_rev", "created", "epochs", "epoch")},
+        "seed": meta.get("seed"),
+        "split": {k: meta.get(k) for k in ("n_train", "n_val", "n_select")},
         "class_accuracy": meta.get("class_accuracy"),
         "per_class_recall": meta.get("per_class_recall"),
+        # a decoder-only file: the run that made the weights is one level down
+        "frozen_encoder": meta.get("frozen_encoder"),
     }
     return {
         "config": loaded.config,
@@ -923,8 +934,10 @@ def parse_args(argv: Sequence[str]) -> CliArgs:
         raise CliError(f"device={args.device!r} is not a torch device (e.g. cpu, cuda)") from None
     if device.type == "cuda" and not torch.cuda.is_available():
         raise CliError(f"device={args.device!r} but CUDA is not available here")
-    if args.frozen_encoder and not Path(args.frozen_encoder).is_file():
-        raise CliError(f"frozen_encoder={args.frozen_encoder!r}: no such file")
+    for name in ("frozen_encoder", "test_frames"):
+        value = getattr(args, name)
+        if value and not Path(value).is_file():
+            raise CliError(f"{name}={value!r}: no such file")
     return args
 
 
@@ -990,6 +1003,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         encoder_path = Path(args.out) / ENCODER_FILENAME
         if encoder_path.exists():  # check before the (slow) load and training
             raise CliError(f"{encoder_path} already exists; choose another out= or delete it")
+        config = VAEConfig(latent_dim=args.latent_dim, recon=args.recon)  # type: ignore[arg-type]
+        if args.frozen_encoder:
+            # the file's architecture, unless latent_dim= / recon= were given (then they must match);
+            # checked here, before the (slow) frames load
+            explicit = any(a.partition("=")[0] in ("latent_dim", "recon") for a in argv)
+            config = config if explicit else None
+            _load_frozen_source(args.frozen_encoder, config)
         frames, episodes = load_frames(args.frames)
         test_frames = load_frames(args.test_frames)[0] if args.test_frames else None
         torch.set_num_threads(args.threads)
@@ -1010,7 +1030,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             groups=episodes,
             select_epoch=args.select_epoch,
             select_fraction=args.select_fraction,
-            config=VAEConfig(latent_dim=args.latent_dim, recon=args.recon),  # type: ignore[arg-type]
+            config=config,
             device=args.device,
             frozen_encoder=args.frozen_encoder or None,
             test_frames=test_frames,

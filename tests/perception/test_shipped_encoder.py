@@ -121,14 +121,23 @@ def test_shipped_latent_tells_whether_a_car_or_person_is_close_ahead(shipped, pr
 
 
 def test_shipped_encoder_recorded_recall_of_the_small_classes(shipped):
-    """The held-out figures its training recorded (issue 13's bars; static props just miss)."""
-    recall = shipped.metadata["per_class_recall"]
-    iou = shipped.metadata["per_class_iou"]
-    assert set(recall) >= {"vehicle", "pedestrian", "road_line", "pole", "static"}
-    assert recall["vehicle"] >= 0.6 and recall["pedestrian"] >= 0.4
-    assert recall["road_line"] >= 0.4 and recall["pole"] >= 0.3
-    # 0.289: short of the 0.3 bar (0.313 after epoch 9 of 10); the 4-epoch encoder had 0.054
-    assert recall["static"] >= 0.25
-    assert shipped.metadata["train_config"]["class_weighting"] == "sqrt_inverse"
-    assert shipped.metadata["train_config"]["weight_power_end"] == 0.3
+    """The figures its training recorded meet issue 13's bars, held out and in unseen worlds.
+
+    They come from the decoder retrained on the frozen encoder (eighth session); the file
+    names the encoder it froze, whose own joint run had static props at 0.289.
+    """
+    meta = shipped.metadata
+    iou = meta["per_class_iou"]
+    assert set(meta["per_class_recall"]) >= {"vehicle", "pedestrian", "road_line", "pole", "static"}
+    bars = {"vehicle": 0.6, "pedestrian": 0.4, "road_line": 0.4, "pole": 0.3, "static": 0.3}
+    for figures in (meta, meta["test"]):  # held-out episodes; worlds no run trained on
+        assert figures["class_accuracy"] >= 0.92
+        assert all(figures["per_class_recall"][k] >= bar for k, bar in bars.items())
+    assert meta["test"]["n"] >= 1000
+    assert meta["train_config"]["class_weighting"] == "sqrt_inverse"
+    assert meta["train_config"]["weight_power_end"] == 0.4
+    assert meta["train_config"]["decoder_only"] and "frozen_encoder=" in meta["command"]
+    source = meta["frozen_encoder"]
+    assert "crrl_mj.perception.train_vae" in source["command"]
+    assert source["per_class_recall"]["static"] < 0.3  # what the joint run's decoder drew
     assert all(0.0 <= v <= 1.0 for v in iou.values())

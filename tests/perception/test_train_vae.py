@@ -398,15 +398,40 @@ def test_decoder_only_refuses_a_different_architecture(short_run, frames, tmp_pa
         train_vae(
             frames[:12],
             epochs=1,
-            out_dir=tmp_path,
+            out_dir=tmp_path / "arch",
             frozen_encoder=short_run.encoder_path,
             config=VAEConfig(latent_dim=16),
             **FAST,
         )
+    assert not (tmp_path / "arch").exists()  # refused before anything was written
     np.save(tmp_path / "f.npy", frames[:12])
     args = [f"frames={tmp_path / 'f.npy'}", f"out={tmp_path / 'o'}"]
     assert main([*args, f"frozen_encoder={tmp_path / 'missing.pt'}"]) == 1
-    assert "frozen_encoder=" in capsys.readouterr().err and not (tmp_path / "o").exists()
+    assert "frozen_encoder=" in capsys.readouterr().err
+    (tmp_path / "corrupt.pt").write_bytes(b"not a torch file")
+    assert main([*args, f"frozen_encoder={tmp_path / 'corrupt.pt'}"]) == 1
+    assert "corrupt.pt" in capsys.readouterr().err
+    assert main([*args, f"test_frames={tmp_path / 'missing.npz'}"]) == 1
+    assert "test_frames=" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_decoder_only_cli_with_selection_and_test_frames(short_run, frames, tmp_path):
+    """The shipped encoder's recipe end to end: decoder only, epoch selection, test frames."""
+    np.savez(tmp_path / "f.npz", frames=frames[:40], episode=np.arange(40) // 4)
+    np.save(tmp_path / "t.npy", frames[40:48])
+    out = tmp_path / "o"
+    argv = [f"frames={tmp_path / 'f.npz'}", f"out={out}", f"frozen_encoder={short_run.encoder_path}",
+            f"test_frames={tmp_path / 't.npy'}", "epochs=2", "batch_size=8", "select_epoch=criteria",
+            "select_fraction=0.2", "progress=false"]
+    assert main(argv) == 0
+    source, again = FrozenEncoder.load(short_run.encoder_path), FrozenEncoder.load(out / "encoder.pt")
+    before, after = source.module.state_dict(), again.module.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    meta = again.metadata
+    assert meta["train_config"]["select_epoch"] == "criteria" and meta["n_select"] > 0
+    assert meta["test"]["n"] == 8 and meta["frozen_encoder"]["seed"] == 1
+    assert "frozen_encoder=" in meta["command"]
 
 
 def test_test_frames_are_evaluated_once_and_never_trained_on(frames, tmp_path):
@@ -417,6 +442,16 @@ def test_test_frames_are_evaluated_once_and_never_trained_on(frames, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)  # the test frames changed nothing
     assert tested.test["n"] == 10 and 0.0 <= tested.test["class_accuracy"] <= 1.0
     assert set(tested.test["per_class_recall"]) <= set(tested.test["per_class_iou"])
+    # the figures are the test frames' own: the same as evaluating them independently
+    from crrl_mj.perception.train_vae import evaluate, per_class_metrics
+    from crrl_mj.perception.vae import frames_to_class_ids
+
+    test = frames[30:40]
+    _, confusion = evaluate(tested.model, torch.from_numpy(test),
+                            torch.from_numpy(frames_to_class_ids(test)), beta=1.0, batch_size=64,
+                            device=torch.device("cpu"))
+    assert tested.test["class_accuracy"] == pytest.approx(np.trace(confusion) / confusion.sum())
+    assert tested.test["per_class_recall"] == pytest.approx(per_class_metrics(confusion)[0])
     table = (tmp_path / "b" / "per_class.md").read_text()
     assert "Test frames (10 frames" in table and table.count("| class |") == 2
     meta = FrozenEncoder.load(tested.encoder_path).metadata
