@@ -15,7 +15,13 @@ DRIVER_FILE = "driver.pt"
 
 REGENERATE_ENCODER = ("python -m crrl_mj.perception.collect out=data/frames.npz seed=0 static_every=3 && "
                       "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=10 seed=0 "
-                      "class_weighting=sqrt_inverse weight_power_end=0.3")
+                      "class_weighting=sqrt_inverse weight_power_end=0.3 && "
+                      "python -m crrl_mj.perception.collect out=data/frames_test.npz seed=1000 episodes=15 "
+                      "static_every=3 && "
+                      "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae_dec "
+                      "frozen_encoder=runs/vae/encoder.pt test_frames=data/frames_test.npz epochs=8 seed=0 "
+                      "class_weighting=sqrt_inverse weight_power_end=0.4 select_epoch=criteria && "
+                      "cp runs/vae_dec/encoder.pt crrl_mj/artifacts/encoder.pt")
 # The shipped driver predates issue 14's mixed-precision encoder and one-thread PPO update; the
 # two variables give back the exact fp32 latents and torch's thread count it was made with.
 REGENERATE_DRIVER = ("CRRL_ENCODER_PRECISION=fp32 CRRL_UPDATE_THREADS=0 "
