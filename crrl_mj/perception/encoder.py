@@ -38,7 +38,8 @@ ENCODER_FILENAME = "encoder.pt"
 
 #: Commands that rebuild the shipped encoder (details: ``crrl_mj/artifacts/PROVENANCE.md``).
 #: The joint VAE run makes the encoder's weights; the decoder-only run on it (same weights)
-#: makes the file's per-class figures.
+#: makes the file's per-class figures. On today's code the collection gives other frames than
+#: the shipped file's, so this rebuilds the recipe, not those weights (``PROVENANCE.md``).
 REGENERATE_COMMANDS = (
     "python -m crrl_mj.perception.collect out=data/frames.npz seed=0 static_every=3",
     "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=10 "

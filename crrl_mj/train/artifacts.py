@@ -13,14 +13,17 @@ ARTIFACTS_DIR = Path(__file__).resolve().parents[1] / "artifacts"
 ENCODER_FILE = "encoder.pt"
 DRIVER_FILE = "driver.pt"
 
+# Rerun on today's code, the collection gives other frames than the shipped encoder's (the env
+# changed since), so these commands make an encoder of the same recipe, not the same weights;
+# a driver must then be pretrained on it (see PROVENANCE.md).
 REGENERATE_ENCODER = ("python -m crrl_mj.perception.collect out=data/frames.npz seed=0 static_every=3 && "
                       "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae epochs=10 seed=0 "
-                      "class_weighting=sqrt_inverse weight_power_end=0.3 && "
+                      "threads=2 class_weighting=sqrt_inverse weight_power_end=0.3 && "
                       "python -m crrl_mj.perception.collect out=data/frames_test.npz seed=1000 episodes=15 "
                       "static_every=3 && "
                       "python -m crrl_mj.perception.train_vae frames=data/frames.npz out=runs/vae_dec "
                       "frozen_encoder=runs/vae/encoder.pt test_frames=data/frames_test.npz epochs=8 seed=0 "
-                      "class_weighting=sqrt_inverse weight_power_end=0.4 select_epoch=criteria && "
+                      "threads=2 class_weighting=sqrt_inverse weight_power_end=0.4 select_epoch=criteria && "
                       "cp runs/vae_dec/encoder.pt crrl_mj/artifacts/encoder.pt")
 # The shipped driver predates issue 14's mixed-precision encoder and one-thread PPO update; the
 # two variables give back the exact fp32 latents and torch's thread count it was made with.
