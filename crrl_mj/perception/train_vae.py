@@ -290,7 +290,7 @@ def train_vae(
     command: str | None = None,
     select_epoch: str = "last",
     select_fraction: float = 0.1,
-    frozen_encoder: str | os.PathLike[str] | None = None,
+    frozen_encoder: str | os.PathLike[str] | FrozenEncoder | None = None,
     test_frames: np.ndarray | None = None,
 ) -> TrainResult:
     """Train a VAE on ``frames`` (N, 80, 160, 3) uint8 and save its frozen encoder.
@@ -335,7 +335,8 @@ def train_vae(
     annealed weighting the rare classes' recall peaks mid-run while pixel accuracy still
     rises, so the last epoch is not necessarily the best trade-off.
 
-    Decoder only: ``frozen_encoder`` (a file written by ``train_vae``) loads that encoder,
+    Decoder only: ``frozen_encoder`` (a file written by ``train_vae``, or that file already
+    loaded as a ``FrozenEncoder``) loads that encoder,
     freezes it (weights, and BatchNorm's running statistics: it stays in eval mode) and
     trains a fresh decoder from its posterior means (z = mu, the latent the policy reads and
     the metrics decode). The latent is bit-identical to the file's, so a driver trained on
@@ -474,6 +475,7 @@ def train_vae(
             if latents is not None:
                 mu, logvar = latents[0][idx], latents[1][idx]
                 out = VAEOutput(model.decoder(mu), mu, logvar)
+                # class mode: the second argument only gives the batch size
                 terms = vae_loss(out, mu, target, beta=beta, class_weights=weights)
             else:
                 x = frames_to_tensor(all_frames[idx], device).contiguous(
@@ -654,16 +656,22 @@ def train_vae(
     )
 
 
-def _load_frozen_source(path: str | os.PathLike[str], config: VAEConfig | None) -> dict[str, Any]:
-    """The encoder of ``train_vae(frozen_encoder=path)``: config, fp32 weights, a record.
+def _load_frozen_source(
+    encoder: str | os.PathLike[str] | FrozenEncoder, config: VAEConfig | None
+) -> dict[str, Any]:
+    """The encoder of ``train_vae(frozen_encoder=...)``: config, fp32 weights, a record.
 
-    ``ValueError`` if ``config`` (when given) differs from the file's architecture, or if the
-    file's reconstruction mode is not ``class`` (the decoder-only loss needs class targets).
+    ``ValueError`` if ``config`` (when given) differs from the file's architecture, if the
+    file's reconstruction mode is not ``class`` (the decoder-only loss needs class targets),
+    or if a ``FrozenEncoder`` was not loaded from a file (the record needs its bytes).
     """
     import hashlib
 
-    path = Path(path)
-    loaded = FrozenEncoder.load(path)  # FileNotFoundError / EncoderFileError name the path
+    # FileNotFoundError / EncoderFileError name the path
+    loaded = encoder if isinstance(encoder, FrozenEncoder) else FrozenEncoder.load(encoder)
+    if loaded.path is None:
+        raise ValueError("frozen_encoder must come from a file (FrozenEncoder.load)")
+    path = Path(loaded.path)
     if config is not None and config.to_dict() != loaded.config.to_dict():
         raise ValueError(
             f"frozen_encoder {path} has config {loaded.config.to_dict()}, "
@@ -1004,12 +1012,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if encoder_path.exists():  # check before the (slow) load and training
             raise CliError(f"{encoder_path} already exists; choose another out= or delete it")
         config = VAEConfig(latent_dim=args.latent_dim, recon=args.recon)  # type: ignore[arg-type]
+        frozen = None
         if args.frozen_encoder:
-            # the file's architecture, unless latent_dim= / recon= were given (then they must match);
-            # checked here, before the (slow) frames load
+            # the file's architecture, unless latent_dim= / recon= were given (then they must match)
             explicit = any(a.partition("=")[0] in ("latent_dim", "recon") for a in argv)
             config = config if explicit else None
-            _load_frozen_source(args.frozen_encoder, config)
+            frozen = FrozenEncoder.load(args.frozen_encoder)
+            _load_frozen_source(frozen, config)  # the checks, before the (slow) frames load
         frames, episodes = load_frames(args.frames)
         test_frames = load_frames(args.test_frames)[0] if args.test_frames else None
         torch.set_num_threads(args.threads)
@@ -1032,7 +1041,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             select_fraction=args.select_fraction,
             config=config,
             device=args.device,
-            frozen_encoder=args.frozen_encoder or None,
+            frozen_encoder=frozen,
             test_frames=test_frames,
             command=shlex.join(["python", "-m", "crrl_mj.perception.train_vae", *argv]),
         )

@@ -45,14 +45,19 @@ DEFAULT_PRECISION = "auto"
 BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")
 
 
+def _read_cpuinfo() -> str:
+    """``/proc/cpuinfo``'s text; empty where it cannot be read (not Linux)."""
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
 def cpu_has_native_bf16(cpuinfo: str | None = None) -> bool:
     """Whether this CPU computes bfloat16 natively (AVX-512 BF16 or AMX; ``/proc/cpuinfo``
     flags, or ``cpuinfo``'s text). False where the file cannot be read (not Linux)."""
     if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return False
+        cpuinfo = _read_cpuinfo()
     flags = {f for line in cpuinfo.splitlines() if line.startswith("flags") for f in line.split(":", 1)[-1].split()}
     return any(f in flags for f in BF16_CPU_FLAGS)
 
@@ -75,8 +80,7 @@ def auto_precision(cpuinfo: str | None = None, engines: list[str] | None = None)
 @functools.cache
 def _machine_auto_precision() -> str:
     """:func:`auto_precision` of this machine (every encoder built resolves it; read once)."""
-    return auto_precision(Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else "",
-                          list(torch.backends.quantized.supported_engines))
+    return auto_precision(_read_cpuinfo(), list(torch.backends.quantized.supported_engines))
 
 
 def resolve_precision(precision: str | None = None) -> str:
