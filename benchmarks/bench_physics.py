@@ -205,7 +205,7 @@ def render_check(name: str) -> None:
 
 def _camera_worker(args: tuple[str, int, int]) -> tuple[float, float]:
     name, steps, seed = args
-    os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("LP_NUM_THREADS", "0")
     cpu: list[float] = []
     rate = env_rate(name, steps, camera=True, cpu=cpu)
     return rate, cpu[0]

@@ -1,7 +1,7 @@
 """End-to-end training throughput, per-stage breakdown and peak memory (issues 4, 6, 14).
 
-Run: ``python benchmarks/bench_train.py [--worlds 2] [--iterations 2] [--steps 500] [--model M.npz]
-[--paths fast,int8,exact] [--quick] [--encoder-error]``
+Run: ``python benchmarks/bench_train.py [--worlds 2] [--worlds-per-process 1] [--iterations 2] [--steps 500]
+[--model M.npz] [--paths fast,int8,exact] [--quick] [--encoder-error]``
 
 Measures the causal-training loop as ``python -m crrl_mj.train`` runs it: ``--worlds`` worker
 processes rendering both segmentation cameras and encoding their frames, V1 on the frozen
@@ -130,7 +130,8 @@ def build(args, tmp: Path, *, pretrain: bool):
                         encoder=encoder, other_policy=other, max_steps=args.steps, rollout_steps=args.steps,
                         env_kwargs=_env_kwargs(args, pretrain),
                         telemetry_dir=None if pretrain else tempfile.mkdtemp(prefix="mcap_", dir=tmp),
-                        vectorization="async", encode_in_workers=args.encode == "workers")
+                        vectorization="async", encode_in_workers=args.encode == "workers",
+                        worlds_per_process=args.worlds_per_process)
     cfg = default_train_cfg(stage="pretrain" if pretrain else "causal", num_steps_per_env=args.steps)
     torch.set_num_threads(2)
     trainer = Trainer(env, cfg, None, tensorboard=False)
@@ -389,6 +390,9 @@ def main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--worlds", type=int, default=2)
+    p.add_argument("--worlds-per-process", type=int, default=1,
+                   help="worlds per worker process (must divide --worlds; `worlds_per_process` of the training "
+                        "CLI): e.g. --worlds 4 --worlds-per-process 2 = 2 processes, each encoding 4 frames per call")
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--steps", type=int, default=500,
                    help="steps per world per iteration (500: the training default, one episode per world per "
@@ -441,7 +445,8 @@ def main() -> None:
         total = sum(st.values())
         hours = PAPER_STEPS / med["steps_per_s"] / 3600
         free = 2e3 / med["cpu_ms_per_step"]
-        print(f"[{name}] causal training ({args.worlds} worlds, V2 learns, V1 frozen policy, recovery + MCAP): "
+        procs = f", {args.worlds_per_process} per process" if args.worlds_per_process > 1 else ""
+        print(f"[{name}] causal training ({args.worlds} worlds{procs}, V2 learns, V1 frozen policy, recovery + MCAP): "
               f"{med['steps_per_s']:.1f} env steps/s wall (target >= 150); CPU {med['cpu_ms_per_step']:.2f} ms per "
               f"env step over all processes ({med['main_cpu_ms_per_step']:.2f} in the main process) -> {free:.0f} "
               f"env steps/s on 2 free cores; PPO update "

@@ -316,7 +316,7 @@ def _init_worker(queue: Any) -> None:
     # worker has imported neither yet); an explicit user setting of LP_NUM_THREADS wins.
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
-    os.environ.setdefault("LP_NUM_THREADS", "1")
+    os.environ.setdefault("LP_NUM_THREADS", "0")  # 0: rasterise in this thread (see world_group.worker_setup)
 
 
 def _worker_run(task: EpisodeTask, env_factory: EnvFactory, policy_loader: PolicyLoader

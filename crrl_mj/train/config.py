@@ -28,7 +28,8 @@ class TrainConfig:
     task: TaskConfig = field(default_factory=TaskConfig)
     episodes: int = field(default=100, metadata={"help": "causal-training episodes of V2 (paper preset: 2000)"})
     max_steps: int = field(default=500, metadata={"help": "control steps (50 ms) per episode (paper: 500)"})
-    worlds: int = field(default=2, metadata={"help": "parallel worlds (one process each)"})
+    worlds: int = field(default=2, metadata={"help": "parallel worlds (one process each, or worlds_per_process)"})
+    worlds_per_process: int = field(default=1, metadata={"help": "worlds per worker process (must divide worlds): each process steps its worlds in turn and encodes all their frames in one batch; worlds=4 worlds_per_process=2 is the fastest causal training on 2 cores (README 'Performance'). Latents differ at ~2e-6 between settings"})
     seed: int = field(default=0, metadata={"help": "seed of every stage"})
     lr: float = field(default=1e-4, metadata={"help": "PPO learning rate (paper: 1e-4)"})
     action_std: float = field(default=0.6, metadata={"help": "fixed Gaussian action std in causal training (paper: 0.6)"})
@@ -106,6 +107,8 @@ def validate(cfg: TrainConfig) -> None:
         value = getattr(cfg, name)
         if value and not Path(value).is_file():
             raise ValueError(f"{name}={value!r}: no such file")
+    if cfg.worlds_per_process < 1 or cfg.worlds % cfg.worlds_per_process:
+        raise ValueError(f"worlds_per_process={cfg.worlds_per_process} must be >= 1 and divide worlds={cfg.worlds}")
     if cfg.mini_batches > cfg.worlds * cfg.max_steps:
         raise ValueError(f"mini_batches={cfg.mini_batches} must be <= worlds x max_steps = "
                          f"{cfg.worlds * cfg.max_steps} (samples per PPO update)")

@@ -66,6 +66,22 @@ def _per_ego(value: str | Sequence[str], allowed: tuple[str, ...], name: str) ->
     return values  # type: ignore[return-value]
 
 
+def encode_observations(raws: Sequence[Mapping[str, np.ndarray]], encoder: Any,
+                        drivers: Sequence[str]) -> list[dict[str, np.ndarray]]:
+    """``{"nav", "segmentation"}`` observations of one or more worlds -> ``{"nav", "latent"}``,
+    all their frames in one batched encoder call (``encoder``: an
+    :class:`~crrl_mj.train.policy.ObservationEncoder`). Only the policy-driven egos
+    (``drivers``) need a latent; a scripted ego's row stays zero."""
+    rows = [k for k, d in enumerate(drivers) if d == "policy"]
+    out = [{"nav": r["nav"], "latent": np.zeros((len(EGO_NAMES), 95), np.float32)} for r in raws]
+    if rows and raws:
+        seg = np.concatenate([np.asarray(r["segmentation"])[rows] for r in raws])
+        latents = encoder.latents(seg).numpy()
+        for i, o in enumerate(out):
+            o["latent"][rows] = latents[i * len(rows):(i + 1) * len(rows)]
+    return out
+
+
 def _collided(obs: Mapping[str, Any], vehicle: str) -> bool:
     """This step's collision event of ``vehicle``: the arbiter's own test."""
     return VehicleState.from_observation(obs, vehicle).collision
@@ -429,16 +445,9 @@ class DrivingGymEnv(gym.Env):
     def _observation(self, o: Mapping[str, Any]) -> dict[str, np.ndarray]:
         out = {"nav": np.stack([o[f"{v}/nav"] for v in EGO_NAMES]).astype(np.float32)}
         if self.camera:
-            seg = np.stack([o[f"{v}/segmentation"] for v in EGO_NAMES])
+            out["segmentation"] = np.stack([o[f"{v}/segmentation"] for v in EGO_NAMES])
             if self._latent is not None:
-                # only the policy-driven egos need a latent (a scripted ego's row stays zero)
-                rows = [k for k, d in enumerate(self.drivers) if d == "policy"]
-                latent = np.zeros((len(EGO_NAMES), 95), np.float32)
-                if rows:
-                    latent[rows] = self._latent.latents(seg[rows]).numpy()
-                out["latent"] = latent
-            else:
-                out["segmentation"] = seg
+                out = encode_observations([out], self._latent, self.drivers)[0]
         return out
 
     def _risk_state(self, obs: Mapping[str, Any], k: int) -> dict[str, object]:

@@ -147,7 +147,8 @@ class Pipeline:
         env = DrivingVecEnv([cfg.task.name] * worlds, learners=("v2",), encoder=encoder, other_policy=policy,
                             seed=cfg.seed + 10_000, max_steps=cfg.max_steps, rollout_steps=cfg.max_steps,
                             env_kwargs=self._env_kwargs(recovery=("heuristic", "heuristic"), risk=False),
-                            telemetry_dir=session, vectorization=cfg.vectorization)
+                            telemetry_dir=session, vectorization=cfg.vectorization,
+                            worlds_per_process=math.gcd(worlds, cfg.worlds_per_process))
         rounds = math.ceil(cfg.collect_episodes / worlds)
         gen = torch.Generator().manual_seed(cfg.seed)
         try:
@@ -224,7 +225,8 @@ class Pipeline:
         env = DrivingVecEnv([cfg.task.name] * cfg.worlds, learners=("v2",), encoder=encoder, other_policy=v1,
                             seed=cfg.seed, max_steps=cfg.max_steps, rollout_steps=cfg.max_steps,
                             env_kwargs=self._env_kwargs(recovery=("none", cfg.selector), risk=True),
-                            telemetry_dir=session, vectorization=cfg.vectorization)
+                            telemetry_dir=session, vectorization=cfg.vectorization,
+                            worlds_per_process=cfg.worlds_per_process)
         try:
             trainer = Trainer(env, train_cfg, self.run_dir, seed=cfg.seed, reward_scale=cfg.reward_scale,
                               metrics_log=session.parent / f"metrics_{session.name}.mcap",

@@ -11,7 +11,7 @@ vector env (tested on ``ray.init(num_cpus=2)``).
 
 Actors are Ray worker processes (started fresh by the raylet: spawn, never fork). What they
 need from the environment goes through the actor's ``runtime_env``: ``MUJOCO_GL`` (default
-``egl``), ``MUJOCO_EGL_DEVICE_ID``, ``PYOPENGL_PLATFORM``, ``LP_NUM_THREADS`` (default 1),
+``egl``), ``MUJOCO_EGL_DEVICE_ID``, ``PYOPENGL_PLATFORM``, ``LP_NUM_THREADS`` (default 0: no llvmpipe render threads),
 ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` (default 1), ``CRRL_ENCODER_PRECISION`` and
 ``PYTHONPATH`` are passed through when set here (:func:`actor_env_vars`). Each actor asks for
 ``cpus_per_actor`` CPUs (default 1; with Ray's default of 0 every actor could land on one
@@ -35,7 +35,7 @@ from crrl_mj.train.vecenv import DrivingVecEnv
 
 #: Environment variables handed to every actor when set in the driver (defaults where given).
 PASSED_ENV = {"MUJOCO_GL": "egl", "MUJOCO_EGL_DEVICE_ID": None, "PYOPENGL_PLATFORM": None,
-              "LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": None,
+              "LP_NUM_THREADS": "0", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": None,
               "CRRL_ENCODER_PRECISION": None}
 
 

@@ -71,18 +71,9 @@ def _make_world(kwargs: dict[str, Any], spaces_only_in_main: bool = False) -> gy
 
     if spaces_only_in_main and multiprocessing.parent_process() is None:
         return _SpacesOnly(bool(kwargs.get("camera", True)), kwargs.get("latent_encoder") is not None)
-    import os
-    import signal
+    from crrl_mj.train.world_group import worker_setup
 
-    # the main process owns shutdown: Ctrl-C (sent to the whole process group) must not kill
-    # a world mid-step or mid-MCAP-write; it is closed by the main process after the iteration
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    # one software-render thread per world: the worlds themselves are the parallelism
-    os.environ.setdefault("LP_NUM_THREADS", "1")
-    import torch as _torch  # workers: leave the cores to the simulators
-
-    _torch.set_num_threads(1)
+    worker_setup()  # signals left to the main process, one thread per library
     return DrivingGymEnv(**kwargs)
 
 
@@ -108,6 +99,12 @@ class DrivingVecEnv(VecEnv):
             (default; rendering and encoding of different worlds overlap, ~2x the steps/s
             of encoding in the main process, which then only runs the MLPs). Needs an
             encoder loaded from a file. The latents are the same either way.
+        worlds_per_process: with ``"async"``, worlds per worker process (default 1; it must
+            divide the number of worlds): each process steps its worlds one after the other
+            and encodes all their frames in one batch (:mod:`crrl_mj.train.world_group`;
+            faster where there are fewer cores than worlds, e.g. 4 worlds in 2 processes on a
+            2-core machine). The transitions are those of one world per process up to the
+            latents' float rounding (~2e-6, the encoder's batch).
     """
 
     def __init__(
@@ -125,6 +122,7 @@ class DrivingVecEnv(VecEnv):
         telemetry_dir: str | Path | None = None,
         vectorization: str = "async",
         encode_in_workers: bool = True,
+        worlds_per_process: int = 1,
         device: str = "cpu",
         cfg: dict | None = None,
     ) -> None:
@@ -141,6 +139,10 @@ class DrivingVecEnv(VecEnv):
             raise ValueError(f"learners must be distinct names from {EGO_NAMES}, got {tuple(learners)}")
         if vectorization not in VECTORIZATIONS:
             raise ValueError(f"unknown vectorization {vectorization!r}; allowed: {', '.join(VECTORIZATIONS)}")
+        if int(worlds_per_process) < 1 or len(self.scenarios) % int(worlds_per_process):
+            raise ValueError(f"worlds_per_process={worlds_per_process} must be >= 1 and divide the number of worlds "
+                             f"({len(self.scenarios)})")
+        self.worlds_per_process = int(worlds_per_process) if vectorization == "async" else 1
         if rollout_steps is not None and int(rollout_steps) < 1:
             raise ValueError(f"rollout_steps must be >= 1, got {rollout_steps}")
         self.learner_idx = [EGO_NAMES.index(v) for v in learners]
@@ -184,6 +186,9 @@ class DrivingVecEnv(VecEnv):
         self._sent: tuple[torch.Tensor, np.ndarray | None] | None = None  # a step sent, not collected
         self._closed = True  # until the worlds exist
         self.vec = self._make_vec(fns, vectorization)
+        from crrl_mj.train.world_group import GroupedWorlds
+
+        self._async = isinstance(self.vec, (AsyncVectorEnv, GroupedWorlds))
         self._closed = False
         raw, _ = self.vec.reset(seed=self._seeds(0))
         self._obs_all = self._encode(raw)
@@ -195,6 +200,10 @@ class DrivingVecEnv(VecEnv):
             from crrl_mj.train.ray_vecenv import RayWorlds
 
             return RayWorlds(world_kwargs)
+        if vectorization == "async" and self.worlds_per_process > 1:
+            from crrl_mj.train.world_group import GroupedWorlds
+
+            return GroupedWorlds(world_kwargs, self.worlds_per_process)
         if vectorization == "async" and self.num_worlds > 1:
             return AsyncVectorEnv([functools.partial(_make_world, kw, True) for kw in world_kwargs], shared_memory=True,
                                   context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)
@@ -226,7 +235,7 @@ class DrivingVecEnv(VecEnv):
             other_obs = self._obs_all[:, self.other_idx].reshape(-1, self._obs_all.shape[-1])
             other_act = self.other_policy.act_obs(other_obs).numpy()
             full[:, self.other_idx] = np.clip(other_act, -1.0, 1.0).reshape(W, len(self.other_idx), 2)
-        if isinstance(self.vec, AsyncVectorEnv):
+        if self._async:
             self.vec.step_async(full)
             self._sent = (actions, None)
         else:  # in-process (or Ray) worlds: stepped in step_wait_deferred

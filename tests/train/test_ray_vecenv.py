@@ -60,7 +60,7 @@ def test_ray_hosted_worlds_equal_the_local_vector_env(encoder_file):
         assert torch.equal(a, b), name
     assert bool(want[2][5].all())  # step 6 is the iteration boundary: every world restarted
     assert want[1].abs().sum() > 0 and not torch.equal(want[0][0], want[0][6])  # a real rollout
-    assert env_vars == {"MUJOCO_GL": "egl", "LP_NUM_THREADS": "1"}
+    assert env_vars == {"MUJOCO_GL": "egl", "LP_NUM_THREADS": "0"}
 
 
 def test_without_ray_the_error_names_the_extra(monkeypatch, encoder_file):
@@ -77,7 +77,7 @@ def test_actor_environment_passes_rendering_and_thread_settings():
 
     env = actor_env_vars({"MUJOCO_EGL_DEVICE_ID": "1", "PYTHONPATH": "/src", "HOME": "/root"})
     assert env["MUJOCO_GL"] == "egl" and env["MUJOCO_EGL_DEVICE_ID"] == "1" and env["PYTHONPATH"] == "/src"
-    assert env["LP_NUM_THREADS"] == env["OMP_NUM_THREADS"] == "1" and "HOME" not in env
+    assert env["LP_NUM_THREADS"] == "0" and env["OMP_NUM_THREADS"] == "1" and "HOME" not in env
     assert actor_env_vars({"MUJOCO_GL": "osmesa"})["MUJOCO_GL"] == "osmesa"
 
 

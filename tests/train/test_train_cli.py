@@ -34,6 +34,8 @@ from crrl_mj.train.__main__ import main
         (["seed=99999999999"], "seed=99999999999 must be >= 0 and <= 2147483647"),
         (["encoder_precision=fp16"], "encoder_precision='fp16'; valid: auto, mixed, int8fc, fp32, bf16, int8"),
         (["update_threads=-2"], "update_threads=-2 must be >= 0"),
+        (["worlds=3", "worlds_per_process=2"], "worlds_per_process=2 must be >= 1 and divide worlds=3"),
+        (["worlds_per_process=0"], "worlds_per_process=0 must be >= 1"),
     ],
 )
 def test_bad_input_exits_1_and_writes_nothing(args, message, tmp_path, capsys):
