@@ -225,37 +225,62 @@ def measure(args, tmp: Path, *, pretrain: bool) -> dict[str, float]:
 
 
 def stage_breakdown(args, tmp: Path, steps: int) -> dict[str, float]:
-    """CPU ms per env step of the world-side stages, one world in this process."""
+    """CPU ms per env step of the world-side stages, in this process: one world, or with
+    ``--worlds-per-process K`` a :class:`~crrl_mj.train.world_group.WorldGroup` of K worlds
+    (their frames encoded in one batch, as in a grouped worker)."""
     import numpy as np
     import torch
 
     from crrl_mj.train.gym_env import DrivingGymEnv
+    from crrl_mj.train.world_group import WorldGroup
 
     torch.set_num_threads(1)  # as in a worker
     enc = _encoder()
-    kw = _env_kwargs(args, False)
-    path = tmp / f"breakdown_{time.monotonic_ns()}.mcap"
-    env = DrivingGymEnv("tjunction", seed=0, max_steps=10_000, telemetry=str(path),
-                        latent_encoder=str(enc.path) if enc.path else None, latent_options=enc.options, **kw)
+    kw = dict(_env_kwargs(args, False), scenario="tjunction", max_steps=10_000,
+              latent_encoder=str(enc.path) if enc.path else None, latent_options=enc.options)
+    k = max(1, args.worlds_per_process)
+    paths = [tmp / f"breakdown_{time.monotonic_ns()}_{w}.mcap" for w in range(k)]
+    if k == 1:
+        group = None
+        worlds = [DrivingGymEnv(seed=0, telemetry=str(paths[0]), **kw)]
+        encoder = worlds[0]._latent
+    else:
+        group = WorldGroup([dict(kw, seed=w, telemetry=str(paths[w])) for w in range(k)])
+        worlds, encoder = group.worlds, group._encoder
     try:
-        base = env._base
-        env.reset(seed=0)
-        clocks = {"render": _Clock(base.task.camera, "render"), "encode": _Clock(env._latent, "latents"),
-                  "base": _Clock(base, "step"), "telemetry": _Clock(env.telemetry, "step"), "gym": _Clock(env, "step")}
-        inner = env._override if env._override is not None else None
-        if inner is not None:
-            clocks["override"] = _Clock(inner, "step")
+        for w, env in enumerate(worlds):
+            env.reset(seed=w)
+        names = ("render", "base", "telemetry", "gym", "override")
+        clocks = {n: [] for n in names}
+        for env in worlds:
+            base = env._base
+            clocks["render"].append(_Clock(base.task.camera, "render"))
+            clocks["base"].append(_Clock(base, "step"))
+            clocks["telemetry"].append(_Clock(env.telemetry, "step"))
+            clocks["gym"].append(_Clock(env, "step"))
+            if env._override is not None:
+                clocks["override"].append(_Clock(env._override, "step"))
+        encode = _Clock(encoder, "latents")
         rng = np.random.default_rng(0)
         for _ in range(steps):
-            a = np.column_stack([rng.uniform(-0.2, 0.2, 2), rng.uniform(0.3, 1.0, 2)])
-            env.step(a)
-        c = {k: v.s * 1e3 / steps for k, v in clocks.items()}
-        below_tel = c.get("override", c["base"])
+            a = np.stack([np.column_stack([rng.uniform(-0.2, 0.2, 2), rng.uniform(0.3, 1.0, 2)]) for _ in worlds])
+            if group is None:
+                worlds[0].step(a[0])
+            else:
+                group.step(a)
+        n = steps * len(worlds)
+        c = {key: sum(x.s for x in v) * 1e3 / n for key, v in clocks.items()}
+        c["encode"] = encode.s * 1e3 / n
+        below_tel = c["override"] if clocks["override"] else c["base"]
+        gym_own = c["gym"] - (c["encode"] if group is None else 0.0)  # a lone world encodes inside its step
         return {"physics": c["base"] - c["render"], "render": c["render"], "encode": c["encode"],
-                "recovery+reward": (c["gym"] - c["telemetry"] - c["encode"]) + (below_tel - c["base"]),
+                "recovery+reward": (gym_own - c["telemetry"]) + (below_tel - c["base"]),
                 "mcap": c["telemetry"] - below_tel}
     finally:
-        env.close()
+        if group is not None:
+            group.close()
+        else:
+            worlds[0].close()
 
 
 class _NoopWorld:
@@ -421,7 +446,10 @@ def main() -> None:
     if args.encoder_error:
         use_path("fast")
         encoder_error()
-    ipc = ipc_ms(args.worlds)
+    if args.worlds_per_process < 1 or args.worlds % args.worlds_per_process:
+        p.error(f"--worlds-per-process {args.worlds_per_process} must be >= 1 and divide --worlds {args.worlds}")
+    # a group's round trip costs what one world's does (a few more bytes): per env step, 1/K of it
+    ipc = ipc_ms(args.worlds // args.worlds_per_process) / args.worlds_per_process
     with tempfile.TemporaryDirectory() as tmp:
         runs: dict[str, list[dict]] = {k: [] for k in paths}
         stages: dict[str, dict] = {}
