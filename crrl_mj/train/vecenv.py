@@ -2,8 +2,9 @@
 
 Each world is a :class:`~crrl_mj.train.gym_env.DrivingGymEnv` with both egos; the worlds run
 in worker processes through Gymnasium's ``AsyncVectorEnv`` (``vectorization="async"``, shared
-memory for the frames, same-step auto-reset) or in-process (``"sync"``, for tests and
-single-world runs). The learning egos (``learners``, default V2 only) are the rows PPO sees:
+memory for the frames, same-step auto-reset; ``worlds_per_process=K`` puts K worlds in each
+process and encodes their frames in one batch, :mod:`crrl_mj.train.world_group`) or in-process
+(``"sync"``, for tests and single-world runs). The learning egos (``learners``, default V2 only) are the rows PPO sees:
 ``num_envs = worlds x len(learners)``, world-major. An ego that does not learn is driven by
 ``other_policy`` (a frozen :class:`~crrl_mj.train.policy.DrivingPolicy`, e.g. V1 replaying the
 pretrained driver, evaluated here in the main process on the same batched encoder call) or,
