@@ -109,6 +109,9 @@ def validate(cfg: TrainConfig) -> None:
             raise ValueError(f"{name}={value!r}: no such file")
     if cfg.worlds_per_process < 1 or cfg.worlds % cfg.worlds_per_process:
         raise ValueError(f"worlds_per_process={cfg.worlds_per_process} must be >= 1 and divide worlds={cfg.worlds}")
+    if cfg.worlds_per_process > 1 and cfg.vectorization != "async":
+        raise ValueError(f"worlds_per_process={cfg.worlds_per_process} needs vectorization=async "
+                         f"(got {cfg.vectorization})")
     if cfg.mini_batches > cfg.worlds * cfg.max_steps:
         raise ValueError(f"mini_batches={cfg.mini_batches} must be <= worlds x max_steps = "
                          f"{cfg.worlds * cfg.max_steps} (samples per PPO update)")

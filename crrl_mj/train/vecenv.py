@@ -104,8 +104,9 @@ class DrivingVecEnv(VecEnv):
             divide the number of worlds): each process steps its worlds one after the other
             and encodes all their frames in one batch (:mod:`crrl_mj.train.world_group`;
             faster where there are fewer cores than worlds, e.g. 4 worlds in 2 processes on a
-            2-core machine). The transitions are those of one world per process up to the
-            latents' float rounding (~2e-6, the encoder's batch).
+            2-core machine). Given the same actions the transitions are those of one world
+            per process; only the latents' float rounding depends on the encoder's batch
+            (~2e-6; see the module's docstring).
     """
 
     def __init__(
@@ -143,7 +144,9 @@ class DrivingVecEnv(VecEnv):
         if int(worlds_per_process) < 1 or len(self.scenarios) % int(worlds_per_process):
             raise ValueError(f"worlds_per_process={worlds_per_process} must be >= 1 and divide the number of worlds "
                              f"({len(self.scenarios)})")
-        self.worlds_per_process = int(worlds_per_process) if vectorization == "async" else 1
+        if int(worlds_per_process) > 1 and vectorization != "async":
+            raise ValueError(f"worlds_per_process={worlds_per_process} needs vectorization='async' (got {vectorization!r})")
+        self.worlds_per_process = int(worlds_per_process)
         if rollout_steps is not None and int(rollout_steps) < 1:
             raise ValueError(f"rollout_steps must be >= 1, got {rollout_steps}")
         self.learner_idx = [EGO_NAMES.index(v) for v in learners]

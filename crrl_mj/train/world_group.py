@@ -16,11 +16,15 @@ cores than worlds this is cheaper than one process per world:
 groups, presented world by world with the same interface and the same ``infos`` layout
 (``final_info`` / ``final_obs`` of a world that ended, same-step auto-reset, ``_key`` masks)
 as an ``AsyncVectorEnv`` with one world per process, so ``DrivingVecEnv`` reads both the same
-way. Every world keeps its own seeds, episode seeds and telemetry file, so a run's
-transitions are those of one world per process except for the latents' float rounding,
-which depends on the encoder's batch (max |latent difference| ~2e-6 between batches of 2 and
-4 frames; the rewards and episode outcomes of the test runs are equal). Runs are reproducible
-for each setting, which the run's ``config.json`` records.
+way. Every world keeps its own seeds, episode seeds and telemetry file. Given the same
+actions, the transitions are those of one world per process bit for bit (tested: rewards,
+dones, episode summaries, MCAP message counts); only the latents' float rounding depends on
+the encoder's batch (max |latent difference| ~2e-6 between batches of 2 and 4 frames on the
+``auto`` / ``int8fc`` and ``fp32`` paths; with the opt-in ``precision="int8"``, whose
+activations are quantised per batch, a latent depends on the other frames of its batch at
+the 1e-2 level). When policies act on the latents, that rounding changes their actions in
+the last digits, so a grouped run differs from an ungrouped one as a run on another thread
+count does; each setting is reproducible, and the run's ``config.json`` records it.
 """
 
 from __future__ import annotations
@@ -77,6 +81,10 @@ class WorldGroup(gym.Env):
         encoder_path = kwargs[0].get("latent_encoder")
         options = kwargs[0].get("latent_options")
         for kw in kwargs:
+            if (kw.get("latent_encoder"), kw.get("latent_options")) != (encoder_path, options):
+                raise ValueError("the worlds of a group must share one latent_encoder and latent_options")
+            if encoder_path is not None and not kw.get("camera", True):
+                raise ValueError("latent_encoder needs camera=True")
             kw.pop("latent_encoder", None)
             kw.pop("latent_options", None)
         self.offset = int(offset)
@@ -87,6 +95,8 @@ class WorldGroup(gym.Env):
 
             self._encoder = ObservationEncoder(encoder_path, **dict(options or {}))
         self.drivers = self.worlds[0].drivers
+        if any(w.drivers != self.drivers for w in self.worlds):
+            raise ValueError("the worlds of a group must have the same drivers (one batched encode)")
         camera = self.worlds[0].camera
         single_obs, single_act = DrivingGymEnv.spaces(camera, latent=self._encoder is not None)
         self.observation_space = batch_space(single_obs, len(self.worlds))
@@ -110,15 +120,15 @@ class WorldGroup(gym.Env):
         with its ``options["world_seeds"]`` entry (all worlds, unseeded, without options)."""
         options = dict(options or {})
         n = len(self.worlds)
-        mask = options.get("world_mask")
-        seeds = options.get("world_seeds")
+        mask = options.pop("world_mask", None)
+        seeds = options.pop("world_seeds", None)
         mine = range(self.offset, self.offset + n)
         mask = [True] * n if mask is None else [bool(mask[i]) for i in mine]
         seeds = [None] * n if seeds is None else [seeds[i] for i in mine]
         raws, infos, which = [], [], []
         for k, world in enumerate(self.worlds):
             if mask[k]:
-                obs, info = world.reset(seed=None if seeds[k] is None else int(seeds[k]))
+                obs, info = world.reset(seed=None if seeds[k] is None else int(seeds[k]), options=options or None)
                 raws.append(obs)
                 which.append(k)
                 infos.append(info)
@@ -169,7 +179,11 @@ class WorldGroup(gym.Env):
             setattr(world, name, value)
 
     def call_worlds(self, name: str, *args: Any, **kwargs: Any) -> list[Any]:
-        """``getattr(world, name)(*args, **kwargs)`` of every world (a plain attribute: its value)."""
+        """``getattr(world, name)(*args, **kwargs)`` of every world (a plain attribute: its value).
+        ``reset``, ``step`` and ``close`` are refused, as ``AsyncVectorEnv.call`` refuses them:
+        they would bypass the group's bookkeeping."""
+        if name in ("reset", "step", "close"):
+            raise ValueError(f"call({name!r}) is not allowed: use the vector env's own {name}()")
         out = []
         for world in self.worlds:
             attr = getattr(world, name)
@@ -177,8 +191,15 @@ class WorldGroup(gym.Env):
         return out
 
     def close(self) -> None:
+        """Close every world (and finish its MCAP file), even when closing another one fails."""
+        errors = []
         for world in self.worlds:
-            world.close()
+            try:
+                world.close()
+            except Exception as exc:  # noqa: BLE001 - re-raised below, after the others closed
+                errors.append(exc)
+        if errors:
+            raise errors[0]
 
 
 def _make_group(world_kwargs: list[dict[str, Any]], offset: int, spaces_only_in_main: bool = False) -> gym.Env:
@@ -284,7 +305,10 @@ class GroupedWorlds(VectorEnv):
         self.vec.set_attr("world_attrs", [(name, list(values[g * k:(g + 1) * k])) for g in range(self.num_groups)])
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
-        """``name`` called (or read) on every world, world by world."""
+        """``name`` called (or read) on every world, world by world (``reset``, ``step`` and
+        ``close`` are refused here, before anything reaches the workers)."""
+        if name in ("reset", "step", "close"):
+            raise ValueError(f"call({name!r}) is not allowed: use the vector env's own {name}()")
         return tuple(v for per_group in self.vec.call("call_worlds", name, *args, **kwargs) for v in per_group)
 
     def close(self, **kwargs: Any) -> None:

@@ -36,6 +36,7 @@ from crrl_mj.train.__main__ import main
         (["update_threads=-2"], "update_threads=-2 must be >= 0"),
         (["worlds=3", "worlds_per_process=2"], "worlds_per_process=2 must be >= 1 and divide worlds=3"),
         (["worlds_per_process=0"], "worlds_per_process=0 must be >= 1"),
+        (["worlds_per_process=2", "vectorization=sync"], "worlds_per_process=2 needs vectorization=async (got sync)"),
     ],
 )
 def test_bad_input_exits_1_and_writes_nothing(args, message, tmp_path, capsys):

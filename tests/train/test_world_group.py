@@ -18,17 +18,18 @@ SMALL = {"num_npcs": 2, "num_pedestrians": 1}
 def _rollout(encoder_file, tmp_path, worlds_per_process: int, steps: int = 16):
     """Both egos learn, so the actions are the test's own: the physics cannot depend on the
     latents' float rounding and every reward and episode must be equal."""
-    env = DrivingVecEnv("straight", num_worlds=2, learners=("v1", "v2"), encoder=ObservationEncoder(str(encoder_file)),
+    env = DrivingVecEnv(["straight", "tjunction", "straight", "roundabout"], learners=("v1", "v2"),
+                        encoder=ObservationEncoder(str(encoder_file)),
                         seed=5, max_steps=6, rollout_steps=10, env_kwargs=SMALL, vectorization="async",
                         telemetry_dir=tmp_path, worlds_per_process=worlds_per_process)
     g = torch.Generator().manual_seed(0)
     out = []
     try:
         assert env.encode_in_workers
-        assert len(env.vec.processes) == 2 // worlds_per_process
+        assert len(env.vec.processes) == 4 // worlds_per_process
         out.append(env.get_observations()["policy"].clone())
         for _ in range(steps):
-            obs, rew, dones, extras = env.step(torch.rand(4, 2, generator=g) * 2 - 1)
+            obs, rew, dones, extras = env.step(torch.rand(8, 2, generator=g) * 2 - 1)
             out.append((obs["policy"].clone(), rew.clone(), dones.clone(), extras["time_outs"].clone(),
                         [dict(e) for e in extras["episodes"]], extras["executed_actions"].clone()))
     finally:
@@ -41,8 +42,9 @@ def _same(x, y) -> bool:
 
 
 def test_grouped_worlds_give_the_transitions_of_one_world_per_process(encoder_file, tmp_path):
-    """Two worlds in one process against one process each: auto-resets at the 6-step episode
-    limit (inside the group) and the 10-step iteration boundary (a masked reset) included."""
+    """Four worlds, two per process, against one process each (world order across groups,
+    each world's seeds): auto-resets at the 6-step episode limit (inside the groups) and the
+    resets at the 10-step iteration boundary included."""
     (a, paths_a), (b, paths_b) = (_rollout(encoder_file, tmp_path / "one", 1),
                                   _rollout(encoder_file, tmp_path / "grouped", 2))
     torch.testing.assert_close(a[0], b[0], atol=1e-5, rtol=1e-4)
@@ -55,7 +57,7 @@ def test_grouped_worlds_give_the_transitions_of_one_world_per_process(encoder_fi
         for ea, eb in zip(x[4], y[4], strict=True):
             assert ea.keys() == eb.keys() and all(_same(ea[k], eb[k]) for k in ea), (ea, eb)
         ended += len(x[4])
-    assert ended == 2 * 3  # episodes ended at steps 6 (limit), 10 (boundary) and 16 (limit) in both worlds
+    assert ended == 4 * 3  # episodes ended at steps 6 (limit), 10 (boundary) and 16 (limit) in every world
     for pa, pb in zip(paths_a, paths_b, strict=True):  # one MCAP file per world, the same messages
         sa, sb = summarize(pa), summarize(pb)
         assert sa.message_count == sb.message_count > 0
@@ -63,32 +65,86 @@ def test_grouped_worlds_give_the_transitions_of_one_world_per_process(encoder_fi
         assert sa.episodes == sb.episodes
 
 
-def test_a_masked_reset_resets_only_those_worlds(encoder_file):
-    """reset(options={"reset_mask": ...}) restarts the chosen worlds of a group with their seeds
-    and leaves the other world of the same process where it was."""
+def _assert_same_obs(a, b) -> None:
+    assert a.keys() == b.keys()
+    np.testing.assert_array_equal(a["nav"], b["nav"])
+    np.testing.assert_allclose(a["latent"], b["latent"], atol=1e-5, rtol=1e-4)  # the encoder's batch
+
+
+def _assert_same_infos(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys(), (sorted(a), sorted(b))
+    for key in a:
+        if isinstance(a[key], dict):
+            _assert_same_infos(a[key], b[key])
+        elif key == "final_obs":
+            for x, y in zip(a[key], b[key], strict=True):
+                assert (x is None) == (y is None)
+                if x is not None:
+                    _assert_same_obs(x, y)
+        else:  # values and their `_key` masks (NaN equals NaN here)
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_grouped_worlds_match_gymnasiums_async_vector_env(encoder_file):
+    """GroupedWorlds (2 processes x 2 worlds) against Gymnasium's own AsyncVectorEnv with one
+    world per process and same-step auto-reset, on worlds whose episodes end at different
+    steps: observations, rewards, terminations, and every info with its masks (final_info /
+    final_obs of the worlds that ended, the auto-reset's seed) are the same; so are a masked
+    reset of one world of the second group, a pending seed set on one world, call and set_attr."""
+    from functools import partial
+
+    from gymnasium.vector import AsyncVectorEnv, AutoresetMode
+
+    from crrl_mj.train.vecenv import _make_world
+
     enc = ObservationEncoder(str(encoder_file))
-    kw = dict(scenario="straight", max_steps=50, **SMALL, latent_encoder=str(encoder_file), latent_options=enc.options)
-    vec = GroupedWorlds([dict(kw, seed=1), dict(kw, seed=2)], worlds_per_process=2)
+    base = dict(scenario="straight", **SMALL, latent_encoder=str(encoder_file), latent_options=enc.options)
+    kws = [dict(base, seed=w, max_steps=m) for w, m in enumerate((4, 6, 5, 7))]
+    ref = AsyncVectorEnv([partial(_make_world, kw, True) for kw in kws], shared_memory=True, context="spawn",
+                         autoreset_mode=AutoresetMode.SAME_STEP)
+    grp = GroupedWorlds(kws, worlds_per_process=2)
     try:
-        first, _ = vec.reset(seed=[11, 12])
-        act = np.zeros((2, 2, 2), np.float32)
-        act[..., 1] = 1.0  # full throttle: both cars move
-        for _ in range(5):
-            moved, *_ = vec.step(act)
-        again, info = vec.reset(seed=[11, None], options={"reset_mask": np.array([True, False])})
-        np.testing.assert_allclose(again["nav"][0], first["nav"][0])  # world 0: its seed's start again
-        np.testing.assert_array_equal(again["nav"][1], moved["nav"][1])  # world 1: untouched
-        assert not np.allclose(moved["nav"][0], first["nav"][0])
-        assert info["_seed"].tolist() == [True, False] and int(info["seed"][0]) == 11
-        assert vec.call("_episode_seed") == (11, 12)
-        vec.set_attr("_pending_seed", [21, 22])
-        assert vec.call("_pending_seed") == (21, 22)
+        assert len(grp.processes) == 2
+        first = [vec.reset(seed=[11, 12, 13, 14]) for vec in (ref, grp)]
+        _assert_same_obs(first[0][0], first[1][0])
+        _assert_same_infos(first[0][1], first[1][1])
+        rng = np.random.default_rng(0)
+        ended = np.zeros(4, int)
+        for t in range(12):
+            if t == 2:  # world 3 ends at step 7: its auto-reset takes this seed
+                for vec in (ref, grp):
+                    vec.set_attr("_pending_seed", [None, None, None, 99])
+            if t == 9:  # world 2 (second group) alone, with its seed; world 3 stays where it is
+                out = [vec.reset(seed=[None, None, 21, None], options={"reset_mask": np.array([False, False, True, False])})
+                       for vec in (ref, grp)]
+                _assert_same_obs(out[0][0], out[1][0])
+                _assert_same_infos(out[0][1], out[1][1])
+                assert out[1][1]["_seed"].tolist() == [False, False, True, False] and int(out[1][1]["seed"][2]) == 21
+            act = rng.uniform(-1, 1, (4, 2, 2)).astype(np.float32)
+            (o1, r1, te1, tr1, i1), (o2, r2, te2, tr2, i2) = ref.step(act), grp.step(act)
+            _assert_same_obs(o1, o2)
+            np.testing.assert_array_equal(r1, r2)
+            np.testing.assert_array_equal(te1, te2)
+            np.testing.assert_array_equal(tr1, tr2)
+            _assert_same_infos(i1, i2)
+            ended += np.logical_or(te2, tr2)
+            if t == 6:
+                assert i2["_final_info"].tolist() == [False, False, False, True] and int(i2["seed"][3]) == 99
+        assert ended.tolist() == [3, 2, 1, 1]  # different episode ends, partly in the same group
+        assert grp.call("_episode_seed") == ref.call("_episode_seed")
+        with pytest.raises(ValueError, match="not allowed"):
+            grp.call("close")
     finally:
-        vec.close()
+        ref.close()
+        grp.close()
 
 
-@pytest.mark.parametrize("worlds, per_process", [(3, 2), (2, 0)])
-def test_worlds_per_process_must_divide_the_worlds(encoder_file, worlds, per_process):
-    with pytest.raises(ValueError, match=f"worlds_per_process={per_process} must be >= 1 and divide"):
+@pytest.mark.parametrize("worlds, per_process, vectorization, message", [
+    (3, 2, "async", "worlds_per_process=2 must be >= 1 and divide"),
+    (2, 0, "async", "worlds_per_process=0 must be >= 1 and divide"),
+    (2, 2, "sync", "worlds_per_process=2 needs vectorization='async'"),
+])
+def test_worlds_per_process_must_divide_the_worlds(encoder_file, worlds, per_process, vectorization, message):
+    with pytest.raises(ValueError, match=message):
         DrivingVecEnv("straight", num_worlds=worlds, encoder=ObservationEncoder(str(encoder_file)),
-                      env_kwargs=SMALL, vectorization="async", worlds_per_process=per_process)
+                      env_kwargs=SMALL, vectorization=vectorization, worlds_per_process=per_process)
