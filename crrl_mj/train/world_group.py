@@ -17,14 +17,14 @@ groups, presented world by world with the same interface and the same ``infos`` 
 (``final_info`` / ``final_obs`` of a world that ended, same-step auto-reset, ``_key`` masks)
 as an ``AsyncVectorEnv`` with one world per process, so ``DrivingVecEnv`` reads both the same
 way. Every world keeps its own seeds, episode seeds and telemetry file. Given the same
-actions, the transitions are those of one world per process bit for bit (tested: rewards,
-dones, episode summaries, MCAP message counts); only the latents' float rounding depends on
-the encoder's batch (max |latent difference| ~2e-6 between batches of 2 and 4 frames on the
-``auto`` / ``int8fc`` and ``fp32`` paths; with the opt-in ``precision="int8"``, whose
-activations are quantised per batch, a latent depends on the other frames of its batch at
-the 1e-2 level). When policies act on the latents, that rounding changes their actions in
-the last digits, so a grouped run differs from an ungrouped one as a run on another thread
-count does; each setting is reproducible, and the run's ``config.json`` records it.
+actions, the rewards, dones, episode summaries and infos are those of one world per process
+exactly, and the latents agree within 1e-5 (``tests/train/test_world_group.py``); only the
+latents' float rounding depends on the encoder's batch (max |latent difference| 1.7e-6 /
+1.8e-6 between batches of 2 and 4 frames on the ``auto`` / ``int8fc`` and ``fp32`` paths; with
+the opt-in ``precision="int8"``, whose activations are quantised per batch, a latent depends
+on the other frames of its batch: 0.026). When policies act on the latents, that rounding
+changes their actions in the last digits, so a grouped run differs from an ungrouped one as
+a run on another thread count does; the run's ``config.json`` records the setting.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def worker_setup() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # Mesa llvmpipe rasterises in the calling thread (0: no render threads): the frames are
     # pixel-identical to its threaded path and a 160x80 frame is too small to split, so a
-    # render thread per world only adds hand-offs (about -11 % CPU per frame without it)
+    # render thread per world only adds hand-offs (8-12 % less CPU per frame without it)
     os.environ.setdefault("LP_NUM_THREADS", "0")
     import torch
 
