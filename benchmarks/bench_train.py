@@ -238,7 +238,7 @@ def stage_breakdown(args, tmp: Path, steps: int) -> dict[str, float]:
     enc = _encoder()
     kw = dict(_env_kwargs(args, False), scenario="tjunction", max_steps=10_000,
               latent_encoder=str(enc.path) if enc.path else None, latent_options=enc.options)
-    k = max(1, args.worlds_per_process)
+    k = args.worlds_per_process  # validated in main()
     paths = [tmp / f"breakdown_{time.monotonic_ns()}_{w}.mcap" for w in range(k)]
     if k == 1:
         group = None
@@ -277,10 +277,7 @@ def stage_breakdown(args, tmp: Path, steps: int) -> dict[str, float]:
                 "recovery+reward": (gym_own - c["telemetry"]) + (below_tel - c["base"]),
                 "mcap": c["telemetry"] - below_tel}
     finally:
-        if group is not None:
-            group.close()
-        else:
-            worlds[0].close()
+        (group if group is not None else worlds[0]).close()
 
 
 class _NoopWorld:

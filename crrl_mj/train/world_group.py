@@ -39,6 +39,13 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 
+def _single_spaces(kw: Mapping[str, Any]) -> tuple[gym.spaces.Dict, gym.spaces.Box]:
+    """One world's (observation, action) spaces from its ``DrivingGymEnv`` keyword dict."""
+    from crrl_mj.train.gym_env import DrivingGymEnv
+
+    return DrivingGymEnv.spaces(bool(kw.get("camera", True)), kw.get("latent_encoder") is not None)
+
+
 def worker_setup() -> None:
     """What every world worker process sets before it builds its worlds: the main process owns
     shutdown (Ctrl-C, sent to the whole process group, must not kill a world mid-step or
@@ -97,8 +104,7 @@ class WorldGroup(gym.Env):
         self.drivers = self.worlds[0].drivers
         if any(w.drivers != self.drivers for w in self.worlds):
             raise ValueError("the worlds of a group must have the same drivers (one batched encode)")
-        camera = self.worlds[0].camera
-        single_obs, single_act = DrivingGymEnv.spaces(camera, latent=self._encoder is not None)
+        single_obs, single_act = _single_spaces(world_kwargs[0])
         self.observation_space = batch_space(single_obs, len(self.worlds))
         self.action_space = batch_space(single_act, len(self.worlds))
         self._last: list[dict[str, np.ndarray] | None] = [None] * len(self.worlds)
@@ -149,33 +155,27 @@ class WorldGroup(gym.Env):
         results = []
         for k, world in enumerate(self.worlds):
             obs, reward, terminated, truncated, info = world.step(actions[k])
-            final = None
+            final, reset_info = None, None
             if terminated or truncated:  # same-step auto-reset, as AsyncVectorEnv's workers do
                 final = len(raws)
                 raws.append(obs)
                 obs, reset_info = world.reset()
-                info = {"final_info": info, **reset_info}
-            results.append((float(reward), bool(terminated), bool(truncated), info, final, len(raws)))
+            results.append((float(reward), bool(terminated), bool(truncated), info, reset_info, final, len(raws)))
             raws.append(obs)
-        encoded = self._encode(raws)
+        encoded = self._encode(raws)  # every world's frames (final ones too) in one call
         out = []
-        for k, (reward, terminated, truncated, info, final, at) in enumerate(results):
+        for k, (reward, terminated, truncated, info, reset_info, final, at) in enumerate(results):
             self._last[k] = encoded[at]
-            if final is not None:
-                info = {"final_info": info["final_info"], "final_obs": encoded[final],
-                        **{key: v for key, v in info.items() if key != "final_info"}}
+            if final is not None:  # AsyncVectorEnv's layout: the step's info and obs, then the reset's info
+                info = {"final_info": info, "final_obs": encoded[final], **reset_info}
             out.append((reward, terminated, truncated, info))
         return self._stack(self._last), 0.0, False, False, {"worlds": out}
 
     # ------------------------------------------------------------------ per-world access
-    @property
-    def world_attrs(self) -> None:  # write-only: set through set_attr("world_attrs", (name, values))
-        return None
-
-    @world_attrs.setter
-    def world_attrs(self, name_values: tuple[str, Sequence[Any]]) -> None:
-        name, values = name_values
-        for world, value in zip(self.worlds, values, strict=True):
+    def set_world_attr(self, name: str, values: Sequence[Any]) -> None:
+        """Set ``name`` on each world to its entry of ``values`` (one per world of all groups,
+        by global index, as the reset options)."""
+        for world, value in zip(self.worlds, values[self.offset:self.offset + len(self.worlds)], strict=True):
             setattr(world, name, value)
 
     def call_worlds(self, name: str, *args: Any, **kwargs: Any) -> list[Any]:
@@ -206,11 +206,8 @@ def _make_group(world_kwargs: list[dict[str, Any]], offset: int, spaces_only_in_
     import multiprocessing
 
     if spaces_only_in_main and multiprocessing.parent_process() is None:
-        from crrl_mj.train.gym_env import DrivingGymEnv
-
         env = gym.Env()
-        single_obs, single_act = DrivingGymEnv.spaces(bool(world_kwargs[0].get("camera", True)),
-                                                     world_kwargs[0].get("latent_encoder") is not None)
+        single_obs, single_act = _single_spaces(world_kwargs[0])
         env.observation_space = batch_space(single_obs, len(world_kwargs))
         env.action_space = batch_space(single_act, len(world_kwargs))
         return env
@@ -225,8 +222,6 @@ class GroupedWorlds(VectorEnv):
     ``processes``, ``close``) and its ``infos`` layout."""
 
     def __init__(self, world_kwargs: Sequence[Mapping[str, Any]], worlds_per_process: int) -> None:
-        from crrl_mj.train.gym_env import DrivingGymEnv
-
         k = int(worlds_per_process)
         n = len(world_kwargs)
         if k < 1 or n % k:
@@ -235,8 +230,7 @@ class GroupedWorlds(VectorEnv):
         self.worlds_per_process = k
         self.num_groups = n // k
         groups = [[dict(kw) for kw in world_kwargs[g * k:(g + 1) * k]] for g in range(self.num_groups)]
-        self.single_observation_space, self.single_action_space = DrivingGymEnv.spaces(
-            bool(world_kwargs[0].get("camera", True)), world_kwargs[0].get("latent_encoder") is not None)
+        self.single_observation_space, self.single_action_space = _single_spaces(world_kwargs[0])
         self.observation_space = batch_space(self.single_observation_space, n)
         self.action_space = batch_space(self.single_action_space, n)
         self.vec = AsyncVectorEnv([functools.partial(_make_group, g, i * k, True) for i, g in enumerate(groups)],
@@ -301,8 +295,7 @@ class GroupedWorlds(VectorEnv):
             values = [values] * self.num_envs
         if len(values) != self.num_envs:
             raise ValueError(f"need {self.num_envs} values for {name!r}, got {len(values)}")
-        k = self.worlds_per_process
-        self.vec.set_attr("world_attrs", [(name, list(values[g * k:(g + 1) * k])) for g in range(self.num_groups)])
+        self.vec.call("set_world_attr", name, list(values))
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
         """``name`` called (or read) on every world, world by world (``reset``, ``step`` and
