@@ -6,10 +6,28 @@ strict: true
 # Raw evaluation run folders copied into the results: their plots are not kept in the repository.
 exclude_docs: |
   results/paper/evaluation/
+# Every broken link or anchor fails the strict build; pages under results/ are reached by links,
+# not the nav.
+validation:
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
 theme:
   name: mkdocs
 nav:
   - Home: index.md
+  - Environments: environments.md
+  - Observation and channel contract: CONTRACTS.md
+  - Training and configuration: training.md
+  - Recovery rules: recovery.md
+  - Causal model: causal.md
+  - Perception: perception.md
+  - Evaluation: evaluation.md
+  - Telemetry and Foxglove: telemetry.md
+  - Cluster use: cluster.md
+  - Performance: performance.md
+  - Reliability: reliability.md
+  - Architecture: architecture.md
   - API reference:
       - crrl_mj.envs: api/envs.md
       - crrl_mj.causal: api/causal.md
