@@ -93,7 +93,7 @@ def training_runs(experiment: Path) -> list[dict[str, Any]]:
 
 
 def stage_times(run: Path) -> dict[str, float]:
-    """Stage wall times of a run: ``summary.json`` (summed over resumed sessions), else the
+    """Stage wall times of a run: ``summary.json`` (summed over a run's resumed starts), else the
     table of ``summary.md``."""
     sj = run / "summary.json"
     if sj.is_file():
@@ -482,7 +482,7 @@ def build(cfg: PaperReportConfig, *, progress: bool = True) -> Path:
                                                  for n, v in zip(totals["resumed"], totals["resumed s"], strict=True)],
                               "total s": [f"{v:,.0f}" for v in totals["total s"]]})
         lines += ["Wall times (`timing.txt`), per stage of the script: its first run and the commands that "
-                  "continued its run folder in a later session (`resume_<stage>`: for a finished run a ~30 s "
+                  "continued its run folder in a later invocation (`resume_<stage>`: for a finished run a ~30 s "
                   "check that changes nothing):", "", to_markdown(shown), "",
                   f"Total: {timing['seconds'].sum():,.0f} s = {timing['seconds'].sum() / 3600:.2f} h"
                   + (f", of which {totals['resumed s'].sum():,.0f} s in {int(totals['resumed'].sum())} resumed "

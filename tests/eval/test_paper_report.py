@@ -92,7 +92,7 @@ def test_report_puts_each_file_s_figures_in_its_section(experiment):
     runs = pd.read_csv(out / "tables" / "training_runs.csv")
     assert list(zip(runs["scenario"], runs["seed"], strict=True)) == [("straight", 0), ("tjunction", 0), ("tjunction", 1)]
     assert list(runs["V2 reward, last 50"]) == [600.0, 500.0, 400.0]
-    assert list(runs["train s"]) == [30.0, 30.0, 30.0]  # the totals over resumed sessions
+    assert list(runs["train s"]) == [30.0, 30.0, 30.0]  # the totals over resumed starts
     assert "Total: 4,800 s = 1.33 h." in text
     assert "40 episodes x 500 steps per run" in text
     assert "evaluation commits (their reports' versions): ablation 1234abc, literal unknown." in text
@@ -142,7 +142,7 @@ def test_cli_bad_option_is_one_line(capsys):
 
 
 def test_timing_labels_continued_runs_in_old_and_new_files(tmp_path):
-    # a file from before the resume_ name: the second session's ~27 s checks repeat the stage
+    # a file from before the resume_ name: the ~27 s checks of a later invocation repeat the stage
     old = tmp_path / "old.txt"
     old.write_text("2026-12-15T13:36:10Z train_straight_seed_0 456 s\n"
                    "2026-12-15T13:44:42Z train_straight_seed_1 512 s\n"
