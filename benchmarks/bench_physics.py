@@ -12,7 +12,7 @@ Prints, for each scenario with 2 egos, 30 NPC cars and 10 pedestrians:
 - env.step() control steps/s with both segmentation cameras (EGL);
 - the ratio of env.step (camera=False) to bare mj_step CPU time per control step (issue 14
   target <= 2.0) on three paths, interleaved with the bare mj_step runs (same load): "after"
-  (the defaults), "before" (``CRRL_STEP_FAST=0``: the reference forms of session 5's fast
+  (the defaults), "before" (``CRRL_STEP_FAST=0``: the reference forms of the step's fast
   paths) and "reference traffic" (also ``CRRL_TRAFFIC_FAST=0``); the paths are first checked
   to give the same observations and rewards over the timed drive; then a per-stage CPU
   breakdown (traffic, actuation, substeps, collision sensor, lane query, obstacle rays,
@@ -63,8 +63,8 @@ def env_rate(name: str, steps: int, camera: bool, cpu: list | None = None) -> fl
 
 #: The physics-only env.step paths compared by ``step_ratio`` (environment variables set while
 #: each env is built): "after" = the defaults; "before" = ``CRRL_STEP_FAST=0``, the reference forms
-#: of issue 14's session-5 fast paths (obstacle mocap velocities, shared ego read-outs,
-#: observation assembly); "reference traffic" also ``CRRL_TRAFFIC_FAST=0`` (session 2's
+#: of the step's fast paths (obstacle mocap velocities, shared ego read-outs,
+#: observation assembly); "reference traffic" also ``CRRL_TRAFFIC_FAST=0`` (the
 #: per-agent traffic update). All three give the same observations and rewards (checked here).
 STEP_PATHS = {"after": {"CRRL_STEP_FAST": "1", "CRRL_TRAFFIC_FAST": "1"},
               "before": {"CRRL_STEP_FAST": "0", "CRRL_TRAFFIC_FAST": "1"},

@@ -19,7 +19,7 @@ For each inference path in ``--paths`` (run interleaved, A/B/A/B over ``--repeat
 - ``fast32``: ``fast`` with the exact float32 encoder;
 - ``serial``: ``fast`` with the trainer's serial rollout loop (``Trainer.overlap_rollout =
   False``; the same numbers, see ``Trainer._overlapped_rollout``);
-- ``prev``: the defaults before issue 14's fourth session (``fast32`` with the PPO update on
+- ``prev``: the defaults before the mixed encoder and the overlapped rollout (``fast32`` with the PPO update on
   torch's thread count, ``CRRL_UPDATE_THREADS=0``, and the serial rollout);
 - ``nomerge``: ``fast`` with one draw per static primitive (``CRRL_RENDER_MERGE=0``);
 - ``bf16``: ``fast`` with the whole encoder in bfloat16 (approximate, opt-in);

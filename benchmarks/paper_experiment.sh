@@ -14,7 +14,7 @@
 #    literal-rules row.
 #    A run folder that exists is continued in place (`resume=`: finished stages are skipped,
 #    training continues from checkpoints/last.pt), so the script picks up where a previous
-#    session stopped; copy a run folder's checkpoints/ and causal_model.npz to another machine
+#    invocation stopped; copy a run folder's checkpoints/ and causal_model.npz to another machine
 #    to continue there.
 # 2. The four-condition ablation of every seed's models on the three scenarios, 20 episodes
 #    each, recovery timeout 30 (the paper's), pooled + per seed + paired tests with Holm
@@ -26,7 +26,7 @@
 #    each risk model's calibration on its training logs, the sensitivity row and the excluded
 #    episodes; $NOTES (optional) is the hand-written reading inserted into it.
 # Wall times go to $EVAL_OUT/timing.txt (a continued run as resume_train_<scenario>_seed_<k>;
-# the report sums each stage's sessions). Nothing is overwritten: eval folders that exist get
+# the report sums each stage's invocations). Nothing is overwritten: eval folders that exist get
 # a fresh _1, _2, ... sibling (the eval CLI's rule).
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -76,7 +76,7 @@ def replay_policy(args, logged: np.ndarray) -> None:
 
     from crrl_mj.eval.runner import EpisodeTask, run_task
 
-    # the replayed evaluation (issue 18, sixth session) ran with mixed (its config.yaml); set
+    # the replayed evaluation (the paper experiment's roundabout episode) ran with mixed (its config.yaml); set
     # CRRL_ENCODER_PRECISION to what another evaluation's config.yaml names
     os.environ.setdefault("CRRL_ENCODER_PRECISION", "mixed")
     out = Path(args.out)

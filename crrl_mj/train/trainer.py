@@ -159,7 +159,7 @@ class Trainer:
     setting is left alone there.
 
     ``update_threads`` (default 1, from ``CRRL_UPDATE_THREADS``; ``0`` or ``None``: leave torch's
-    setting, the behaviour before issue 14's fourth session): torch threads during the PPO
+    setting, the behaviour before the one-thread default): torch threads during the PPO
     update (7 epochs of minibatches of a few hundred rows through 100-500-300-100 MLPs and
     Adam). These ops are too small for two OpenMP threads: every op wakes the second thread,
     and when the other core is busy the first one waits for it. Measured with

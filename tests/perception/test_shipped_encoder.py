@@ -121,9 +121,9 @@ def test_shipped_latent_tells_whether_a_car_or_person_is_close_ahead(shipped, pr
 
 
 def test_shipped_encoder_recorded_recall_of_the_small_classes(shipped):
-    """The figures its training recorded meet issue 13's bars, held out and in unseen worlds.
+    """The figures its training recorded meet the perception bars, held out and in unseen worlds.
 
-    They come from the decoder retrained on the frozen encoder (eighth session); the file
+    They come from the decoder retrained on the frozen encoder; the file
     names the encoder it froze, whose own joint run had static props at 0.289.
     """
     meta = shipped.metadata

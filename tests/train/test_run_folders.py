@@ -106,7 +106,7 @@ def test_a_requeued_job_with_a_damaged_checkpoint_is_refused_not_restarted(tmp_p
 
 
 def test_summary_json_adds_a_resumed_session_s_stage_times(tmp_path):
-    """``summary.json`` keeps each session's stage times and their total over the sessions of a
+    """``summary.json`` keeps each start's stage times and their total over the starts of a
     resumed run (what the paper experiment's report quotes as a run's cost)."""
     from crrl_mj.train.config import TrainConfig
     from crrl_mj.train.pipeline import Pipeline

@@ -145,7 +145,7 @@ def test_short_end_to_end_train(encoder_file, tmp_path):
     assert any(e["event"] == "action" and e["risks"] for e in events)  # risk-ranked: scored candidates
     episodes = json.loads((run / "episodes.json").read_text())
     assert len(episodes) == 2 and all(e["recoveries_v2"] >= 1 for e in episodes)
-    # the checkpoint resumes: a second session with resume= continues to more episodes
+    # the checkpoint resumes: a second invocation with resume= continues to more episodes
     # resume reuses the run's own config: only the keys given here change
     resume = [sys.executable, "-m", "crrl_mj.train", f"resume={run}", "episodes=3", "stages=[train]", "progress=false"]
     assert main([f"resume={run}", "worlds=3"]) == 1  # fixed on resume: refused
