@@ -1,5 +1,5 @@
 """The documentation a user reads holds in a clone: every relative link and every repository path
-that README.md, CHANGELOG.md and docs/ cite exists, every cited test exists, no page points at a
+that README.md, CHANGELOG.md, docs/ and the package's own notes (crrl_mj/**/*.md) cite exists, every cited test exists, no page points at a
 machine's own folders, and the text speaks of the product, not of who made it when."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ ROOT = Path(__file__).parents[1]
 # Copies of evaluation run folders: their reports link plots that the repository does not keep,
 # and mkdocs.yml leaves them out of the site for that reason.
 RAW_RESULTS = ROOT / "docs" / "results" / "paper" / "evaluation"
-PAGES = sorted([ROOT / "README.md", ROOT / "CHANGELOG.md"]
+PAGES = sorted([ROOT / "README.md", ROOT / "CHANGELOG.md"] + list((ROOT / "crrl_mj").rglob("*.md"))
                + [p for p in (ROOT / "docs").rglob("*.md") if RAW_RESULTS not in p.parents])
 # Hand-written reference pages (not the results they cite): issue numbers belong in CHANGELOG.md.
 REFERENCE = [ROOT / "README.md"] + sorted((ROOT / "docs").glob("*.md"))
