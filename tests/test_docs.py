@@ -16,8 +16,8 @@ ROOT = Path(__file__).parents[1]
 RAW_RESULTS = ROOT / "docs" / "results" / "paper" / "evaluation"
 PAGES = sorted([ROOT / "README.md", ROOT / "CHANGELOG.md"] + list((ROOT / "crrl_mj").rglob("*.md"))
                + [p for p in (ROOT / "docs").rglob("*.md") if RAW_RESULTS not in p.parents])
-# Hand-written reference pages (not the results they cite): issue numbers belong in CHANGELOG.md.
-REFERENCE = [ROOT / "README.md"] + sorted((ROOT / "docs").glob("*.md"))
+# Issue numbers belong in CHANGELOG.md (and the git log) only.
+NOT_CHANGELOG = [p for p in PAGES if p.name != "CHANGELOG.md"]
 
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
 REPO_PATH = re.compile(r"(?<![\w./-])((?:crrl_mj|docs|tests|benchmarks|\.ci)/[\w./*-]*[\w*])(::[\w:]+)?")
@@ -96,7 +96,7 @@ def test_text_speaks_of_the_product(page: Path) -> None:
     assert not hits, f"{_name(page)} speaks of who made it when (history goes to git log): {hits}"
 
 
-@pytest.mark.parametrize("page", REFERENCE, ids=_name)
+@pytest.mark.parametrize("page", NOT_CHANGELOG, ids=_name)
 def test_issue_numbers_only_in_the_changelog(page: Path) -> None:
     hits = [line.strip()[:100] for line in page.read_text().splitlines() if ISSUE.search(line)]
     assert not hits, f"{_name(page)} names issues (they belong in CHANGELOG.md): {hits}"
