@@ -87,7 +87,7 @@ class SegmentationCamera:
         cull: culling of the fast path, see ``crrl_mj.envs.render.CULL_MODES``.
             ``"frustum+distance"`` (also drop geoms beyond ``cull_distance_m``) is approximate:
             0.4-1.7 % of pixels change on average at 80 m, up to 3.4 %; ``"frustum+size"``
-            (drop sub-half-pixel geoms) changes at most 0.04 % (README "Performance").
+            (drop sub-half-pixel geoms) changes at most 0.04 % (docs/performance.md).
         cull_distance_m: see ``cull``.
         merge: the fast path draws one merged mesh per class for the static primitives
             (``crrl_mj.assets.merge``; default) instead of one draw call per primitive: -28 to

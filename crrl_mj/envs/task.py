@@ -224,7 +224,7 @@ class DrivingTask(base.Task):
     def request_respawn(self, k: int) -> None:
         """Put ego ``k`` back at this episode's spawn pose at the start of the next step
         (before its action is applied; the step's ``respawned`` flag is then true). Used by
-        the training env's respawn rules (README "Recovery rules"); the episode goes on."""
+        the training env's respawn rules (docs/recovery.md); the episode goes on."""
         self.respawn_requests[int(k)] = True
 
     def _clear_respawn_pose(self, physics: DrivingPhysics, k: int) -> tuple[float, float, float] | None:

@@ -62,7 +62,7 @@ class EvalConfig:
         default=90,
         metadata=_help("recovery timeout in evaluation, recovery actions (>= 1); default 90 = the "
                        "training default (RecoveryConfig.timeout_steps: a held reverse back-off takes "
-                       "~64 steps, README 'Recovery rules'); the paper's literal value is 30"),
+                       "~64 steps, docs/recovery.md); the paper's literal value is 30"),
     )
     encoder_precision: str = field(
         default="",
@@ -77,7 +77,7 @@ class EvalConfig:
         default="default",
         metadata=_help(
             "recovery rules of B/C/D: default (the working rules: a held action per recovery, "
-            "success needs the car clear, respawns; README 'Recovery rules') or paper_literal "
+            "success needs the car clear, respawns; docs/recovery.md) or paper_literal "
             "(RecoveryConfig.paper_literal: per-step triggers and cycling, success on speed alone, "
             "no respawn), the sensitivity row of the paper comparison; the timeout is "
             "recovery_timeout in both (30 is the paper's)"

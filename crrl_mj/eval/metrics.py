@@ -25,7 +25,7 @@ of the executed actions; step 0 is the reset and only gives the start position):
 ``collision_steps``        steps with ``collision`` true
 ``longest_contact``        longest run of consecutive steps with ``collision`` true
 ``respawns``               steps flagged ``respawned`` after the reset (an ego put back at its
-                           spawn by the respawn rules, README "Recovery rules")
+                           spawn by the respawn rules, docs/recovery.md)
 ``recoveries``             recovery ``start`` events
 ``successful_recoveries``  ``end`` events with outcome ``success`` (speed > 5 km/h)
 ``timeouts``               ``end`` events with outcome ``timeout``

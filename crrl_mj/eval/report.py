@@ -191,7 +191,7 @@ def build_report(
 
 def _recovery_section(ev: pd.DataFrame, plots_dir: Path, conditions: Sequence[str],
                       vehicle: str, run_dir: Path | None = None) -> tuple[list[str], list[Path]]:
-    """Per condition, the recovery diagnostics of its MCAP logs (README "Recovery rules"):
+    """Per condition, the recovery diagnostics of its MCAP logs (docs/recovery.md):
     durations per trigger, outcomes, reverse usage, respawns, longest contact, reward vs
     contact steps; one plot each. Needs the ``mcap`` column (absent when the report is
     rebuilt from a bare frame: then nothing); a relative path is the run folder's

@@ -3,7 +3,7 @@
 The wall scene: V2 stalled nose-first against a building (PPO pushing on), then a recovery
 arbiter takes over, wired exactly as :class:`~crrl_mj.train.gym_env.DrivingGymEnv` wires it
 (state before the action, executed command to the simulator). It is the scene behind the
-default ``recovery_hold`` (README "Recovery rules"; ``tests/train/test_recovery_arbiter.py``;
+default ``recovery_hold`` (docs/recovery.md; ``tests/train/test_recovery_arbiter.py``;
 ``python benchmarks/bench_recovery_dynamics.py --wall``).
 
 The off-road scene: V2 driving 3-4 m beside its lane (on the sidewalk, past the kerb) with PPO

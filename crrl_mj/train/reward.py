@@ -5,7 +5,7 @@
 - velocity tiers on speed (km/h): > 15: 1.5, > 10: 1.0, > 5: 0.5, > 2: 0.2, < 0.5: -0.3
   (stalled), otherwise (0.5 <= v <= 2) 0 - the paper's table has no tier there;
 - collision: -20 on a step with a collision event. By default the event is the *onset* of
-  a contact stretch (``charge_collision_once``; README "Recovery rules"): an ego that stays in
+  a contact stretch (``charge_collision_once``; docs/recovery.md): an ego that stays in
   contact pays once, not once per contact step (which made episode reward a contact counter,
   R^2 = 0.999 at 41f5a76). The caller decides what it passes as ``collision``:
   :class:`crrl_mj.train.gym_env.DrivingGymEnv` passes the onset, or every contact step with

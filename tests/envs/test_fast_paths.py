@@ -65,7 +65,7 @@ def test_culled_frames_match_the_exact_renderer(cameras):
     # behind-camera / outside-frustum culling and the low-level path are pixel-identical
     assert worst["none"] == 0.0
     assert worst["frustum"] == 0.0
-    # documented tolerances (README "Performance"): merged meshes differ only on edge / tie
+    # documented tolerances (docs/performance.md): merged meshes differ only on edge / tie
     # pixels (measured at most 3 of 12,800 per frame), the approximate culls more
     assert worst["merge"] <= 0.0005
     assert worst["distance"] <= 0.05

@@ -1,4 +1,4 @@
-"""Off-road recovery brings the car back to the lane (issue 11; README "Recovery rules").
+"""Off-road recovery brings the car back to the lane (docs/recovery.md).
 
 Crafted states for the lane-seeking candidates (pure arbiter) and the off-road scene on the
 real simulator: V2 3-4 m beside its lane, on the sidewalk, must be back within 2 m and the
