@@ -84,6 +84,17 @@ def test_tests_cited_after_their_file_exist(page: Path) -> None:
     assert not missing, f"{_name(page)} cites tests that do not exist: {missing}"
 
 
+def test_docs_pages_cited_by_the_code_exist() -> None:
+    """Docstrings, help texts and comments that send the reader to a page name one that exists."""
+    missing = set()
+    for folder in ("crrl_mj", "benchmarks", "tests"):
+        for source in (ROOT / folder).rglob("*.py"):
+            for path in re.findall(r"(?<![\w./-])(docs/[\w./-]+\.(?:md|png))", source.read_text()):
+                if not (ROOT / path).exists():
+                    missing.add(f"{source.relative_to(ROOT)}: {path}")
+    assert not missing, sorted(missing)
+
+
 @pytest.mark.parametrize("page", PAGES, ids=_name)
 def test_no_machine_paths(page: Path) -> None:
     hits = sorted(set(MACHINE.findall(page.read_text())))
