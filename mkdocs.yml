@@ -35,6 +35,7 @@ nav:
       - crrl_mj.eval: api/eval.md
       - crrl_mj.telemetry: api/telemetry.md
       - crrl_mj.perception: api/perception.md
+      - crrl_mj.assets: api/assets.md
 plugins:
   - search
   - mkdocstrings:
