@@ -3,13 +3,13 @@
     python benchmarks/bench_causal.py [rows=100000] [time_budget_s=60] [model=MODEL.npz]
     python benchmarks/bench_causal.py proximity=straight,roundabout,tjunction [steps=400]
 
-Targets (issues 5, 12): <= 10 us per candidate for ``RiskModel.risk`` with the arbiter's full
+Targets: <= 10 us per candidate for ``RiskModel.risk`` with the arbiter's full
 runtime state at the arbiter's K (3), measured as this thread's CPU time (``time.thread_time``:
 the figure that does not depend on what else the machine runs), exactly equal to variable
 elimination; fit < 60 s on 100k rows. ``model=`` times a fitted model file instead of fitting
 one on synthetic rows.
 
-``proximity=`` times the proximity sensor (``crrl_mj.envs.proximity``, issue 12) inside real
+``proximity=`` times the proximity sensor (``crrl_mj.envs.proximity``) inside real
 scripted-driver rollouts instead: this thread's CPU per env step spent in
 ``ProximitySensor.measure`` (both egos; zero-cost steps where both drive at >= 10 km/h
 included), per step where it measured, and the whole env step for scale.

@@ -14,8 +14,8 @@ Both egos drive the frozen policy (deterministic mean action), no recovery, no t
 seeds (``--seed-base`` + 0 .. episodes - 1; 1000 by default). Per scenario it prints, for V1 and V2 pooled: mean speed (km/h), distance (m, median and
 mean), stalled % (steps below 0.5 km/h), off-road % (not on a lane or > 2 m from it),
 collisions per episode (coll/ep: collision events, a contact that starts) and control steps in
-contact per episode (contact/ep: an ego pinned against a wall for 300 steps counts 300). The bars: issue 4, on ``straight`` the median distance is >= 100 m and
-off-road <= 20 %; issue 13, on ``straight`` >= 120 m, on ``tjunction`` >= 100 m with off-road
+contact per episode (contact/ep: an ego pinned against a wall for 300 steps counts 300). The bars: on ``straight`` the median distance is >= 100 m and
+off-road <= 20 %; for the shipped pair, on ``straight`` >= 120 m, on ``tjunction`` >= 100 m with off-road
 <= 5 % (and fewer collisions per episode than the driver it replaced: run both, see
 ``--encoder``).
 """

@@ -1,7 +1,7 @@
 """Physics and environment throughput per scenario, and scene build time.
 
     python benchmarks/bench_physics.py [--steps 1000]
-    python benchmarks/bench_physics.py --steps 500 --camera-steps 100 --render   # issue 14 figures, ~2-3 min
+    python benchmarks/bench_physics.py --steps 500 --camera-steps 100 --render   # docs/performance.md figures, ~2-3 min
     python benchmarks/bench_physics.py --ratio-only --steps 500 --repeats 5      # env.step / mj_step only
 
 Prints, for each scenario with 2 egos, 30 NPC cars and 10 pedestrians:
@@ -10,8 +10,8 @@ Prints, for each scenario with 2 egos, 30 NPC cars and 10 pedestrians:
   (5 substeps per 50 ms control step, no Python task logic);
 - env.step() control steps/s with camera=False (physics + traffic + sensors + reward);
 - env.step() control steps/s with both segmentation cameras (EGL);
-- the ratio of env.step (camera=False) to bare mj_step CPU time per control step (issue 14
-  target <= 2.0) on three paths, interleaved with the bare mj_step runs (same load): "after"
+- the ratio of env.step (camera=False) to bare mj_step CPU time per control step (target
+  <= 2.0) on three paths, interleaved with the bare mj_step runs (same load): "after"
   (the defaults), "before" (``CRRL_STEP_FAST=0``: the reference forms of the step's fast
   paths) and "reference traffic" (also ``CRRL_TRAFFIC_FAST=0``); the paths are first checked
   to give the same observations and rewards over the timed drive; then a per-stage CPU

@@ -1,4 +1,4 @@
-"""Ray-hosted worlds vs the local vector env: env steps/s and the actor round trip (issue 15).
+"""Ray-hosted worlds vs the local vector env: env steps/s and the actor round trip (docs/cluster.md).
 
 Run: ``python benchmarks/bench_ray_vecenv.py [--worlds 2] [--steps 100] [--npcs 30] [--pedestrians 10]
 [--repeats 2]``

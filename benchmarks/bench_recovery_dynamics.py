@@ -1,4 +1,4 @@
-"""Recovery dynamics of a training run, from its MCAP logs and outputs (issue 11's figures).
+"""Recovery dynamics of a training run, from its MCAP logs and outputs (the recovery targets of docs/recovery.md).
 
 Run: ``python benchmarks/bench_recovery_dynamics.py RUN_DIR [--vehicle v2] [--plot PATH]``
 (or ``--wall`` / ``--offroad``: the crafted-scene tables behind the default hold and the

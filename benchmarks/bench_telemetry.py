@@ -4,7 +4,7 @@ Full logging = what ``TelemetryWrapper`` writes for the real env: per step and p
 (2) a telemetry JSON record, a reward record, a FrameTransform pose and an 80x160 rgb8
 segmentation frame, plus one SceneUpdate. The environment is a stand-in that returns
 pre-built observations, so the time measured is the wrapper's alone (record building,
-encoding, compression, writing). Issue 3 target: <= 5 % of a control step (~5-20 ms with
+encoding, compression, writing). Target: <= 5 % of a control step (~5-20 ms with
 cameras), i.e. well under 0.5 ms per step.
 
 The segmentation frames are synthetic but shaped like the real ones: flat CityScapes colours

@@ -1,4 +1,4 @@
-"""End-to-end training throughput, per-stage breakdown and peak memory (issues 4, 6, 14).
+"""End-to-end training throughput, per-stage breakdown and peak memory (docs/performance.md).
 
 Run: ``python benchmarks/bench_train.py [--worlds 2] [--worlds-per-process 1] [--iterations 2] [--steps 500]
 [--model M.npz] [--paths fast,int8,exact] [--quick] [--encoder-error]``

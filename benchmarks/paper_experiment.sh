@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The paper's experiment at the scale this machine allows (issue 18), resumable.
+# The paper's experiment at the scale this machine allows, resumable (docs/evaluation.md).
 #
 #   bash benchmarks/paper_experiment.sh            # every stage; re-run it to continue
 #   EPISODES=100 SEEDS="0 1 2" bash benchmarks/paper_experiment.sh

@@ -8,7 +8,8 @@ encoder or camera is needed: the cameras only read the physics. The script check
 replayed ego poses equal the logged ones and prints, per control step, V2's speed, height,
 the largest contact penetration and which geoms touch the egos.
 
-Issue 18's diverged episode (condition A, roundabout, episode 9):
+The diverged evaluation episode that an NPC spawned inside an ego caused (condition A,
+roundabout, episode 9):
 
     cd /work/wt/d18 && PYTHONPATH=. python benchmarks/replay_divergence.py \
         /work/main/runs/paper_experiment_eval/ablation/mcap/seed_0/A_roundabout.mcap \

@@ -1,4 +1,4 @@
-"""Every command line behaves alike (issue 16, "one CLI idiom"): ``--help`` prints a usage and
+"""Every command line behaves alike ("one CLI idiom"): ``--help`` prints a usage and
 exits 0; an unknown ``key=value`` option is one ``error:`` line naming it, exit status 1.
 
 Train and eval parse with Hydra (presets, multirun sweeps, launchers); every other command line

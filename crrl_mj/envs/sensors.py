@@ -18,7 +18,7 @@ _GEOM_TYPE = int(mujoco.mjtObj.mjOBJ_GEOM)
 
 
 def step_fast(fast: bool | None = None) -> bool:
-    """Resolve the physics-step fast paths of issue 14 (obstacle mocap velocities and ray
+    """Resolve the physics-step fast paths (obstacle mocap velocities and ray
     buffers, ego read-outs shared by the lane query, the sensors and the observation, observation
     assembly; all bit-identical to their reference forms, tested in
     ``tests/envs/test_fast_paths.py``): the argument, else ``CRRL_STEP_FAST`` (``1`` default /

@@ -113,7 +113,7 @@ class DrivingTask(base.Task):
         self._spawn = {}
         self._lane = None
         self._lane_fresh = False
-        # issue 14's fast paths (CRRL_STEP_FAST=0: the reference forms; same numbers)
+        # the step's fast paths (CRRL_STEP_FAST=0: the reference forms; same numbers)
         self._fast = step_fast()
         self._readout: tuple | None = None  # (pos, yaw, speed) of after_step, valid with _lane_fresh
         self._keys = {k: tuple(f"{v}/{k}" for v in EGO_NAMES) for k in _OBS_KEYS}
@@ -173,7 +173,7 @@ class DrivingTask(base.Task):
                 yaw += np.deg2rad(rng.uniform(-2.0, 2.0))
             self._spawn[k] = (x, y, yaw)
             self._place_ego(physics, k)
-        # the egos' jittered spawn poses: no NPC is placed overlapping one (issue 18)
+        # the egos' jittered spawn poses: no NPC is placed overlapping one (docs/environments.md)
         self.traffic.reset(np.random.default_rng(rng.randint(0, 2**31 - 1)), self.world.keep_clear,
                            np.array([self._spawn[k] for k in range(len(EGO_NAMES))], dtype=float))
         self._write_traffic(physics)

@@ -41,7 +41,7 @@ MAX_DECEL = 7.0
 SPAWN_CLEARANCE_M = 12.0
 # An NPC whose footprint (grown by this margin, 0: the boxes themselves) overlaps an ego's
 # spawn footprint is not placed there. The roundabout's keep-clear discs cover only the ring, not the ego spawns (the other
-# scenes' do), so ~45 % of its resets put an NPC *inside* an ego (issue 18): MuJoCo then pushes
+# scenes' do), so ~45 % of its resets put an NPC *inside* an ego: MuJoCo then pushes
 # the free car out of the infinite-mass mocap box with ~7e7 N, and once (episode seed
 # 1547171385) launched it 65 m up, where its free-spinning driven wheels made the tumbling
 # chassis diverge. The test runs after the existing ones, so a reset with no such overlap
@@ -139,7 +139,7 @@ class Traffic:
 
         ``ego_poses``: the egos' (x, y, yaw) spawn poses of this episode; a candidate NPC pose
         whose footprint overlaps one of them (:func:`footprints_overlap`) is redrawn like one
-        too close to another NPC. None: no such check (the behaviour before issue 18).
+        too close to another NPC. None: no such check (the behaviour before the check existed).
         """
         self._rng = rng
         egos = None if ego_poses is None else np.asarray(ego_poses, dtype=float).reshape(-1, 3)

@@ -1,4 +1,4 @@
-"""``python -m crrl_mj.eval.paper_report``: the paper's experiment as one report (issue 18).
+"""``python -m crrl_mj.eval.paper_report``: the paper's experiment as one report (docs/evaluation.md).
 
 Reads what ``benchmarks/paper_experiment.sh`` made and writes ``<out>/README.md`` with its
 figures and tables beside it:

@@ -10,7 +10,7 @@ Two phases, both recorded in the run folder:
    collected with perturbations, so it also shows how to steer back from off-lane states. With
    ``bc_target=yield_action`` the throttle of those actions is capped for NPC cars and
    pedestrians in the lane ahead as well (the follower itself yields only to the other ego), so
-   the clone learns to slow for what its latent shows (issue 13); ``bc_target=safe_action``
+   the clone learns to slow for what its latent shows; ``bc_target=safe_action``
    clones the privileged ``crrl_mj.perception.expert.SafeExpert`` (frames collected with
    ``collect expert=safe``: it brakes with negative throttle, yields to crossing traffic and
    pedestrians about to enter its path); ``auto`` (default) picks the first of safe_action,

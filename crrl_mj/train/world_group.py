@@ -1,4 +1,4 @@
-"""Several worlds per worker process (``worlds_per_process``, issue 14).
+"""Several worlds per worker process (``worlds_per_process``; docs/training.md).
 
 With ``DrivingVecEnv(..., worlds_per_process=K)`` (``python -m crrl_mj.train worlds=4
 worlds_per_process=2``) each worker process holds K worlds (a :class:`WorldGroup`): it steps

@@ -218,7 +218,7 @@ def test_segmentation_sees_road_ahead_sky_above_and_the_other_car():
     env.close()
 
 
-# ------------------------------------------------------------ issue 17: one option check in envs.load
+# --------------------------------------------------------------------- one option check in envs.load
 @pytest.mark.parametrize(("options", "message"), [
     ({"camera": "no"}, "camera='no': expected a boolean"),
     ({"respawn": "false"}, "respawn='false': expected a boolean"),

@@ -1,4 +1,4 @@
-"""The fast paths (issue 14) agree with the exact ones within their documented tolerances."""
+"""The fast paths agree with the exact ones within their documented tolerances."""
 
 from __future__ import annotations
 
@@ -356,7 +356,7 @@ def test_int8fc_one_gemm_equals_one_fbgemm_call_per_frame():
 
 
 def test_mixed_precision_encoder_agrees_with_the_exact_encoder(frames, monkeypatch):
-    """The ``mixed`` path (issue 14; ``auto`` on CPUs with native bf16): documented relative
+    """The ``mixed`` path (``auto`` on CPUs with native bf16): documented relative
     latent error 3.2e-3, the shipped driver's actions within 0.0051; a frame's latent does not
     depend on its batch (weight-only int8: no per-batch activation scale); fp32 is exact."""
     from crrl_mj.train.policy import ObservationEncoder, cpu_has_native_bf16

@@ -1,4 +1,4 @@
-"""No NPC car is placed inside an ego at reset (issue 18's physics divergence).
+"""No NPC car is placed inside an ego at reset (the cause of an evaluation episode's physics divergence).
 
 The evaluation's condition-A roundabout episode 9 (reset seed 1547171385) started with NPC 9
 2.8 m behind V2 on its lane, the two boxes overlapping by 0.79 m: MuJoCo pushed V2 out of

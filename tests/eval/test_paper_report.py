@@ -1,4 +1,4 @@
-"""Issue 18's report assembler: it reads the experiment's files right and refuses bad inputs."""
+"""The paper experiment's report assembler: it reads the experiment's files right and refuses bad inputs."""
 
 from __future__ import annotations
 

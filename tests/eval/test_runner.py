@@ -213,7 +213,7 @@ def test_a_finished_evaluation_s_report_rebuilds_from_its_own_files(tiny, tmp_pa
 
 
 def test_merge_replaces_one_scenario_and_keeps_the_others_row_for_row(tiny, tmp_path) -> None:
-    """Issue 18: a scenario re-run after a fix that changed only it supersedes that scenario's
+    """A scenario re-run after a fix that changed only it supersedes that scenario's
     episodes; every other row is the base evaluation's, in its order, and the report rebuilds."""
     import yaml
 

@@ -174,7 +174,7 @@ def test_failed_write_leaves_no_file(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-# ------------------------------------------------------------- obstacle labels (issue 13)
+# ------------------------------------------------------------------------- obstacle labels
 
 
 def test_obstacles_in_view_sees_what_is_ahead_and_not_what_is_behind():

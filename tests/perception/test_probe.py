@@ -1,4 +1,4 @@
-"""The linear probe (issue 13): AUC, whole-episode folds, labels from the collected distances."""
+"""The linear probe: AUC, whole-episode folds, labels from the collected distances."""
 
 from __future__ import annotations
 

@@ -54,7 +54,7 @@ def test_shipped_encoder_encodes_a_real_env_frame(shipped, env_frames):
 
 def test_shipped_encoder_records_its_training(shipped):
     meta = shipped.metadata
-    # 0.929 held out (issue 13's bar: 0.92): 10 epochs of class-balanced cross-entropy whose
+    # 0.929 held out (the bar: 0.92): 10 epochs of class-balanced cross-entropy whose
     # weights anneal to milder ones (the 4-epoch encoder before it: 0.899)
     assert meta["class_accuracy"] >= 0.92
     assert meta["train_config"]["split"] == "by group"  # held out by whole episodes
@@ -74,7 +74,7 @@ def test_missing_shipped_encoder_says_how_to_regenerate(monkeypatch, tmp_path):
     assert "crrl_mj.perception.train_vae" in str(info.value)
 
 
-# ----------------------------------------------- what the latent carries (issue 13)
+# ------------------------------------------------------------ what the latent carries
 
 
 @pytest.fixture(scope="module")
@@ -103,8 +103,8 @@ def probe_sample(tmp_path_factory):
 def test_shipped_latent_tells_whether_a_car_or_person_is_close_ahead(shipped, probe_sample):
     """A linear probe on the 95-d latent predicts the simulator's 'obstacle < 15 m ahead' label.
 
-    On this sample (57 % positive, 4 folds: noisy) the encoder shipped before issue 13 (plain
-    cross-entropy, frames without extra obstacles) scores 0.77, the first issue 13 encoder
+    On this sample (57 % positive, 4 folds: noisy) the encoder of pair 0 (plain
+    cross-entropy, frames without extra obstacles) scores 0.77, pair 1's encoder
     0.86, the current one (10 epochs, annealed weights) 0.80. On the benchmark's larger
     unseen-world set (``benchmarks/bench_probe.py``, 2,368 frames) they score 0.82, 0.86, 0.86.
     """

@@ -237,7 +237,7 @@ def test_cli_rejects_bad_schedule_and_weighting(arg, message, frames_npz, tmp_pa
     assert not (tmp_path / "out").exists()
 
 
-# ------------------------------------------- per-class table, preview, weighting (issue 13)
+# ------------------------------------------------------ per-class table, preview, weighting
 
 
 def test_per_class_metrics_from_a_known_confusion():
@@ -365,7 +365,7 @@ def test_cli_rejects_a_bad_select_epoch(frames_npz, tmp_path, capsys):
     assert "select_epoch='best' must be one of last, criteria" in capsys.readouterr().err
 
 
-# ------------------------------------- decoder only, on a frozen encoder (issue 13)
+# ------------------------------------------------- decoder only, on a frozen encoder
 
 
 def test_decoder_only_keeps_the_encoder_and_its_latents(short_run, frames, tmp_path):

@@ -302,7 +302,7 @@ def _complete_records_end(data: bytes) -> int:
     return len(data) if data.endswith(b"\x89MCAP0\r\n") else pos
 
 
-# --------------------------------------------------------------- issue 17: cut short vs damaged
+# ------------------------------------------------------------------------ cut short vs damaged
 def _chunked_file(tmp_path: Path, steps: int = 300) -> tuple[Path, list]:
     from mcap.reader import make_reader
 

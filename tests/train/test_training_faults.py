@@ -105,7 +105,7 @@ def test_signal_finishes_the_iteration_saves_and_closes_mcap(signum, code, encod
     assert (run / "summary.md").is_file()
 
 
-# ---------------------------------------------------------------- issue 17: safe checkpoint loading
+# ------------------------------------------------------------------------- safe checkpoint loading
 class _Payload:
     """Unpickling this creates ``marker``: what a crafted checkpoint would do."""
 

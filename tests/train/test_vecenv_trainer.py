@@ -271,7 +271,7 @@ def test_each_world_file_names_its_world(encoder_file, tmp_path):
 
 @pytest.mark.slow
 def test_single_thread_rollout_gives_the_same_training(encoder_file):
-    """The rollout's 1-thread default (issue 14; worlds encoding in their processes) changes no
+    """The rollout's 1-thread default (worlds encoding in their processes) changes no
     number: weights, rewards and losses after two iterations equal those of a rollout on
     torch's 2 threads."""
     before = torch.get_num_threads()
@@ -352,7 +352,7 @@ def _assert_same_training(a, b):
 
 def test_overlapped_rollout_gives_the_same_training(encoder_file):
     """The default rollout sends the actions before it computes the critic's values and does
-    the previous step's bookkeeping (issue 14): the stored rollout, the losses and the weights
+    the previous step's bookkeeping: the stored rollout, the losses and the weights
     equal the serial loop's bit for bit, recovery overrides (executed-action log-probs) included."""
     overlapped, serial = _train_overlap(encoder_file, True), _train_overlap(encoder_file, False)
     assert max(h["recovery_action_share"] for h in overlapped[1]) > 0.0  # the arbiter did override

@@ -1,4 +1,4 @@
-"""Several worlds per worker process (``worlds_per_process``, issue 14): the same transitions
+"""Several worlds per worker process (``worlds_per_process``): the same transitions
 as one world per process, each world with its own seeds, resets and MCAP file."""
 
 from __future__ import annotations
