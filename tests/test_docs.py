@@ -16,6 +16,10 @@ ROOT = Path(__file__).parents[1]
 RAW_RESULTS = ROOT / "docs" / "results" / "paper" / "evaluation"
 PAGES = sorted([ROOT / "README.md", ROOT / "CHANGELOG.md"] + list((ROOT / "crrl_mj").rglob("*.md"))
                + [p for p in (ROOT / "docs").rglob("*.md") if RAW_RESULTS not in p.parents])
+# Every text file the docs ship (results' logs, configs and summaries too), for the checks of
+# machine paths and of work-period prose.
+TEXT = sorted(set(PAGES) | {p for p in (ROOT / "docs").rglob("*")
+                            if p.suffix in {".md", ".txt", ".json", ".yaml"} and p.is_file()})
 # Issue numbers belong in CHANGELOG.md (and the git log) only.
 NOT_CHANGELOG = [p for p in PAGES if p.name != "CHANGELOG.md"]
 
@@ -95,13 +99,13 @@ def test_docs_pages_cited_by_the_code_exist() -> None:
     assert not missing, sorted(missing)
 
 
-@pytest.mark.parametrize("page", PAGES, ids=_name)
+@pytest.mark.parametrize("page", TEXT, ids=_name)
 def test_no_machine_paths(page: Path) -> None:
     hits = sorted(set(MACHINE.findall(page.read_text())))
     assert not hits, f"{_name(page)} cites a machine's own folders: {hits}"
 
 
-@pytest.mark.parametrize("page", PAGES, ids=_name)
+@pytest.mark.parametrize("page", TEXT, ids=_name)
 def test_text_speaks_of_the_product(page: Path) -> None:
     hits = [line.strip()[:100] for line in page.read_text().splitlines() if PEOPLE.search(line)]
     assert not hits, f"{_name(page)} speaks of who made it when (history goes to git log): {hits}"

@@ -14,7 +14,7 @@ workers: 2
 recovery_timeout: 30
 encoder_precision: mixed
 recovery_rules: default
-pretrained: /work/main/crrl_mj/artifacts/driver.pt
+pretrained: crrl_mj/artifacts/driver.pt
 causal_trained: runs/paper_experiment2/{scenario}/seed_{seed}/checkpoints/last.pt
 risk_model: runs/paper_experiment2/{scenario}/seed_{seed}/causal_model.npz
 out: runs/paper_experiment2_eval/ablation_merged
