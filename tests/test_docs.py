@@ -1,9 +1,13 @@
 """The documentation a user reads holds in a clone: every relative link and every repository path
-that README.md, CHANGELOG.md, docs/ and the package's own notes (crrl_mj/**/*.md) cite exists, every cited test exists, no page points at a
-machine's own folders, and the text speaks of the product, not of who made it when."""
+that README.md, CHANGELOG.md, docs/ and the package's own notes (crrl_mj/**/*.md) cite exists, every cited test exists, every documented ``python -m`` module and train / eval
+option exists, no page points at a machine's own folders, and the text speaks of the product,
+not of who made it when."""
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
+import importlib.util
 import re
 from pathlib import Path
 from urllib.parse import unquote
@@ -132,3 +136,42 @@ def test_every_page_is_in_the_site_navigation() -> None:
     pages = [p.relative_to(ROOT / "docs").as_posix() for p in (ROOT / "docs").glob("*.md")]
     pages += [p.relative_to(ROOT / "docs").as_posix() for p in (ROOT / "docs" / "api").glob("*.md")]
     assert [p for p in pages if f": {p}" not in nav] == []
+
+
+COMMAND = re.compile(r"python -m (crrl_mj(?:\.\w+)*)(?!\.<)((?:[ \t]+(?:\\\n[ \t]*)?[^\s`|]+)*)")
+
+
+def _commands(module: str) -> list[str]:
+    """The option words of every documented ``python -m <module>`` command."""
+    found = []
+    for page in PAGES:
+        for name, args in COMMAND.findall(page.read_text()):
+            if name == module:
+                found.append(args)
+    return found
+
+
+def test_documented_modules_run_as_commands() -> None:
+    missing = set()
+    for page in PAGES:
+        for name, _ in COMMAND.findall(page.read_text()):
+            spec = importlib.util.find_spec(name)
+            if spec is None or (spec.submodule_search_locations is not None
+                                and importlib.util.find_spec(f"{name}.__main__") is None):
+                missing.add(f"{_name(page)}: python -m {name}")
+    assert not missing, sorted(missing)
+
+
+@pytest.mark.parametrize(("module", "config"), [("crrl_mj.train", "crrl_mj.train.config:TrainConfig"),
+                                                ("crrl_mj.eval", "crrl_mj.eval.config:EvalConfig")])
+def test_documented_options_exist(module: str, config: str) -> None:
+    """Every ``key=`` a documented train or eval command passes is an option of its schema."""
+    mod, cls = config.split(":")
+    fields = {f.name for f in dataclasses.fields(getattr(importlib.import_module(mod), cls))}
+    known = fields | {"task", "preset", "grid"}
+    unknown = set()
+    for args in _commands(module):
+        for key in re.findall(r"(?:^|\s)'?([a-z_]+)=", args):
+            if key not in known:
+                unknown.add(key)
+    assert _commands(module) and not unknown, sorted(unknown)
