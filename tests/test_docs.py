@@ -1,7 +1,8 @@
-"""The documentation a user reads holds in a clone: every relative link and every repository path
-that README.md, CHANGELOG.md, docs/ and the package's own notes (crrl_mj/**/*.md) cite exists, every cited test exists, every documented ``python -m`` module and train / eval
-option exists, no page points at a machine's own folders, and the text speaks of the product,
-not of who made it when."""
+"""The documentation a user reads holds in a clone: every relative link and every repository
+path that README.md, CHANGELOG.md, docs/ and the package's own notes (crrl_mj/**/*.md) cite
+exists, every cited test exists, every documented ``python -m`` module and train / eval option
+exists, no page points at a machine's own folders, and the text speaks of the product, not of
+who made it when."""
 
 from __future__ import annotations
 
