@@ -18,7 +18,7 @@ _GEOM_TYPE = int(mujoco.mjtObj.mjOBJ_GEOM)
 
 
 def step_fast(fast: bool | None = None) -> bool:
-    """Resolve the physics-step fast paths of issue 14 (obstacle mocap velocities and ray
+    """Resolve the physics-step fast paths (obstacle mocap velocities and ray
     buffers, ego read-outs shared by the lane query, the sensors and the observation, observation
     assembly; all bit-identical to their reference forms, tested in
     ``tests/envs/test_fast_paths.py``): the argument, else ``CRRL_STEP_FAST`` (``1`` default /
@@ -87,7 +87,7 @@ class SegmentationCamera:
         cull: culling of the fast path, see ``crrl_mj.envs.render.CULL_MODES``.
             ``"frustum+distance"`` (also drop geoms beyond ``cull_distance_m``) is approximate:
             0.4-1.7 % of pixels change on average at 80 m, up to 3.4 %; ``"frustum+size"``
-            (drop sub-half-pixel geoms) changes at most 0.04 % (README "Performance").
+            (drop sub-half-pixel geoms) changes at most 0.04 % (docs/performance.md).
         cull_distance_m: see ``cull``.
         merge: the fast path draws one merged mesh per class for the static primitives
             (``crrl_mj.assets.merge``; default) instead of one draw call per primitive: -28 to
