@@ -1,4 +1,10 @@
-"""The four ablation conditions of the paper (Table "ablation conditions") and its comparisons.
+"""The ablation conditions: the paper's four (Table "ablation conditions") and the controls
+that attribute their effects, with the comparisons between them.
+
+``C0`` trains V2 exactly like ``C`` (same PPO, recovery, seeds) with the causal shaping term
+off (``python -m crrl_mj.train causal_coef=0``), so ``C`` vs ``C0`` measures what the causal
+reward adds to the training effect. The default evaluation runs the paper's four; controls are
+asked for by name (``conditions=[A,B,C,D,C0]``).
 
 A condition fixes what drives V2, the evaluated vehicle: which policy weights and which
 recovery selector. V1 drives the pretrained policy without recovery in every condition, as in
@@ -16,7 +22,8 @@ class Condition:
 
     name: str
     policy: str
-    """``"pretrained"`` or ``"causal_trained"``: the config key naming the checkpoint."""
+    """The evaluation config key naming V2's checkpoint: ``"pretrained"``, ``"causal_trained"``
+    or ``"causal_trained_c0"``."""
     recovery: str
     """V2's recovery mode in ``DrivingGymEnv``: ``"none"``, ``"heuristic"`` or ``"causal"``."""
     label: str
@@ -36,21 +43,30 @@ CONDITIONS: dict[str, Condition] = {
                   "training effect"),
         Condition("D", "causal_trained", "causal", "Causal-trained + causal risk-ranked",
                   "full system"),
+        Condition("C0", "causal_trained_c0", "heuristic",
+                  "Causal-trained without the causal reward + heuristic cycling",
+                  "control: training without causal shaping"),
     )
 }
 CONDITION_NAMES: tuple[str, ...] = tuple(CONDITIONS)
+PAPER_CONDITIONS: tuple[str, ...] = ("A", "B", "C", "D")
+"""The paper's four, the evaluation's default."""
+POLICY_KEYS: tuple[str, ...] = tuple(dict.fromkeys(c.policy for c in CONDITIONS.values()))
+"""Every config key that names a V2 checkpoint."""
 
 V1_RECOVERY = "none"
 """V1 never gets a recovery module (it is the pretrained traffic partner)."""
 
-COMPARISONS: tuple[tuple[str, str], ...] = (("B", "A"), ("C", "B"), ("D", "C"), ("D", "A"))
-"""The paper's pairwise comparisons, first-named condition first (B vs A, ...)."""
+COMPARISONS: tuple[tuple[str, str], ...] = (("B", "A"), ("C", "B"), ("D", "C"), ("D", "A"), ("C", "C0"))
+"""The paper's pairwise comparisons, first-named condition first (B vs A, ...), then the
+controls'; a comparison whose conditions were not run is left out."""
 
 COMPARISON_PURPOSE: dict[tuple[str, str], str] = {
     ("B", "A"): "recovery module",
     ("C", "B"): "causal training (key comparison)",
     ("D", "C"): "causal inference at runtime",
     ("D", "A"): "full system",
+    ("C", "C0"): "causal reward's share of the training effect",
 }
 
 SCENARIO_LABELS: dict[str, str] = {
@@ -64,4 +80,5 @@ CONDITION_COLOURS: dict[str, str] = {
     "B": "#ff7f0e",  # orange
     "C": "#2ca02c",  # green
     "D": "#d62728",  # red
+    "C0": "#98df8a",  # light green: C without the causal reward
 }

@@ -16,7 +16,7 @@ from pathlib import Path
 from crrl_mj.cli import SEED_MAX, CliError, check_value
 from crrl_mj.envs import ALL_SCENARIOS
 
-from .conditions import CONDITION_NAMES, CONDITIONS
+from .conditions import CONDITION_NAMES, CONDITIONS, PAPER_CONDITIONS, POLICY_KEYS
 
 REWARD_MODES = ("causal", "pretrain")
 HOLM_FAMILIES = ("all", "comparison")
@@ -31,11 +31,12 @@ class EvalConfig:
     """Every option of the four-condition evaluation; defaults follow the paper."""
 
     conditions: list[str] = field(
-        default_factory=lambda: list(CONDITION_NAMES),
+        default_factory=lambda: list(PAPER_CONDITIONS),
         metadata=_help(
             "ablation conditions to run, a list such as [A,D]: A pretrained/no recovery, "
             "B pretrained + heuristic cycling, C causal-trained + heuristic cycling, "
-            "D causal-trained + causal risk-ranked"
+            "D causal-trained + causal risk-ranked (the default: these four); the control "
+            "C0 causal-trained with causal_coef=0 + heuristic cycling (needs causal_trained_c0)"
         ),
     )
     scenarios: list[str] = field(
@@ -94,6 +95,11 @@ class EvalConfig:
     causal_trained: str | None = field(
         default=None,
         metadata=_help("causal-trained V2 checkpoint; required by conditions C and D"),
+    )
+    causal_trained_c0: str | None = field(
+        default=None,
+        metadata=_help("V2 checkpoint trained like causal_trained with causal_coef=0 (no causal "
+                       "reward); required by condition C0"),
     )
     risk_model: str | None = field(
         default=None,
@@ -181,7 +187,7 @@ SEED_PLACEHOLDER = "{seed}"
 """In the model paths: replaced by each training seed of ``seeds=[...]`` (``python -m
 crrl_mj.train`` writes ``<out>/<task>/seed_<seed>``)."""
 
-MODEL_KEYS = ("pretrained", "causal_trained", "risk_model")
+MODEL_KEYS = (*POLICY_KEYS, "risk_model")
 
 
 def seed_path(path: str | None, seed: int | None) -> str | None:
@@ -284,18 +290,18 @@ def validate(cfg: EvalConfig) -> EvalConfig:
 def _check_models(cfg: EvalConfig) -> None:
     """The model files of one training seed (paths without ``{seed}``) exist and are safe."""
     _check_file("pretrained", cfg.pretrained, "every condition (V1 drives it)", cfg.scenarios)
-    causal = [c for c in cfg.conditions if CONDITIONS[c].policy == "causal_trained"]
-    if causal:
-        _check_file("causal_trained", cfg.causal_trained, f"condition(s) {', '.join(causal)}",
-                    cfg.scenarios)
+    for key in POLICY_KEYS[1:]:  # the pretrained one is checked above
+        users = [c for c in cfg.conditions if CONDITIONS[c].policy == key]
+        if users:
+            _check_file(key, getattr(cfg, key), f"condition(s) {', '.join(users)}", cfg.scenarios)
+        elif getattr(cfg, key):  # not used, but a typo should not go unnoticed
+            _check_file(key, getattr(cfg, key), "", cfg.scenarios)
     risk = [c for c in cfg.conditions if CONDITIONS[c].needs_risk_model]
     if risk:
         _check_file("risk_model", cfg.risk_model, f"condition(s) {', '.join(risk)}",
                     cfg.scenarios)
     elif cfg.risk_model:  # optional elsewhere (reward shaping), but then it must exist
         _check_file("risk_model", cfg.risk_model, "", cfg.scenarios)
-    if cfg.causal_trained and not causal:  # not used, but a typo should not go unnoticed
-        _check_file("causal_trained", cfg.causal_trained, "", cfg.scenarios)
     _refuse_unsafe_checkpoints(cfg)
 
 
@@ -307,7 +313,7 @@ def _refuse_unsafe_checkpoints(cfg: EvalConfig) -> None:
         from crrl_mj.train.policy import UnsafeCheckpointError, load_checkpoint
     except ImportError:  # pragma: no cover - torch missing: the workers will say so
         return
-    for key in ("pretrained", "causal_trained"):
+    for key in POLICY_KEYS:
         path = getattr(cfg, key)
         if not path:
             continue

@@ -18,7 +18,10 @@ of the executed actions; step 0 is the reset and only gives the start position):
                            into a row flagged ``respawned`` (an ego put back at its spawn) is not
                            driven distance and is left out
 ``reward``                 sum of the telemetry ``reward`` over the steps (the env's reward mode:
-                           the causal reward of SPEC 6 in evaluation)
+                           the causal reward of SPEC 6 in evaluation, the paper's literal sum)
+``driving_reward``         the same sum without the recovery-only terms: the ``velocity`` and
+                           ``collision`` terms of the ``/{v}/reward`` channel (what any car
+                           earns, recovering or not); NaN when the file logs no reward terms
 ``mean_speed_kmh``         mean ``speed_kmh`` over the steps
 ``collisions``             collision events: steps whose ``collision`` is true and the previous
                            step's is not (a contact lasting several steps counts once)
@@ -31,6 +34,14 @@ of the executed actions; step 0 is the reset and only gives the start position):
 ``timeouts``               ``end`` events with outcome ``timeout``
 ``interrupted``            recoveries still running when the episode ended
 ``success_rate_pct``       100 x successful / started recoveries; NaN without recoveries
+``failed_recoveries``      every failure of the recovery to free the car, a respawn counted as
+                           one: timed-out recoveries, recoveries ended by a respawn, and respawns
+                           with no recovery running (a contact respawn outside recovery). A
+                           respawn that follows a timed-out recovery is that timeout, not a
+                           second failure
+``success_rate_incl_respawns_pct``
+                           100 x successful / (successful + failed_recoveries): the success rate
+                           with every respawn a failure; NaN when neither happened
 ``recovery_actions``       recovery ``action`` events (control steps under recovery)
 ``recovering_steps``       telemetry steps flagged ``recovering`` (cross-check of the above)
 ``reverse_actions``        recovery ``action`` events whose executed throttle is negative
@@ -47,6 +58,7 @@ of the executed actions; step 0 is the reset and only gives the start position):
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -54,7 +66,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from crrl_mj.telemetry import episode_table, recovery_events
+from crrl_mj.telemetry import episode_table, iter_messages, recovery_events, schemas
 
 STALL_SPEED_KMH = 0.5
 """The paper's stalled speed: below 0.5 km/h."""
@@ -86,6 +98,7 @@ METRICS: dict[str, Metric] = {
         Metric("off_road_pct", "Off-road", "%", lower_is_better=True),
         Metric("distance_m", "Distance", "m"),
         Metric("reward", "Reward"),
+        Metric("driving_reward", "Driving reward"),
         Metric("mean_speed_kmh", "Velocity", "km/h"),
         Metric("collisions", "Collisions", lower_is_better=True),
         Metric("collision_steps", "Collision steps", lower_is_better=True),
@@ -96,6 +109,8 @@ METRICS: dict[str, Metric] = {
         Metric("timeouts", "Timed-out recoveries"),
         Metric("interrupted", "Interrupted recoveries"),
         Metric("success_rate_pct", "Success rate", "%"),
+        Metric("failed_recoveries", "Failed recoveries (respawn = failure)", lower_is_better=True),
+        Metric("success_rate_incl_respawns_pct", "Success rate, respawn = failure", "%"),
         Metric("recovery_actions", "Recovery actions"),
         Metric("recovering_steps", "Recovering steps"),
         Metric("reverse_actions", "Reverse recovery actions"),
@@ -200,7 +215,8 @@ def _path_length(group: pd.DataFrame) -> float:
 def _recovery_metrics(events: pd.DataFrame) -> pd.DataFrame:
     """Recovery counts per (episode, vehicle) from a :func:`recovery_events` frame."""
     columns = ["episode", "vehicle", "recoveries", "successful_recoveries", "timeouts",
-               "interrupted", "recovery_actions", "reverse_actions", "mean_recovery_duration"]
+               "interrupted", "recovery_actions", "reverse_actions", "mean_recovery_duration",
+               "failed_recoveries"]
     if events.empty:
         return pd.DataFrame(columns=columns)
     rows = []
@@ -211,19 +227,46 @@ def _recovery_metrics(events: pd.DataFrame) -> pd.DataFrame:
         finished = ends[outcome.isin(["success", "timeout"])]
         durations = pd.to_numeric(finished["duration_steps"], errors="coerce").dropna()
         starts = int((kind == "start").sum())
+        respawn_ends = int((outcome.isna() & (ends["reason"] == "respawn")).sum()) if "reason" in ends else 0
+        respawns = group[kind == "respawn"]
+        # a respawn after a timed-out recovery is that timeout; one that ended a running
+        # recovery is that recovery's end; any other respawn is a failure on its own
+        outside = int((respawns["reason"] != "failed_recovery").sum()) if "reason" in respawns else len(respawns)
+        timeouts = int((outcome == "timeout").sum())
         rows.append({
             "episode": int(episode),
             "vehicle": str(vehicle),
             "recoveries": starts,
             "successful_recoveries": int((outcome == "success").sum()),
-            "timeouts": int((outcome == "timeout").sum()),
+            "timeouts": timeouts,
             # an "end" without outcome, or a start never ended (the file ended first)
             "interrupted": max(starts - len(finished), 0),
             "recovery_actions": int((kind == "action").sum()),
             "reverse_actions": _reverse_count(group[kind == "action"]),
             "mean_recovery_duration": float(durations.mean()) if len(durations) else float("nan"),
+            "failed_recoveries": timeouts + respawn_ends + max(outside - respawn_ends, 0),
         })
     return pd.DataFrame(rows, columns=columns)
+
+
+def _driving_rewards(path: str | os.PathLike[str], wanted: set[str] | None) -> pd.DataFrame:
+    """Per (episode, vehicle): the sum of the ``velocity`` + ``collision`` reward terms of the
+    ``/{v}/reward`` channel over the steps (the reward without recovery-only terms)."""
+    totals: dict[tuple[int, str], float] = {}
+    for topic, _, record in iter_messages(path, [schemas.reward_topic(v) for v in schemas.VEHICLES]):
+        if not isinstance(record, dict):
+            continue
+        vehicle = topic.split("/")[1]
+        terms = record.get("terms") or {}
+        if (wanted is not None and vehicle not in wanted) or int(record.get("step", 0)) < 1 \
+                or "velocity" not in terms:
+            continue
+        value = sum(float(terms[k]) for k in ("velocity", "collision")
+                    if isinstance(terms.get(k), (int, float)) and math.isfinite(terms[k]))
+        key = (int(record["episode"]), vehicle)
+        totals[key] = totals.get(key, 0.0) + value
+    return pd.DataFrame([{"episode": e, "vehicle": v, "driving_reward": r} for (e, v), r in totals.items()],
+                        columns=["episode", "vehicle", "driving_reward"])
 
 
 def _reverse_count(actions: pd.DataFrame) -> int:
@@ -259,8 +302,13 @@ def episode_metrics(
     recovery = _recovery_metrics(events)
     merged = driving.merge(recovery, on=["episode", "vehicle"], how="left")
     for name in ("recoveries", "successful_recoveries", "timeouts", "interrupted",
-                 "recovery_actions", "reverse_actions"):
+                 "recovery_actions", "reverse_actions", "failed_recoveries"):
         merged[name] = merged[name].fillna(0).astype(int)
+    attempts = merged["successful_recoveries"] + merged["failed_recoveries"]
+    merged["success_rate_incl_respawns_pct"] = np.where(
+        attempts > 0, 100.0 * merged["successful_recoveries"] / attempts.clip(lower=1), np.nan)
+    merged = merged.merge(_driving_rewards(path, wanted), on=["episode", "vehicle"], how="left")
+    merged["driving_reward"] = merged["driving_reward"].astype(float)
     merged["mean_recovery_duration"] = merged["mean_recovery_duration"].astype(float)
     merged["success_rate_pct"] = np.where(
         merged["recoveries"] > 0,
@@ -330,7 +378,7 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
     killed run was in) are left out of the per-episode figures (``episodes``, R^2, totals);
     the longest contact still covers them.
     """
-    from crrl_mj.telemetry import episode_table, recovery_events
+    from crrl_mj.telemetry import episode_table, iter_messages, recovery_events, schemas
 
     wanted = {str(v) for v in vehicles}
     recovering = wanted if recovery_vehicles is None else {str(v) for v in recovery_vehicles}

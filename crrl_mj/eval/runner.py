@@ -139,7 +139,7 @@ def _plan(cfg: EvalConfig, mcap_dir: Path, tasks: list[EpisodeTask], train_seed:
         for condition_name in cfg.conditions:
             condition = CONDITIONS[condition_name]
             v2_policy = (pretrained if condition.policy == "pretrained"
-                         else scenario_path(cfg.causal_trained, scenario))
+                         else scenario_path(getattr(cfg, condition.policy), scenario))
             parts = range(0, cfg.episodes, chunk)
             for part, start in enumerate(parts):
                 ids = tuple(range(start, min(start + chunk, cfg.episodes)))
@@ -175,6 +175,7 @@ def make_env(task: EpisodeTask) -> Any:
     """The evaluation ``DrivingGymEnv`` of a task (no terminations, MCAP telemetry)."""
     from crrl_mj.train.gym_env import DrivingGymEnv
     from crrl_mj.train.recovery import RecoveryConfig
+    from crrl_mj.train.reward import CausalRewardConfig
 
     return DrivingGymEnv(
         scenario=task.scenario,
@@ -186,6 +187,9 @@ def make_env(task: EpisodeTask) -> Any:
                          if task.recovery_rules == "paper_literal"
                          else RecoveryConfig(timeout_steps=task.recovery_timeout)),
         reward=task.reward,
+        # the paper's literal reward, so the reward column compares with the paper's tables
+        # (training caps recovery at cruising by default; metrics add driving_reward)
+        reward_config=CausalRewardConfig(recovery_at_most_cruise=False),
         terminate_on=(),
         telemetry=task.mcap_path,
         telemetry_metadata=task.metadata(),

@@ -94,6 +94,8 @@ def _group(episodes: pd.DataFrame, condition: str, scenario: str) -> pd.DataFram
 
 
 def _mean(frame: pd.DataFrame, metric: str) -> float:
+    if metric not in frame:  # an episodes.csv written before the metric existed
+        return float("nan")
     values = pd.to_numeric(frame[metric], errors="coerce").to_numpy(np.float64)
     values = values[np.isfinite(values)]
     return float(values.mean()) if len(values) else float("nan")
@@ -120,6 +122,7 @@ _PAPER_ROWS = {
     "off_road_pct": "Off-road (%)",
     "distance_m": "Distance (m)",
     "reward": "Reward",
+    "driving_reward": "Reward without recovery terms",
     "mean_speed_kmh": "Velocity (km/h)",
     "collisions": "Collisions",
 }
@@ -173,7 +176,7 @@ def rq2_c_vs_a(episodes: pd.DataFrame, scenarios=None) -> Table | None:
         return None
     return _side_by_side(
         episodes, "A", "C",
-        ("stalled_pct", "off_road_pct", "distance_m", "reward", "mean_speed_kmh"),
+        ("stalled_pct", "off_road_pct", "distance_m", "reward", "driving_reward", "mean_speed_kmh"),
         _scenarios(episodes, scenarios), "rq2_c_vs_a",
         "RQ2: Hybrid system effectiveness, Condition C vs Condition A",
     )
@@ -184,7 +187,7 @@ def d_vs_b(episodes: pd.DataFrame, scenarios=None) -> Table | None:
         return None
     return _side_by_side(
         episodes, "B", "D",
-        ("stalled_pct", "off_road_pct", "distance_m", "reward", "mean_speed_kmh"),
+        ("stalled_pct", "off_road_pct", "distance_m", "reward", "driving_reward", "mean_speed_kmh"),
         _scenarios(episodes, scenarios), "d_vs_b",
         "Full system (D) vs heuristic-only (B)",
     )
@@ -199,6 +202,8 @@ def rq3_recovery_utilisation(episodes: pd.DataFrame, scenarios=None) -> Table | 
         ("recoveries", "Recoveries/episode"),
         ("successful_recoveries", "Successful recoveries"),
         ("success_rate_pct", "Success rate (%)"),
+        ("respawns", "Respawns/episode"),
+        ("success_rate_incl_respawns_pct", "Success rate, respawn = failure (%)"),
         ("recovery_actions", "Interventions (actions)"),
         ("mean_recovery_duration", "Avg recovery duration (steps)"),
     ]
@@ -231,7 +236,8 @@ def recovery_quality_b_vs_d(episodes: pd.DataFrame, scenarios=None) -> Table | N
         return None
     table = _side_by_side(
         episodes, "B", "D",
-        ("recoveries", "success_rate_pct", "recovery_actions", "mean_recovery_duration"),
+        ("recoveries", "success_rate_pct", "respawns", "success_rate_incl_respawns_pct",
+         "recovery_actions", "mean_recovery_duration"),
         _scenarios(episodes, scenarios), "recovery_quality_b_vs_d",
         "Recovery quality: heuristic cycling (B) vs causal risk-ranked (D)",
     )

@@ -8,6 +8,7 @@ No torch / mujoco import here.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, fields
 
 from crrl_mj.envs import ALL_SCENARIOS
@@ -16,6 +17,7 @@ SELECTORS = ("causal", "heuristic")
 PRIORS = ("marginal", "BDeu")
 STAGE_NAMES = ("artifacts", "collect", "fit", "train")
 PRESETS = ("default", "paper", "smoke")
+REWARD_RULES = ("default", "paper_literal")
 
 
 @dataclass
@@ -36,6 +38,8 @@ class TrainConfig:
     mini_batches: int = field(default=4, metadata={"help": "PPO mini-batches per epoch (7 epochs per update)"})
     gae_lambda: float = field(default=0.95, metadata={"help": "GAE lambda of causal training; 1.0 = Monte Carlo returns (paper preset)"})
     reward_scale: float = field(default=0.1, metadata={"help": "factor on the rewards PPO learns from (critic targets ~+-15 instead of ~+-150); logs keep env units"})
+    reward_rules: str = field(default="default", metadata={"help": "causal-training reward: default (a recovery step never pays more than cruising: the progress bonus is cut, the causal term kept; crrl_mj.train.reward) | paper_literal (the paper's sum, which pays recovery at 3-5 km/h up to 1.7 against cruising's 1.5)"})
+    causal_coef: float = field(default=0.5, metadata={"help": "weight of the causal shaping term (1 - P(failure | s, a)) while recovering (paper: 0.5); 0 trains without it (the C0 ablation)"})
     value_clip: bool = field(default=False, metadata={"help": "rsl-rl's clipped value loss (+-0.2 per update) in causal training"})
     selector: str = field(default="causal", metadata={"help": "recovery selection while training: causal (risk-ranked) | heuristic (cycling)"})
     collect_episodes: int = field(default=18, metadata={"help": "episodes of logs for the causal model (held-out "
@@ -79,6 +83,10 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("lr", "action_std", "fit_time_budget_s", "reward_scale"):
         if not getattr(cfg, name) > 0:
             raise ValueError(f"{name}={getattr(cfg, name)} must be > 0")
+    if cfg.reward_rules not in REWARD_RULES:
+        raise ValueError(f"reward_rules={cfg.reward_rules!r}; valid: {', '.join(REWARD_RULES)}")
+    if not (math.isfinite(cfg.causal_coef) and cfg.causal_coef >= 0):
+        raise ValueError(f"causal_coef={cfg.causal_coef} must be finite and >= 0 (0: no causal shaping)")
     if cfg.collect_noise < 0:
         raise ValueError(f"collect_noise={cfg.collect_noise} must be >= 0")
     if cfg.selector not in SELECTORS:
@@ -147,8 +155,21 @@ def check_keys(composed: dict) -> None:
 
 #: Options that must keep the value a run started with when it is resumed (exact resume).
 FIXED_ON_RESUME = ("task", "worlds", "max_steps", "seed", "lr", "action_std", "mini_batches", "selector",
-                   "gae_lambda", "reward_scale", "value_clip",
+                   "gae_lambda", "reward_scale", "value_clip", "reward_rules", "causal_coef",
                    "encoder", "pretrained", "npcs", "pedestrians", "causal_prior", "collect_noise")
+
+def reward_config(cfg: TrainConfig):
+    """The :class:`crrl_mj.train.reward.CausalRewardConfig` of a run's ``reward_rules`` and
+    ``causal_coef``."""
+    from crrl_mj.train.reward import CausalRewardConfig
+
+    return CausalRewardConfig(causal_coefficient=float(cfg.causal_coef),
+                              recovery_at_most_cruise=cfg.reward_rules == "default")
+
+
+SAVED_BEFORE_KEY = {"reward_rules": "paper_literal"}
+"""What a run saved before a key existed did (its config.json lacks the key): resuming it
+keeps that behaviour instead of taking today's default."""
 
 
 def resume_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
@@ -174,7 +195,8 @@ def resume_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
                 raise ValueError(f"task={cfg.task.name!r} differs from the resumed run's task "
                                  f"{saved['task']['name']!r}")
             continue
-        mine, theirs = getattr(cfg, f.name), saved.get(f.name, getattr(cfg, f.name))
+        mine = getattr(cfg, f.name)
+        theirs = saved.get(f.name, SAVED_BEFORE_KEY.get(f.name, mine))
         if f.name in given or f.name == "resume":
             if f.name in FIXED_ON_RESUME and mine != theirs:
                 raise ValueError(f"{f.name}={mine!r} cannot change when resuming (the run used {theirs!r})")

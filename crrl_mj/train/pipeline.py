@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from crrl_mj.train.config import TrainConfig
+from crrl_mj.train.config import TrainConfig, reward_config
 
 STAGES = ("artifacts", "collect", "fit", "train")
 
@@ -200,6 +200,7 @@ class Pipeline:
                               "reward": "causal", "recovery": recovery, "log_images": cfg.log_images}
         if risk:
             kw["risk_model"] = str(self.model_path)
+        kw["reward_config"] = reward_config(cfg)
         return kw
 
     def stage_train(self) -> None:

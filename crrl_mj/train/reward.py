@@ -14,6 +14,16 @@
 - causal shaping: (1 - P(failure | s, a)) * 0.5 on a recovery step with v > 1 km/h, when the
   risk model answered. No shaping outside recovery (the model is not even queried there).
 
+Recovery never pays more than cruising (``recovery_at_most_cruise``, the default). Read
+literally, the paper's terms pay a recovery step at 3-5 km/h up to 0.2 + 1.0 + 0.5 = 1.7 and
+one above 5 km/h up to 2.0, more than the 1.5 of cruising above 15 km/h: a policy is paid to
+stay in (or re-enter) recovery. By default the progress bonus is cut to
+``top tier - velocity - causal_coefficient`` (never below 0), so that the most a recovery step
+can earn equals the top velocity tier; the causal term keeps its full range up to 15 km/h (above
+it, where recovery has already succeeded at 5 km/h, it is cut to the same ceiling), so the
+shaping still ranks recovery actions by risk. ``recovery_at_most_cruise=False`` is the paper's literal sum
+(what the evaluation reports, so its reward column stays the paper's).
+
 Timing, as the training loop must wire it: ``recovering`` and ``failure_risk`` belong to the
 action of step t (from :class:`crrl_mj.train.recovery.ArbiterOutput`, P(failure | s_t, a_t)),
 ``speed_kmh`` and ``collision`` to the state the environment returned after that action.
@@ -53,12 +63,23 @@ class CausalRewardConfig:
     causal_speed_kmh: float = 1.0
     """Causal shaping applies only above this speed (the car has regained some motion)."""
     causal_coefficient: float = 0.5
+    """0 turns the causal shaping off (the ``C0`` ablation: causal training without it)."""
+    recovery_at_most_cruise: bool = True
+    """Cut the progress bonus so that a recovery step never pays more than the top velocity
+    tier (module docstring); False: the paper's literal sum."""
 
     def __post_init__(self) -> None:
         """Tiers must be sorted highest first, or lower tiers would shadow higher ones."""
         thresholds = [threshold for threshold, _ in self.speed_tiers]
         if thresholds != sorted(thresholds, reverse=True):
             raise ValueError("speed_tiers must be sorted by threshold, highest first")
+        if not (math.isfinite(self.causal_coefficient) and self.causal_coefficient >= 0.0):
+            raise ValueError(f"causal_coefficient={self.causal_coefficient} must be finite and >= 0")
+
+    @property
+    def cruise_reward(self) -> float:
+        """The top velocity tier's reward (what cruising earns per step)."""
+        return max((reward for _, reward in self.speed_tiers), default=0.0)
 
 
 @dataclass(frozen=True)
@@ -109,6 +130,8 @@ def causal_reward(
         if recovering and speed_kmh > config.recovery_progress_speed_kmh
         else 0.0
     )
+    if recovery and config.recovery_at_most_cruise:
+        recovery = min(recovery, max(config.cruise_reward - velocity - config.causal_coefficient, 0.0))
     causal = 0.0
     if (
         recovering
@@ -119,6 +142,8 @@ def causal_reward(
         # Clamp: a slightly out-of-range probability must not flip the sign of the bonus.
         probability = min(max(float(failure_risk), 0.0), 1.0)
         causal = (1.0 - probability) * config.causal_coefficient
+        if config.recovery_at_most_cruise:  # only above the 10-15 km/h tier does this cut
+            causal = min(causal, max(config.cruise_reward - velocity, 0.0))
     terms = {
         "velocity": velocity,
         "collision": collision_term,

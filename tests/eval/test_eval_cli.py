@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from eval_fakes import load_fake_policy, make_fake_env, write_fake_checkpoints
 
@@ -73,6 +74,9 @@ def test_missing_models_name_the_option(tmp_path: Path) -> None:
          "causal_trained=PATH is required by condition(s) C"),
         ([f"pretrained={files['pretrained']}", f"causal_trained={files['causal_trained']}",
           "conditions=[A,D]"], "risk_model=PATH is required by condition(s) D"),
+        ([f"pretrained={files['pretrained']}", "conditions=[C,C0]",
+          f"causal_trained={files['causal_trained']}"],
+         "causal_trained_c0=PATH is required by condition(s) C0"),
         ([f"pretrained={tmp_path / 'nope.pt'}", "conditions=[A]"], "no such file"),
     ]
     for args, message in cases:
@@ -101,3 +105,29 @@ def test_good_run_through_hydra_leaves_cwd_alone(tmp_path: Path, monkeypatch, ca
     config = (tmp_path / "run" / "config.yaml").read_text()
     assert "max_steps: 20" in config and "- B" in config
     assert "encoder_precision: fp32" in config  # the encoder path used is on record
+
+
+def test_the_c0_control_plays_its_own_checkpoint_and_is_compared_with_c(tmp_path: Path, monkeypatch,
+                                                                         capsys) -> None:
+    files = write_fake_checkpoints(tmp_path / "models")
+    played: list[str] = []
+
+    def load(path: str):
+        played.append(Path(path).name)
+        return load_fake_policy(path)
+
+    monkeypatch.setattr(runner, "make_env", make_fake_env)
+    monkeypatch.setattr(runner, "load_policy", load)
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
+    c0 = tmp_path / "models" / "c0.pt"
+    c0.write_bytes(Path(files["causal_trained"]).read_bytes())
+    rc = cli.main(["conditions=[C,C0]", "scenarios=[straight]", "episodes=2", "max_steps=20",
+                   "workers=0", "progress=false", f"pretrained={files['pretrained']}",
+                   f"causal_trained={files['causal_trained']}", f"causal_trained_c0={c0}",
+                   f"out={tmp_path / 'run'}"])
+    assert rc == 0, capsys.readouterr().err
+    assert "c0.pt" in played
+    episodes = pd.read_csv(tmp_path / "run" / "episodes.csv")
+    assert set(episodes["condition"]) == {"C", "C0"}
+    stats = pd.read_csv(tmp_path / "run" / "tables" / "statistics.csv")
+    assert {("C", "C0")} == set(zip(stats["first"], stats["second"], strict=True))

@@ -14,6 +14,7 @@ from eval_fakes import ScriptedEnv, VehicleScript
 from crrl_mj.eval.metrics import (
     METRIC_COLUMNS,
     _r_squared,
+    _recovery_metrics,
     duration_histogram,
     episode_metrics,
     recovery_diagnostics,
@@ -81,6 +82,8 @@ def log(tmp_path_factory) -> Path:
                                           "outcome": None, "duration_steps": None, **event})
         if any(e["event"] == "action" for e in RECOVERY_SCHEDULE.get(step, [])):
             env.annotate("v2", {"recovering": True})
+        env.set_reward_terms("v2", {"velocity": 1.0, "collision": -20.0 if step == 2 else 0.0,
+                                    "recovery": 0.5, "causal": 0.25})
         env.step(action)
     # the recovery still running is closed as interrupted at the next reset (no outcome)
     env.log_recovery_event("v2", {"event": "end", "outcome": None, "duration_steps": 1})
@@ -127,6 +130,37 @@ def test_recovery_metrics_match_the_events(log: Path) -> None:
     assert r["recovering_steps"] == 8
     assert r["mean_recovery_duration"] == pytest.approx(3.5)  # finished ones: 3 and 4
     assert not r["zero_recovery"]
+
+
+def test_respawns_count_as_failed_recoveries(log: Path) -> None:
+    r = _row(episode_metrics(log), 0, "v2")
+    # the timeout at step 10 and the contact respawn at step 6 (no recovery running then);
+    # the recovery the episode's end interrupted is neither success nor failure
+    assert r["failed_recoveries"] == 2
+    assert r["success_rate_incl_respawns_pct"] == pytest.approx(100.0 / 3.0)
+    assert math.isnan(_row(episode_metrics(log), 1, "v2")["success_rate_incl_respawns_pct"])
+
+
+def test_a_respawn_is_one_failure_not_two() -> None:
+    def events(*rows):
+        return pd.DataFrame([{"episode": 0, "vehicle": "v2", "step": i, "outcome": None, "reason": None,
+                              "duration_steps": None, **row} for i, row in enumerate(rows)])
+
+    # a respawn that ends a running recovery is that recovery's failure
+    ended = _recovery_metrics(events({"event": "start"}, {"event": "respawn", "reason": "contact_steps"},
+                                     {"event": "end", "reason": "respawn"}))
+    # a respawn after a timed-out recovery is that timeout
+    timed_out = _recovery_metrics(events({"event": "start"}, {"event": "end", "outcome": "timeout"},
+                                         {"event": "respawn", "reason": "failed_recovery"}))
+    # a contact respawn outside recovery is a failure of its own
+    alone = _recovery_metrics(events({"event": "respawn", "reason": "contact_steps"}))
+    assert [t["failed_recoveries"].item() for t in (ended, timed_out, alone)] == [1, 1, 1]
+
+
+def test_driving_reward_leaves_out_the_recovery_terms(log: Path) -> None:
+    r = _row(episode_metrics(log), 0, "v2")
+    assert r["driving_reward"] == pytest.approx(T0 * 1.0 - 20.0)  # velocity + collision terms only
+    assert math.isnan(_row(episode_metrics(log), 0, "v1")["driving_reward"])  # no terms logged
 
 
 def test_zero_recovery_episode(log: Path) -> None:

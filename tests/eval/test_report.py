@@ -61,6 +61,11 @@ def synthetic_episodes(seed: int = 0) -> pd.DataFrame:
                         "max_speed_kmh": float(rng.uniform(20, 40)),
                         "diverged": False,
                     }
+                    # derived, no draw: the other columns keep their values
+                    row["driving_reward"] = row["reward"] - 1.5 * recoveries
+                    row["failed_recoveries"] = recoveries - successes + row["respawns"]
+                    attempts = successes + row["failed_recoveries"]
+                    row["success_rate_incl_respawns_pct"] = 100.0 * successes / attempts if attempts else np.nan
                     rows.append(row)
     return pd.DataFrame(rows)
 

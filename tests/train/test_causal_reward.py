@@ -8,6 +8,9 @@ import pytest
 
 from crrl_mj.train.reward import CausalRewardConfig, causal_reward, velocity_reward
 
+PAPER = CausalRewardConfig(recovery_at_most_cruise=False)
+"""The paper's literal sum of terms (what the evaluation reports)."""
+
 
 @pytest.mark.parametrize(
     ("speed", "expected"),
@@ -38,9 +41,11 @@ def test_collision_penalty() -> None:
 
 
 def test_recovery_progress_bonus_only_while_recovering_above_3kmh() -> None:
-    assert causal_reward(4.0, False, recovering=True).terms["recovery"] == 1.0
-    assert causal_reward(3.0, False, recovering=True).terms["recovery"] == 0.0
-    assert causal_reward(4.0, False, recovering=False).terms["recovery"] == 0.0
+    assert causal_reward(4.0, False, recovering=True, config=PAPER).terms["recovery"] == 1.0
+    assert causal_reward(3.0, False, recovering=True, config=PAPER).terms["recovery"] == 0.0
+    assert causal_reward(4.0, False, recovering=False, config=PAPER).terms["recovery"] == 0.0
+    # by default the bonus is cut so the step cannot beat cruising: 1.5 - 0.2 - 0.5
+    assert causal_reward(4.0, False, recovering=True).terms["recovery"] == pytest.approx(0.8)
 
 
 def test_causal_shaping_while_recovering_above_1kmh() -> None:
@@ -57,7 +62,7 @@ def test_no_shaping_outside_recovery() -> None:
 
 
 def test_full_recovery_step_sums_all_terms() -> None:
-    result = causal_reward(12.0, collision=True, recovering=True, failure_risk=0.6)
+    result = causal_reward(12.0, collision=True, recovering=True, failure_risk=0.6, config=PAPER)
     assert result.terms == pytest.approx(
         {"velocity": 1.0, "collision": -20.0, "recovery": 1.0, "causal": 0.2}
     )
@@ -77,9 +82,55 @@ def test_never_nan_even_for_nan_speed_and_clamps_probabilities() -> None:
 
 
 def test_config_overrides_and_validation() -> None:
-    config = CausalRewardConfig(collision_penalty=-5.0, causal_coefficient=1.0)
+    config = CausalRewardConfig(collision_penalty=-5.0, causal_coefficient=1.0,
+                                recovery_at_most_cruise=False)
     assert causal_reward(6.0, True, True, 0.5, config).terms == pytest.approx(
         {"velocity": 0.5, "collision": -5.0, "recovery": 1.0, "causal": 0.5}
     )
     with pytest.raises(ValueError):
         CausalRewardConfig(speed_tiers=((2.0, 0.2), (15.0, 1.5)))
+    for bad in (-0.1, math.nan, math.inf):
+        with pytest.raises(ValueError, match="causal_coefficient"):
+            CausalRewardConfig(causal_coefficient=bad)
+
+
+SPEEDS = [0.0, 0.4, 1.5, 2.5, 3.5, 4.9, 5.5, 9.0, 12.0, 16.0, 30.0]
+RISKS = [None, 0.0, 0.3, 0.7, 1.0]
+
+
+def test_recovery_never_pays_more_than_cruising_by_default() -> None:
+    cruise = causal_reward(20.0, False, recovering=False).total
+    best = max(causal_reward(v, False, True, risk).total for v in SPEEDS for risk in RISKS)
+    assert best == pytest.approx(cruise)
+    assert best <= cruise + 1e-12
+    # the paper's literal sum pays a recovery step more than cruising (the exploit)
+    literal = max(causal_reward(v, False, True, risk, PAPER).total for v in SPEEDS for risk in RISKS)
+    assert literal > cruise + 0.4
+
+
+@pytest.mark.parametrize("speed", [1.5, 4.0, 6.0, 12.0])
+def test_capped_reward_still_ranks_actions_by_risk(speed: float) -> None:
+    safe = causal_reward(speed, False, True, failure_risk=0.1).total
+    risky = causal_reward(speed, False, True, failure_risk=0.9).total
+    assert safe - risky == pytest.approx(0.8 * 0.5)
+
+
+def test_causal_coefficient_zero_turns_shaping_off() -> None:
+    off = CausalRewardConfig(causal_coefficient=0.0)
+    assert causal_reward(4.0, False, True, 0.1, off).terms["causal"] == 0.0
+    assert causal_reward(4.0, False, True, 0.1, off).total <= causal_reward(20.0, False, False).total
+
+
+def test_training_config_maps_to_the_reward_and_old_runs_resume_literally(tmp_path) -> None:
+    import json
+
+    from crrl_mj.train.config import TrainConfig, resume_config, reward_config
+
+    assert reward_config(TrainConfig()) == CausalRewardConfig()
+    assert reward_config(TrainConfig(reward_rules="paper_literal", causal_coef=0.0)) == \
+        CausalRewardConfig(recovery_at_most_cruise=False, causal_coefficient=0.0)
+    # a run saved before reward_rules existed paid recovery the paper's way: resuming keeps it
+    saved = {"task": {"name": "straight"}, "episodes": 3}
+    (tmp_path / "config.json").write_text(json.dumps({"config": saved}))
+    resumed = resume_config(TrainConfig(resume=str(tmp_path)), [f"resume={tmp_path}"])
+    assert resumed.reward_rules == "paper_literal" and resumed.causal_coef == 0.5

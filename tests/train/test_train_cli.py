@@ -37,6 +37,9 @@ from crrl_mj.train.__main__ import main
         (["worlds=3", "worlds_per_process=2"], "worlds_per_process=2 must be >= 1 and divide worlds=3"),
         (["worlds_per_process=0"], "worlds_per_process=0 must be >= 1"),
         (["worlds_per_process=2", "vectorization=sync"], "worlds_per_process=2 needs vectorization=async (got sync)"),
+        (["reward_rules=generous"], "reward_rules='generous'; valid: default, paper_literal"),
+        (["causal_coef=-0.5"], "causal_coef=-0.5 must be finite and >= 0"),
+        (["causal_coef=nan"], "causal_coef=nan must be finite and >= 0"),
     ],
 )
 def test_bad_input_exits_1_and_writes_nothing(args, message, tmp_path, capsys):
