@@ -452,6 +452,36 @@ def summary_table(episodes: pd.DataFrame, scenarios=None, conditions=None) -> Ta
                  pd.DataFrame(data_rows), shown)
 
 
+PREMISE_COLUMNS = ("condition", "scenario", "episodes", "stalled_share", "distance_m", "collisions",
+                   "respawns")
+
+
+def premise_table(episodes: pd.DataFrame, scenarios=None, conditions=None) -> Table:
+    """Per condition x scenario (V2's episodes): the share of stalled steps (``stalled_pct`` /
+    100), distance, collisions and respawns per episode: whether the paper's premise, a driver
+    that stalls (its condition A: 27-67 % stalled), holds in a run."""
+    scenarios = _scenarios(episodes, scenarios)
+    conditions = list(conditions) if conditions is not None else sorted(set(episodes["condition"]))
+    rows, shown = [], []
+    for condition in conditions:
+        for scenario in scenarios:
+            group = _group(episodes, condition, scenario)
+            if group.empty:
+                continue
+            row = {"condition": condition, "scenario": scenario, "episodes": len(group),
+                   "stalled_share": _mean(group, "stalled_pct") / 100.0,
+                   "distance_m": _mean(group, "distance_m"), "collisions": _mean(group, "collisions"),
+                   "respawns": _mean(group, "respawns")}
+            rows.append(row)
+            shown.append({"Condition": condition, "Scenario": scenario_label(scenario),
+                          "Episodes": str(len(group)), "Stalled share": fmt(row["stalled_share"]),
+                          "Distance (m)": fmt(row["distance_m"]), "Collisions/ep": fmt(row["collisions"]),
+                          "Respawns/ep": fmt(row["respawns"])})
+    return Table("premise", "Premise: how much the drivers stall (V2, mean per episode)",
+                 pd.DataFrame(rows, columns=list(PREMISE_COLUMNS)), pd.DataFrame(shown),
+                 ["The paper's condition A stalls 27-67 % of its steps."])
+
+
 def build_tables(episodes: pd.DataFrame, stats: pd.DataFrame, scenarios=None, conditions=None
                  ) -> tuple[list[Table], list[str]]:
     """Every table that the conditions run allow, and a note for each one skipped."""
@@ -475,12 +505,13 @@ def build_tables(episodes: pd.DataFrame, stats: pd.DataFrame, scenarios=None, co
     else:
         tables += [cohens_d_table(stats), cohens_d_table(stats, holm_corrected=True),
                    statistics_table(stats)]
+    tables.append(premise_table(episodes, scenarios, conditions))
     tables.append(summary_table(episodes, scenarios, conditions))
     return tables, skipped
 
 
 __all__ = [
-    "Table", "build_tables", "cohens_d_table", "d_vs_b", "fmt", "pct_change",
+    "Table", "build_tables", "cohens_d_table", "d_vs_b", "fmt", "pct_change", "premise_table",
     "recovery_quality_b_vs_d", "rq1_baseline", "rq2_c_vs_a", "rq3_recovery_utilisation",
     "rq5_collision_tradeoff", "statistics_table", "stars", "summary_table", "to_markdown",
     "zero_recovery_b_vs_d", "zero_recovery_c_vs_a",

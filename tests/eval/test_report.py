@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from crrl_mj.eval.conditions import CONDITION_NAMES
+from crrl_mj.eval.conditions import PAPER_CONDITIONS
 from crrl_mj.eval.metrics import METRICS
 from crrl_mj.eval.report import build_report
 from crrl_mj.eval.stats import cohens_d
@@ -28,7 +28,7 @@ def synthetic_episodes(seed: int = 0) -> pd.DataFrame:
     """4 conditions x 3 scenarios x EPISODES, both vehicles; later conditions drive better."""
     rng = np.random.default_rng(seed)
     rows = []
-    for ci, condition in enumerate(CONDITION_NAMES):
+    for ci, condition in enumerate(PAPER_CONDITIONS):
         for scenario in SCENARIOS:
             for episode in range(EPISODES):
                 for vehicle in ("v1", "v2"):
@@ -70,7 +70,7 @@ def synthetic_episodes(seed: int = 0) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-CONFIG = {"conditions": list(CONDITION_NAMES), "scenarios": list(SCENARIOS), "episodes": EPISODES,
+CONFIG = {"conditions": list(PAPER_CONDITIONS), "scenarios": list(SCENARIOS), "episodes": EPISODES,
           "pretrained": None, "causal_trained": None, "risk_model": None}
 
 
@@ -191,3 +191,16 @@ def test_summary_covers_every_metric(built) -> None:
     assert row["mean"] == pytest.approx(group["reward"].mean())
     assert row["std"] == pytest.approx(group["reward"].std(ddof=1))
     assert not math.isnan(row["median"])
+
+
+def test_premise_table_gives_each_condition_its_stalled_share(built) -> None:
+    run_dir, episodes, _ = built
+    premise = pd.read_csv(run_dir / "tables" / "premise.csv")
+    assert list(premise.columns) == ["condition", "scenario", "episodes", "stalled_share", "distance_m",
+                                     "collisions", "respawns"]
+    assert len(premise) == 4 * 3
+    row = premise[(premise["condition"] == "A") & (premise["scenario"] == "straight")].iloc[0]
+    group = _v2(episodes, "A", "straight")
+    assert row["stalled_share"] == pytest.approx(group["stalled_pct"].mean() / 100.0)
+    assert row["respawns"] == pytest.approx(group["respawns"].mean())
+    assert row["episodes"] == len(group)
