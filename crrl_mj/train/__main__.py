@@ -29,7 +29,7 @@ causal_model.npz, checkpoints/, train_logs/ (MCAP), tensorboard/, training_curve
 
 Sweeps (Hydra multirun): python -m crrl_mj.train -m task=straight,tjunction seed=0,1 [hydra/launcher=joblib|
 submitit_local|submitit_slurm|ray]; the paper's grid: -m grid=paper. Each job gets its own seeded run
-folder; <out>/multirun/<date_time>/sweep_summary.md lists them (README, "Running on a cluster").
+folder; <out>/multirun/<date_time>/sweep_summary.md lists them (docs/cluster.md).
 
 """
 

@@ -31,7 +31,7 @@ class TrainConfig:
     episodes: int = field(default=100, metadata={"help": "causal-training episodes of V2 (paper preset: 2000)"})
     max_steps: int = field(default=500, metadata={"help": "control steps (50 ms) per episode (paper: 500)"})
     worlds: int = field(default=2, metadata={"help": "parallel worlds (one process each, or worlds_per_process)"})
-    worlds_per_process: int = field(default=1, metadata={"help": "worlds per worker process (must divide worlds): each process steps its worlds in turn and encodes all their frames in one batch; worlds=4 worlds_per_process=2 is the fastest causal training on 2 cores (README 'Performance'). Latents differ at ~2e-6 between settings"})
+    worlds_per_process: int = field(default=1, metadata={"help": "worlds per worker process (must divide worlds): each process steps its worlds in turn and encodes all their frames in one batch; worlds=4 worlds_per_process=2 is the fastest causal training on 2 cores (docs/performance.md). Latents differ at ~2e-6 between settings"})
     seed: int = field(default=0, metadata={"help": "seed of every stage"})
     lr: float = field(default=1e-4, metadata={"help": "PPO learning rate (paper: 1e-4)"})
     action_std: float = field(default=0.6, metadata={"help": "fixed Gaussian action std in causal training (paper: 0.6)"})
@@ -210,7 +210,7 @@ def help_text() -> str:
     """Every option with its default and meaning (the body of ``--help``)."""
     lines = ["options (key=value, Hydra syntax):",
              f"  {'task':<22} {'tjunction':<12} scenario: {' | '.join(ALL_SCENARIOS)}",
-             f"  {'preset':<22} {'default':<12} scale: default (~30 min on 2 cores) | paper (2,000 episodes) | smoke (seconds)"]
+             f"  {'preset':<22} {'default':<12} scale: default (about 16 min on 2 cores) | paper (2,000 episodes) | smoke (seconds)"]
     for f in fields(TrainConfig):
         if f.name == "task":
             continue
