@@ -88,7 +88,7 @@ class EvalConfig:
         default=None,
         metadata=_help(
             "pretrained driver checkpoint (V1, and V2 in A/B); default: the shipped one. In the "
-            "three model paths, {scenario} stands for each scenario's name (quote it for Hydra: "
+            "model paths, {scenario} stands for each scenario's name (quote it for Hydra: "
             "'causal_trained=\"runs/train/{scenario}/checkpoints/last.pt\"')"
         ),
     )
@@ -174,7 +174,7 @@ def _check_choices(key: str, values: list[str], allowed: tuple[str, ...]) -> Non
 
 
 SCENARIO_PLACEHOLDER = "{scenario}"
-"""In ``pretrained``/``causal_trained``/``risk_model``: replaced by each scenario's name, for
+"""In the model paths (:data:`MODEL_KEYS`): replaced by each scenario's name, for
 models trained per scenario (``python -m crrl_mj.train task=...`` writes one run per task)."""
 
 

@@ -37,11 +37,12 @@ of the executed actions; step 0 is the reset and only gives the start position):
 ``failed_recoveries``      every failure of the recovery to free the car, a respawn counted as
                            one: timed-out recoveries, recoveries ended by a respawn, and respawns
                            with no recovery running (a contact respawn outside recovery). A
-                           respawn that follows a timed-out recovery is that timeout, not a
-                           second failure
+                           respawn that follows a timed-out recovery (on its step or the next)
+                           is that timeout, not a second failure
 ``success_rate_incl_respawns_pct``
                            100 x successful / (successful + failed_recoveries): the success rate
-                           with every respawn a failure; NaN when neither happened
+                           with every respawn a failure; NaN when neither happened, and for a
+                           vehicle no recovery module drove (condition A's V2, every V1)
 ``recovery_actions``       recovery ``action`` events (control steps under recovery)
 ``recovering_steps``       telemetry steps flagged ``recovering`` (cross-check of the above)
 ``reverse_actions``        recovery ``action`` events whose executed throttle is negative
@@ -66,7 +67,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from crrl_mj.telemetry import episode_table, iter_messages, recovery_events, schemas
+from crrl_mj.telemetry import episode_table, iter_messages, read_metadata, recovery_events, schemas
 
 STALL_SPEED_KMH = 0.5
 """The paper's stalled speed: below 0.5 km/h."""
@@ -229,9 +230,14 @@ def _recovery_metrics(events: pd.DataFrame) -> pd.DataFrame:
         starts = int((kind == "start").sum())
         respawn_ends = int((outcome.isna() & (ends["reason"] == "respawn")).sum()) if "reason" in ends else 0
         respawns = group[kind == "respawn"]
-        # a respawn after a timed-out recovery is that timeout; one that ended a running
-        # recovery is that recovery's end; any other respawn is a failure on its own
-        outside = int((respawns["reason"] != "failed_recovery").sum()) if "reason" in respawns else len(respawns)
+        # a respawn after a timed-out recovery is that timeout (whatever rule asked for it: a
+        # contact respawn on the timeout's step or the next is the same incident); one that ended
+        # a running recovery is that recovery's end; any other respawn is a failure on its own
+        timeout_steps = set(pd.to_numeric(ends.loc[outcome == "timeout", "step"], errors="coerce").dropna().astype(int))
+        reasons = respawns["reason"] if "reason" in respawns else pd.Series("", index=respawns.index)
+        steps = pd.to_numeric(respawns["step"], errors="coerce").fillna(-10).astype(int)
+        after_timeout = steps.isin(timeout_steps) | (steps - 1).isin(timeout_steps)
+        outside = int(((reasons != "failed_recovery") & ~after_timeout).sum())
         timeouts = int((outcome == "timeout").sum())
         rows.append({
             "episode": int(episode),
@@ -247,6 +253,23 @@ def _recovery_metrics(events: pd.DataFrame) -> pd.DataFrame:
             "failed_recoveries": timeouts + respawn_ends + max(outside - respawn_ends, 0),
         })
     return pd.DataFrame(rows, columns=columns)
+
+
+def _has_recovery_module(path: str | os.PathLike[str], events: pd.DataFrame) -> dict[str, bool]:
+    """Per vehicle: whether a recovery module drove it. An evaluation file says so in its
+    ``eval`` metadata (``recovery`` per vehicle, ``none`` without one); any other file, by a
+    recovery having started in it. A vehicle without one has no recovery success rate (its
+    respawns still count in ``failed_recoveries``)."""
+    import json
+
+    try:
+        modes = json.loads(read_metadata(path).get("eval", "{}")).get("recovery")
+    except (ValueError, AttributeError):
+        modes = None
+    if isinstance(modes, list) and len(modes) == len(schemas.VEHICLES):
+        return {v: str(m) != "none" for v, m in zip(schemas.VEHICLES, modes, strict=True)}
+    started = set(events.loc[events["event"] == "start", "vehicle"]) if not events.empty else set()
+    return {v: v in started for v in schemas.VEHICLES}
 
 
 def _driving_rewards(path: str | os.PathLike[str], wanted: set[str] | None) -> pd.DataFrame:
@@ -305,8 +328,9 @@ def episode_metrics(
                  "recovery_actions", "reverse_actions", "failed_recoveries"):
         merged[name] = merged[name].fillna(0).astype(int)
     attempts = merged["successful_recoveries"] + merged["failed_recoveries"]
+    with_module = merged["vehicle"].map(_has_recovery_module(path, events)).astype(bool)
     merged["success_rate_incl_respawns_pct"] = np.where(
-        attempts > 0, 100.0 * merged["successful_recoveries"] / attempts.clip(lower=1), np.nan)
+        (attempts > 0) & with_module, 100.0 * merged["successful_recoveries"] / attempts.clip(lower=1), np.nan)
     merged = merged.merge(_driving_rewards(path, wanted), on=["episode", "vehicle"], how="left")
     merged["driving_reward"] = merged["driving_reward"].astype(float)
     merged["mean_recovery_duration"] = merged["mean_recovery_duration"].astype(float)
@@ -378,7 +402,7 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
     killed run was in) are left out of the per-episode figures (``episodes``, R^2, totals);
     the longest contact still covers them.
     """
-    from crrl_mj.telemetry import episode_table, iter_messages, recovery_events, schemas
+    from crrl_mj.telemetry import episode_table, iter_messages, read_metadata, recovery_events, schemas
 
     wanted = {str(v) for v in vehicles}
     recovering = wanted if recovery_vehicles is None else {str(v) for v in recovery_vehicles}

@@ -9,7 +9,7 @@ change, a Cohen's d, a verdict), whether our sign agrees with the paper's.
 
 Why the signs and not the values: our simulator is not CARLA, our reward is the SPEC's reward
 on our own tracks and episode length, and our pretrained driver is far better than the paper's
-(the paper's condition A is stalled 26-67 % of the time), so absolute values differ by design.
+(the paper's condition A is stalled 26.9-67.5 % of the time), so absolute values differ by design.
 What should carry over, if the paper's conclusions hold, is *which condition is better* on each
 metric. A comparison row "agrees" when both signs are the same; it is left blank when either
 side is zero or missing, or (for Cohen's d) when neither side is significant at p < 0.05.

@@ -263,6 +263,8 @@ def runs_table(runs: list[dict[str, Any]], calib: dict[Path, dict[str, Any] | No
         rows.append({
             "scenario": r["scenario"], "seed": r["seed"], "episodes": r["config"].get("episodes"),
             "steps": r["config"].get("max_steps"), "commit": (r["git_rev"] or "")[:7],
+            # a run saved before the key existed trained on the paper's literal reward
+            "reward_rules": r["config"].get("reward_rules", "paper_literal"),
             "V2 reward, last 50": summ.get("reward_last_v2"), "V2 collisions/ep, last 50": summ.get("collisions_last_v2"),
             "V2 distance m, last 50": summ.get("distance_last_v2"), "value EV, last 20 it.": summ.get("value_ev_last20"),
             "recoveries": diag.get("recoveries"), "one-step share": diag.get("one_step_share"),

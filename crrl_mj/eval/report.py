@@ -33,7 +33,7 @@ from typing import Any
 import pandas as pd
 
 from .conditions import COMPARISON_PURPOSE, COMPARISONS, CONDITIONS
-from .config import SCENARIO_PLACEHOLDER, scenario_path
+from .config import MODEL_KEYS, SCENARIO_PLACEHOLDER, scenario_path
 from .metrics import CORE_METRICS, MAX_PLAUSIBLE_SPEED_KMH, STALL_SPEED_KMH
 from .multiseed import collapse_seed_replicates, seed_independent_conditions
 from .paper import agreement_lines, beside_the_paper
@@ -263,14 +263,16 @@ def _report_text(run_dir: Path, ev: pd.DataFrame, tables: Sequence[Table], plots
         "path length of the chassis; reward = sum of the logged per-step reward; velocity = mean "
         "speed; collisions = collision onsets (a contact over several steps counts once); "
         "recoveries = recovery starts; success rate = successes / recoveries (NaN without "
-        "recoveries; tables average the episodes that had some); mean duration = mean length of "
+        "recoveries; tables average the episodes that had some); success rate, respawn = failure "
+        "= successes / (successes + timeouts + respawns); driving reward = the reward's velocity and "
+        "collision terms only; mean duration = mean length of "
         "finished recoveries in steps. Full definitions: `crrl_mj/eval/metrics.py`. "
         "When a risk model is configured every condition's environment gets it, so the causal "
         "reward's shaping term (while recovering) is computed alike in B, C and D; only D uses "
         "it to choose recovery actions.",
         "",
         f"Statistics: two-sided Mann-Whitney U (scipy) and Cohen's d (pooled sd), pairs "
-        f"{', '.join(f'{a} vs {b} ({COMPARISON_PURPOSE[(a, b)]})' for a, b in COMPARISONS)}; "
+        f"{', '.join(f'{a} vs {b} ({COMPARISON_PURPOSE[(a, b)]})' for a, b in COMPARISONS if a in conditions and b in conditions)}; "
         f"Holm correction over {'every test of the statistics table' if holm_family == 'all' else 'each comparison'}.",
         "",
     ]
@@ -300,7 +302,7 @@ def _report_text(run_dir: Path, ev: pd.DataFrame, tables: Sequence[Table], plots
         lines += ["## Not produced", "", *(f"- {s}" for s in skipped), ""]
     lines += ["## Config", "", "```yaml", _yaml(config).rstrip(), "```", ""]
     model_rows = []
-    for role in ("pretrained", "causal_trained", "risk_model"):
+    for role in MODEL_KEYS:
         path = config.get(role)
         if path and SCENARIO_PLACEHOLDER in str(path):
             model_rows += [{"Role": f"{role} ({s})", "Path": scenario_path(path, s),

@@ -459,7 +459,7 @@ PREMISE_COLUMNS = ("condition", "scenario", "episodes", "stalled_share", "distan
 def premise_table(episodes: pd.DataFrame, scenarios=None, conditions=None) -> Table:
     """Per condition x scenario (V2's episodes): the share of stalled steps (``stalled_pct`` /
     100), distance, collisions and respawns per episode: whether the paper's premise, a driver
-    that stalls (its condition A: 27-67 % stalled), holds in a run."""
+    that stalls (its condition A: 26.9-67.5 % stalled), holds in a run."""
     scenarios = _scenarios(episodes, scenarios)
     conditions = list(conditions) if conditions is not None else sorted(set(episodes["condition"]))
     rows, shown = [], []
@@ -474,12 +474,13 @@ def premise_table(episodes: pd.DataFrame, scenarios=None, conditions=None) -> Ta
                    "respawns": _mean(group, "respawns")}
             rows.append(row)
             shown.append({"Condition": condition, "Scenario": scenario_label(scenario),
-                          "Episodes": str(len(group)), "Stalled share": fmt(row["stalled_share"]),
+                          "Episodes": str(len(group)), "Stalled (%)": f"{100.0 * row['stalled_share']:.1f}",
                           "Distance (m)": fmt(row["distance_m"]), "Collisions/ep": fmt(row["collisions"]),
                           "Respawns/ep": fmt(row["respawns"])})
     return Table("premise", "Premise: how much the drivers stall (V2, mean per episode)",
                  pd.DataFrame(rows, columns=list(PREMISE_COLUMNS)), pd.DataFrame(shown),
-                 ["The paper's condition A stalls 27-67 % of its steps."])
+                 ["Stalled: share of steps below 0.5 km/h (the CSV's `stalled_share` is the fraction). "
+                  "The paper's condition A stalls 26.9-67.5 % of its steps."])
 
 
 def build_tables(episodes: pd.DataFrame, stats: pd.DataFrame, scenarios=None, conditions=None

@@ -167,7 +167,7 @@ def reward_config(cfg: TrainConfig):
                               recovery_at_most_cruise=cfg.reward_rules == "default")
 
 
-SAVED_BEFORE_KEY = {"reward_rules": "paper_literal"}
+SAVED_BEFORE_KEY = {"reward_rules": "paper_literal", "causal_coef": 0.5}
 """What a run saved before a key existed did (its config.json lacks the key): resuming it
 keeps that behaviour instead of taking today's default."""
 
@@ -196,7 +196,10 @@ def resume_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
                                  f"{saved['task']['name']!r}")
             continue
         mine = getattr(cfg, f.name)
-        theirs = saved.get(f.name, SAVED_BEFORE_KEY.get(f.name, mine))
+        # a key the saved config lacks: what the run did then, else the schema's default
+        # (never the value given now, which would let a fixed key change unnoticed)
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        theirs = saved.get(f.name, SAVED_BEFORE_KEY.get(f.name, default))
         if f.name in given or f.name == "resume":
             if f.name in FIXED_ON_RESUME and mine != theirs:
                 raise ValueError(f"{f.name}={mine!r} cannot change when resuming (the run used {theirs!r})")

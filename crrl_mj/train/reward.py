@@ -15,14 +15,24 @@
   risk model answered. No shaping outside recovery (the model is not even queried there).
 
 Recovery never pays more than cruising (``recovery_at_most_cruise``, the default). Read
-literally, the paper's terms pay a recovery step at 3-5 km/h up to 0.2 + 1.0 + 0.5 = 1.7 and
-one above 5 km/h up to 2.0, more than the 1.5 of cruising above 15 km/h: a policy is paid to
-stay in (or re-enter) recovery. By default the progress bonus is cut to
-``top tier - velocity - causal_coefficient`` (never below 0), so that the most a recovery step
-can earn equals the top velocity tier; the causal term keeps its full range up to 15 km/h (above
-it, where recovery has already succeeded at 5 km/h, it is cut to the same ceiling), so the
-shaping still ranks recovery actions by risk. ``recovery_at_most_cruise=False`` is the paper's literal sum
-(what the evaluation reports, so its reward column stays the paper's).
+literally, the paper's terms pay a recovery step up to 0.2 + 1.0 + 0.5 = 1.7 at 3-5 km/h, 2.0
+at 5-10, 2.5 at 10-15 and 3.0 above 15 km/h, more than the 1.5 of cruising above 15 km/h: a
+policy is paid more for a recovery step than for the best driving there is. By default the
+progress bonus is cut to ``top tier - velocity - causal_reserve`` (never below 0) and the
+causal term to what is left under the top tier, so that no recovery step earns more than the
+top velocity tier. ``causal_reserve`` (0.5, the paper's causal coefficient) does not follow
+``causal_coefficient``, so that a run with ``causal_coefficient=0`` (the ``C0`` control) gets
+the same velocity and progress terms as one with the causal term and differs by the causal
+term alone. The causal term keeps its range ``causal_coefficient x (1 - P)`` below 15 km/h for
+any ``causal_coefficient <= causal_reserve``, so the shaping still ranks recovery actions by
+risk there; above 15 km/h (recovery has succeeded at 5 km/h by then) it is 0.
+
+What the cut does not do: below 15 km/h a recovery step can still pay more than driving at the
+same speed outside recovery (3-15 km/h: up to 1.5 against 0.2-1.0). That is the paper's progress
+bonus doing what it is for (paying a stuck car for regaining motion); entering recovery needs a
+collision (-20), a 50-step stall (-0.3 a step) or leaving the road, and lasts at most the
+recovery timeout. ``recovery_at_most_cruise=False`` is the paper's literal sum (what the
+evaluation reports, so its reward column stays the paper's).
 
 Timing, as the training loop must wire it: ``recovering`` and ``failure_risk`` belong to the
 action of step t (from :class:`crrl_mj.train.recovery.ArbiterOutput`, P(failure | s_t, a_t)),
@@ -67,6 +77,9 @@ class CausalRewardConfig:
     recovery_at_most_cruise: bool = True
     """Cut the progress bonus so that a recovery step never pays more than the top velocity
     tier (module docstring); False: the paper's literal sum."""
+    causal_reserve: float = 0.5
+    """The part of the top tier kept free for the causal term when the progress bonus is cut;
+    fixed (not ``causal_coefficient``), so that the ``C0`` control changes the causal term only."""
 
     def __post_init__(self) -> None:
         """Tiers must be sorted highest first, or lower tiers would shadow higher ones."""
@@ -75,6 +88,8 @@ class CausalRewardConfig:
             raise ValueError("speed_tiers must be sorted by threshold, highest first")
         if not (math.isfinite(self.causal_coefficient) and self.causal_coefficient >= 0.0):
             raise ValueError(f"causal_coefficient={self.causal_coefficient} must be finite and >= 0")
+        if not (math.isfinite(self.causal_reserve) and self.causal_reserve >= 0.0):
+            raise ValueError(f"causal_reserve={self.causal_reserve} must be finite and >= 0")
 
     @property
     def cruise_reward(self) -> float:
@@ -131,7 +146,7 @@ def causal_reward(
         else 0.0
     )
     if recovery and config.recovery_at_most_cruise:
-        recovery = min(recovery, max(config.cruise_reward - velocity - config.causal_coefficient, 0.0))
+        recovery = min(recovery, max(config.cruise_reward - velocity - config.causal_reserve, 0.0))
     causal = 0.0
     if (
         recovering
@@ -142,8 +157,8 @@ def causal_reward(
         # Clamp: a slightly out-of-range probability must not flip the sign of the bonus.
         probability = min(max(float(failure_risk), 0.0), 1.0)
         causal = (1.0 - probability) * config.causal_coefficient
-        if config.recovery_at_most_cruise:  # only above the 10-15 km/h tier does this cut
-            causal = min(causal, max(config.cruise_reward - velocity, 0.0))
+        if config.recovery_at_most_cruise:  # what is left under the top tier
+            causal = min(causal, max(config.cruise_reward - velocity - recovery, 0.0))
     terms = {
         "velocity": velocity,
         "collision": collision_term,

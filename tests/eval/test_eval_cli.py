@@ -127,7 +127,30 @@ def test_the_c0_control_plays_its_own_checkpoint_and_is_compared_with_c(tmp_path
                    f"out={tmp_path / 'run'}"])
     assert rc == 0, capsys.readouterr().err
     assert "c0.pt" in played
+    import json
+
+    from crrl_mj.telemetry import read_metadata
+
+    v2_policy = {}
+    for mcap in (tmp_path / "run" / "mcap").glob("*.mcap"):
+        meta = json.loads(read_metadata(mcap)["eval"])
+        v2_policy[meta["condition"]] = Path(meta["policies"][1]).name
+    assert v2_policy == {"C": Path(files["causal_trained"]).name, "C0": "c0.pt"}
     episodes = pd.read_csv(tmp_path / "run" / "episodes.csv")
     assert set(episodes["condition"]) == {"C", "C0"}
     stats = pd.read_csv(tmp_path / "run" / "tables" / "statistics.csv")
     assert {("C", "C0")} == set(zip(stats["first"], stats["second"], strict=True))
+
+
+def test_the_evaluation_env_reports_the_papers_literal_reward(monkeypatch) -> None:
+    from crrl_mj.train import gym_env
+    from crrl_mj.train.reward import CausalRewardConfig
+
+    made = {}
+    monkeypatch.setattr(gym_env, "DrivingGymEnv", lambda **kw: made.update(kw))
+    task = runner.EpisodeTask(index=0, condition="B", scenario="straight", part=0, episode_ids=(0,),
+                              episode_seeds=(1,), mcap_path="x.mcap", world_seed=0, max_steps=5,
+                              policies=("a.pt", "a.pt"), recovery=("none", "heuristic"), risk_model=None,
+                              recovery_timeout=30, reward="causal", log_images=False)
+    runner.make_env(task)
+    assert made["reward_config"] == CausalRewardConfig(recovery_at_most_cruise=False)

@@ -154,7 +154,33 @@ def test_a_respawn_is_one_failure_not_two() -> None:
                                          {"event": "respawn", "reason": "failed_recovery"}))
     # a contact respawn outside recovery is a failure of its own
     alone = _recovery_metrics(events({"event": "respawn", "reason": "contact_steps"}))
-    assert [t["failed_recoveries"].item() for t in (ended, timed_out, alone)] == [1, 1, 1]
+    # a contact respawn right after a timeout (same incident, the other rule) is that timeout
+    same_incident = _recovery_metrics(events({"event": "start"}, {"event": "end", "outcome": "timeout"},
+                                             {"event": "respawn", "reason": "contact_steps"}))
+    assert [t["failed_recoveries"].item() for t in (ended, timed_out, alone, same_incident)] == [1, 1, 1, 1]
+
+
+def test_a_car_without_a_recovery_module_has_no_recovery_success_rate(tmp_path: Path) -> None:
+    import json
+
+    path = tmp_path / "condition_a.mcap"
+    v2 = _constant(4, 0.0, 0.0, -0.3)
+    v2.respawned = [t == 2 for t in range(5)]
+    env = TelemetryWrapper(ScriptedEnv([{"v1": _constant(4, 8.0, 2.0, 1.0), "v2": v2}]), path,
+                           {"scenario": "straight", "seed": 0, "step_limit": 4,
+                            "eval": json.dumps({"condition": "A", "recovery": ["none", "none"]})},
+                           log_images=False)
+    env.reset()
+    for step in range(1, 5):
+        if step == 2:
+            env.log_recovery_event("v2", {"event": "respawn", "reason": "contact_steps", "pool": [],
+                                          "candidates": [], "risks": [], "chosen": None, "outcome": None,
+                                          "duration_steps": None})
+        env.step(np.zeros((2, 2)))
+    env.close()
+    r = _row(episode_metrics(path), 0, "v2")
+    assert r["respawns"] == 1 and r["failed_recoveries"] == 1  # the respawn is a failure ...
+    assert math.isnan(r["success_rate_incl_respawns_pct"])  # ... of no recovery module
 
 
 def test_driving_reward_leaves_out_the_recovery_terms(log: Path) -> None:

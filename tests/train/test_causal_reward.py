@@ -108,11 +108,28 @@ def test_recovery_never_pays_more_than_cruising_by_default() -> None:
     assert literal > cruise + 0.4
 
 
-@pytest.mark.parametrize("speed", [1.5, 4.0, 6.0, 12.0])
-def test_capped_reward_still_ranks_actions_by_risk(speed: float) -> None:
+@pytest.mark.parametrize("speed", [1.5, 4.0, 6.0, 12.0, 14.9])
+def test_capped_reward_still_ranks_actions_by_risk_below_15_kmh(speed: float) -> None:
     safe = causal_reward(speed, False, True, failure_risk=0.1).total
     risky = causal_reward(speed, False, True, failure_risk=0.9).total
     assert safe - risky == pytest.approx(0.8 * 0.5)
+    # above the top tier's threshold the step pays cruising whatever the risk
+    assert causal_reward(20.0, False, True, 0.1).total == causal_reward(20.0, False, True, 0.9).total == 1.5
+
+
+@pytest.mark.parametrize("speed", SPEEDS)
+@pytest.mark.parametrize("risk", RISKS)
+def test_c0_differs_from_c_by_the_causal_term_alone(speed: float, risk: float | None) -> None:
+    with_causal = causal_reward(speed, True, True, risk)
+    without = causal_reward(speed, True, True, risk, CausalRewardConfig(causal_coefficient=0.0))
+    assert {k: v for k, v in with_causal.terms.items() if k != "causal"} == \
+        {k: v for k, v in without.terms.items() if k != "causal"}
+    assert without.terms["causal"] == 0.0
+
+
+def test_a_large_causal_coefficient_is_cut_under_the_top_tier_too() -> None:
+    strong = CausalRewardConfig(causal_coefficient=2.0)
+    assert max(causal_reward(v, False, True, 0.0, strong).total for v in SPEEDS) == pytest.approx(1.5)
 
 
 def test_causal_coefficient_zero_turns_shaping_off() -> None:
@@ -134,3 +151,19 @@ def test_training_config_maps_to_the_reward_and_old_runs_resume_literally(tmp_pa
     (tmp_path / "config.json").write_text(json.dumps({"config": saved}))
     resumed = resume_config(TrainConfig(resume=str(tmp_path)), [f"resume={tmp_path}"])
     assert resumed.reward_rules == "paper_literal" and resumed.causal_coef == 0.5
+    # a fixed key the old run lacks cannot be changed on the command line either
+    for key, value in (("causal_coef", 0.0), ("reward_rules", "default")):
+        with pytest.raises(ValueError, match=f"{key}=.* cannot change when resuming"):
+            resume_config(TrainConfig(resume=str(tmp_path), **{key: value}), [f"resume={tmp_path}", f"{key}={value}"])
+
+
+def test_training_worlds_get_the_runs_reward() -> None:
+    from types import SimpleNamespace
+
+    from crrl_mj.train.config import TrainConfig
+    from crrl_mj.train.pipeline import Pipeline
+
+    fake = SimpleNamespace(cfg=TrainConfig(causal_coef=0.0, reward_rules="paper_literal"), model_path="m.npz")
+    kwargs = Pipeline._env_kwargs(fake, recovery=("none", "causal"), risk=True)
+    assert kwargs["reward"] == "causal"
+    assert kwargs["reward_config"] == CausalRewardConfig(causal_coefficient=0.0, recovery_at_most_cruise=False)
