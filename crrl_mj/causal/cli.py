@@ -25,7 +25,9 @@ validate: leave-episodes-out calibration of the collision risk the arbiter ranks
 skill over the base rate, AUC, a reliability plot), action sensitivity on held-out
 recovery-speed states (risk spread over the very-slow pool, reverse vs forward, exact ties),
 and, given interventions= (the CSV of python -m crrl_mj.envs.intervention), the
-interventional table with Spearman's rho and the shuffled-model control.
+interventional table with Spearman's rho overall and within one direction and the
+shuffled-model control. It ends with one PASS/FAIL line per criterion and exits 2 when any
+criterion fails (0 when all pass, 1 on bad input).
 convert: rewrite a model file of the old pickle format in the current format. Reading a
 pickle through a data-only allowlist (pgmpy/networkx/numpy classes; any other global is refused
 unread): --trust is required, since the data is taken as it is.
@@ -97,6 +99,10 @@ OPTIONS: dict[str, Option] = {
 }
 #: Flag spellings accepted as key=true.
 FLAGS = {"--force": "force", "--trust": "trust"}
+
+
+#: Exit status of ``validate`` when it ran but a printed criterion failed (errors exit 1).
+CRITERIA_FAILED = 2
 
 
 class CliError(Exception):
@@ -384,6 +390,7 @@ def cmd_validate(argv: Sequence[str]) -> int:
         table, folds=opts["folds"], vehicle=opts["vehicle"], refine=False, prior=opts["prior"]
     )
     print(validation.format_report(report))
+    criteria = validation.report_criteria(report)
     if plot is not None:
         validation.reliability_plot(report, plot)
         print(f"reliability plot: {plot}")
@@ -391,11 +398,13 @@ def cmd_validate(argv: Sequence[str]) -> int:
         import pandas as pd
 
         try:
-            rows = pd.read_csv(inter)
-            print(validation.format_interventions(validation.interventional_check(rows)))
+            check = validation.interventional_check(pd.read_csv(inter))
         except (ValueError, KeyError, OSError) as exc:
             raise CliError(f"cannot read interventions table {inter}: {_one_line(exc)}") from None
-    return 0
+        print(validation.format_interventions(check))
+        criteria += validation.intervention_criteria(check)
+    print(validation.format_criteria(criteria))
+    return 0 if all(c.passed for c in criteria) else CRITERIA_FAILED
 
 
 COMMANDS = {"fit": cmd_fit, "inspect": cmd_inspect, "validate": cmd_validate, "convert": cmd_convert}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -265,12 +266,55 @@ def reliability_plot(report: Mapping[str, object], path) -> None:
     plt.close(fig)
 
 
+@dataclass(frozen=True)
+class Criterion:
+    """One pass/fail line of ``python -m crrl_mj.causal validate`` (any failure: exit 2)."""
+
+    name: str
+    value: float
+    rule: str
+    passed: bool
+
+    def line(self) -> str:
+        value = "nan" if not math.isfinite(self.value) else f"{self.value:.3f}"
+        return f"  {'PASS' if self.passed else 'FAIL'}  {self.name} {value} (criterion {self.rule})"
+
+
+def _at_least(name: str, value: float, bound: float) -> Criterion:
+    return Criterion(name, float(value), f">= {bound:g}", bool(math.isfinite(value) and value >= bound))
+
+
+def _at_most(name: str, value: float, bound: float) -> Criterion:
+    return Criterion(name, float(value), f"<= {bound:g}", bool(math.isfinite(value) and value <= bound))
+
+
+#: Calibration criteria of the held-out predictions (``cross_validate``).
+BRIER_SKILL_CRITERION = 0.2
+AUC_CRITERION = 0.8
+
+
+def report_criteria(report: Mapping[str, object]) -> list[Criterion]:
+    """The pass/fail criteria of a ``cross_validate`` report."""
+    return [
+        _at_least("held-out Brier skill", float(report["brier_skill"]), BRIER_SKILL_CRITERION),  # type: ignore[arg-type]
+        _at_least("held-out AUC", float(report["auc"]), AUC_CRITERION),  # type: ignore[arg-type]
+    ]
+
+
+def format_criteria(criteria: Sequence[Criterion]) -> str:
+    """The criteria block and its verdict line."""
+    failed = [c.name for c in criteria if not c.passed]
+    verdict = (f"criteria: {len(criteria)} passed" if not failed else
+               f"criteria: {len(failed)} of {len(criteria)} FAILED ({', '.join(failed)})")
+    return "\n".join(["criteria:", *(c.line() for c in criteria), verdict])
+
+
 def format_report(report: Mapping[str, object]) -> str:
     lines = [
         f"leave-episodes-out calibration of P({report['vehicle']}_collision within 1 s | do(action), state): "
         f"{report['folds']} folds over {report['episodes']} episodes, {report['rows']} held-out rows, "
         f"{report['positives']} positive (base rate {report['base_rate']:.4f})",
-        f"  Brier skill {report['brier_skill']:.3f} (criterion >= 0.2), AUC {report['auc']:.3f} (criterion >= 0.8)",
+        f"  Brier skill {report['brier_skill']:.3f}, AUC {report['auc']:.3f}",
     ]
     for f in report["per_fold"]:  # type: ignore[union-attr]
         lines.append(f"    fold {f['fold']}: {f['rows']} rows, {f['positives']} positive, "
@@ -280,10 +324,11 @@ def format_report(report: Mapping[str, object]) -> str:
         f"{r.mean_predicted:.3f}->{r.observed:.3f}" for r in rel.itertuples()))
     lines += [
         f"action sensitivity on {report['recovery_states']} held-out recovery states (speed < "
-        f"{RECOVERY_SPEED_KMH} km/h, very-slow pool):",
-        f"  median risk spread {report['median_spread']:.3f} (criterion >= 0.05), reverse and forward differ in "
-        f"{100 * report['reverse_forward_differ']:.1f} % (criterion >= 50 %), exact ties in "
-        f"{100 * report['tie_fraction']:.1f} % of {report['decisions']} arbiter decisions (criterion <= 20 %)",
+        f"{RECOVERY_SPEED_KMH} km/h, very-slow pool; diagnostics, not criteria: a model fitted on "
+        "shuffled labels shows them too):",
+        f"  median risk spread {report['median_spread']:.3f}, reverse and forward differ in "
+        f"{100 * report['reverse_forward_differ']:.1f} %, exact ties in "
+        f"{100 * report['tie_fraction']:.1f} % of {report['decisions']} arbiter decisions",
     ]
     return "\n".join(lines)
 
@@ -291,52 +336,90 @@ def format_report(report: Mapping[str, object]) -> str:
 # ------------------------------------------------------------------ interventional check
 #: Spearman's rho the model must reach against the simulator (and the shuffled control miss).
 SPEARMAN_CRITERION = 0.6
+#: Spearman's rho within one direction (forward vs forward, reverse vs reverse in a state).
+SPEARMAN_DIRECTION_CRITERION = 0.4
 MIN_CELLS = 20
+#: Forced rollouts per cell the interventional criteria need.
+MIN_ROLLOUTS = 20
+
+
+def _spearman(a: pd.Series | np.ndarray, b: pd.Series | np.ndarray) -> float:
+    from scipy.stats import spearmanr
+
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if len(a) < 3 or len(np.unique(a)) < 2 or len(np.unique(b)) < 2:
+        return float("nan")
+    return float(spearmanr(a, b).statistic)
+
+
+def _centred(rows: pd.DataFrame, col: str, keys: list[str]) -> np.ndarray:
+    g = rows.groupby(keys)[[col, "measured_rate"]]
+    return (rows[[col, "measured_rate"]] - g.transform("mean")).to_numpy(float)
 
 
 def interventional_check(rows: pd.DataFrame) -> dict[str, object]:
     """Spearman's rho between the model's and the simulator's collision rates over the
     (state, action) cells of ``python -m crrl_mj.envs.intervention``, for the model
-    (``p_model``) and the shuffled control (``p_shuffled``)."""
-    from scipy.stats import spearmanr
-
+    (``p_model``) and the shuffled control (``p_shuffled``); and within one direction: both
+    rates centred on the mean of their (state, direction) group, so only the ranking of
+    forward against forward and reverse against reverse candidates in the same state counts.
+    A ``p_state_only`` column (a model without action nodes) is reported alongside."""
     need = {"p_model", "p_shuffled", "measured_rate", "rollouts"}
     missing = need - set(rows.columns)
     if missing:
         raise KeyError(f"columns {sorted(missing)} missing")
     cells = len(rows)
-
-    def rho(col: str) -> float:
-        if cells < 3 or rows[col].nunique() < 2 or rows["measured_rate"].nunique() < 2:
-            return float("nan")
-        return float(spearmanr(rows[col], rows["measured_rate"]).statistic)
-
-    r_model, r_shuffled = rho("p_model"), rho("p_shuffled")
-    enough = cells >= MIN_CELLS and int(rows["rollouts"].min()) >= 30
-    # diagnostics: states against each other (their mean rates) and actions within a state
-    # (both rates centred on their state's mean)
-    means = within = float("nan")
+    r_model = _spearman(rows["p_model"], rows["measured_rate"])
+    r_shuffled = _spearman(rows["p_shuffled"], rows["measured_rate"])
+    min_rollouts = int(rows["rollouts"].min()) if cells else 0
+    enough = cells >= MIN_CELLS and min_rollouts >= MIN_ROLLOUTS
+    means = within = direction = direction_shuffled = float("nan")
     if "state_id" in rows.columns and cells >= 3:
-        g = rows.groupby("state_id")[["p_model", "measured_rate"]]
-        m = g.mean()
-        if len(m) >= 3 and m["p_model"].nunique() > 1 and m["measured_rate"].nunique() > 1:
-            means = float(spearmanr(m["p_model"], m["measured_rate"]).statistic)
-        c = rows[["p_model", "measured_rate"]] - g.transform("mean")
-        if c["p_model"].nunique() > 1 and c["measured_rate"].nunique() > 1:
-            within = float(spearmanr(c["p_model"], c["measured_rate"]).statistic)
+        m = rows.groupby("state_id")[["p_model", "measured_rate"]].mean()
+        if len(m) >= 3:
+            means = _spearman(m["p_model"], m["measured_rate"])
+        c = _centred(rows, "p_model", ["state_id"])
+        within = _spearman(c[:, 0], c[:, 1])
+        keyed = rows.assign(_direction=np.where(rows["throttle"].to_numpy(float) < 0, "reverse", "forward")
+                            if "throttle" in rows.columns else "unknown")
+        for col in ("p_model", "p_shuffled") if "throttle" in rows.columns else ():
+            c = _centred(keyed, col, ["state_id", "_direction"])
+            value = _spearman(c[:, 0], c[:, 1])
+            if col == "p_model":
+                direction = value
+            else:
+                direction_shuffled = value
+    state_only = (_spearman(rows["p_state_only"], rows["measured_rate"])
+                  if "p_state_only" in rows.columns else float("nan"))
     return {
-        "rows": rows, "cells": cells, "min_rollouts": int(rows["rollouts"].min()) if cells else 0,
-        "spearman_model": r_model, "spearman_shuffled": r_shuffled,
+        "rows": rows, "cells": cells, "min_rollouts": min_rollouts, "enough": enough,
+        "spearman_model": r_model, "spearman_shuffled": r_shuffled, "spearman_state_only": state_only,
         "spearman_state_means": means, "spearman_within_states": within,
+        "spearman_within_direction": direction, "spearman_within_direction_shuffled": direction_shuffled,
         "model_passes": bool(enough and r_model >= SPEARMAN_CRITERION),
         "shuffled_passes": bool(enough and r_shuffled >= SPEARMAN_CRITERION),
     }  # fmt: skip
 
 
+def intervention_criteria(check: Mapping[str, object]) -> list[Criterion]:
+    """Pass/fail criteria of an ``interventional_check``: enough cells and rollouts, the
+    model's Spearman overall and within one direction, and the shuffled control failing."""
+    enough = bool(check["enough"])
+    return [
+        Criterion("interventional cells x rollouts", float(check["cells"]),
+                  f">= {MIN_CELLS} cells of >= {MIN_ROLLOUTS} rollouts (min {check['min_rollouts']})", enough),
+        _at_least("interventional Spearman, model", float(check["spearman_model"]), SPEARMAN_CRITERION),  # type: ignore[arg-type]
+        _at_least("interventional Spearman within one direction, model",
+                  float(check["spearman_within_direction"]), SPEARMAN_DIRECTION_CRITERION),  # type: ignore[arg-type]
+        Criterion("interventional Spearman, shuffled control", float(check["spearman_shuffled"]),  # type: ignore[arg-type]
+                  f"< {SPEARMAN_CRITERION:g}", not bool(check["shuffled_passes"])),
+    ]
+
+
 def format_interventions(check: Mapping[str, object]) -> str:
     rows: pd.DataFrame = check["rows"]  # type: ignore[assignment]
-    cols = [c for c in ("scenario", "state_id", "steer", "throttle", "p_model", "p_shuffled", "rollouts",
-                        "collisions", "measured_rate", "ci_low", "ci_high") if c in rows.columns]
+    cols = [c for c in ("scenario", "state_id", "steer", "throttle", "p_model", "p_state_only", "p_shuffled",
+                        "rollouts", "collisions", "measured_rate", "ci_low", "ci_high") if c in rows.columns]
     return "\n".join([
         "interventional table (model vs forced rollouts from restored simulator states):",
         rows[cols].to_string(index=False, float_format=lambda x: f"{x:.3f}"),
@@ -344,9 +427,12 @@ def format_interventions(check: Mapping[str, object]) -> str:
         f"{check['spearman_model']:.3f} ({'PASS' if check['model_passes'] else 'FAIL'}, criterion >= "
         f"{SPEARMAN_CRITERION} over >= {MIN_CELLS} cells); shuffled control {check['spearman_shuffled']:.3f} "
         f"({'passes: the check cannot tell' if check['shuffled_passes'] else 'fails, as it must'})",
-        *([f"  diagnostics: Spearman of the state means {check['spearman_state_means']:.3f}, within states "
-           f"(centred on each state's mean) {check['spearman_within_states']:.3f}"]
-          if "spearman_state_means" in check else []),
+        f"  within one direction (centred on each state's forward / reverse mean): model "
+        f"{check['spearman_within_direction']:.3f} (criterion >= {SPEARMAN_DIRECTION_CRITERION}), shuffled "
+        f"{check['spearman_within_direction_shuffled']:.3f}",
+        f"  diagnostics: Spearman of the state means {check['spearman_state_means']:.3f}, within states "
+        f"(centred on each state's mean) {check['spearman_within_states']:.3f}"
+        + (f", state_only model {check['spearman_state_only']:.3f}" if "p_state_only" in rows.columns else ""),
     ])  # fmt: skip
 
 

@@ -104,6 +104,43 @@ def test_fit_refuses_its_own_input_even_with_force_and_a_read_only_folder(tmp_pa
 
 def test_validate_prints_the_criteria(log_csv, tmp_path):
     r = _run("validate", str(log_csv), "folds=2", f"plot={tmp_path / 'rel.png'}")
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 0, r.stdout + r.stderr
     assert "Brier skill" in r.stdout and "AUC" in r.stdout and "median risk spread" in r.stdout
+    assert "FAIL" not in r.stdout and "criteria:" in r.stdout
     assert (tmp_path / "rel.png").exists()
+
+
+def test_validate_exits_nonzero_when_a_printed_criterion_fails(telemetry, tmp_path, capsys):
+    # collisions permuted across rows of both cars: nothing in the state predicts them
+    import numpy as np
+
+    noise = telemetry[telemetry["episode"] < 10].copy()
+    cols = ["collision", "collision_impulse", "collision_with"]
+    order = np.random.default_rng(0).permutation(len(noise))
+    noise[cols] = noise[cols].to_numpy()[order]
+    path = tmp_path / "noise.csv"
+    noise.to_csv(path, index=False)
+    assert cli.main(["validate", str(path), "folds=2"]) == cli.CRITERIA_FAILED
+    out = capsys.readouterr().out
+    assert "FAIL  held-out Brier skill" in out and "FAILED" in out.splitlines()[-1]
+
+
+def test_validate_fails_on_an_interventions_table_the_model_does_not_rank(log_csv, tmp_path, capsys):
+    import numpy as np
+    import pandas as pd
+
+    rng = np.random.default_rng(0)
+    rate = rng.uniform(0, 1, 24)
+    table = pd.DataFrame({"state_id": np.repeat(np.arange(4), 6), "steer": 0.0,
+                          "throttle": np.tile([-0.3, -0.3, -0.3, 0.4, 0.35, 0.35], 4),
+                          "p_model": 1.0 - rate, "p_shuffled": rng.permutation(rate),
+                          "rollouts": 30, "collisions": np.round(rate * 30), "measured_rate": rate})
+    path = tmp_path / "inter.csv"
+    table.to_csv(path, index=False)
+    assert cli.main(["validate", str(log_csv), "folds=2", f"interventions={path}"]) == cli.CRITERIA_FAILED
+    out = capsys.readouterr().out
+    assert "FAIL  interventional Spearman, model -1.000" in out
+    assert "FAIL  interventional Spearman within one direction" in out
+    table.drop(columns=["p_model"]).to_csv(path, index=False)
+    assert cli.main(["validate", str(log_csv), "folds=2", f"interventions={path}"]) == 1
+    assert "p_model" in capsys.readouterr().err

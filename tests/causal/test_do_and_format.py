@@ -170,6 +170,17 @@ def test_interventional_check_passes_a_tracking_model_and_fails_a_shuffled_one()
     diag = validation.interventional_check(wrong)
     assert diag["spearman_within_states"] > 0.95 and diag["spearman_state_means"] == pytest.approx(-1.0)
     assert "Spearman of the state means -1.000" in validation.format_interventions(diag)
+    # within one direction: a model that only tells reverse from forward has no signal there
+    throttle = np.tile([-0.3, -0.3, -0.3, 0.4, 0.35, 0.35], 4)
+    within = np.tile([0.01, 0.02, 0.03, 0.03, 0.02, 0.01], 4)
+    sim = within + 0.5 * (throttle > 0)
+    coarse = pd.DataFrame({"state_id": state, "throttle": throttle, "p_model": 0.5 * (throttle > 0) - within,
+                           "p_shuffled": rng.permutation(sim), "rollouts": 30, "measured_rate": sim})
+    check = validation.interventional_check(coarse)
+    assert check["spearman_model"] > 0.5 and check["spearman_within_direction"] == pytest.approx(-1.0)
+    names = {c.name: c.passed for c in validation.intervention_criteria(check)}
+    assert names["interventional cells x rollouts"]
+    assert not names["interventional Spearman within one direction, model"]
 
 
 def test_shuffled_model_keeps_the_numbers_but_not_their_states(fitted):
