@@ -210,6 +210,8 @@ class RiskModel:
         self.bins: dict[str, Bins] = dict(_default_bins() if bins is None else bins)
         self.metadata: dict[str, Any] = dict(metadata or {})
         self.last_error: str | None = None
+        #: The file this model was loaded from (None: built in memory).
+        self.source: str | None = None
         self._num_bins = {
             "speed_kmh": self.bins["speed_cat"], "distance_m": self.bins["distance_cat"],
             "ttc_s": self.bins["ttc_cat"],
@@ -236,6 +238,21 @@ class RiskModel:
 
     def _states(self, node: str) -> list:
         return list(self.network.get_cpds(node).state_names[node])
+
+    @property
+    def action_parents(self) -> tuple[str, ...]:
+        """The action nodes among the parents of the queried car's collision node. Empty:
+        the model gives every candidate of a state the same risk apart from the obstacle in
+        its path, and risk-ranked selection refuses it
+        (``crrl_mj.train.recovery.check_ranks_actions``)."""
+        v = self.vehicle
+        parents = set(self.network.get_parents(f"{v}_collision"))
+        return tuple(n for n in (f"{v}_steer_cat", f"{v}_throttle_cat", f"{v}_direction") if n in parents)
+
+    @property
+    def label(self) -> str:
+        """How error messages name this model (its file when it was loaded from one)."""
+        return f"risk model {self.source}" if self.source else "this risk model"
 
     # ----------------------------------------------------------------- compile
     def evidence_nodes(self, vehicle: str | None = None) -> list[str]:
@@ -708,7 +725,9 @@ class RiskModel:
             network = _network_from(header, arrays)
             bins = {k: Bins(tuple(float(e) for e in b["edges"]), tuple(b["labels"]), b.get("unit", ""))
                     for k, b in header["bins"].items()}
-            return cls(network, vehicle=header["vehicle"], bins=bins, metadata=header.get("metadata", {}))
+            model = cls(network, vehicle=header["vehicle"], bins=bins, metadata=header.get("metadata", {}))
+            model.source = str(path)
+            return model
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"{path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
 

@@ -38,6 +38,7 @@ class TrainConfig:
     reward_scale: float = field(default=0.1, metadata={"help": "factor on the rewards PPO learns from (critic targets ~+-15 instead of ~+-150); logs keep env units"})
     value_clip: bool = field(default=False, metadata={"help": "rsl-rl's clipped value loss (+-0.2 per update) in causal training"})
     selector: str = field(default="causal", metadata={"help": "recovery selection while training: causal (risk-ranked) | heuristic (cycling)"})
+    risk_scoring: str = field(default="whole_pool", metadata={"help": "risk-ranked selection scores: whole_pool (every candidate of the speed band's pool at each decision) | window (the paper's 3 at a time, cycling)"})
     collect_episodes: int = field(default=18, metadata={"help": "episodes of logs for the causal model (held-out "
                                                                 "Brier skill 0.14 with 6, 0.34 with 18: issue 12)"})
     collect_noise: float = field(default=0.3, metadata={"help": "std of the exploration noise on V2 while collecting"})
@@ -83,6 +84,10 @@ def validate(cfg: TrainConfig) -> None:
         raise ValueError(f"collect_noise={cfg.collect_noise} must be >= 0")
     if cfg.selector not in SELECTORS:
         raise ValueError(f"selector={cfg.selector!r}; valid: {', '.join(SELECTORS)}")
+    from crrl_mj.train.recovery import RISK_SCORING
+
+    if cfg.risk_scoring not in RISK_SCORING:
+        raise ValueError(f"risk_scoring={cfg.risk_scoring!r}; valid: {', '.join(RISK_SCORING)}")
     if cfg.causal_prior not in PRIORS:
         raise ValueError(f"causal_prior={cfg.causal_prior!r}; valid: {', '.join(PRIORS)}")
     if cfg.vectorization not in ("async", "sync", "ray"):

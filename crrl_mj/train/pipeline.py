@@ -200,6 +200,10 @@ class Pipeline:
                               "reward": "causal", "recovery": recovery, "log_images": cfg.log_images}
         if risk:
             kw["risk_model"] = str(self.model_path)
+        if cfg.risk_scoring != "whole_pool":
+            from crrl_mj.train.recovery import RecoveryConfig
+
+            kw["recovery_config"] = RecoveryConfig(risk_scoring=cfg.risk_scoring)
         return kw
 
     def stage_train(self) -> None:

@@ -42,6 +42,8 @@ __all__ = [
     "Trigger",
     "VehicleState",
     "candidate_pool",
+    "check_ranks_actions",
+    "RISK_SCORING",
     "lane_seek_steer",
     "make_selector",
     "LANE_SEEK_POOL_THREE",
@@ -234,9 +236,16 @@ class RecoveryConfig:
     pushing its forward candidate into the obstacle until it times out."""
 
     # Selection
+    risk_scoring: str = "whole_pool"
+    """What risk-ranked selection scores at each decision: ``"whole_pool"`` (every candidate
+    of the current pool; the default) or ``"window"`` (the paper's ``candidates_per_query``
+    consecutive candidates, cycling through the pool across decisions). Why whole pool: the
+    pools list reverse candidates next to each other and forward ones next to each other, so
+    a three-wide window compares reverse with reverse or forward with forward in most
+    decisions, the choice where a risk model has least to say; the risk-ranked pick then
+    follows the cycling order much like the heuristic's."""
     candidates_per_query: int = 3
-    """Causal risk-ranked selection scores at most this many candidates per step (paper: 3),
-    cycling through subsets of the pool across steps."""
+    """``risk_scoring="window"``: candidates scored per decision (paper: 3)."""
 
     # Execution
     forward_blend: float = 0.8
@@ -288,6 +297,8 @@ class RecoveryConfig:
             raise ValueError("stall_reset_speed_kmh must be >= stall_speed_kmh")
         if not self.pool_slow_kmh <= self.pool_moving_kmh:
             raise ValueError("pool_slow_kmh must be <= pool_moving_kmh")
+        if self.risk_scoring not in RISK_SCORING:
+            raise ValueError(f"risk_scoring must be one of {', '.join(RISK_SCORING)}, got {self.risk_scoring!r}")
         if self.trigger_mode not in TRIGGER_MODES:
             raise ValueError(
                 f"trigger_mode must be one of {', '.join(TRIGGER_MODES)}, got {self.trigger_mode!r}"
@@ -339,12 +350,14 @@ class RecoveryConfig:
             "respawn_contact_steps": 0,
             "off_road_candidates": "pool",
             "collision_preempts_off_road": False,
+            "risk_scoring": "window",
         }
         values.update(overrides)
         return cls(**values)
 
 
 TRIGGER_MODES = ("event", "per_step")
+RISK_SCORING = ("whole_pool", "window")
 OFF_ROAD_CANDIDATES = ("lane_seek", "pool")
 
 
@@ -589,29 +602,39 @@ class HeuristicCycling:
 
 
 class CausalRiskRanked:
-    """Argmin of P(collision | a, s) over a cycling subset of the pool (condition D).
+    """Argmin of P(collision | a, s) over the pool (condition D).
 
-    Each step scores up to ``candidates_per_query`` consecutive pool entries starting at a
-    persistent cursor (wrapping), so successive steps cover the whole pool. Candidates whose
-    query failed (exception, ``valid=False``, non-finite value) are skipped; if none is left,
-    the first candidate of the pool is used (paper: "defaults to the first candidate in the
-    pool"). Ties go to the earlier-scored candidate, keeping the choice deterministic.
+    ``candidates_per_query=None`` (the default, ``RecoveryConfig.risk_scoring="whole_pool"``):
+    every candidate of the pool is scored at each decision, in one ``risk`` call. An integer
+    k (``risk_scoring="window"``, the paper's 3): k consecutive pool entries starting at a
+    persistent cursor (wrapping), so successive decisions cover the whole pool. Candidates
+    whose query failed (exception, ``valid=False``, non-finite value) are skipped; if none is
+    left, the first candidate of the pool is used (paper: "defaults to the first candidate in
+    the pool"). Ties go to the earlier-scored candidate, keeping the choice deterministic.
+    Every scored candidate and its risk are in the :class:`Selection` (the recovery event's
+    ``candidates`` / ``risks``).
     """
 
     name = "causal_risk_ranked"
     needs_risk_model = True
 
-    def __init__(self, candidates_per_query: int = 3) -> None:
-        if candidates_per_query < 1:
-            raise ValueError("candidates_per_query must be >= 1")
+    def __init__(self, candidates_per_query: int | None = None) -> None:
+        if candidates_per_query is not None and candidates_per_query < 1:
+            raise ValueError("candidates_per_query must be >= 1 (or None: the whole pool)")
         self.candidates_per_query = candidates_per_query
         self.cursor = 0
+        self._all: dict[int, tuple[int, ...]] = {}
 
     def reset(self) -> None:
         """Restart subset cycling at the start of the pool."""
         self.cursor = 0
 
     def _subset(self, pool_size: int) -> tuple[int, ...]:
+        if self.candidates_per_query is None:
+            whole = self._all.get(pool_size)
+            if whole is None:
+                whole = self._all[pool_size] = tuple(range(pool_size))
+            return whole
         count = min(self.candidates_per_query, pool_size)
         start = self.cursor % pool_size
         self.cursor = (start + count) % pool_size
@@ -620,9 +643,10 @@ class CausalRiskRanked:
     def select(
         self, pool: np.ndarray, state: VehicleState, risk_model: RiskModelLike | None
     ) -> Selection:
-        """Score a subset with the risk model and return the lowest-risk valid candidate."""
+        """Score the pool (or the window) and return the lowest-risk valid candidate."""
         scored = self._subset(len(pool))
-        risks = _query_collision(risk_model, state.risk_state, pool[list(scored)])
+        candidates = pool if self.candidates_per_query is None else pool[list(scored)]
+        risks = _query_collision(risk_model, state.risk_state, candidates)
         best_index, best_risk = -1, math.inf
         for index, risk in zip(scored, risks, strict=True):
             if risk is not None and risk < best_risk:
@@ -630,6 +654,18 @@ class CausalRiskRanked:
         if best_index < 0:
             return Selection(index=0, scored=scored, risks=risks, fallback=True)
         return Selection(index=best_index, scored=scored, risks=risks)
+
+
+def check_ranks_actions(risk_model: object, selector_name: str = "causal_risk_ranked") -> None:
+    """Refuse a risk model whose outcome does not depend on the action (one-line
+    ``ValueError``): a model that says which action nodes are parents of its collision node
+    (``action_parents``, as ``crrl_mj.causal.RiskModel`` does) and lists none gives every
+    candidate the same risk, so risk-ranked selection would silently be "first candidate"."""
+    parents = getattr(risk_model, "action_parents", None)
+    if parents is not None and len(tuple(parents)) == 0:
+        label = getattr(risk_model, "label", None) or type(risk_model).__name__
+        raise ValueError(f"selector {selector_name!r} needs a risk model with action nodes among the collision "
+                         f"node's parents; {label} has none (a state_only model cannot rank candidates)")
 
 
 def _valid_values(result: RiskResultLike, attribute: str, count: int) -> list[float | None]:
@@ -671,7 +707,7 @@ def make_selector(name: str, config: RecoveryConfig | None = None) -> RecoverySe
     if name == HeuristicCycling.name:
         return HeuristicCycling()
     if name == CausalRiskRanked.name:
-        return CausalRiskRanked(config.candidates_per_query)
+        return CausalRiskRanked(config.candidates_per_query if config.risk_scoring == "window" else None)
     raise ValueError(
         f"unknown selector {name!r}; choose {HeuristicCycling.name!r} or {CausalRiskRanked.name!r}"
     )
@@ -785,6 +821,8 @@ class RecoveryArbiter:
         self.selector = selector if selector is not None else HeuristicCycling()
         if self.selector.needs_risk_model and risk_model is None:
             raise ValueError(f"selector {self.selector.name!r} needs a risk_model")
+        if self.selector.needs_risk_model:
+            check_ranks_actions(risk_model, self.selector.name)
         self.risk_model = risk_model
         self._pools = _PoolTable(self.config)
         self.contact = StretchTracker(self.config.contact_gap_steps)

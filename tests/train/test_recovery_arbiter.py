@@ -247,6 +247,44 @@ def test_risk_ranked_picks_argmin_of_scored_subset_and_cycles_subsets() -> None:
     assert all(len(c) <= 3 for c in model.calls)
 
 
+def test_risk_ranked_scores_the_whole_pool_by_default_and_logs_every_risk() -> None:
+    pool = candidate_pool(0.0)
+    # the lowest risk is a forward candidate: a three-wide window starting at the reverse
+    # candidates would pick a reverse one first
+    risks = dict(zip(map(tuple, pool), [0.5, 0.2, 0.4, 0.9, 0.1, 0.05], strict=True))
+    model = TableRisk(risks)
+    arbiter = RecoveryArbiter(PER_STEP, selector=make_selector("causal_risk_ranked"), risk_model=model)
+    for _ in range(3):
+        event = (start_recovery(arbiter) if not arbiter.recovering else arbiter.step(stopped(), PPO_ACTION)).events[-1]
+        assert event["candidates"] == [0, 1, 2, 3, 4, 5]
+        assert event["risks"] == [0.5, 0.2, 0.4, 0.9, 0.1, 0.05]
+        assert event["chosen"] == pool[5].tolist()
+    json.dumps(event)
+
+
+def test_whole_pool_choice_is_held_and_scored_once_per_hold() -> None:
+    pool = candidate_pool(0.0)
+    model = TableRisk(dict(zip(map(tuple, pool), [0.5, 0.2, 0.4, 0.9, 0.1, 0.05], strict=True)))
+    config = RecoveryConfig(recovery_hold=4)
+    arbiter = RecoveryArbiter(config, selector=make_selector("causal_risk_ranked", config), risk_model=model)
+    events = [start_recovery(arbiter).events[-1]] + [arbiter.step(stopped(), PPO_ACTION).events[-1] for _ in range(4)]
+    assert [e["held"] for e in events] == [False, True, True, True, False]
+    assert all(e["chosen"] == pool[5].tolist() for e in events)
+    assert [len(c) for c in model.calls if len(c) > 1] == [6, 6]  # one whole-pool query per hold
+
+
+def test_risk_ranked_refuses_a_model_without_action_nodes() -> None:
+    class StateOnly(TableRisk):
+        action_parents = ()
+        label = "risk model state.npz"
+
+    model = StateOnly({})
+    with pytest.raises(ValueError, match="state.npz has none") as err:
+        RecoveryArbiter(selector=make_selector("causal_risk_ranked"), risk_model=model)
+    assert "\n" not in str(err.value)
+    RecoveryArbiter(selector=HeuristicCycling(), risk_model=model)  # the heuristic needs no ranking
+
+
 def test_risk_ranked_wraps_when_pool_is_not_a_multiple_of_three() -> None:
     slow_pool = candidate_pool(3.0)
     model = TableRisk(dict.fromkeys(map(tuple, slow_pool), 0.5))
@@ -310,12 +348,16 @@ def test_fake_models_satisfy_the_protocol() -> None:
 
 def test_make_selector_by_name() -> None:
     assert isinstance(make_selector("heuristic_cycling"), HeuristicCycling)
+    assert make_selector("causal_risk_ranked").candidates_per_query is None  # whole pool
     assert (
         make_selector(
-            "causal_risk_ranked", RecoveryConfig(candidates_per_query=2)
+            "causal_risk_ranked", RecoveryConfig(risk_scoring="window", candidates_per_query=2)
         ).candidates_per_query
         == 2
     )
+    assert make_selector("causal_risk_ranked", PAPER).candidates_per_query == 3
+    with pytest.raises(ValueError, match="risk_scoring must be one of whole_pool, window, got 'all'"):
+        RecoveryConfig(risk_scoring="all")
     with pytest.raises(ValueError, match="unknown selector"):
         make_selector("random")
 
