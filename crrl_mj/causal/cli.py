@@ -90,7 +90,12 @@ OPTIONS: dict[str, Option] = {
     "kalman": Option(_bool, True, "fit/validate: Kalman-filtered TTC (false: finite differences)", ("fit", "validate")),
     "folds": Option(_positive_int, 5, "validate: episode folds (leave-episodes-out)", ("validate",)),
     "plot": Option(str, None, "validate: reliability plot image (.png)", ("validate",)),
-    "interventions": Option(str, None, "validate: CSV table of python -m crrl_mj.envs.intervention", ("validate",)),
+    "interventions": Option(str, None, "fit: forced-rollout tables (python -m crrl_mj.envs.intervention "
+                            "mode=collect; comma-separated) fitted into the collision CPD; validate: the "
+                            "table to check the model against", ("fit", "validate")),
+    "intervention_weight": Option(_positive_float, None, "fit: weight of one forced rollout against one logged "
+                                  "step (default: the outcome horizon, 20; crrl_mj.causal.model."
+                                  "INTERVENTION_WEIGHT)", ("fit",)),
     "image": Option(str, None, "inspect: draw the graph to this image file (.png/.svg/.pdf)", ("inspect",)),
     "trust": Option(_bool, False, "convert: the old file is trusted (required; its data is taken as it is)",
                     ("convert",)),
@@ -198,6 +203,32 @@ def _read_table(logs: Sequence[str], kalman: bool):
         raise CliError(f"cannot read logs: {_one_line(exc)}") from None
 
 
+def _read_interventions(spec: str | None):
+    """The forced-rollout tables named by ``interventions=`` (comma-separated), concatenated;
+    a one-line error for a missing file or a table without the columns the fit needs."""
+    if not spec:
+        return None
+    import pandas as pd
+
+    from crrl_mj.causal import preprocess
+
+    frames = []
+    for name in spec.split(","):
+        path = Path(name)
+        if not path.is_file():
+            raise CliError(f"no such interventions table: {name}")
+        try:
+            frame = pd.read_csv(path)
+        except (ValueError, OSError) as exc:
+            raise CliError(f"cannot read interventions table {name}: {_one_line(exc)}") from None
+        missing = [c for c in preprocess.INTERVENTION_COLUMNS if c not in frame.columns]
+        if missing:
+            raise CliError(f"interventions table {name} lacks columns {missing} "
+                           "(write it with python -m crrl_mj.envs.intervention mode=collect)")
+        frames.append(frame)
+    return pd.concat(frames, ignore_index=True)
+
+
 def cmd_fit(argv: Sequence[str]) -> int:
     logs, opts = parse_args("fit", argv)
     if not logs:
@@ -212,6 +243,8 @@ def cmd_fit(argv: Sequence[str]) -> int:
 
     if table.empty:
         raise CliError("cannot read logs: they hold no telemetry rows")
+    interventions = _read_interventions(opts["interventions"])
+    extra_kw = {} if opts["intervention_weight"] is None else {"intervention_weight": opts["intervention_weight"]}
     try:
         fitted = model.fit_risk_model(
             table,
@@ -221,9 +254,13 @@ def cmd_fit(argv: Sequence[str]) -> int:
             equivalent_sample_size=opts["ess"],
             prior=opts["prior"],
             vehicle=opts["vehicle"],
+            interventions=interventions,
+            **extra_kw,
         )
     except ValueError as exc:
         raise CliError(f"cannot fit: {_one_line(exc)}") from None
+    if interventions is not None:
+        fitted.metadata["interventions"] = opts["interventions"].split(",")
     fitted.metadata["logs"] = [str(p) for p in logs]
     try:
         fitted.save(out, overwrite=opts["force"])
@@ -236,7 +273,7 @@ def cmd_fit(argv: Sequence[str]) -> int:
         f"saved {out}: {fitted.network.number_of_nodes()} nodes, "
         f"{fitted.network.number_of_edges()} edges ({len(md['edges_added'])} learned), "
         f"{md['rows']} rows, {md['episodes']} episodes, {v} collisions {counts[f'{v}_collision_now']} steps, "
-        f"structure {md['structure_seconds']} s"
+        f"{md['interventional_rollouts']} forced rollouts, structure {md['structure_seconds']} s"
         f"{' (time budget hit)' if md['structure_timed_out'] else ''}, CPDs {md['cpd_seconds']} s"
     )
     return 0

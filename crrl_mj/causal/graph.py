@@ -395,6 +395,11 @@ LOGISTIC_INTERACTIONS: dict[str, tuple[tuple[str, ...], ...]] = {
         ("other_motion", "ttc_cat"), ("distance_cat", "path_class"), ("distance_cat", "path_dist_cat"),
         ("speed_cat", "path_dist_cat", "throttle_cat"), ("contact_now", "direction", "path_dist_cat"),
         ("path_dist_cat", "path_closing_cat", "path_class"), ("direction", "other_motion", "distance_cat"),
+        # the action with the closing speed and class of the obstacle in its path and with
+        # the car's own speed (what forced rollouts from restored states measure)
+        ("path_closing_cat", "direction"), ("path_closing_cat", "throttle_cat"),
+        ("path_class", "direction"), ("path_class", "throttle_cat"), ("path_class", "steer_cat"),
+        ("throttle_cat", "speed_cat"), ("steer_cat", "speed_cat"), ("steer_cat", "direction"),
     ),
     "off_road": (("speed_cat", "steer_cat"), ("direction", "speed_cat")),
 }  # fmt: skip
@@ -421,22 +426,24 @@ def _logistic_design(groups, codes_by_group, cards_by_group, n):
     return sparse.csr_matrix((data, indices, indptr), shape=(n, total)), offsets, total
 
 
-def fit_logistic(x, y, l2: float = LOGISTIC_L2) -> tuple[float, np.ndarray]:
-    """L2-regularised logistic regression by L-BFGS: returns (intercept, weights)."""
+def fit_logistic(x, y, l2: float = LOGISTIC_L2, sample_weight=None) -> tuple[float, np.ndarray]:
+    """L2-regularised logistic regression by L-BFGS: returns (intercept, weights).
+    ``sample_weight``: per-row weights (default 1), the penalty is in units of weight."""
     from scipy.optimize import minimize
 
     y = np.asarray(y, dtype=float)
     n, d = x.shape
-    base = np.clip(y.mean() if n else 0.5, 1e-4, 1 - 1e-4)
+    sw = np.ones(n) if sample_weight is None else np.asarray(sample_weight, dtype=float)
+    base = np.clip(np.average(y, weights=sw) if n and sw.sum() > 0 else 0.5, 1e-4, 1 - 1e-4)
     theta0 = np.zeros(d + 1)
     theta0[0] = np.log(base / (1 - base))
 
     def loss(theta):
         z = theta[0] + x @ theta[1:]
         # log(1 + e^z) - y z, stable
-        ll = np.logaddexp(0.0, z) - y * z
+        ll = sw * (np.logaddexp(0.0, z) - y * z)
         p = 0.5 * (1.0 + np.tanh(0.5 * z))
-        r = p - y
+        r = sw * (p - y)
         grad = np.concatenate([[r.sum()], x.T @ r + l2 * theta[1:]])
         return ll.sum() + 0.5 * l2 * float(theta[1:] @ theta[1:]), grad
 
@@ -454,6 +461,7 @@ def logistic_cpd(
     l2: float = LOGISTIC_L2,
     codes: dict[str, np.ndarray] | None = None,
     interactions: Iterable[tuple[str, ...]] | None = None,
+    extra: pd.DataFrame | None = None,
 ) -> tuple[TabularCPD, dict]:
     """Binary outcome CPD from a logistic model, compiled to a full table.
 
@@ -462,8 +470,10 @@ def logistic_cpd(
     a parent configuration never seen in the logs is predicted from the main effects and
     the interactions it shares with seen ones, not from a prior). ``pooled`` names the
     other vehicles whose rows (same generic columns) are fitted together with this one's
-    (both cars share one collision model). Returns the CPD (parents sorted, pgmpy column
-    order) and a fit summary.
+    (both cars share one collision model). ``extra``: more rows in generic column names
+    (no ``v1_``/``v2_`` prefix) with a ``weight`` column, fitted with the logs' rows (weight
+    1 each): the interventional rows of ``preprocess.intervention_rows``. Returns the CPD
+    (parents sorted, pgmpy column order) and a fit summary.
     """
     parents = sorted(parents)
     generic = [_generic(p) for p in parents]
@@ -480,7 +490,7 @@ def logistic_cpd(
         return g if g in data.columns and f"{v}_{g}" not in data.columns else f"{v}_{g}"
 
     codes = {} if codes is None else codes
-    xs, ys = [], []
+    xs, ys, ws = [], [], []
     for v in dict.fromkeys([vehicle, *pooled]):
         cols = {g: actual(g, v) for g in generic}
         target = f"{v}_{gnode}"
@@ -499,11 +509,32 @@ def logistic_cpd(
             per_group[g] = flat
         xs.append(per_group)
         ys.append(codes[target][valid])
+        ws.append(np.ones(int(valid.sum())))
+    n_logged = sum(len(y) for y in ys)
+    if extra is not None and len(extra):
+        lacking = [c for c in (gnode, *generic, "weight") if c not in extra.columns]
+        if lacking:
+            raise ValueError(f"extra rows for {node} lack columns {lacking}")
+        ecodes = {g: _codes(extra[g], states[p]) for g, p in zip(generic, parents, strict=True)}
+        target_codes = _codes(extra[gnode], states[node])
+        valid = target_codes >= 0
+        for c in ecodes.values():
+            valid &= c >= 0
+        per_group = {}
+        for g in groups:
+            flat = np.zeros(int(valid.sum()), dtype=np.int64)
+            for m in g:
+                flat = flat * card[m] + ecodes[m][valid]
+            per_group[g] = flat
+        xs.append(per_group)
+        ys.append(target_codes[valid])
+        ws.append(pd.to_numeric(extra["weight"], errors="coerce").to_numpy(float)[valid])
     n = sum(len(y) for y in ys)
     merged = {g: np.concatenate([x[g] for x in xs]) for g in groups}
     y = np.concatenate(ys) if ys else np.zeros(0)
+    sw = np.concatenate(ws) if ws else np.zeros(0)
     x, offsets, _ = _logistic_design(groups, merged, cards_by_group, n)
-    intercept, w = fit_logistic(x, y, l2)
+    intercept, w = fit_logistic(x, y, l2, sample_weight=sw)
     # compile: logits over the full parent grid (sorted parents, C order)
     shape = [card[g] for g in generic]
     logit = np.full(shape, intercept)
@@ -526,7 +557,8 @@ def logistic_cpd(
         state_names={n_: list(states[n_]) for n_ in (node, *parents)},
     )  # fmt: skip
     info = {"rows": int(n), "positives": int(y.sum()), "weights": int(len(w)),
-            "groups": ["*".join(g) for g in groups], "l2": l2}  # fmt: skip
+            "groups": ["*".join(g) for g in groups], "l2": l2,
+            "interventional_rows": int(n - n_logged), "interventional_weight": float(sw[n_logged:].sum())}  # fmt: skip
     return cpd, info
 
 
@@ -574,7 +606,7 @@ def gbm_cpd(
         return g if g in data.columns and f"{v}_{g}" not in data.columns else f"{v}_{g}"
 
     codes = {} if codes is None else codes
-    xs, ys = [], []
+    xs, ys, ws = [], [], []
     for v in dict.fromkeys([vehicle, *pooled]):
         cols = [actual(g, v) for g in generic]
         target = f"{v}_{gnode}"
@@ -634,7 +666,7 @@ def path_cpd(vehicle: str, kind: str, states: dict[str, list]) -> TabularCPD:
 def fit_cpds(
     dag: nx.DiGraph, data: pd.DataFrame, *, equivalent_sample_size: float = 10.0,
     prior: str = DEFAULT_PRIOR, logistic: bool = True, fit_info: dict | None = None,
-    outcome_model: str | None = None,
+    outcome_model: str | None = None, interventions: pd.DataFrame | None = None,
 ) -> DiscreteBayesianNetwork:
     """CPDs over the declared states: ``*_failure`` exact OR gates, ``*_path_*`` exact
     selections, collision and off-road logistic (``logistic_cpd``; both cars pooled when their
@@ -643,8 +675,14 @@ def fit_cpds(
 
     Declared states mean a bin never seen in the logs still has a (small) probability, so
     no evidence the arbiter can send is impossible under the fitted network.
+
+    ``interventions``: weighted rows of forced actions (``preprocess.intervention_rows``,
+    generic columns): they enter the collision CPD's logistic fit only. Every other CPD
+    describes how the logged drivers behave, which forced rollouts do not show.
     """
     outcome_model = outcome_model or DEFAULT_OUTCOME_MODEL
+    if interventions is not None and len(interventions) and (not logistic or outcome_model != "logistic"):
+        raise ValueError("interventional rows are fitted by the logistic outcome CPD: use outcome_model='logistic'")
     states = preprocess.node_states()
     network = DiscreteBayesianNetwork()
     network.add_nodes_from(dag.nodes)
@@ -683,7 +721,8 @@ def fit_cpds(
             if outcome_model == "gbm":
                 cpd, info = gbm_cpd(node, parents, data, states, pooled=pooled, codes=codes)
             elif outcome_model == "logistic":
-                cpd, info = logistic_cpd(node, parents, data, states, pooled=pooled, codes=codes)
+                cpd, info = logistic_cpd(node, parents, data, states, pooled=pooled, codes=codes,
+                                         extra=interventions if suffix == "collision" else None)
             else:
                 raise ValueError(f"outcome_model must be one of {OUTCOME_MODELS}, got {outcome_model!r}")
             logistic_cache[key] = cpd

@@ -126,6 +126,14 @@ _AXIS_KEYS = ("steer", "throttle", "direction", *SIMPLE_KEYS, "path_dist", "path
 _NONNEG, _FINITE_BINNED, _LABEL, _FINITE, _BOOL, _LABEL_CHECKED, _BOOL_CODE = range(7)
 
 
+#: Weight of one forced rollout (``fit_risk_model(interventions=...)``) against one logged
+#: step (weight 1) in the collision CPD's fit: the outcome horizon in steps. A logged step's
+#: outcome window (the next 20 steps) overlaps its 19 neighbours', so a stretch of 20 logged
+#: steps holds about one independent outcome, while every forced rollout is an independent
+#: draw with its own 20-step window. Derived, not tuned on any interventional figure.
+INTERVENTION_WEIGHT = float(preprocess.OUTCOME_HORIZON_STEPS)
+
+
 class ModelFileError(ValueError):
     """A model file that cannot be loaded (damaged, old format, wrong version); one line."""
 
@@ -988,6 +996,8 @@ def fit_risk_model(
     vehicle: str = "v2",
     logistic: bool = True,
     outcome_model: str | None = None,
+    interventions: pd.DataFrame | None = None,
+    intervention_weight: float = INTERVENTION_WEIGHT,
 ) -> RiskModel:
     """Fit a ``RiskModel`` from a ``preprocess.table_from_telemetry`` table.
 
@@ -995,10 +1005,21 @@ def fit_risk_model(
     ``time_budget_s`` / ``max_iter`` (outcome and path nodes keep their expert parents:
     the constrained structure) -> CPDs (logistic outcomes, ``prior``-smoothed tables
     elsewhere) -> compiled risk tables.
+
+    ``interventions``: a table of forced rollouts from restored states (``python -m
+    crrl_mj.envs.intervention``, ``mode=collect`` or ``check``). Its rows enter the collision
+    CPD's logistic fit, each forced rollout with weight ``intervention_weight`` (a logged
+    step weighs 1; see ``INTERVENTION_WEIGHT``); the other CPDs are fitted on the logs only.
     """
     t0 = time.monotonic()
     outcome_model = outcome_model or graph.DEFAULT_OUTCOME_MODEL
     data = preprocess.node_frame(table)
+    extra = None
+    if interventions is not None and len(interventions):
+        if not (math.isfinite(intervention_weight) and intervention_weight > 0):
+            raise ValueError(f"intervention_weight must be a finite number > 0, got {intervention_weight!r}")
+        extra = preprocess.intervention_rows(interventions)
+        extra["weight"] = extra["weight"] * intervention_weight
     if refine:
         dag, report = graph.refine_structure(
             data, time_budget_s=time_budget_s, max_iter=max_iter, exclude=graph.fixed_parent_nodes(),
@@ -1008,7 +1029,8 @@ def fit_risk_model(
     t1 = time.monotonic()
     fit_info: dict[str, Any] = {}
     network = graph.fit_cpds(dag, data, equivalent_sample_size=equivalent_sample_size, prior=prior,
-                             logistic=logistic, fit_info=fit_info, outcome_model=outcome_model)
+                             logistic=logistic, fit_info=fit_info, outcome_model=outcome_model,
+                             interventions=extra)
     t2 = time.monotonic()
     counts = {}
     for v in preprocess.VEHICLES:
@@ -1030,6 +1052,8 @@ def fit_risk_model(
         "logistic_fit": fit_info,
         "outcome_horizon_steps": preprocess.OUTCOME_HORIZON_STEPS,
         "outcome_counts": counts,
+        "interventional_rollouts": int(pd.to_numeric(interventions["rollouts"]).sum()) if extra is not None else 0,
+        "intervention_weight": intervention_weight if extra is not None else None,
         "created_unix": time.time(),
     }
     model = RiskModel(network, vehicle=vehicle, metadata=metadata)

@@ -548,3 +548,67 @@ def load_logs(paths: Iterable[str | Path]) -> pd.DataFrame:
     if not frames:
         raise ValueError("no log files given")
     return pd.concat(frames, ignore_index=True)
+
+
+# ------------------------------------------------------------------ interventional rows
+#: Columns an interventions table (``python -m crrl_mj.envs.intervention``) must have for
+#: ``intervention_rows``: the forced action, the rollout counts and the runtime state.
+INTERVENTION_COLUMNS = (
+    "steer", "throttle", "rollouts", "collisions", "state.speed_kmh", "state.distance_m", "state.ttc_s",
+    "state.other_motion", "state.in_contact",
+    *(f"state.{side}_obstacle_{k}" for side in ("front", "rear") for k in ("m", "closing_mps", "class")),
+)  # fmt: skip
+
+
+def _truthy(values: pd.Series) -> np.ndarray:
+    return values.map(lambda x: x if isinstance(x, (bool, np.bool_)) else str(x).strip().lower()
+                      in ("true", "1", "1.0")).to_numpy(dtype=bool)
+
+
+def intervention_rows(table: pd.DataFrame) -> pd.DataFrame:
+    """Rows of an interventions table as weighted outcome rows for the outcome CPDs.
+
+    Each (state, forced action) row with ``rollouts`` n and ``collisions`` k becomes two
+    rows with the generic node columns (``steer_cat``, ``throttle_cat``, ``direction``,
+    ``speed_cat``, ``distance_cat``, ``ttc_cat``, ``other_motion``, ``contact_now``,
+    ``front_/rear_/path_`` obstacle nodes, binned exactly as the logs and the arbiter's
+    state are), ``collision`` 1 with ``weight`` k and 0 with weight n - k. The action is the
+    forced command (what the arbiter would ask about); the state is the one at the moment it
+    was forced. Off-road is not measured there, so these rows only inform the collision CPD.
+    Raises ``ValueError`` naming missing columns.
+    """
+    missing = [c for c in INTERVENTION_COLUMNS if c not in table.columns]
+    if missing:
+        raise ValueError(f"interventions table lacks columns {missing} (write it with python -m "
+                         "crrl_mj.envs.intervention)")
+    t = table.reset_index(drop=True)
+    num = {c: pd.to_numeric(t[c], errors="coerce").astype(float).to_numpy()
+           for c in INTERVENTION_COLUMNS if not c.endswith(("class", "other_motion", "in_contact"))}
+    throttle, steer = num["throttle"], num["steer"]
+    direction = direction_label(throttle)
+    out = pd.DataFrame({
+        "steer_cat": STEER_BINS.discretise(steer),
+        "throttle_cat": THROTTLE_BINS.discretise(np.abs(throttle)),
+        "direction": direction,
+        "speed_cat": SPEED_KMH_BINS.discretise(num["state.speed_kmh"]),
+        "distance_cat": DISTANCE_M_BINS.discretise(num["state.distance_m"]),
+        "ttc_cat": TTC_S_BINS.discretise(num["state.ttc_s"]),
+        "other_motion": t["state.other_motion"].where(t["state.other_motion"].isin(OTHER_MOTIONS), None).to_numpy(object),
+    })  # fmt: skip
+    contact = _truthy(t["state.in_contact"]).astype(np.int64)
+    moving = _truthy(t["state.contact_moving"]) if "state.contact_moving" in t.columns else np.zeros(len(t), bool)
+    out["contact_now"] = contact * (1 + moving.astype(np.int64))
+    forward = direction == "forward"
+    for side in ("front", "rear"):
+        out[f"{side}_dist_cat"] = OBSTACLE_M_BINS.discretise(num[f"state.{side}_obstacle_m"])
+        out[f"{side}_closing_cat"] = OBSTACLE_CLOSING_BINS.discretise(num[f"state.{side}_obstacle_closing_mps"])
+        cls = t[f"state.{side}_obstacle_class"]
+        out[f"{side}_class"] = cls.where(cls.isin(OBSTACLE_CLASSES), None).to_numpy(object)
+    for kind in ("dist_cat", "closing_cat", "class"):
+        out[f"path_{kind}"] = np.where(forward, out[f"front_{kind}"], out[f"rear_{kind}"])
+    n, k = num["rollouts"], num["collisions"]
+    if not (np.all(np.isfinite(n)) and np.all(np.isfinite(k)) and np.all((0 <= k) & (k <= n))):
+        raise ValueError("interventions table: collisions must be between 0 and rollouts in every row")
+    hit, miss = out.assign(collision=1, weight=k), out.assign(collision=0, weight=n - k)
+    rows = pd.concat([hit, miss], ignore_index=True)
+    return rows[rows["weight"] > 0].reset_index(drop=True)

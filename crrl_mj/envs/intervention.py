@@ -3,6 +3,13 @@
 ``python -m crrl_mj.envs.intervention model=model.npz [tasks=straight,roundabout,tjunction
 states=3 rollouts=30 horizon=20 seed=0 out=interventions.csv]``
 
+``mode=collect [draws=8]``: interventional *data* instead of a check. At each state the
+candidates are ``draws`` random draws from the whole recovery pool (:data:`RECOVERY_POOL`:
+every candidate of the three speed bands, reverse and forward, every steer and |throttle|
+bin), each forced ``rollouts`` times; same table, one row per draw. ``python -m
+crrl_mj.causal fit LOGS interventions=TABLE.csv`` fits the outcome CPDs on these rows
+together with the logs. ``model=`` is optional there (it only fills ``p_model``).
+
 For every scenario in ``tasks`` (with its default traffic: NPC cars and pedestrians) the
 scripted lane followers drive with perturbation bursts until V2 is in a recovery state (below
 1 km/h, the very-slow pool's range, away from the episode start, an obstacle within 8 m
@@ -252,12 +259,27 @@ class RestoredStateSimulator:
         self.env.close()
 
 
+#: The whole recovery pool: every candidate of the three speed bands
+#: (``RecoveryConfig.very_slow_pool`` + ``slow_pool`` + ``moving_pool``), both directions,
+#: every steer and |throttle| bin the arbiter can command. ``mode=collect`` draws from it.
+RECOVERY_POOL = tuple(dict.fromkeys((
+    *ACTIONS, (0.0, 0.4), (-0.3, 0.35), (0.3, 0.35), (0.0, -0.2), (0.0, 0.3), (-0.15, 0.3), (0.15, 0.3),
+)))  # fmt: skip
+MODES = ("check", "collect")
+
+
 @dataclass
 class InterventionConfig:
-    model: str = field(default="", metadata={"help": "fitted causal model (.npz)"})
+    mode: str = field(default="check", metadata={
+        "help": "check: force every very-slow candidate at each state (the model vs simulator table); collect: "
+                "force draws= candidates drawn at random from the whole recovery pool (interventional rows for "
+                "python -m crrl_mj.causal fit interventions=)", "choices": MODES})
+    model: str = field(default="", metadata={"help": "fitted causal model (.npz); optional with mode=collect"})
     tasks: str = field(default="straight,roundabout,tjunction", metadata={"help": "comma-separated scenarios"})
     states: int = field(default=3, metadata={"help": "restored recovery states per scenario"})
     rollouts: int = field(default=30, metadata={"help": "forced rollouts per (state, action) cell"})
+    draws: int = field(default=8, metadata={"help": "mode=collect: candidates drawn per state (with replacement) "
+                                                     "from the whole recovery pool"})
     horizon: int = field(default=20, metadata={"help": "steps the action is forced (20 = 1 s, the model's horizon)"})
     seed: int = field(default=0, metadata={"help": "seed"})
     out: str = field(default="interventions.csv", metadata={"help": "CSV table written here (not overwritten)"})
@@ -271,12 +293,14 @@ class InterventionConfig:
         if self.logs:
             raise CliError("logs= is no longer used: states are restored from the simulator of each scenario; "
                            "use tasks=straight,roundabout,tjunction")
-        if not self.model or not Path(self.model).is_file():
-            raise CliError(f"model={self.model!r}: file not found")
+        if self.mode not in MODES:
+            raise CliError(f"mode={self.mode!r}: must be one of {', '.join(MODES)}")
+        if (self.model or self.mode == "check") and not Path(self.model or "").is_file():
+            raise CliError(f"model={self.model!r}: file not found" + ("" if self.model else " (mode=check needs one)"))
         bad = [t for t in self.tasks.split(",") if t not in ALL_SCENARIOS]
         if bad or not self.tasks:
             raise CliError(f"tasks={self.tasks!r}: each must be one of {', '.join(ALL_SCENARIOS)}")
-        for name in ("states", "rollouts", "horizon"):
+        for name in ("states", "rollouts", "horizon", "draws"):
             if getattr(self, name) < 1:
                 raise CliError(f"{name}={getattr(self, name)} must be >= 1")
         if self.rescore and not Path(self.rescore).is_file():
@@ -284,7 +308,7 @@ class InterventionConfig:
         out = Path(self.out)
         if out.exists():
             raise CliError(f"out={self.out!r} exists; choose another path")
-        if out.resolve() == Path(self.model).resolve():
+        if self.model and out.resolve() == Path(self.model).resolve():
             raise CliError(f"out={self.out!r} is the model file")
         if self.rescore and out.resolve() == Path(self.rescore).resolve():
             raise CliError(f"out={self.out!r} is the rescore= input")
@@ -293,18 +317,27 @@ class InterventionConfig:
 
 
 def run(cfg: InterventionConfig, *, progress=print):
-    """The interventional table as a DataFrame (see the module docstring)."""
+    """The interventional table as a DataFrame (see the module docstring).
+
+    ``mode=check``: every candidate of the very-slow pool at each state. ``mode=collect``:
+    ``draws`` candidates per state drawn uniformly (with replacement, generator seeded by
+    ``seed``) from :data:`RECOVERY_POOL`; random assignment makes the measured rates
+    estimates of P(collision | do(a), s) without adjusting for anything. Same columns in
+    both modes (``p_model`` / ``p_shuffled`` NaN without a model)."""
     import pandas as pd
 
     from crrl_mj.causal.model import RiskModel
     from crrl_mj.causal.validation import shuffled_model, wilson_interval
 
-    try:
-        model = RiskModel.load(cfg.model)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    control = shuffled_model(model, seed=cfg.seed)
-    actions = np.array(ACTIONS)
+    model = control = None
+    if cfg.model:
+        try:
+            model = RiskModel.load(cfg.model)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        control = shuffled_model(model, seed=cfg.seed)
+    pool = np.array(RECOVERY_POOL)
+    draw_rng = np.random.default_rng([cfg.seed, 29])
     rows, state_id = [], 0
     for task in cfg.tasks.split(","):
         sim = RestoredStateSimulator(task, seed=cfg.seed, horizon=cfg.horizon)
@@ -313,8 +346,11 @@ def run(cfg: InterventionConfig, *, progress=print):
             progress(f"{task}: {len(snaps)} recovery states")
             for snap in snaps:
                 state = _risk_state(snap["obs"], 1)
-                p_model = model.risk(state, actions).collision
-                p_shuf = control.risk(state, actions).collision
+                actions = (np.array(ACTIONS) if cfg.mode == "check"
+                           else pool[draw_rng.integers(0, len(pool), cfg.draws)])
+                nan = np.full(len(actions), np.nan)
+                p_model = model.risk(state, actions).collision if model is not None else nan
+                p_shuf = control.risk(state, actions).collision if control is not None else nan
                 for j, action in enumerate(actions):
                     hits, hits_impulse = sim.rollouts_both(snap, tuple(action), cfg.rollouts)
                     k, n = int(hits.sum()), len(hits)
@@ -328,6 +364,7 @@ def run(cfg: InterventionConfig, *, progress=print):
                         "p_model": float(p_model[j]), "p_shuffled": float(p_shuf[j]),
                         "rollouts": n, "collisions": k, "measured_rate": k / n, "ci_low": lo, "ci_high": hi,
                         "collisions_impulse": int(hits_impulse.sum()), "measured_rate_impulse": float(hits_impulse.mean()),
+                        "mode": cfg.mode, "seed": cfg.seed, "horizon": cfg.horizon,
                         **state_columns(state),
                     })  # fmt: skip
                 progress(f"  state {state_id}: model {np.round(p_model, 3).tolist()} sim "
@@ -358,8 +395,9 @@ def main(argv: list[str]) -> int:
     if table.empty:
         raise CliError("no recovery states found in the scenarios; nothing to validate")
     table.to_csv(cfg.out, index=False)
-    print(format_interventions(interventional_check(table)))
-    print(f"wrote {cfg.out}")
+    if table["p_model"].notna().all():
+        print(format_interventions(interventional_check(table)))
+    print(f"wrote {cfg.out}: {len(table)} cells, {int(table['rollouts'].sum())} forced rollouts")
     return 0
 
 
