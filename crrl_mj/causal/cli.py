@@ -96,6 +96,11 @@ OPTIONS: dict[str, Option] = {
     "intervention_weight": Option(_positive_float, None, "fit: weight of one forced rollout against one logged "
                                   "step (default: the outcome horizon, 20; crrl_mj.causal.model."
                                   "INTERVENTION_WEIGHT)", ("fit",)),
+    "baselines": Option(_bool, True, "validate: also fit the state_only and shuffled-label baselines per fold and "
+                        "compare them with the full model on held-out recovery decisions", ("validate",)),
+    "fit_interventions": Option(str, None, "validate: forced-rollout tables fitted into every fold's collision CPD "
+                                "(as fit interventions=); keep them apart from the interventions= check table",
+                                ("validate",)),
     "image": Option(str, None, "inspect: draw the graph to this image file (.png/.svg/.pdf)", ("inspect",)),
     "trust": Option(_bool, False, "convert: the old file is trusted (required; its data is taken as it is)",
                     ("convert",)),
@@ -424,7 +429,8 @@ def cmd_validate(argv: Sequence[str]) -> int:
     if episodes < opts["folds"]:
         raise CliError(f"validate needs at least folds={opts['folds']} episodes, the logs hold {episodes}")
     report = validation.cross_validate(
-        table, folds=opts["folds"], vehicle=opts["vehicle"], refine=False, prior=opts["prior"]
+        table, folds=opts["folds"], vehicle=opts["vehicle"], refine=False, prior=opts["prior"],
+        baselines=opts["baselines"], interventions=_read_interventions(opts["fit_interventions"]),
     )
     print(validation.format_report(report))
     criteria = validation.report_criteria(report)

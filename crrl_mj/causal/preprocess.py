@@ -565,25 +565,21 @@ def _truthy(values: pd.Series) -> np.ndarray:
                       in ("true", "1", "1.0")).to_numpy(dtype=bool)
 
 
-def intervention_rows(table: pd.DataFrame) -> pd.DataFrame:
-    """Rows of an interventions table as weighted outcome rows for the outcome CPDs.
-
-    Each (state, forced action) row with ``rollouts`` n and ``collisions`` k becomes two
-    rows with the generic node columns (``steer_cat``, ``throttle_cat``, ``direction``,
-    ``speed_cat``, ``distance_cat``, ``ttc_cat``, ``other_motion``, ``contact_now``,
-    ``front_/rear_/path_`` obstacle nodes, binned exactly as the logs and the arbiter's
-    state are), ``collision`` 1 with ``weight`` k and 0 with weight n - k. The action is the
-    forced command (what the arbiter would ask about); the state is the one at the moment it
-    was forced. Off-road is not measured there, so these rows only inform the collision CPD.
-    Raises ``ValueError`` naming missing columns.
-    """
-    missing = [c for c in INTERVENTION_COLUMNS if c not in table.columns]
+def state_action_nodes(table: pd.DataFrame) -> pd.DataFrame:
+    """Generic node columns (``steer_cat``, ``throttle_cat``, ``direction``, ``speed_cat``,
+    ``distance_cat``, ``ttc_cat``, ``other_motion``, ``contact_now``, ``front_/rear_/path_``
+    obstacle nodes) from rows holding a runtime state in ``state.*`` columns
+    (``crrl_mj.envs.intervention.state_columns``) and an action in ``steer`` / ``throttle``,
+    binned exactly as the logs and the arbiter's state are. Raises ``ValueError`` naming
+    missing columns."""
+    need = [c for c in INTERVENTION_COLUMNS if c not in ("rollouts", "collisions")]
+    missing = [c for c in need if c not in table.columns]
     if missing:
         raise ValueError(f"interventions table lacks columns {missing} (write it with python -m "
                          "crrl_mj.envs.intervention)")
     t = table.reset_index(drop=True)
     num = {c: pd.to_numeric(t[c], errors="coerce").astype(float).to_numpy()
-           for c in INTERVENTION_COLUMNS if not c.endswith(("class", "other_motion", "in_contact"))}
+           for c in need if not c.endswith(("class", "other_motion", "in_contact"))}
     throttle, steer = num["throttle"], num["steer"]
     direction = direction_label(throttle)
     out = pd.DataFrame({
@@ -606,7 +602,25 @@ def intervention_rows(table: pd.DataFrame) -> pd.DataFrame:
         out[f"{side}_class"] = cls.where(cls.isin(OBSTACLE_CLASSES), None).to_numpy(object)
     for kind in ("dist_cat", "closing_cat", "class"):
         out[f"path_{kind}"] = np.where(forward, out[f"front_{kind}"], out[f"rear_{kind}"])
-    n, k = num["rollouts"], num["collisions"]
+    return out
+
+
+def intervention_rows(table: pd.DataFrame) -> pd.DataFrame:
+    """Rows of an interventions table as weighted outcome rows for the outcome CPDs.
+
+    Each (state, forced action) row with ``rollouts`` n and ``collisions`` k becomes two
+    rows of ``state_action_nodes`` columns, ``collision`` 1 with ``weight`` k and 0 with
+    weight n - k. The action is the forced command (what the arbiter would ask about); the
+    state is the one at the moment it was forced. Off-road is not measured there, so these
+    rows only inform the collision CPD. Raises ``ValueError`` naming missing columns.
+    """
+    missing = [c for c in INTERVENTION_COLUMNS if c not in table.columns]
+    if missing:
+        raise ValueError(f"interventions table lacks columns {missing} (write it with python -m "
+                         "crrl_mj.envs.intervention)")
+    out = state_action_nodes(table)
+    n = pd.to_numeric(table["rollouts"], errors="coerce").astype(float).to_numpy()
+    k = pd.to_numeric(table["collisions"], errors="coerce").astype(float).to_numpy()
     if not (np.all(np.isfinite(n)) and np.all(np.isfinite(k)) and np.all((0 <= k) & (k <= n))):
         raise ValueError("interventions table: collisions must be between 0 and rollouts in every row")
     hit, miss = out.assign(collision=1, weight=k), out.assign(collision=0, weight=n - k)

@@ -176,14 +176,68 @@ def action_sensitivity(model: RiskModel, states: pd.DataFrame, vehicle: str = "v
     }
 
 
+def log_loss(p: np.ndarray, y: np.ndarray) -> float:
+    """Mean negative log-likelihood of binary outcomes (p clipped to [1e-6, 1 - 1e-6])."""
+    p = np.clip(np.asarray(p, float), 1e-6, 1 - 1e-6)
+    y = np.asarray(y, float)
+    return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p))) if len(y) else float("nan")
+
+
+#: The models ``cross_validate(baselines=True)`` compares on held-out recovery decisions.
+BASELINES = ("full", "state_only", "shuffled")
+
+
+def bootstrap_difference(loss_a: np.ndarray, loss_b: np.ndarray, groups: np.ndarray, *, resamples: int = 1000,
+                         seed: int = 0) -> tuple[float, float, float]:
+    """Mean of ``loss_a - loss_b`` (per-row losses) and its 95 % percentile interval from a
+    bootstrap over ``groups`` (episodes: rows of one drive are not independent)."""
+    d = np.asarray(loss_a, float) - np.asarray(loss_b, float)
+    if len(d) == 0:
+        return float("nan"), float("nan"), float("nan")
+    codes, inverse = np.unique(groups, return_inverse=True)
+    sums = np.bincount(inverse, weights=d, minlength=len(codes))
+    counts = np.bincount(inverse, minlength=len(codes)).astype(float)
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(codes), (resamples, len(codes)))
+    means = sums[picks].sum(1) / np.maximum(counts[picks].sum(1), 1.0)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(d.mean()), float(lo), float(hi)
+
+
+def _row_log_loss(p: np.ndarray, y: np.ndarray) -> np.ndarray:
+    p = np.clip(np.asarray(p, float), 1e-6, 1 - 1e-6)
+    return -(y * np.log(p) + (1 - y) * np.log(1 - p))
+
+
 def cross_validate(table: pd.DataFrame, *, folds: int = 5, vehicle: str = "v2", refine: bool = False,
-                   prior: str = "marginal", seed: int = 0, fit_kwargs: Mapping[str, object] | None = None
-                   ) -> dict[str, object]:
+                   prior: str = "marginal", seed: int = 0, fit_kwargs: Mapping[str, object] | None = None,
+                   baselines: bool = False, interventions: pd.DataFrame | None = None,
+                   resamples: int = 1000) -> dict[str, object]:
     """Leave-episodes-out evaluation: episodes split into ``folds`` groups; each group is
     predicted by a model fitted on the others. Returns pooled held-out predictions
     (``p``, ``y``), Brier skill over the training folds' base rate, AUC, per-fold figures and
-    ``action_sensitivity`` on the held-out recovery states."""
-    from crrl_mj.causal.model import fit_risk_model
+    ``action_sensitivity`` on the held-out recovery states.
+
+    ``interventions``: forced-rollout rows fitted into every fold's collision CPD (they are
+    not logged episodes, so no fold holds them out). ``baselines=True`` also fits, per fold,
+    ``baselines.StateOnlyModel`` and the full model on ``baselines.shuffled_labels`` (and
+    shuffled interventions), and compares the three on the held-out recovery decisions
+    (``recovery_states``: the rows where the arbiter would choose from the very-slow pool):
+    log-loss, Brier, Brier skill, AUC, and bootstrap intervals (over episodes) of the
+    log-loss differences state_only - full and shuffled - full (``report["baselines"]``)."""
+    from crrl_mj.causal import baselines as bl
+    from crrl_mj.causal import preprocess
+    from crrl_mj.causal.model import INTERVENTION_WEIGHT, fit_risk_model
+
+    fit_kwargs = dict(fit_kwargs or {})
+    weight = float(fit_kwargs.get("intervention_weight", INTERVENTION_WEIGHT))
+    inter_rows = None
+    if interventions is not None and len(interventions):
+        inter_rows = preprocess.intervention_rows(interventions)
+        inter_rows["weight"] *= weight
+        fit_kwargs["interventions"] = interventions
+    rec_p: dict[str, list[np.ndarray]] = {m: [] for m in BASELINES}
+    rec_y, rec_ep, rec_base = [], [], []
 
     episodes = np.array(sorted(pd.unique(table["episode"])))
     rng = np.random.default_rng(seed)
@@ -195,7 +249,7 @@ def cross_validate(table: pd.DataFrame, *, folds: int = 5, vehicle: str = "v2", 
     for k, held in enumerate(groups):
         test_mask = table["episode"].isin(held).to_numpy()
         train, test = table[~test_mask], table[test_mask]
-        model = fit_risk_model(train, refine=refine, prior=prior, vehicle=vehicle, **dict(fit_kwargs or {}))
+        model = fit_risk_model(train, refine=refine, prior=prior, vehicle=vehicle, **fit_kwargs)
         y_train = pd.to_numeric(train[target], errors="coerce")
         base = float(y_train.mean())
         p = model.table_risk(test, vehicle)
@@ -211,6 +265,23 @@ def cross_validate(table: pd.DataFrame, *, folds: int = 5, vehicle: str = "v2", 
         if len(rec):
             s = action_sensitivity(model, rec, vehicle)
             sens_rows.append(s)
+        if baselines and len(rec):
+            y_rec = pd.to_numeric(rec[target], errors="coerce").to_numpy(float)
+            keep = np.isfinite(y_rec)
+            preds = {"full": model.table_risk(rec, vehicle)}
+            preds["state_only"] = bl.StateOnlyModel(vehicle).fit(train, inter_rows).table_risk(rec, vehicle)
+            shuffled_kw = dict(fit_kwargs)
+            if interventions is not None and len(interventions):
+                shuffled_kw["interventions"] = bl.shuffled_interventions(interventions, seed=seed + k)
+            preds["shuffled"] = fit_risk_model(bl.shuffled_labels(train, seed=seed + k), refine=False, prior=prior,
+                                               vehicle=vehicle, **shuffled_kw).table_risk(rec, vehicle)
+            for m in BASELINES:
+                keep &= np.isfinite(preds[m])
+            for m in BASELINES:
+                rec_p[m].append(preds[m][keep])
+            rec_y.append(y_rec[keep])
+            rec_ep.append(rec["episode"].to_numpy()[keep])
+            rec_base.append(np.full(int(keep.sum()), base))
     p, y, base = np.concatenate(ps), np.concatenate(ys), np.concatenate(bases)
     ref = np.mean((base - y) ** 2)
     skill = float(1.0 - np.mean((p - y) ** 2) / ref) if ref > 0 else float("nan")
@@ -221,6 +292,24 @@ def cross_validate(table: pd.DataFrame, *, folds: int = 5, vehicle: str = "v2", 
         return float(np.average([s[key] for s in sens_rows], weights=w)) if n_states else float("nan")
 
     decisions = sum(s["decisions"] for s in sens_rows)
+    comparison = None
+    if baselines:
+        y_r = np.concatenate(rec_y) if rec_y else np.zeros(0)
+        ep_r = np.concatenate(rec_ep) if rec_ep else np.zeros(0)
+        base_r = np.concatenate(rec_base) if rec_base else np.zeros(0)
+        ref = float(np.mean((base_r - y_r) ** 2)) if len(y_r) else float("nan")
+        comparison = {"rows": len(y_r), "positives": int(y_r.sum()), "episodes": len(np.unique(ep_r)), "models": {}}
+        losses = {}
+        for m in BASELINES:
+            p_m = np.concatenate(rec_p[m]) if rec_p[m] else np.zeros(0)
+            losses[m] = _row_log_loss(p_m, y_r)
+            brier = float(np.mean((p_m - y_r) ** 2)) if len(y_r) else float("nan")
+            comparison["models"][m] = {
+                "log_loss": float(losses[m].mean()) if len(y_r) else float("nan"), "brier": brier,
+                "brier_skill": 1.0 - brier / ref if ref and ref > 0 else float("nan"), "auc": auc(p_m, y_r)}
+        for other in ("state_only", "shuffled"):
+            comparison[f"{other}_minus_full"] = bootstrap_difference(losses[other], losses["full"], ep_r,
+                                                                     resamples=resamples, seed=seed)
     return {
         "vehicle": vehicle, "folds": folds, "episodes": len(episodes), "rows": len(y),
         "positives": int(y.sum()), "base_rate": float(y.mean()), "brier_skill": skill, "auc": auc(p, y),
@@ -232,6 +321,7 @@ def cross_validate(table: pd.DataFrame, *, folds: int = 5, vehicle: str = "v2", 
         "tie_fraction": (sum(s["tie_fraction"] * s["decisions"] for s in sens_rows) / decisions
                          if decisions else float("nan")),
         "decisions": decisions,
+        "baselines": comparison,
     }  # fmt: skip
 
 
@@ -293,12 +383,27 @@ BRIER_SKILL_CRITERION = 0.2
 AUC_CRITERION = 0.8
 
 
+#: The shuffled-label control must have no more Brier skill than this on recovery decisions.
+SHUFFLED_SKILL_MAX = 0.05
+
+
 def report_criteria(report: Mapping[str, object]) -> list[Criterion]:
-    """The pass/fail criteria of a ``cross_validate`` report."""
-    return [
+    """The pass/fail criteria of a ``cross_validate`` report: calibration on all held-out
+    rows and, with baselines, the full model beating state_only on recovery decisions (the
+    bootstrap interval of the log-loss difference above 0) and the shuffled control having
+    no skill."""
+    out = [
         _at_least("held-out Brier skill", float(report["brier_skill"]), BRIER_SKILL_CRITERION),  # type: ignore[arg-type]
         _at_least("held-out AUC", float(report["auc"]), AUC_CRITERION),  # type: ignore[arg-type]
     ]
+    comp = report.get("baselines")
+    if comp:
+        mean, lo, hi = comp["state_only_minus_full"]  # type: ignore[index]
+        out.append(Criterion("recovery decisions: log-loss state_only - full, 95 % interval low end", lo,
+                             f"> 0 (mean {mean:.4f}, interval {lo:.4f} .. {hi:.4f})", bool(np.isfinite(lo) and lo > 0)))
+        out.append(_at_most("recovery decisions: Brier skill of the shuffled control",
+                            comp["models"]["shuffled"]["brier_skill"], SHUFFLED_SKILL_MAX))  # type: ignore[index]
+    return out
 
 
 def format_criteria(criteria: Sequence[Criterion]) -> str:
@@ -330,6 +435,18 @@ def format_report(report: Mapping[str, object]) -> str:
         f"{100 * report['reverse_forward_differ']:.1f} %, exact ties in "
         f"{100 * report['tie_fraction']:.1f} % of {report['decisions']} arbiter decisions",
     ]
+    comp = report.get("baselines")
+    if comp:
+        lines.append(f"held-out recovery decisions ({comp['rows']} rows of {comp['episodes']} episodes, "
+                     f"{comp['positives']} positive): full vs state_only (same state evidence, no action nodes) "
+                     "vs shuffled (labels permuted across episodes and cars)")
+        for m, f in comp["models"].items():
+            lines.append(f"  {m:10s} log-loss {f['log_loss']:.4f}  Brier {f['brier']:.4f}  Brier skill "
+                         f"{f['brier_skill']:.3f}  AUC {f['auc']:.3f}")
+        for other in ("state_only", "shuffled"):
+            mean, lo, hi = comp[f"{other}_minus_full"]
+            lines.append(f"  log-loss {other} - full {mean:+.4f} (95 % bootstrap interval over episodes "
+                         f"{lo:+.4f} .. {hi:+.4f})")
     return "\n".join(lines)
 
 
@@ -391,7 +508,9 @@ def interventional_check(rows: pd.DataFrame) -> dict[str, object]:
                 direction_shuffled = value
     state_only = (_spearman(rows["p_state_only"], rows["measured_rate"])
                   if "p_state_only" in rows.columns else float("nan"))
+    regret = oracle_regret(rows) if "state_id" in rows.columns else None
     return {
+        "regret": regret,
         "rows": rows, "cells": cells, "min_rollouts": min_rollouts, "enough": enough,
         "spearman_model": r_model, "spearman_shuffled": r_shuffled, "spearman_state_only": state_only,
         "spearman_state_means": means, "spearman_within_states": within,
@@ -399,6 +518,34 @@ def interventional_check(rows: pd.DataFrame) -> dict[str, object]:
         "model_passes": bool(enough and r_model >= SPEARMAN_CRITERION),
         "shuffled_passes": bool(enough and r_shuffled >= SPEARMAN_CRITERION),
     }  # fmt: skip
+
+
+def oracle_regret(rows: pd.DataFrame) -> pd.DataFrame:
+    """Per scenario, the mean regret of a pick against the oracle's over the table's states:
+    the measured collision rate of the candidate picked minus the lowest measured rate in
+    that state (the oracle restores the state and rolls every candidate out, so its pick is
+    the argmin of the measured rates). Picks: the model's and the shuffled control's argmin
+    (ties to the first candidate, as the selector), heuristic cycling's first candidate
+    (the pool's first entry), and a uniformly random candidate (the mean rate)."""
+    out = []
+    scen = rows["scenario"] if "scenario" in rows.columns else pd.Series("-", index=rows.index)
+    for (scenario, _), g in rows.assign(_scenario=scen).groupby(["_scenario", "state_id"], sort=False):
+        rate = g["measured_rate"].to_numpy(float)
+        best = rate.min()
+        rec = {"scenario": scenario, "model": rate[int(np.argmin(g["p_model"].to_numpy(float)))] - best,
+               "heuristic_first": rate[0] - best, "random": rate.mean() - best}
+        if "p_shuffled" in g.columns:
+            rec["shuffled"] = rate[int(np.argmin(g["p_shuffled"].to_numpy(float)))] - best
+        out.append(rec)
+    per_state = pd.DataFrame(out)
+    if per_state.empty:
+        return per_state
+    table = per_state.groupby("scenario", sort=False).mean()
+    table["states"] = per_state.groupby("scenario", sort=False).size()
+    overall = per_state.drop(columns="scenario").mean()
+    overall["states"] = len(per_state)
+    table.loc["all"] = overall
+    return table
 
 
 def intervention_criteria(check: Mapping[str, object]) -> list[Criterion]:
@@ -413,6 +560,10 @@ def intervention_criteria(check: Mapping[str, object]) -> list[Criterion]:
                   float(check["spearman_within_direction"]), SPEARMAN_DIRECTION_CRITERION),  # type: ignore[arg-type]
         Criterion("interventional Spearman, shuffled control", float(check["spearman_shuffled"]),  # type: ignore[arg-type]
                   f"< {SPEARMAN_CRITERION:g}", not bool(check["shuffled_passes"])),
+        *([Criterion("regret vs the oracle, model (all scenarios)", float(check["regret"].loc["all", "model"]),
+                     f"< a random pick's {float(check['regret'].loc['all', 'random']):.3f}",
+                     bool(check["regret"].loc["all", "model"] < check["regret"].loc["all", "random"]))]
+          if check.get("regret") is not None and len(check["regret"]) else []),
     ]
 
 
@@ -433,6 +584,9 @@ def format_interventions(check: Mapping[str, object]) -> str:
         f"  diagnostics: Spearman of the state means {check['spearman_state_means']:.3f}, within states "
         f"(centred on each state's mean) {check['spearman_within_states']:.3f}"
         + (f", state_only model {check['spearman_state_only']:.3f}" if "p_state_only" in rows.columns else ""),
+        *(["  regret vs the oracle (measured rate of the pick - the state's lowest), mean over states:",
+            check["regret"].to_string(float_format=lambda x: f"{x:.3f}")]
+          if check.get("regret") is not None and len(check["regret"]) else []),
     ])  # fmt: skip
 
 

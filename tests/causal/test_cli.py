@@ -103,7 +103,7 @@ def test_fit_refuses_its_own_input_even_with_force_and_a_read_only_folder(tmp_pa
 
 
 def test_validate_prints_the_criteria(log_csv, tmp_path):
-    r = _run("validate", str(log_csv), "folds=2", f"plot={tmp_path / 'rel.png'}")
+    r = _run("validate", str(log_csv), "folds=2", f"plot={tmp_path / 'rel.png'}", "baselines=false")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "Brier skill" in r.stdout and "AUC" in r.stdout and "median risk spread" in r.stdout
     assert "FAIL" not in r.stdout and "criteria:" in r.stdout
@@ -123,6 +123,7 @@ def test_validate_exits_nonzero_when_a_printed_criterion_fails(telemetry, tmp_pa
     assert cli.main(["validate", str(path), "folds=2"]) == cli.CRITERIA_FAILED
     out = capsys.readouterr().out
     assert "FAIL  held-out Brier skill" in out and "FAILED" in out.splitlines()[-1]
+    assert "state_only" in out and "log-loss state_only - full" in out
 
 
 def test_validate_fails_on_an_interventions_table_the_model_does_not_rank(log_csv, tmp_path, capsys):
@@ -137,10 +138,12 @@ def test_validate_fails_on_an_interventions_table_the_model_does_not_rank(log_cs
                           "rollouts": 30, "collisions": np.round(rate * 30), "measured_rate": rate})
     path = tmp_path / "inter.csv"
     table.to_csv(path, index=False)
-    assert cli.main(["validate", str(log_csv), "folds=2", f"interventions={path}"]) == cli.CRITERIA_FAILED
+    assert cli.main(["validate", str(log_csv), "folds=2", f"interventions={path}", "baselines=false"]) \
+        == cli.CRITERIA_FAILED
     out = capsys.readouterr().out
+    assert "regret vs the oracle" in out
     assert "FAIL  interventional Spearman, model -1.000" in out
     assert "FAIL  interventional Spearman within one direction" in out
     table.drop(columns=["p_model"]).to_csv(path, index=False)
-    assert cli.main(["validate", str(log_csv), "folds=2", f"interventions={path}"]) == 1
+    assert cli.main(["validate", str(log_csv), "folds=2", f"interventions={path}", "baselines=false"]) == 1
     assert "p_model" in capsys.readouterr().err
