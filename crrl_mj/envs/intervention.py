@@ -268,6 +268,24 @@ RECOVERY_POOL = tuple(dict.fromkeys((
 MODES = ("check", "collect")
 
 
+def oracle_selector(sim: RestoredStateSimulator, rollouts: int = 3):
+    """The ``oracle`` recovery selector (``crrl_mj.train.recovery.OracleSelector``) on ``sim``:
+    at each decision the simulator's current state is saved, every candidate is forced from
+    it ``rollouts`` times for the model's horizon (``RestoredStateSimulator.rollouts``), and
+    the state is restored before the episode goes on."""
+    from crrl_mj.train.recovery import OracleSelector
+
+    def rates(candidates: np.ndarray) -> np.ndarray:
+        snap = sim.snapshot()
+        try:
+            return np.array([sim.rollouts(snap, (float(a[0]), float(a[1])), rollouts).mean() for a in candidates])
+        finally:
+            sim.restore(snap)
+            sim._obs = snap["obs"]
+
+    return OracleSelector(rates)
+
+
 @dataclass
 class InterventionConfig:
     mode: str = field(default="check", metadata={

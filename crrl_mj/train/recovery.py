@@ -30,6 +30,7 @@ __all__ = [
     "CausalRiskRanked",
     "EpisodeRecoveryStats",
     "HeuristicCycling",
+    "OracleSelector",
     "RecoveryArbiter",
     "RecoveryConfig",
     "RecoverySelector",
@@ -656,6 +657,42 @@ class CausalRiskRanked:
         return Selection(index=best_index, scored=scored, risks=risks)
 
 
+class OracleSelector:
+    """Upper bound: at each decision, roll every candidate of the pool out in the simulator
+    from the current state and take the lowest measured collision rate (ties to the first).
+
+    ``rollout_rates(candidates) -> rates`` does the simulating: it must save the simulator's
+    state, force each candidate for the risk model's horizon a few times, and restore the
+    state before returning (``crrl_mj.envs.intervention.oracle_selector`` builds one from a
+    :class:`~crrl_mj.envs.intervention.RestoredStateSimulator`). Slow (hundreds of simulated
+    steps per decision); it exists to bound what a risk model could gain. The measured rates
+    are logged as the candidates' risks.
+    """
+
+    name = "oracle"
+    needs_risk_model = False
+
+    def __init__(self, rollout_rates: Any) -> None:
+        if not callable(rollout_rates):
+            raise ValueError("OracleSelector needs rollout_rates(candidates) -> rates, a simulator callback")
+        self.rollout_rates = rollout_rates
+
+    def reset(self) -> None:
+        """Nothing to reset: every decision is simulated afresh."""
+
+    def select(
+        self, pool: np.ndarray, state: VehicleState, risk_model: RiskModelLike | None
+    ) -> Selection:
+        """Simulate every candidate; argmin of the measured collision rates."""
+        rates = np.asarray(self.rollout_rates(np.asarray(pool)), dtype=float).reshape(-1)
+        scored = tuple(range(len(pool)))
+        risks = tuple(float(r) if math.isfinite(r) else None for r in rates)
+        ok = [i for i in scored if risks[i] is not None]
+        if len(rates) != len(pool) or not ok:
+            return Selection(index=0, scored=scored, risks=risks, fallback=True)
+        return Selection(index=min(ok, key=lambda i: (risks[i], i)), scored=scored, risks=risks)
+
+
 def check_ranks_actions(risk_model: object, selector_name: str = "causal_risk_ranked") -> None:
     """Refuse a risk model whose outcome does not depend on the action (one-line
     ``ValueError``): a model that says which action nodes are parents of its collision node
@@ -702,8 +739,12 @@ def _query_collision(
 
 
 def make_selector(name: str, config: RecoveryConfig | None = None) -> RecoverySelector:
-    """Selector by name: ``"heuristic_cycling"`` or ``"causal_risk_ranked"``."""
+    """Selector by name: ``"heuristic_cycling"`` or ``"causal_risk_ranked"``. ``"oracle"``
+    needs a simulator and is refused here (``crrl_mj.envs.intervention.oracle_selector``)."""
     config = config or RecoveryConfig()
+    if name == OracleSelector.name:
+        raise ValueError("selector 'oracle' rolls candidates out in the simulator from restored states: build it "
+                         "with crrl_mj.envs.intervention.oracle_selector(simulator); it is not available by name")
     if name == HeuristicCycling.name:
         return HeuristicCycling()
     if name == CausalRiskRanked.name:

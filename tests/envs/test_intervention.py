@@ -60,3 +60,23 @@ def test_forcing_forward_into_a_car_ahead_collides_and_reversing_away_does_not()
         assert forward.sum() > reverse.sum()
     finally:
         sim.close()
+
+
+def test_the_oracle_selector_simulates_every_candidate_and_leaves_the_state_alone():
+    from crrl_mj.envs.intervention import oracle_selector
+    from crrl_mj.train.recovery import RecoveryConfig, VehicleState, make_selector
+
+    with pytest.raises(ValueError, match="selector 'oracle' rolls candidates out in the simulator"):
+        make_selector("oracle")
+    sim = RestoredStateSimulator("straight", seed=0, horizon=5)
+    try:
+        for _ in range(20):
+            sim._drive()
+        before = sim.env.physics.data.qpos.copy()
+        pool = np.asarray(RecoveryConfig().very_slow_pool)
+        sel = oracle_selector(sim, rollouts=1).select(pool, VehicleState(speed_kmh=0.0), None)
+        assert sel.scored == tuple(range(len(pool))) and all(r in (0.0, 1.0) for r in sel.risks)
+        assert sel.risks[sel.index] == min(sel.risks)
+        np.testing.assert_array_equal(sim.env.physics.data.qpos, before)
+    finally:
+        sim.close()
