@@ -41,6 +41,7 @@ class TrainConfig:
     risk_scoring: str = field(default="whole_pool", metadata={"help": "risk-ranked selection scores: whole_pool (every candidate of the speed band's pool at each decision) | window (the paper's 3 at a time, cycling)"})
     collect_episodes: int = field(default=18, metadata={"help": "episodes of logs for the causal model (held-out "
                                                                 "Brier skill 0.14 with 6, 0.34 with 18: issue 12)"})
+    collect_interventions: int = field(default=20, metadata={"help": "restored recovery states of the collect stage's interventional collection (python -m crrl_mj.envs.intervention mode=collect draws=8 rollouts=5 on the run's scenario, no cameras; ~1 min of CPU at 20) whose forced rollouts the fit stage adds to the collision CPD; 0 = observational logs only"})
     collect_noise: float = field(default=0.3, metadata={"help": "std of the exploration noise on V2 while collecting"})
     causal_prior: str = field(default="marginal", metadata={"help": "CPD prior: marginal | BDeu"})
     fit_refine: bool = field(default=True, metadata={"help": "refine the expert DAG by constrained structure learning"})
@@ -72,7 +73,7 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("episodes", "max_steps", "worlds", "mini_batches", "collect_episodes"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}={getattr(cfg, name)} must be >= 1")
-    for name in ("npcs", "pedestrians", "regen_episodes", "regen_vae_epochs", "regen_ppo_iterations", "tb_video_every"):
+    for name in ("npcs", "pedestrians", "collect_interventions", "regen_episodes", "regen_vae_epochs", "regen_ppo_iterations", "tb_video_every"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"{name}={getattr(cfg, name)} must be >= 0")
     if not 0.0 <= cfg.gae_lambda <= 1.0:

@@ -138,7 +138,42 @@ class Pipeline:
         logs = self.run_dir / "logs"
         if (logs / "COMPLETE").exists():
             self._log(f"collect: {logs} already complete, skipped")
+        else:
+            self._collect_logs(logs)
+        self._collect_interventions(logs)
+
+    def _collect_interventions(self, logs: Path) -> None:
+        """Forced rollouts from restored recovery states of the run's scenario
+        (``crrl_mj.envs.intervention``, ``mode=collect``): ``collect_interventions`` states,
+        8 random draws from the whole recovery pool each, 5 rollouts a draw, the scripted
+        drivers with default traffic, no cameras. Written to ``logs/interventions.csv``
+        (atomically: an interrupted collection is redone on resume)."""
+        from crrl_mj.envs.intervention import InterventionConfig, run
+
+        cfg = self.cfg
+        out = logs / "interventions.csv"
+        if cfg.collect_interventions == 0 or out.exists():
             return
+        tmp = logs / "interventions.partial.csv"
+        tmp.unlink(missing_ok=True)
+        t0 = time.monotonic()
+        table = run(InterventionConfig(mode="collect", tasks=cfg.task.name, states=cfg.collect_interventions,
+                                       draws=8, rollouts=5, seed=cfg.seed, out=str(tmp)),
+                    progress=lambda *_: None)
+        table.to_csv(tmp, index=False)
+        tmp.replace(out)
+        self._log(f"collect: {len(table)} forced candidates ({int(table['rollouts'].sum()) if len(table) else 0} "
+                  f"rollouts) at {table['state_id'].nunique() if len(table) else 0} restored states -> {out} "
+                  f"({time.monotonic() - t0:.0f} s)")
+
+    def _collect_logs(self, logs: Path) -> None:
+        import torch
+        from tqdm import tqdm
+
+        from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder
+        from crrl_mj.train.vecenv import DrivingVecEnv
+
+        cfg = self.cfg
         self._ensure_artifacts()
         session = _fresh_session(logs)
         encoder = ObservationEncoder(self.encoder_path)
@@ -184,9 +219,17 @@ class Pipeline:
             raise RuntimeError(f"fit: no logs under {self.run_dir / 'logs'}; run the collect stage first")
         long = preprocess.load_logs(files)
         table = preprocess.table_from_telemetry(long)
+        inter_path = self.run_dir / "logs" / "interventions.csv"
+        interventions = None
+        if cfg.collect_interventions and inter_path.is_file():
+            import pandas as pd
+
+            interventions = pd.read_csv(inter_path)
         fitted = model.fit_risk_model(table, refine=cfg.fit_refine, time_budget_s=cfg.fit_time_budget_s,
-                                      prior=cfg.causal_prior, vehicle="v2")
+                                      prior=cfg.causal_prior, vehicle="v2", interventions=interventions)
         fitted.metadata["logs"] = [str(p) for p in files]
+        if interventions is not None:
+            fitted.metadata["interventions"] = [str(inter_path)]
         fitted.save(self.model_path)
         md = fitted.metadata
         (self.run_dir / "causal_model.json").write_text(json.dumps(
