@@ -428,9 +428,10 @@ def cmd_validate(argv: Sequence[str]) -> int:
     episodes = table["episode"].nunique() if "episode" in table else 0
     if episodes < opts["folds"]:
         raise CliError(f"validate needs at least folds={opts['folds']} episodes, the logs hold {episodes}")
+    fit_inter = _read_interventions(opts["fit_interventions"])
     report = validation.cross_validate(
         table, folds=opts["folds"], vehicle=opts["vehicle"], refine=False, prior=opts["prior"],
-        baselines=opts["baselines"], interventions=_read_interventions(opts["fit_interventions"]),
+        baselines=opts["baselines"], interventions=fit_inter,
     )
     print(validation.format_report(report))
     criteria = validation.report_criteria(report)
@@ -446,8 +447,41 @@ def cmd_validate(argv: Sequence[str]) -> int:
             raise CliError(f"cannot read interventions table {inter}: {_one_line(exc)}") from None
         print(validation.format_interventions(check))
         criteria += validation.intervention_criteria(check)
+        if opts["baselines"]:
+            comp = _compare_on_forced_rollouts(table, fit_inter, check["rows"], opts)
+            print(validation.format_comparison(comp))
+            criteria += validation.comparison_criteria(comp)
     print(validation.format_criteria(criteria))
     return 0 if all(c.passed for c in criteria) else CRITERIA_FAILED
+
+
+def _compare_on_forced_rollouts(table, fit_inter, rows, opts):
+    """Full, state_only and shuffled-label models fitted on all the logs (+ ``fit_interventions``),
+    scored on the check table's forced rollouts (held out: other states, another seed)."""
+    import numpy as np
+
+    from crrl_mj.causal import baselines, model, preprocess, validation
+
+    try:
+        extra = None
+        if fit_inter is not None:
+            extra = preprocess.intervention_rows(fit_inter)
+            extra["weight"] *= model.INTERVENTION_WEIGHT
+            base = float(fit_inter["collisions"].sum() / fit_inter["rollouts"].sum())
+        else:
+            rec = validation.recovery_states(table, opts["vehicle"])
+            base = float(np.nanmean(rec[f"{opts['vehicle']}_collision"].to_numpy(float))) if len(rec) else 0.0
+        kw = {"refine": False, "prior": opts["prior"], "vehicle": opts["vehicle"]}
+        models = {
+            "full": model.fit_risk_model(table, interventions=fit_inter, **kw),
+            "state_only": baselines.StateOnlyModel(opts["vehicle"]).fit(table, extra),
+            "shuffled": model.fit_risk_model(
+                baselines.shuffled_labels(table), **kw,
+                interventions=None if fit_inter is None else baselines.shuffled_interventions(fit_inter)),
+        }
+        return validation.interventional_comparison(rows, models, base_rate=base)
+    except (KeyError, ValueError) as exc:
+        raise CliError(f"cannot compare the baselines on the interventions table: {_one_line(exc)}") from None
 
 
 COMMANDS = {"fit": cmd_fit, "inspect": cmd_inspect, "validate": cmd_validate, "convert": cmd_convert}

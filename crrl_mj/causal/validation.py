@@ -188,20 +188,22 @@ BASELINES = ("full", "state_only", "shuffled")
 
 
 def bootstrap_difference(loss_a: np.ndarray, loss_b: np.ndarray, groups: np.ndarray, *, resamples: int = 1000,
-                         seed: int = 0) -> tuple[float, float, float]:
-    """Mean of ``loss_a - loss_b`` (per-row losses) and its 95 % percentile interval from a
-    bootstrap over ``groups`` (episodes: rows of one drive are not independent)."""
+                         seed: int = 0, weights: np.ndarray | None = None) -> tuple[float, float, float]:
+    """Weighted mean of ``loss_a - loss_b`` (per-row losses; ``weights`` default 1) and its
+    95 % percentile interval from a bootstrap over ``groups`` (episodes or restored states:
+    rows of one drive or one state are not independent)."""
     d = np.asarray(loss_a, float) - np.asarray(loss_b, float)
     if len(d) == 0:
         return float("nan"), float("nan"), float("nan")
+    w = np.ones(len(d)) if weights is None else np.asarray(weights, float)
     codes, inverse = np.unique(groups, return_inverse=True)
-    sums = np.bincount(inverse, weights=d, minlength=len(codes))
-    counts = np.bincount(inverse, minlength=len(codes)).astype(float)
+    sums = np.bincount(inverse, weights=d * w, minlength=len(codes))
+    counts = np.bincount(inverse, weights=w, minlength=len(codes))
     rng = np.random.default_rng(seed)
     picks = rng.integers(0, len(codes), (resamples, len(codes)))
-    means = sums[picks].sum(1) / np.maximum(counts[picks].sum(1), 1.0)
+    means = sums[picks].sum(1) / np.maximum(counts[picks].sum(1), 1e-12)
     lo, hi = np.percentile(means, [2.5, 97.5])
-    return float(d.mean()), float(lo), float(hi)
+    return float((d * w).sum() / w.sum()), float(lo), float(hi)
 
 
 def _row_log_loss(p: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -385,6 +387,8 @@ AUC_CRITERION = 0.8
 
 #: The shuffled-label control must have no more Brier skill than this on recovery decisions.
 SHUFFLED_SKILL_MAX = 0.05
+#: Logged recovery decisions with a collision the held-out comparison needs.
+MIN_RECOVERY_POSITIVES = 20
 
 
 def report_criteria(report: Mapping[str, object]) -> list[Criterion]:
@@ -397,7 +401,10 @@ def report_criteria(report: Mapping[str, object]) -> list[Criterion]:
         _at_least("held-out AUC", float(report["auc"]), AUC_CRITERION),  # type: ignore[arg-type]
     ]
     comp = report.get("baselines")
-    if comp:
+    if comp and comp["positives"] < MIN_RECOVERY_POSITIVES:  # type: ignore[index]
+        out.append(Criterion("held-out logged recovery decisions with a collision", float(comp["positives"]),  # type: ignore[index]
+                             f">= {MIN_RECOVERY_POSITIVES} (fewer: the logs cannot tell the models apart)", False))
+    elif comp:
         mean, lo, hi = comp["state_only_minus_full"]  # type: ignore[index]
         out.append(Criterion("recovery decisions: log-loss state_only - full, 95 % interval low end", lo,
                              f"> 0 (mean {mean:.4f}, interval {lo:.4f} .. {hi:.4f})", bool(np.isfinite(lo) and lo > 0)))
@@ -518,6 +525,84 @@ def interventional_check(rows: pd.DataFrame) -> dict[str, object]:
         "model_passes": bool(enough and r_model >= SPEARMAN_CRITERION),
         "shuffled_passes": bool(enough and r_shuffled >= SPEARMAN_CRITERION),
     }  # fmt: skip
+
+
+def _state_from_row(row: Mapping[str, object]) -> dict[str, object]:
+    """The runtime state kept in a row's ``state.*`` columns (NaN cells = absent)."""
+    out: dict[str, object] = {}
+    for col, value in row.items():
+        if not str(col).startswith("state.") or value is None or (isinstance(value, float) and math.isnan(value)):
+            continue
+        key = str(col)[len("state."):]
+        if key in ("in_contact", "contact_moving", "recovering", "approaching"):
+            value = value if isinstance(value, (bool, np.bool_)) else str(value).strip().lower() in ("true", "1", "1.0")
+        elif isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            value = float(value)
+        out[key] = value
+    return out
+
+
+def interventional_comparison(rows: pd.DataFrame, models: Mapping[str, object], *, base_rate: float,
+                              resamples: int = 1000, seed: int = 0) -> dict[str, object]:
+    """Held-out forced rollouts as recovery decisions with known actions: per model, the
+    log-loss and Brier score per rollout of its P(collision | do(a), s) against the
+    rollouts' outcomes (cell ``collisions`` of ``rollouts``), Brier skill over
+    ``base_rate``, AUC over the cells' rates, and bootstrap intervals (over restored states)
+    of the log-loss difference of every other model minus the first."""
+    need = {"steer", "throttle", "rollouts", "collisions", "state_id"}
+    missing = need - set(rows.columns)
+    if missing:
+        raise KeyError(f"columns {sorted(missing)} missing")
+    n = rows["rollouts"].to_numpy(float)
+    k = rows["collisions"].to_numpy(float)
+    states = [_state_from_row(r) for _, r in rows.iterrows()]
+    actions = rows[["steer", "throttle"]].to_numpy(float)
+    out: dict[str, object] = {"cells": len(rows), "rollouts": int(n.sum()), "collisions": int(k.sum()),
+                              "states": int(rows["state_id"].nunique()), "models": {}}
+    losses = {}
+    b = float(np.clip(base_rate, 1e-6, 1 - 1e-6))
+    ref = float(((k * (1 - b) ** 2 + (n - k) * b**2).sum()) / n.sum())
+    for name, m in models.items():
+        p = np.array([float(m.risk(st, a.reshape(1, 2)).collision[0]) for st, a in zip(states, actions, strict=True)])
+        pc = np.clip(p, 1e-6, 1 - 1e-6)
+        losses[name] = -(k * np.log(pc) + (n - k) * np.log(1 - pc)) / n
+        brier = float(((k * (1 - p) ** 2 + (n - k) * p**2).sum()) / n.sum())
+        out["models"][name] = {"log_loss": float((losses[name] * n).sum() / n.sum()), "brier": brier,
+                               "brier_skill": 1.0 - brier / ref if ref > 0 else float("nan"),
+                               "spearman": _spearman(p, k / n)}
+    first = next(iter(models))
+    for name in list(models)[1:]:
+        out[f"{name}_minus_{first}"] = bootstrap_difference(losses[name], losses[first], rows["state_id"].to_numpy(),
+                                                            resamples=resamples, seed=seed, weights=n)
+    return out
+
+
+def comparison_criteria(comp: Mapping[str, object]) -> list[Criterion]:
+    """The full model beats state_only on held-out forced rollouts (interval above 0) and the
+    shuffled control has no skill there."""
+    out = []
+    if "state_only_minus_full" in comp:
+        mean, lo, hi = comp["state_only_minus_full"]  # type: ignore[misc]
+        out.append(Criterion("held-out forced rollouts: log-loss state_only - full, 95 % interval low end", lo,
+                             f"> 0 (mean {mean:.4f}, interval {lo:.4f} .. {hi:.4f})", bool(np.isfinite(lo) and lo > 0)))
+    if "shuffled" in comp["models"]:  # type: ignore[operator]
+        out.append(_at_most("held-out forced rollouts: Brier skill of the shuffled control",
+                            comp["models"]["shuffled"]["brier_skill"], SHUFFLED_SKILL_MAX))  # type: ignore[index]
+    return out
+
+
+def format_comparison(comp: Mapping[str, object]) -> str:
+    lines = [f"held-out forced rollouts as recovery decisions ({comp['cells']} cells, {comp['rollouts']} rollouts, "
+             f"{comp['collisions']} collisions, {comp['states']} restored states):"]
+    for name, f in comp["models"].items():  # type: ignore[union-attr]
+        lines.append(f"  {name:10s} log-loss {f['log_loss']:.4f}  Brier {f['brier']:.4f}  Brier skill "
+                     f"{f['brier_skill']:.3f}  Spearman {f['spearman']:.3f}")
+    for key, value in comp.items():
+        if key.endswith("_minus_full"):
+            mean, lo, hi = value  # type: ignore[misc]
+            lines.append(f"  log-loss {key[:-len('_minus_full')]} - full {mean:+.4f} (95 % bootstrap interval over "
+                         f"states {lo:+.4f} .. {hi:+.4f})")
+    return "\n".join(lines)
 
 
 def oracle_regret(rows: pd.DataFrame) -> pd.DataFrame:

@@ -85,3 +85,39 @@ def test_regret_against_the_oracle_per_scenario():
     assert r.loc["a", "model"] == pytest.approx(0.0) and r.loc["b", "model"] == pytest.approx(0.4)
     assert r.loc["a", "heuristic_first"] == pytest.approx(0.4) and r.loc["all", "states"] == 2
     assert r.loc["all", "random"] == pytest.approx(((0.4 - 0.2) + (0.5 - 0.1)) / 2)
+
+
+class _Const:
+    """A model that answers one risk per action direction."""
+
+    def __init__(self, reverse: float, forward: float):
+        self.reverse, self.forward = reverse, forward
+
+    def risk(self, state, candidates):
+        from crrl_mj.causal.model import RiskResult
+
+        c = np.asarray(candidates, float).reshape(-1, 2)
+        p = np.where(c[:, 1] < 0, self.reverse, self.forward)
+        return RiskResult(collision=p, failure=p, valid=np.ones(len(c), bool))
+
+
+def test_held_out_forced_rollouts_compare_models_and_the_criteria_follow_the_interval():
+    import pandas as pd
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for sid in range(30):
+        for throttle in (-0.3, 0.4):
+            true = 0.8 if throttle < 0 else 0.1
+            rows.append({"state_id": sid, "steer": 0.0, "throttle": throttle, "rollouts": 20,
+                         "collisions": int(rng.binomial(20, true)), "state.speed_kmh": 0.0})
+    table = pd.DataFrame(rows)
+    models = {"full": _Const(0.8, 0.1), "state_only": _Const(0.45, 0.45), "shuffled": _Const(0.1, 0.8)}
+    comp = validation.interventional_comparison(table, models, base_rate=0.45, resamples=300)
+    assert comp["models"]["full"]["log_loss"] < comp["models"]["state_only"]["log_loss"]
+    assert comp["state_only_minus_full"][1] > 0 and comp["models"]["shuffled"]["brier_skill"] < 0
+    assert all(c.passed for c in validation.comparison_criteria(comp))
+    swapped = validation.interventional_comparison(table, {"full": models["state_only"],
+                                                           "state_only": models["full"]}, base_rate=0.45)
+    assert not validation.comparison_criteria(swapped)[0].passed
+    assert "log-loss state_only - full" in validation.format_comparison(comp)
