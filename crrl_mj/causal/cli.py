@@ -25,7 +25,9 @@ validate: leave-episodes-out calibration of the collision risk the arbiter ranks
 skill over the base rate, AUC, a reliability plot), action sensitivity on held-out
 recovery-speed states (risk spread over the very-slow pool, reverse vs forward, exact ties),
 and, given interventions= (the CSV of python -m crrl_mj.envs.intervention), the
-interventional table with Spearman's rho and the shuffled-model control.
+interventional table with Spearman's rho overall and within one direction and the
+shuffled-model control. It ends with one PASS/FAIL line per criterion and exits 2 when any
+criterion fails (0 when all pass, 1 on bad input).
 convert: rewrite a model file of the old pickle format in the current format. Reading a
 pickle through a data-only allowlist (pgmpy/networkx/numpy classes; any other global is refused
 unread): --trust is required, since the data is taken as it is.
@@ -88,7 +90,17 @@ OPTIONS: dict[str, Option] = {
     "kalman": Option(_bool, True, "fit/validate: Kalman-filtered TTC (false: finite differences)", ("fit", "validate")),
     "folds": Option(_positive_int, 5, "validate: episode folds (leave-episodes-out)", ("validate",)),
     "plot": Option(str, None, "validate: reliability plot image (.png)", ("validate",)),
-    "interventions": Option(str, None, "validate: CSV table of python -m crrl_mj.envs.intervention", ("validate",)),
+    "interventions": Option(str, None, "fit: forced-rollout tables (python -m crrl_mj.envs.intervention "
+                            "mode=collect; comma-separated) fitted into the collision CPD; validate: the "
+                            "table to check the model against", ("fit", "validate")),
+    "intervention_weight": Option(_positive_float, None, "fit: weight of one forced rollout against one logged "
+                                  "step (default: the outcome horizon, 20; crrl_mj.causal.model."
+                                  "INTERVENTION_WEIGHT)", ("fit",)),
+    "baselines": Option(_bool, True, "validate: also fit the state_only and shuffled-label baselines per fold and "
+                        "compare them with the full model on held-out recovery decisions", ("validate",)),
+    "fit_interventions": Option(str, None, "validate: forced-rollout tables fitted into every fold's collision CPD "
+                                "(as fit interventions=); keep them apart from the interventions= check table",
+                                ("validate",)),
     "image": Option(str, None, "inspect: draw the graph to this image file (.png/.svg/.pdf)", ("inspect",)),
     "trust": Option(_bool, False, "convert: the old file is trusted (required; its data is taken as it is)",
                     ("convert",)),
@@ -97,6 +109,10 @@ OPTIONS: dict[str, Option] = {
 }
 #: Flag spellings accepted as key=true.
 FLAGS = {"--force": "force", "--trust": "trust"}
+
+
+#: Exit status of ``validate`` when it ran but a printed criterion failed (errors exit 1).
+CRITERIA_FAILED = 2
 
 
 class CliError(Exception):
@@ -192,6 +208,32 @@ def _read_table(logs: Sequence[str], kalman: bool):
         raise CliError(f"cannot read logs: {_one_line(exc)}") from None
 
 
+def _read_interventions(spec: str | None):
+    """The forced-rollout tables named by ``interventions=`` (comma-separated), concatenated;
+    a one-line error for a missing file or a table without the columns the fit needs."""
+    if not spec:
+        return None
+    import pandas as pd
+
+    from crrl_mj.causal import preprocess
+
+    frames = []
+    for name in spec.split(","):
+        path = Path(name)
+        if not path.is_file():
+            raise CliError(f"no such interventions table: {name}")
+        try:
+            frame = pd.read_csv(path)
+        except (ValueError, OSError) as exc:
+            raise CliError(f"cannot read interventions table {name}: {_one_line(exc)}") from None
+        missing = [c for c in preprocess.INTERVENTION_COLUMNS if c not in frame.columns]
+        if missing:
+            raise CliError(f"interventions table {name} lacks columns {missing} "
+                           "(write it with python -m crrl_mj.envs.intervention mode=collect)")
+        frames.append(frame)
+    return pd.concat(frames, ignore_index=True)
+
+
 def cmd_fit(argv: Sequence[str]) -> int:
     logs, opts = parse_args("fit", argv)
     if not logs:
@@ -206,6 +248,8 @@ def cmd_fit(argv: Sequence[str]) -> int:
 
     if table.empty:
         raise CliError("cannot read logs: they hold no telemetry rows")
+    interventions = _read_interventions(opts["interventions"])
+    extra_kw = {} if opts["intervention_weight"] is None else {"intervention_weight": opts["intervention_weight"]}
     try:
         fitted = model.fit_risk_model(
             table,
@@ -215,9 +259,13 @@ def cmd_fit(argv: Sequence[str]) -> int:
             equivalent_sample_size=opts["ess"],
             prior=opts["prior"],
             vehicle=opts["vehicle"],
+            interventions=interventions,
+            **extra_kw,
         )
     except ValueError as exc:
         raise CliError(f"cannot fit: {_one_line(exc)}") from None
+    if interventions is not None:
+        fitted.metadata["interventions"] = opts["interventions"].split(",")
     fitted.metadata["logs"] = [str(p) for p in logs]
     try:
         fitted.save(out, overwrite=opts["force"])
@@ -230,7 +278,7 @@ def cmd_fit(argv: Sequence[str]) -> int:
         f"saved {out}: {fitted.network.number_of_nodes()} nodes, "
         f"{fitted.network.number_of_edges()} edges ({len(md['edges_added'])} learned), "
         f"{md['rows']} rows, {md['episodes']} episodes, {v} collisions {counts[f'{v}_collision_now']} steps, "
-        f"structure {md['structure_seconds']} s"
+        f"{md['interventional_rollouts']} forced rollouts, structure {md['structure_seconds']} s"
         f"{' (time budget hit)' if md['structure_timed_out'] else ''}, CPDs {md['cpd_seconds']} s"
     )
     return 0
@@ -380,10 +428,13 @@ def cmd_validate(argv: Sequence[str]) -> int:
     episodes = table["episode"].nunique() if "episode" in table else 0
     if episodes < opts["folds"]:
         raise CliError(f"validate needs at least folds={opts['folds']} episodes, the logs hold {episodes}")
+    fit_inter = _read_interventions(opts["fit_interventions"])
     report = validation.cross_validate(
-        table, folds=opts["folds"], vehicle=opts["vehicle"], refine=False, prior=opts["prior"]
+        table, folds=opts["folds"], vehicle=opts["vehicle"], refine=False, prior=opts["prior"],
+        baselines=opts["baselines"], interventions=fit_inter,
     )
     print(validation.format_report(report))
+    criteria = validation.report_criteria(report)
     if plot is not None:
         validation.reliability_plot(report, plot)
         print(f"reliability plot: {plot}")
@@ -391,11 +442,46 @@ def cmd_validate(argv: Sequence[str]) -> int:
         import pandas as pd
 
         try:
-            rows = pd.read_csv(inter)
-            print(validation.format_interventions(validation.interventional_check(rows)))
+            check = validation.interventional_check(pd.read_csv(inter))
         except (ValueError, KeyError, OSError) as exc:
             raise CliError(f"cannot read interventions table {inter}: {_one_line(exc)}") from None
-    return 0
+        print(validation.format_interventions(check))
+        criteria += validation.intervention_criteria(check)
+        if opts["baselines"]:
+            comp = _compare_on_forced_rollouts(table, fit_inter, check["rows"], opts)
+            print(validation.format_comparison(comp))
+            criteria += validation.comparison_criteria(comp)
+    print(validation.format_criteria(criteria))
+    return 0 if all(c.passed for c in criteria) else CRITERIA_FAILED
+
+
+def _compare_on_forced_rollouts(table, fit_inter, rows, opts):
+    """Full, state_only and shuffled-label models fitted on all the logs (+ ``fit_interventions``),
+    scored on the check table's forced rollouts (held out: other states, another seed)."""
+    import numpy as np
+
+    from crrl_mj.causal import baselines, model, preprocess, validation
+
+    try:
+        extra = None
+        if fit_inter is not None:
+            extra = preprocess.intervention_rows(fit_inter)
+            extra["weight"] *= model.INTERVENTION_WEIGHT
+            base = float(fit_inter["collisions"].sum() / fit_inter["rollouts"].sum())
+        else:
+            rec = validation.recovery_states(table, opts["vehicle"])
+            base = float(np.nanmean(rec[f"{opts['vehicle']}_collision"].to_numpy(float))) if len(rec) else 0.0
+        kw = {"refine": False, "prior": opts["prior"], "vehicle": opts["vehicle"]}
+        models = {
+            "full": model.fit_risk_model(table, interventions=fit_inter, **kw),
+            "state_only": baselines.StateOnlyModel(opts["vehicle"]).fit(table, extra),
+            "shuffled": model.fit_risk_model(
+                baselines.shuffled_labels(table), **kw,
+                interventions=None if fit_inter is None else baselines.shuffled_interventions(fit_inter)),
+        }
+        return validation.interventional_comparison(rows, models, base_rate=base)
+    except (KeyError, ValueError) as exc:
+        raise CliError(f"cannot compare the baselines on the interventions table: {_one_line(exc)}") from None
 
 
 COMMANDS = {"fit": cmd_fit, "inspect": cmd_inspect, "validate": cmd_validate, "convert": cmd_convert}

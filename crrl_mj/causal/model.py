@@ -126,6 +126,14 @@ _AXIS_KEYS = ("steer", "throttle", "direction", *SIMPLE_KEYS, "path_dist", "path
 _NONNEG, _FINITE_BINNED, _LABEL, _FINITE, _BOOL, _LABEL_CHECKED, _BOOL_CODE = range(7)
 
 
+#: Weight of one forced rollout (``fit_risk_model(interventions=...)``) against one logged
+#: step (weight 1) in the collision CPD's fit: the outcome horizon in steps. A logged step's
+#: outcome window (the next 20 steps) overlaps its 19 neighbours', so a stretch of 20 logged
+#: steps holds about one independent outcome, while every forced rollout is an independent
+#: draw with its own 20-step window. Derived, not tuned on any interventional figure.
+INTERVENTION_WEIGHT = float(preprocess.OUTCOME_HORIZON_STEPS)
+
+
 class ModelFileError(ValueError):
     """A model file that cannot be loaded (damaged, old format, wrong version); one line."""
 
@@ -210,6 +218,8 @@ class RiskModel:
         self.bins: dict[str, Bins] = dict(_default_bins() if bins is None else bins)
         self.metadata: dict[str, Any] = dict(metadata or {})
         self.last_error: str | None = None
+        #: The file this model was loaded from (None: built in memory).
+        self.source: str | None = None
         self._num_bins = {
             "speed_kmh": self.bins["speed_cat"], "distance_m": self.bins["distance_cat"],
             "ttc_s": self.bins["ttc_cat"],
@@ -236,6 +246,21 @@ class RiskModel:
 
     def _states(self, node: str) -> list:
         return list(self.network.get_cpds(node).state_names[node])
+
+    @property
+    def action_parents(self) -> tuple[str, ...]:
+        """The action nodes among the parents of the queried car's collision node. Empty:
+        the model gives every candidate of a state the same risk apart from the obstacle in
+        its path, and risk-ranked selection refuses it
+        (``crrl_mj.train.recovery.check_ranks_actions``)."""
+        v = self.vehicle
+        parents = set(self.network.get_parents(f"{v}_collision"))
+        return tuple(n for n in (f"{v}_steer_cat", f"{v}_throttle_cat", f"{v}_direction") if n in parents)
+
+    @property
+    def label(self) -> str:
+        """How error messages name this model (its file when it was loaded from one)."""
+        return f"risk model {self.source}" if self.source else "this risk model"
 
     # ----------------------------------------------------------------- compile
     def evidence_nodes(self, vehicle: str | None = None) -> list[str]:
@@ -708,7 +733,9 @@ class RiskModel:
             network = _network_from(header, arrays)
             bins = {k: Bins(tuple(float(e) for e in b["edges"]), tuple(b["labels"]), b.get("unit", ""))
                     for k, b in header["bins"].items()}
-            return cls(network, vehicle=header["vehicle"], bins=bins, metadata=header.get("metadata", {}))
+            model = cls(network, vehicle=header["vehicle"], bins=bins, metadata=header.get("metadata", {}))
+            model.source = str(path)
+            return model
         except (KeyError, TypeError, ValueError) as exc:
             raise ModelFileError(f"{path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
 
@@ -969,6 +996,8 @@ def fit_risk_model(
     vehicle: str = "v2",
     logistic: bool = True,
     outcome_model: str | None = None,
+    interventions: pd.DataFrame | None = None,
+    intervention_weight: float = INTERVENTION_WEIGHT,
 ) -> RiskModel:
     """Fit a ``RiskModel`` from a ``preprocess.table_from_telemetry`` table.
 
@@ -976,10 +1005,21 @@ def fit_risk_model(
     ``time_budget_s`` / ``max_iter`` (outcome and path nodes keep their expert parents:
     the constrained structure) -> CPDs (logistic outcomes, ``prior``-smoothed tables
     elsewhere) -> compiled risk tables.
+
+    ``interventions``: a table of forced rollouts from restored states (``python -m
+    crrl_mj.envs.intervention``, ``mode=collect`` or ``check``). Its rows enter the collision
+    CPD's logistic fit, each forced rollout with weight ``intervention_weight`` (a logged
+    step weighs 1; see ``INTERVENTION_WEIGHT``); the other CPDs are fitted on the logs only.
     """
     t0 = time.monotonic()
     outcome_model = outcome_model or graph.DEFAULT_OUTCOME_MODEL
     data = preprocess.node_frame(table)
+    extra = None
+    if interventions is not None and len(interventions):
+        if not (math.isfinite(intervention_weight) and intervention_weight > 0):
+            raise ValueError(f"intervention_weight must be a finite number > 0, got {intervention_weight!r}")
+        extra = preprocess.intervention_rows(interventions)
+        extra["weight"] = extra["weight"] * intervention_weight
     if refine:
         dag, report = graph.refine_structure(
             data, time_budget_s=time_budget_s, max_iter=max_iter, exclude=graph.fixed_parent_nodes(),
@@ -989,7 +1029,8 @@ def fit_risk_model(
     t1 = time.monotonic()
     fit_info: dict[str, Any] = {}
     network = graph.fit_cpds(dag, data, equivalent_sample_size=equivalent_sample_size, prior=prior,
-                             logistic=logistic, fit_info=fit_info, outcome_model=outcome_model)
+                             logistic=logistic, fit_info=fit_info, outcome_model=outcome_model,
+                             interventions=extra)
     t2 = time.monotonic()
     counts = {}
     for v in preprocess.VEHICLES:
@@ -1011,6 +1052,8 @@ def fit_risk_model(
         "logistic_fit": fit_info,
         "outcome_horizon_steps": preprocess.OUTCOME_HORIZON_STEPS,
         "outcome_counts": counts,
+        "interventional_rollouts": int(pd.to_numeric(interventions["rollouts"]).sum()) if extra is not None else 0,
+        "intervention_weight": intervention_weight if extra is not None else None,
         "created_unix": time.time(),
     }
     model = RiskModel(network, vehicle=vehicle, metadata=metadata)

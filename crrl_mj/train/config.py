@@ -42,8 +42,10 @@ class TrainConfig:
     causal_coef: float = field(default=0.5, metadata={"help": "weight of the causal shaping term (1 - P(failure | s, a)) while recovering (paper: 0.5); 0 trains without it (the C0 ablation)"})
     value_clip: bool = field(default=False, metadata={"help": "rsl-rl's clipped value loss (+-0.2 per update) in causal training"})
     selector: str = field(default="causal", metadata={"help": "recovery selection while training: causal (risk-ranked) | heuristic (cycling)"})
+    risk_scoring: str = field(default="whole_pool", metadata={"help": "risk-ranked selection scores: whole_pool (every candidate of the speed band's pool at each decision) | window (the paper's 3 at a time, cycling)"})
     collect_episodes: int = field(default=18, metadata={"help": "episodes of logs for the causal model (held-out "
                                                                 "Brier skill 0.14 with 6, 0.34 with 18: issue 12)"})
+    collect_interventions: int = field(default=20, metadata={"help": "restored recovery states of the collect stage's interventional collection (python -m crrl_mj.envs.intervention mode=collect draws=8 rollouts=5 on the run's scenario, no cameras; ~1 min of CPU at 20) whose forced rollouts the fit stage adds to the collision CPD; 0 = observational logs only"})
     collect_noise: float = field(default=0.3, metadata={"help": "std of the exploration noise on V2 while collecting"})
     causal_prior: str = field(default="marginal", metadata={"help": "CPD prior: marginal | BDeu"})
     fit_refine: bool = field(default=True, metadata={"help": "refine the expert DAG by constrained structure learning"})
@@ -75,7 +77,7 @@ def validate(cfg: TrainConfig) -> None:
     for name in ("episodes", "max_steps", "worlds", "mini_batches", "collect_episodes"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"{name}={getattr(cfg, name)} must be >= 1")
-    for name in ("npcs", "pedestrians", "regen_episodes", "regen_vae_epochs", "regen_ppo_iterations", "tb_video_every"):
+    for name in ("npcs", "pedestrians", "collect_interventions", "regen_episodes", "regen_vae_epochs", "regen_ppo_iterations", "tb_video_every"):
         if getattr(cfg, name) < 0:
             raise ValueError(f"{name}={getattr(cfg, name)} must be >= 0")
     if not 0.0 <= cfg.gae_lambda <= 1.0:
@@ -91,6 +93,10 @@ def validate(cfg: TrainConfig) -> None:
         raise ValueError(f"collect_noise={cfg.collect_noise} must be >= 0")
     if cfg.selector not in SELECTORS:
         raise ValueError(f"selector={cfg.selector!r}; valid: {', '.join(SELECTORS)}")
+    from crrl_mj.train.recovery import RISK_SCORING
+
+    if cfg.risk_scoring not in RISK_SCORING:
+        raise ValueError(f"risk_scoring={cfg.risk_scoring!r}; valid: {', '.join(RISK_SCORING)}")
     if cfg.causal_prior not in PRIORS:
         raise ValueError(f"causal_prior={cfg.causal_prior!r}; valid: {', '.join(PRIORS)}")
     if cfg.vectorization not in ("async", "sync", "ray"):
