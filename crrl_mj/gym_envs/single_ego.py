@@ -146,6 +146,15 @@ class SingleEgoDrivingEnv(gym.Env):
             from crrl_mj.train import artifacts
 
             latent = artifacts.shipped_encoder_path()
+        self._v1 = None  # loaded (and checked) before the world is built
+        if self.v1_driver == "pretrained":
+            from crrl_mj.train.policy import DrivingPolicy
+
+            if v1_checkpoint is None:
+                from crrl_mj.train import artifacts
+
+                v1_checkpoint = artifacts.shipped_driver_path()
+            self._v1 = DrivingPolicy.load(v1_checkpoint)
         self._world = DrivingGymEnv(
             scenario, seed=int(world_seed), max_steps=max_steps,
             drivers=("scripted" if self.v1_driver == "scripted" else "policy", "policy"),
@@ -155,15 +164,6 @@ class SingleEgoDrivingEnv(gym.Env):
             camera=camera, latent_encoder=latent,
         )
         self.scenario = scenario
-        self._v1 = None
-        if self.v1_driver == "pretrained":
-            from crrl_mj.train.policy import DrivingPolicy
-
-            if v1_checkpoint is None:
-                from crrl_mj.train import artifacts
-
-                v1_checkpoint = artifacts.shipped_driver_path()
-            self._v1 = DrivingPolicy.load(v1_checkpoint)
         self.observation_space = agent_observation_space(self.observation_kind)
         self.action_space = agent_action_space()
         self._last: dict[str, np.ndarray] | None = None

@@ -99,9 +99,54 @@ def save_frozen_encoder(
         # types that ``weights_only`` loading accepts, and rejects anything else early
         "metadata": json.loads(json.dumps(dict(metadata or {}))),
     }
+    import io
+
+    from crrl_mj.digest import with_digest
+
     with atomic_write(path) as f:
-        torch.save(payload, f)
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        f.write(with_digest(buf.getvalue()))  # SHA-256 of the file, checked by FrozenEncoder.load
     return path
+
+
+#: bounds of the architecture numbers an encoder file may hold (a file cannot ask for a
+#: multi-gigabyte model): (type, lowest, highest)
+_CONFIG_BOUNDS: dict[str, tuple[type, float, float]] = {
+    "latent_dim": (int, 1, 4096), "hidden_dim": (int, 1, 65_536), "leaky_slope": (float, 0.0, 1.0),
+}
+_PAYLOAD_KEYS = ("format", "version", "config", "state_dict", "metadata")
+
+
+def check_encoder_schema(payload: dict[str, Any], path: Path) -> None:
+    """``EncoderFileError`` (one line naming ``path``) unless a loaded encoder file has the
+    project's layout: known entries, architecture numbers of the right type within bounds,
+    ``recon`` from the allowed names, a state dict of named tensors."""
+    import math
+
+    unknown = [k for k in payload if k not in _PAYLOAD_KEYS]
+    if unknown:
+        raise EncoderFileError(f"{path}: unknown encoder file entries {unknown!r}; entries: {', '.join(_PAYLOAD_KEYS)}")
+    config = payload.get("config")
+    if not isinstance(config, dict):
+        raise EncoderFileError(f"{path}: encoder file config is a {type(config).__name__}, not a mapping")
+    for key, value in config.items():
+        if key == "recon":
+            if value not in ("class", "rgb"):
+                raise EncoderFileError(f"{path}: config.recon={value!r} is not allowed (class, rgb)")
+            continue
+        if key not in _CONFIG_BOUNDS:
+            raise EncoderFileError(f"{path}: unknown config key {key!r}; keys: recon, {', '.join(_CONFIG_BOUNDS)}")
+        kind, lo, hi = _CONFIG_BOUNDS[key]
+        ok_type = isinstance(value, int) if kind is int else isinstance(value, (int, float))
+        if isinstance(value, bool) or not ok_type or not math.isfinite(value) or not lo <= value <= hi:
+            raise EncoderFileError(f"{path}: config.{key}={value!r} is not allowed "
+                                   f"({'an integer' if kind is int else 'a number'} in [{lo}, {hi}])")
+    state = payload.get("state_dict")
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
+        raise EncoderFileError(f"{path}: encoder file state_dict is not a mapping of names to tensors")
+    if not isinstance(payload.get("metadata", {}), dict):
+        raise EncoderFileError(f"{path}: encoder file metadata is not a mapping")
 
 
 class FrozenEncoder:
@@ -149,12 +194,21 @@ class FrozenEncoder:
                 "`python -m crrl_mj.perception.train_vae frames=... out=...`)",
                 str(path),
             )
+        import io
+
+        from crrl_mj.digest import DamagedFileError, checked_bytes, warn_unverified
+
         try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
+            data, verified = checked_bytes(path, what="frozen encoder file")
+        except DamagedFileError as exc:
+            raise EncoderFileError(str(exc)) from None
+        try:
+            payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
         except Exception as exc:  # pickle, zip and torch errors alike mean "unusable file"
+            first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
             raise EncoderFileError(
-                f"{path}: not a readable frozen encoder file (corrupt or truncated?): {exc}"
-            ) from exc
+                f"{path}: not a readable frozen encoder file (damaged or truncated?): {first[:200]}"
+            ) from None
         if not isinstance(payload, dict) or payload.get("format") != FORMAT:
             raise EncoderFileError(f"{path}: not a crrl_mj frozen encoder file (no {FORMAT!r} tag)")
         if payload.get("version") != FORMAT_VERSION:
@@ -162,6 +216,7 @@ class FrozenEncoder:
                 f"{path}: encoder file version {payload.get('version')!r}, "
                 f"this code reads version {FORMAT_VERSION}"
             )
+        check_encoder_schema(payload, path)
         try:
             encoder = Encoder(VAEConfig.from_dict(payload["config"]))
             state = {
@@ -170,9 +225,12 @@ class FrozenEncoder:
             }
             encoder.load_state_dict(state, strict=True)
         except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
             raise EncoderFileError(
-                f"{path}: encoder file does not match the architecture: {exc}"
-            ) from exc
+                f"{path}: encoder file does not match the architecture: {first[:200]}"
+            ) from None
+        if not verified:
+            warn_unverified(path, what="frozen encoder file")
         return cls(encoder, device=device, metadata=payload.get("metadata"), path=path)
 
     def encode(self, frames: np.ndarray, batch_size: int = 256) -> np.ndarray:

@@ -58,7 +58,13 @@ def export_driver(checkpoint: str | Path, out: str | Path, fmt: str = "torchscri
     tmp = out.with_name(out.name + ".partial")
     try:
         if fmt == "torchscript":
-            torch.jit.script(module).save(str(tmp))
+            import io
+
+            from crrl_mj.digest import with_digest
+
+            buf = io.BytesIO()
+            torch.jit.save(torch.jit.script(module), buf)
+            tmp.write_bytes(with_digest(buf.getvalue()))  # the file's SHA-256 in its zip comment
         else:
             seg = torch.zeros(1, 80, 160, 3, dtype=torch.uint8)
             nav = torch.zeros(1, 5)
@@ -70,9 +76,27 @@ def export_driver(checkpoint: str | Path, out: str | Path, fmt: str = "torchscri
                                   dynamic_axes={"segmentation": {0: "batch"}, "nav": {0: "batch"},
                                                 "actions": {0: "batch"}})
         tmp.replace(out)
+        if fmt == "onnx":  # protobuf has no comment field: the digest goes next to the file
+            from crrl_mj.digest import write_sidecar
+
+            write_sidecar(out)
     finally:
         tmp.unlink(missing_ok=True)
     return out
+
+
+def load_exported(path: str | Path):
+    """An exported driver, its SHA-256 digest checked first (``DamagedFileError`` naming the file
+    and "damaged" otherwise): a TorchScript file as its ``torch.jit`` module, an ONNX file
+    (``.onnx``; digest in ``<file>.sha256``) as its bytes for an ONNX runtime."""
+    import io
+
+    from crrl_mj.digest import check_sidecar, verified_bytes
+
+    path = Path(path)
+    if path.suffix == ".onnx":
+        return check_sidecar(path, what="ONNX export")
+    return torch.jit.load(io.BytesIO(verified_bytes(path, what="TorchScript export")), map_location="cpu")
 
 
 @dataclass
@@ -106,7 +130,7 @@ def cli() -> int:
     return run_cli(main)
 
 
-__all__ = ["FORMATS", "ExportConfig", "ExportedDriver", "export_driver", "main"]
+__all__ = ["FORMATS", "ExportConfig", "ExportedDriver", "export_driver", "load_exported", "main"]
 
 if __name__ == "__main__":
     raise SystemExit(run_cli(main))

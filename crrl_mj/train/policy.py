@@ -376,13 +376,18 @@ def dummy_obs(batch: int = 1) -> TensorDict:
     return TensorDict({OBS_GROUP: torch.zeros(batch, OBS_DIM)}, batch_size=[batch])
 
 
-def build_actor(train_cfg: dict[str, Any]) -> torch.nn.Module:
-    """The actor ``MLPModel`` of an rsl-rl 5.x train config (weights freshly initialised)."""
-    from rsl_rl.utils import resolve_callable
+def build_actor(train_cfg: dict[str, Any], source: str = "train_cfg") -> torch.nn.Module:
+    """The actor ``MLPModel`` of an rsl-rl 5.x train config (weights freshly initialised).
 
-    actor_cfg = dict(train_cfg["actor"])
-    cls = resolve_callable(actor_cfg.pop("class_name"))
-    obs_groups = train_cfg.get("obs_groups") or {"actor": [OBS_GROUP], "critic": [OBS_GROUP]}
+    The config is checked against the project's schema first and its class names are mapped
+    to the project's classes (:func:`crrl_mj.train.schema.resolved_train_cfg`): a name outside
+    the allowlist is a one-line ``TrainConfigSchemaError`` naming ``source``, never an import."""
+    from crrl_mj.train.schema import resolved_train_cfg
+
+    resolved = resolved_train_cfg(train_cfg, source)
+    actor_cfg = dict(resolved["actor"])
+    cls = actor_cfg.pop("class_name")
+    obs_groups = resolved.get("obs_groups") or {"actor": [OBS_GROUP], "critic": [OBS_GROUP]}
     return cls(dummy_obs(), obs_groups, "actor", 2, **actor_cfg)
 
 
@@ -406,41 +411,97 @@ class UnsafeCheckpointError(ValueError):
 def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Read a checkpoint file written by the trainer; one-line errors for bad files.
 
-    The file is read with ``torch.load(weights_only=True)``: only tensors and plain data
-    (dict, list, tuple, str, int, float, bool, None) are accepted, so no file can run code
-    when it is opened. A file holding other pickled objects (a checkpoint from before RNG
-    states were stored as plain data, or a crafted payload) is refused with a line naming
-    the converter for files the user trusts.
+    Checked, in order, before anything is built from it:
+
+    1. its SHA-256 digest (:func:`crrl_mj.digest.verified_bytes`): a changed byte anywhere is
+       a ``DamagedFileError`` naming the file and "damaged"; a file from before digests loads
+       with one warning line (the shipped driver is checked against ``SHA256SUMS``);
+    2. ``torch.load(weights_only=True)``: only tensors and plain data (dict, list, tuple, str,
+       int, float, bool, None), so opening a file runs no code; a file holding other pickled
+       objects (a checkpoint from before RNG states were plain data, or a crafted payload) is
+       refused with a line naming the converter for files the user trusts;
+    3. the schema (:func:`check_checkpoint_schema`): state dicts of tensors, the training
+       config's numbers and class names from the project's allowlist
+       (:mod:`crrl_mj.train.schema`), the metadata's types.
     """
+    import io
     import pickle
+
+    from crrl_mj.digest import checked_bytes, warn_unverified
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    data, verified = checked_bytes(path, what="checkpoint")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         # weights_only met a global it will not import (a class or function to call), or
         # pickle opcodes it does not run, in what is a pickle (zip checkpoints and protocol-2+
         # pickles start with PK / 0x80): refused. Anything else is just not a checkpoint.
         text = str(exc)
-        with open(path, "rb") as f:
-            head = f.read(2)
+        head = data[:2]
         if "GLOBAL" in text or ("Unsupported operand" in text and head[:1] in (b"\x80", b"P")):
             raise UnsafeCheckpointError(
                 f"{path}: refused: it holds pickled Python objects beyond tensors and plain data "
                 f"(an old-format checkpoint, or a crafted file); if you trust it, convert it with: "
                 f"{CONVERT_COMMAND} {path} NEW.pt --trust") from None
         if head[:1] not in (b"\x80", b"P"):
-            raise ValueError(f"{path}: not a readable checkpoint (not a torch file, or corrupt)") from None
-        raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {_first_line(exc)}") from None
+            raise ValueError(f"{path}: not a readable checkpoint (not a torch file, or damaged)") from None
+        raise ValueError(f"{path}: not a readable checkpoint (damaged or truncated?): {_first_line(exc)}") from None
     except Exception as exc:  # noqa: BLE001 - zip, pickle and torch errors alike mean "unusable file"
-        raise ValueError(f"{path}: not a readable checkpoint (corrupt or truncated?): {_first_line(exc)}") from None
+        raise ValueError(f"{path}: not a readable checkpoint (damaged or truncated?): {_first_line(exc)}") from None
     if not isinstance(payload, dict) or "actor_state_dict" not in payload:
         raise ValueError(f"{path}: not an rsl-rl checkpoint (no actor_state_dict)")
     if not isinstance(payload.get("crrl_mj"), dict) or "train_cfg" not in payload["crrl_mj"]:
         raise ValueError(f"{path}: not a crrl_mj checkpoint (no crrl_mj.train_cfg); train it with crrl_mj")
+    check_checkpoint_schema(payload, str(path))
+    if not verified:
+        warn_unverified(path, what="checkpoint")
     return payload
+
+
+#: the top-level entries a checkpoint may hold, with the types each may have
+_CHECKPOINT_KEYS: dict[str, tuple[type, ...]] = {
+    "actor_state_dict": (dict,), "critic_state_dict": (dict,), "optimizer_state_dict": (dict,),
+    "iter": (int,), "infos": (type(None), dict), "crrl_mj": (dict,),
+}
+_STATE_DICT_KEYS = ("actor_state_dict", "critic_state_dict")
+#: the crrl_mj entry's fields with the types each may have
+_META_KEYS: dict[str, tuple[type, ...]] = {
+    "format": (str,), "iteration": (int,), "seed": (int,), "train_cfg": (dict,), "encoder": (str, type(None)),
+    "metadata": (dict,), "rng": (dict,), "history": (list,), "episodes": (list,), "exported_from": (str,),
+}
+
+
+def check_checkpoint_schema(payload: dict[str, Any], source: str) -> None:
+    """``ValueError`` (one line naming ``source`` and the entry) unless a loaded checkpoint has
+    the project's layout: known top-level entries of the right types, state dicts mapping
+    names to tensors, the ``crrl_mj`` fields' types and a training config inside the schema
+    (:func:`crrl_mj.train.schema.validate_train_cfg`)."""
+    from crrl_mj.train.schema import TrainConfigSchemaError, validate_train_cfg
+
+    for key, value in payload.items():
+        allowed = _CHECKPOINT_KEYS.get(key) if isinstance(key, str) else None
+        if allowed is None:
+            raise TrainConfigSchemaError(f"{source}: unknown checkpoint entry {key!r}; entries: {', '.join(_CHECKPOINT_KEYS)}")
+        if isinstance(value, bool) or not isinstance(value, allowed):
+            raise TrainConfigSchemaError(f"{source}: checkpoint entry {key!r} is a {type(value).__name__}, "
+                                         f"not {' or '.join(t.__name__ for t in allowed)}")
+    for key in _STATE_DICT_KEYS:
+        for name, tensor in payload.get(key, {}).items():
+            if not isinstance(name, str) or not isinstance(tensor, torch.Tensor):
+                raise TrainConfigSchemaError(f"{source}: {key} maps {name!r} to a {type(tensor).__name__}, "
+                                             f"not a tensor")
+    meta = payload["crrl_mj"]
+    for key, value in meta.items():
+        allowed = _META_KEYS.get(key) if isinstance(key, str) else None
+        if allowed is None:
+            raise TrainConfigSchemaError(f"{source}: unknown entry crrl_mj.{key}; entries: {', '.join(_META_KEYS)}")
+        if isinstance(value, bool) or not isinstance(value, allowed):
+            raise TrainConfigSchemaError(f"{source}: crrl_mj.{key} is a {type(value).__name__}, "
+                                         f"not {' or '.join(t.__name__ for t in allowed)}")
+    validate_train_cfg(meta["train_cfg"], source)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -474,8 +535,12 @@ class DrivingPolicy:
         (if that file exists) else the shipped one."""
         payload = load_checkpoint(checkpoint)
         meta = payload["crrl_mj"]
-        actor = build_actor(meta["train_cfg"])
-        actor.load_state_dict(payload["actor_state_dict"])
+        actor = build_actor(meta["train_cfg"], str(checkpoint))
+        try:
+            actor.load_state_dict(payload["actor_state_dict"])
+        except RuntimeError as exc:
+            raise ValueError(f"{checkpoint}: actor_state_dict does not match its train_cfg's actor: "
+                             f"{_first_line(exc)}") from None
         if not isinstance(encoder, ObservationEncoder):
             if encoder is None:
                 named = meta.get("encoder")

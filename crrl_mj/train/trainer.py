@@ -37,6 +37,7 @@ from rsl_rl.runners import OnPolicyRunner
 
 from crrl_mj.fsutil import atomic_write
 from crrl_mj.train.policy import load_checkpoint, set_action_std
+from crrl_mj.train.schema import resolved_train_cfg
 
 CHECKPOINT_FORMAT = "crrl_mj.checkpoint"
 
@@ -138,9 +139,14 @@ def update_threads_from_env() -> int | None:
 
 
 def atomic_torch_save(payload: Any, path: Path) -> Path:
-    """``torch.save`` through :func:`crrl_mj.fsutil.atomic_write`."""
+    """``torch.save`` with the file's SHA-256 digest inside (:mod:`crrl_mj.digest`, checked by
+    :func:`~crrl_mj.train.policy.load_checkpoint`), through :func:`crrl_mj.fsutil.atomic_write`."""
+    from crrl_mj.digest import with_digest
+
     with atomic_write(path) as f:
-        torch.save(payload, f)
+        buf = io.BytesIO()
+        torch.save(payload, buf)
+        f.write(with_digest(buf.getvalue()))
     return Path(path)
 
 
@@ -189,7 +195,8 @@ class Trainer:
         self.env = env
         self.train_cfg = copy.deepcopy(train_cfg)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints both models
-            self.runner = OnPolicyRunner(env, copy.deepcopy(train_cfg), log_dir=None, device="cpu")
+            # rsl-rl gets the classes the project maps the config's names to, never a name to import
+            self.runner = OnPolicyRunner(env, resolved_train_cfg(train_cfg), log_dir=None, device="cpu")
         self.alg = self.runner.alg
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.std_schedule = std_schedule
