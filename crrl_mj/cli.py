@@ -261,6 +261,64 @@ def fresh_dir(path: str | Path) -> Path:
         k += 1
 
 
+#: The lock file of a run folder: a process running in the folder holds an exclusive
+#: ``flock`` on it for its lifetime (released by the kernel when the process ends, also when it
+#: is killed), so no second process runs in the same folder (:func:`lock_run_dir`).
+LOCK_FILE = ".crrl_run.lock"
+_held_locks: dict[str, int] = {}
+
+
+def lock_run_dir(folder: str | Path) -> bool:
+    """Take the exclusive lock of run folder ``folder`` for this process (see :data:`LOCK_FILE`);
+    True when taken (or already held here), False when another running process holds it.
+    Where ``flock`` is unavailable (not POSIX) it always succeeds."""
+    import os
+
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return True
+    key = str(Path(folder).resolve())
+    if key in _held_locks:
+        return True
+    fd = os.open(Path(folder) / LOCK_FILE, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return False
+    os.set_inheritable(fd, False)
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    _held_locks[key] = fd
+    return True
+
+
+def lock_holder(folder: str | Path) -> str:
+    """The pid written into ``folder``'s lock file by the process holding it ("" if unknown)."""
+    try:
+        return (Path(folder) / LOCK_FILE).read_text().strip()
+    except OSError:
+        return ""
+
+
+def unlock_run_dir(folder: str | Path) -> None:
+    """Release this process's lock of ``folder`` (a no-op if it holds none)."""
+    import os
+
+    fd = _held_locks.pop(str(Path(folder).resolve()), None)
+    if fd is not None:
+        os.close(fd)
+
+
+def fresh_locked_dir(path: str | Path) -> Path:
+    """:func:`fresh_dir` of ``path``, locked by this process (:func:`lock_run_dir`)."""
+    while True:
+        q = fresh_dir(path)
+        if lock_run_dir(q):
+            return q
+
+
 def claimed_dirs(path: str | Path, identity: str) -> list[Path]:
     """The folders ``path``, ``path_<k>`` that :func:`fresh_dir` made for job ``identity``
     (empty for ``identity == ""``: outside a scheduler job nothing is resumed by itself)."""

@@ -26,6 +26,12 @@ What a single-agent library sees:
   ``speed_kmh``...); the per-episode summary is ``info["crrl_episode"]`` at the last step, so
   ``info["episode"]`` is left to ``RecordEpisodeStatistics``.
 
+``env.spec.max_episode_steps`` is the env's ``max_steps`` (the world truncates there itself; no
+``TimeLimit`` wrapper is added). ``gymnasium.make_vec(id, n, vectorization_mode="async")`` after
+this process has rendered (any reset with cameras, or ``render()``) is refused in one line
+naming ``vector_kwargs={"context": "spawn"}``: a forked worker cannot use the EGL context it
+inherits and would hang (:func:`check_vector_start`); spawn works.
+
 Seeding follows Gymnasium: ``reset(seed=s)`` starts the same episode for the same ``s``; the
 world's props are fixed by ``world_seed``. Stepping after the episode ended is a
 ``RuntimeError`` telling you to call ``reset()``.
@@ -81,6 +87,60 @@ def agent_observation(world_obs: dict[str, np.ndarray], row: int, kind: str) -> 
 
 
 
+def rendered_in_this_process() -> bool:
+    """Whether this process has rendered with Mesa's software rasteriser (its ``llvmpipe-N``
+    worker threads exist from the first frame on): a ``fork`` child of such a process hangs in
+    its first render, as the threads are not copied."""
+    import os
+
+    try:
+        tasks = os.listdir("/proc/self/task")
+    except OSError:  # not Linux: no procfs
+        return False
+    for tid in tasks:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                if f.read().startswith("llvmpipe"):
+                    return True
+        except OSError:
+            continue
+    return False
+
+
+def _async_vector_context() -> tuple[bool, str | None]:
+    """``(inside AsyncVectorEnv's constructor, the start method it will use)``, read from the
+    caller's frames (Gymnasium builds one env in the parent before it starts the workers)."""
+    import multiprocessing
+    import sys
+
+    try:
+        from gymnasium.vector import AsyncVectorEnv
+    except ImportError:  # pragma: no cover
+        return False, None
+    code = AsyncVectorEnv.__init__.__code__
+    frame = sys._getframe(1)
+    while frame is not None:
+        if frame.f_code is code:
+            context = frame.f_locals.get("context")
+            if context is None:
+                context = multiprocessing.get_start_method(allow_none=True) or multiprocessing.get_context().get_start_method()
+            return True, context if isinstance(context, str) else getattr(context, "_name", None)
+        frame = frame.f_back
+    return False, None
+
+
+def check_vector_start(env_id: str, cameras: bool) -> None:
+    """``RuntimeError`` (one line) when this env is being built for a ``fork``-started
+    ``AsyncVectorEnv`` in a process that has rendered: the workers would hang forever."""
+    if not cameras:
+        return
+    inside, method = _async_vector_context()
+    if inside and method == "fork" and rendered_in_this_process():
+        raise RuntimeError(f"{env_id}: this process has rendered, and AsyncVectorEnv's fork-started workers would "
+                           "hang on the EGL context they inherit; pass vector_kwargs={\"context\": \"spawn\"} to "
+                           "gymnasium.make_vec (or make the vector env before the first render)")
+
+
 def close_world(env) -> None:
     """Close an interface env's chase camera and world (idempotent)."""
     if env._renderer is not None:
@@ -106,6 +166,21 @@ class SingleEgoDrivingEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    _spec = None
+    max_episode_steps: int = 500
+
+    @property
+    def spec(self):
+        """Gymnasium's spec of this env, with ``max_episode_steps`` = this env's ``max_steps``."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, value) -> None:
+        if value is not None and value.max_episode_steps is None:
+            import dataclasses
+
+            value = dataclasses.replace(value, max_episode_steps=self.max_episode_steps)
+        self._spec = value
 
     def __init__(
         self,
@@ -140,7 +215,11 @@ class SingleEgoDrivingEnv(gym.Env):
             raise ValueError(f"render_size={render_size!r} must be (height, width) within 16..2048")
         self.render_mode = render_mode
         self.render_size = (height, width)
+        self.max_episode_steps = int(max_steps)
         camera = self.observation_kind != "nav"
+        from crrl_mj.gym_envs import GYM_IDS
+
+        check_vector_start(GYM_IDS.get(scenario, scenario), camera or render_mode is not None)
         latent = None
         if self.observation_kind == "policy":
             from crrl_mj.train import artifacts

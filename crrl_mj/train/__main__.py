@@ -197,6 +197,10 @@ def run_in(cfg, run_dir: Path) -> int:
     except OSError as exc:  # a full disk or a read-only folder: the message names the file
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        from crrl_mj.cli import unlock_run_dir
+
+        unlock_run_dir(run_dir)
     print(f"[crrl_mj.train] outputs in {run_dir} (summary: {run_dir / 'summary.md'})")
     return code
 
@@ -228,20 +232,30 @@ def run_folder(cfg) -> Path:
     resumes by itself; ``ValueError`` when its ``checkpoints/last.pt`` is unreadable); otherwise
     a fresh ``<out>/<task>/seed_<seed>`` is claimed atomically.
     """
-    from crrl_mj.cli import claimed_dirs, fresh_dir, job_identity
+    from crrl_mj.cli import claimed_dirs, fresh_locked_dir, job_identity, lock_holder, lock_run_dir, unlock_run_dir
 
     if cfg.resume:
-        return Path(cfg.resume)
+        folder = Path(cfg.resume)
+        if not lock_run_dir(folder):
+            pid = lock_holder(folder)
+            raise ValueError(f"resume={cfg.resume}: the run is in use by another process"
+                             f"{f' (pid {pid})' if pid else ''}; resume it once that process has ended")
+        return folder
     base = Path(cfg.out) / cfg.task.name / f"seed_{cfg.seed}"
     identity = job_identity()
     for folder in claimed_dirs(base, identity):
-        if _same_config(folder, cfg):
+        # a folder of this job id that a running process holds is another run, never shared
+        if _same_config(folder, cfg) and lock_run_dir(folder):
             from crrl_mj.train.trainer import check_resume_folder
 
-            check_resume_folder(folder)
+            try:
+                check_resume_folder(folder)
+            except ValueError:
+                unlock_run_dir(folder)
+                raise
             print(f"[crrl_mj.train] job {identity} restarted: continuing its run folder {folder}", flush=True)
             return folder
-    return fresh_dir(base)
+    return fresh_locked_dir(base)
 
 
 if __name__ == "__main__":

@@ -64,23 +64,39 @@ class TrainConfig:
     tb_video_every: int = field(default=10, metadata={"help": "every this many iterations, a 5 s clip of V2 driving the checkpoint just written goes to TensorBoard (Images tab; 0 = off)"})
 
 
+#: Inclusive bounds of the integer options (a value beyond them is a typo or would exhaust the
+#: machine: ``worlds=100000`` starts that many processes).
+COUNT_BOUNDS: dict[str, tuple[int, int]] = {
+    "episodes": (1, 1_000_000), "max_steps": (1, 100_000), "worlds": (1, 256), "mini_batches": (1, 1_000_000),
+    "collect_episodes": (1, 100_000), "npcs": (0, 10_000), "pedestrians": (0, 10_000),
+    "regen_episodes": (0, 100_000), "regen_vae_epochs": (0, 10_000), "regen_ppo_iterations": (0, 100_000),
+    "tb_video_every": (0, 1_000_000),
+}
+#: Upper bounds of the options that must be finite and > 0.
+POSITIVE_BOUNDS: dict[str, float] = {"lr": 1.0, "action_std": 100.0, "fit_time_budget_s": 86_400.0 * 7,
+                                     "reward_scale": 1e6}
+
+
 def validate(cfg: TrainConfig) -> None:
     """Range and choice checks Hydra's type checks do not cover; ``ValueError`` on the first bad value."""
     if cfg.task.name not in ALL_SCENARIOS:
         raise ValueError(f"task={cfg.task.name!r} is not a scenario; valid: {', '.join(ALL_SCENARIOS)}")
-    for name in ("episodes", "max_steps", "worlds", "mini_batches", "collect_episodes"):
-        if getattr(cfg, name) < 1:
-            raise ValueError(f"{name}={getattr(cfg, name)} must be >= 1")
-    for name in ("npcs", "pedestrians", "regen_episodes", "regen_vae_epochs", "regen_ppo_iterations", "tb_video_every"):
-        if getattr(cfg, name) < 0:
-            raise ValueError(f"{name}={getattr(cfg, name)} must be >= 0")
+    import math
+
+    for name, (lo, hi) in COUNT_BOUNDS.items():
+        value = getattr(cfg, name)
+        if not lo <= value <= hi:
+            raise ValueError(f"{name}={value} must be >= {lo} and <= {hi}")
     if not 0.0 <= cfg.gae_lambda <= 1.0:
         raise ValueError(f"gae_lambda={cfg.gae_lambda} must be in [0, 1]")
-    for name in ("lr", "action_std", "fit_time_budget_s", "reward_scale"):
-        if not getattr(cfg, name) > 0:
-            raise ValueError(f"{name}={getattr(cfg, name)} must be > 0")
-    if cfg.collect_noise < 0:
-        raise ValueError(f"collect_noise={cfg.collect_noise} must be >= 0")
+    for name, hi in POSITIVE_BOUNDS.items():
+        value = getattr(cfg, name)
+        if not (math.isfinite(value) and 0 < value <= hi):
+            raise ValueError(f"{name}={value} must be > 0, finite and <= {hi:g}")
+    if not (math.isfinite(cfg.collect_noise) and 0 <= cfg.collect_noise <= 10.0):
+        raise ValueError(f"collect_noise={cfg.collect_noise} must be a finite number in [0, 10]")
+    if not cfg.out.strip():
+        raise ValueError("out= must not be empty (the run folder root, e.g. out=runs/train)")
     if cfg.selector not in SELECTORS:
         raise ValueError(f"selector={cfg.selector!r}; valid: {', '.join(SELECTORS)}")
     if cfg.causal_prior not in PRIORS:
@@ -96,6 +112,8 @@ def validate(cfg: TrainConfig) -> None:
 
     if cfg.encoder_precision not in ("", *PRECISIONS):
         raise ValueError(f"encoder_precision={cfg.encoder_precision!r}; valid: {', '.join(PRECISIONS)}")
+    if cfg.update_threads > 1024:
+        raise ValueError(f"update_threads={cfg.update_threads} must be <= 1024")
     if cfg.update_threads < -1:
         raise ValueError(f"update_threads={cfg.update_threads} must be >= 0 (0: torch's setting; -1: from CRRL_UPDATE_THREADS)")
     bad = [s for s in cfg.stages if s not in STAGE_NAMES]
@@ -107,7 +125,7 @@ def validate(cfg: TrainConfig) -> None:
         value = getattr(cfg, name)
         if value and not Path(value).is_file():
             raise ValueError(f"{name}={value!r}: no such file")
-    if cfg.worlds_per_process < 1 or cfg.worlds % cfg.worlds_per_process:
+    if cfg.worlds_per_process < 1 or cfg.worlds_per_process > cfg.worlds or cfg.worlds % cfg.worlds_per_process:
         raise ValueError(f"worlds_per_process={cfg.worlds_per_process} must be >= 1 and divide worlds={cfg.worlds}")
     if cfg.worlds_per_process > 1 and cfg.vectorization != "async":
         raise ValueError(f"worlds_per_process={cfg.worlds_per_process} needs vectorization=async "
@@ -151,6 +169,42 @@ FIXED_ON_RESUME = ("task", "worlds", "max_steps", "seed", "lr", "action_std", "m
                    "encoder", "pretrained", "npcs", "pedestrians", "causal_prior", "collect_noise")
 
 
+_FIELD_TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,), "list[str]": (list,)}
+
+
+def load_saved_config(path) -> dict:
+    """The ``config`` entry of a run folder's ``config.json``, checked against :class:`TrainConfig`:
+    ``ValueError`` (one line naming the file and the key) for unreadable JSON, an unknown key or
+    a value of the wrong type. The values' ranges are checked by :func:`validate` afterwards."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        saved = json.loads(path.read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not a readable run config ({type(exc).__name__}); "
+                         "start a fresh run instead of resume=") from None
+    if not isinstance(saved, dict):
+        raise ValueError(f"{path}: config is a {type(saved).__name__}, not a mapping")
+    kinds = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+             for f in fields(TrainConfig)}
+    for key, value in saved.items():
+        if key not in kinds:
+            raise ValueError(f"{path}: unknown key {key!r} in the saved config; valid: {', '.join(kinds)}")
+        if key == "task":
+            if not (isinstance(value, dict) and set(value) == {"name"} and isinstance(value["name"], str)):
+                raise ValueError(f"{path}: task={value!r} is not {{'name': <scenario>}}")
+            continue
+        allowed = _FIELD_TYPES.get(kinds[key], (object,))
+        ok = isinstance(value, allowed) and (kinds[key] == "bool" or not isinstance(value, bool))
+        if ok and kinds[key] == "list[str]":
+            ok = all(isinstance(v, str) for v in value)
+        if not ok:
+            raise ValueError(f"{path}: {key}={value!r} in the saved config is not a {kinds[key]}")
+    return saved
+
+
 def resume_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
     """The resumed run's saved config, with only the keys given on the command line applied.
 
@@ -161,7 +215,7 @@ def resume_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
     import json
     from pathlib import Path
 
-    saved = json.loads((Path(cfg.resume) / "config.json").read_text())["config"]
+    saved = load_saved_config(Path(cfg.resume) / "config.json")
     given = {a.split("=", 1)[0].lstrip("+~") for a in argv if "=" in a}
     if "preset" in given:
         raise ValueError("preset cannot be chosen when resuming; the run keeps its own config "
