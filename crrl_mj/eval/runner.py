@@ -317,6 +317,9 @@ def _init_worker(queue: Any) -> None:
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
     os.environ.setdefault("LP_NUM_THREADS", "0")  # 0: rasterise in this thread (see world_group.worker_setup)
+    from crrl_mj.train.worker import preload_compiler_stack
+
+    preload_compiler_stack()  # triton's import stack before the first render (CUDA builds of torch)
 
 
 def _worker_run(task: EpisodeTask, env_factory: EnvFactory, policy_loader: PolicyLoader
@@ -387,7 +390,11 @@ def execute_tasks(
                     try:
                         result = future.result()
                     except Exception as exc:  # noqa: BLE001 - e.g. a worker killed by the OS
-                        result = {"error": f"worker process failed: {type(exc).__name__}: {exc}",
+                        from crrl_mj.train.worker import dead_workers
+
+                        dead = dead_workers(list(getattr(pool, "_processes", {}).values()))
+                        result = {"error": f"worker process failed: {type(exc).__name__}: {exc}"
+                                           + (f" ({dead})" if dead else ""),
                                   "traceback": traceback.format_exc()}
                     results[task.index] = result
                     _raise_if_failed(task, result, error_log)

@@ -260,6 +260,9 @@ def dagger_rollouts(actor_state: dict, train_cfg: dict, encoder_path: str | None
     (M,) the index into ``jobs`` of each row, and per-episode ``episodes`` figures of the
     learner (collisions, off-road %, distance; pooled over both egos).
     """
+    from crrl_mj.train.worker import preload_compiler_stack
+
+    preload_compiler_stack()  # triton's import stack before the first render (CUDA builds of torch)
     import torch
 
     from crrl_mj.envs.drivers import LaneFollower
@@ -338,10 +341,19 @@ def run_dagger(cfg: PretrainConfig, actor, critic, data: dict[str, np.ndarray], 
             parts = [dagger_rollouts(state, train_cfg, encoder_path, jobs, **kwargs)]
             order = [jobs]
         else:
+            from concurrent.futures.process import BrokenProcessPool
+
             with ProcessPoolExecutor(cfg.dagger_workers, mp_context=multiprocessing.get_context("spawn")) as pool:
                 futures = [pool.submit(dagger_rollouts, state, train_cfg, encoder_path, c, **kwargs)
                            for c in chunks if c]
-                parts = [f.result() for f in futures]
+                try:
+                    parts = [f.result() for f in futures]
+                except BrokenProcessPool:
+                    from crrl_mj.train.worker import dead_workers
+
+                    dead = dead_workers(list(getattr(pool, "_processes", {}).values()))
+                    raise RuntimeError(f"a DAgger worker process died in round {r + 1}"
+                                       f"{f' ({dead})' if dead else ''}") from None
             order = [c for c in chunks if c]
         episodes = [e for p in parts for e in p["episodes"]]
         for part, chunk in zip(parts, order, strict=True):

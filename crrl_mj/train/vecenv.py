@@ -34,6 +34,7 @@ recovery arbiter actually sent, for :class:`~crrl_mj.train.ppo.ExecutedActionPPO
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -67,14 +68,16 @@ class _SpacesOnly(gym.Env):
         self.observation_space, self.action_space = DrivingGymEnv.spaces(camera, latent)
 
 
-def _make_world(kwargs: dict[str, Any], spaces_only_in_main: bool = False) -> gym.Env:
+def _make_world(kwargs: dict[str, Any], spaces_only_in_main: bool = False, main_process: bool = False) -> gym.Env:
     import multiprocessing
 
     if spaces_only_in_main and multiprocessing.parent_process() is None:
         return _SpacesOnly(bool(kwargs.get("camera", True)), kwargs.get("latent_encoder") is not None)
     from crrl_mj.train.world_group import worker_setup
 
-    worker_setup()  # signals left to the main process, one thread per library
+    # in a worker: signals left to the main process; everywhere: one thread per library and
+    # triton's import stack before the first render
+    worker_setup(main_process=main_process)
     return DrivingGymEnv(**kwargs)
 
 
@@ -194,8 +197,22 @@ class DrivingVecEnv(VecEnv):
 
         self._async = isinstance(self.vec, (AsyncVectorEnv, GroupedWorlds))
         self._closed = False
-        raw, _ = self.vec.reset(seed=self._seeds(0))
+        with self._worker_errors():
+            raw, _ = self.vec.reset(seed=self._seeds(0))
         self._obs_all = self._encode(raw)
+
+    @contextlib.contextmanager
+    def _worker_errors(self):
+        """A world process that died (a pipe closed under the main process: "Connection reset
+        by peer", EOF) is a one-line ``RuntimeError`` saying which process and how it ended."""
+        try:
+            yield
+        except (EOFError, ConnectionResetError, BrokenPipeError) as exc:
+            from crrl_mj.train.worker import dead_workers
+
+            dead = dead_workers(getattr(self.vec, "processes", ()))
+            raise RuntimeError(f"a world process died ({dead or type(exc).__name__}); the run stops here, "
+                               f"resume it with resume=<run folder>") from None
 
     def _make_vec(self, world_kwargs: list[dict[str, Any]], vectorization: str):
         """The vector env over the worlds' ``DrivingGymEnv`` kwargs; ``"ray"``: one Ray actor per
@@ -211,7 +228,7 @@ class DrivingVecEnv(VecEnv):
         if vectorization == "async" and self.num_worlds > 1:
             return AsyncVectorEnv([functools.partial(_make_world, kw, True) for kw in world_kwargs], shared_memory=True,
                                   context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)
-        return SyncVectorEnv([functools.partial(_make_world, kw) for kw in world_kwargs],
+        return SyncVectorEnv([functools.partial(_make_world, kw, main_process=True) for kw in world_kwargs],
                              autoreset_mode=AutoresetMode.SAME_STEP)
 
     # ------------------------------------------------------------------ rsl-rl API
@@ -240,7 +257,8 @@ class DrivingVecEnv(VecEnv):
             other_act = self.other_policy.act_obs(other_obs).numpy()
             full[:, self.other_idx] = np.clip(other_act, -1.0, 1.0).reshape(W, len(self.other_idx), 2)
         if self._async:
-            self.vec.step_async(full)
+            with self._worker_errors():
+                self.vec.step_async(full)
             self._sent = (actions, None)
         else:  # in-process (or Ray) worlds: stepped in step_wait_deferred
             self._sent = (actions, full)
@@ -256,7 +274,8 @@ class DrivingVecEnv(VecEnv):
             raise RuntimeError("step_wait_deferred called without step_async")
         actions, full = self._sent
         self._sent = None
-        raw, _, term, trunc, infos = self.vec.step(full) if full is not None else self.vec.step_wait()
+        with self._worker_errors():
+            raw, _, term, trunc, infos = self.vec.step(full) if full is not None else self.vec.step_wait()
         W, L = self.num_worlds, len(self.learner_idx)
         ended = np.logical_or(term, trunc)
         final = infos.get("final_info", {})
@@ -324,7 +343,8 @@ class DrivingVecEnv(VecEnv):
         """Restart every world at the first episode of ``iteration`` (resume)."""
         self.iteration = int(iteration)
         self._t_in_iteration = 0
-        raw, _ = self.vec.reset(seed=self._seeds(self.iteration))
+        with self._worker_errors():
+            raw, _ = self.vec.reset(seed=self._seeds(self.iteration))
         self._obs_all = self._encode(raw)
         self.episode_length_buf.zero_()
 
@@ -398,7 +418,8 @@ class DrivingVecEnv(VecEnv):
         """Reset only the worlds in ``mask`` (the others keep their fresh auto-reset)."""
         # an explicit seed takes precedence over (and clears) a pending one
         seeds = [s if m else None for s, m in zip(seeds, mask, strict=True)]
-        return self.vec.reset(seed=seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})
+        with self._worker_errors():
+            return self.vec.reset(seed=seeds, options={"reset_mask": np.asarray(mask, dtype=bool)})
 
     def _summaries(self) -> list[dict[str, Any]]:
         if isinstance(self.vec, SyncVectorEnv):

@@ -46,15 +46,22 @@ def _single_spaces(kw: Mapping[str, Any]) -> tuple[gym.spaces.Dict, gym.spaces.B
     return DrivingGymEnv.spaces(bool(kw.get("camera", True)), kw.get("latent_encoder") is not None)
 
 
-def worker_setup() -> None:
+def worker_setup(*, main_process: bool = False) -> None:
     """What every world worker process sets before it builds its worlds: the main process owns
     shutdown (Ctrl-C, sent to the whole process group, must not kill a world mid-step or
-    mid-MCAP-write), and one thread per library (the processes are the parallelism)."""
+    mid-MCAP-write), and one thread per library (the processes are the parallelism); the stack
+    that imports triton is imported before the first render (:mod:`crrl_mj.train.worker`).
+    ``main_process=True`` (worlds built in the main process, ``vectorization=sync``): the
+    signal handlers stay, so SIGINT / SIGTERM still stop the run there."""
     import os
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    from crrl_mj.train.worker import preload_compiler_stack
+
+    preload_compiler_stack()
+    if not main_process:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # Mesa llvmpipe rasterises in the calling thread (0: no render threads): the frames are
     # pixel-identical to its threaded path and a 160x80 frame is too small to split, so a
     # render thread per world only adds hand-offs (8-12 % less CPU per frame without it)

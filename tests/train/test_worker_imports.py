@@ -1,0 +1,106 @@
+"""Every process that renders imports triton's stack (``tensordict`` -> ``torch._dynamo``) before
+its first frame: with the CUDA build of torch, importing triton after Mesa's llvmpipe has
+rendered crashes the process. CI has the CPU build, so these tests check the import order
+itself, in fresh processes, at the moment the first GL context is made; and a world process
+that dies is reported with how it ended."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+#: run in a fresh interpreter: wraps mujoco.GLContext to record, at the first GL context, which
+#: of the modules that pull in triton are imported; then runs ENTRY
+_PROBE = textwrap.dedent("""
+    import json, sys
+    import mujoco
+    seen = {}
+    _GL = mujoco.GLContext
+    def spy(*a, **k):
+        if not seen:
+            import importlib.util
+            seen.update({m: m in sys.modules for m in ("torch._dynamo", "tensordict")})
+            seen["triton"] = "triton" in sys.modules or importlib.util.find_spec("triton") is None
+        return _GL(*a, **k)
+    mujoco.GLContext = spy
+    ENTRY
+    print("SEEN=" + json.dumps(seen))
+""")
+
+_ENTRIES = {
+    # a world group worker (worlds_per_process >= 2): the encoder is imported after the worlds
+    "world_group": """
+from crrl_mj.train.world_group import _make_group
+kw = dict(scenario="straight", num_npcs=1, num_pedestrians=0, seed=0, max_steps=5, latent_encoder=ENCODER)
+env = _make_group([kw, dict(kw, seed=1)], 0)
+env.reset(seed=[0, 1])
+env.close()
+""",
+    # a world worker of vectorization=async / sync, and a Ray actor's worlds
+    "world": """
+from crrl_mj.train.vecenv import _make_world
+env = _make_world(dict(scenario="straight", num_npcs=1, num_pedestrians=0, seed=0, max_steps=5))
+env.reset(seed=0)
+env.close()
+""",
+    # an evaluation worker: its initializer runs before any task builds a world
+    "eval_worker": """
+import queue
+from crrl_mj.eval.runner import _init_worker
+_init_worker(queue.Queue())
+from crrl_mj.train.gym_env import DrivingGymEnv
+env = DrivingGymEnv("straight", num_npcs=1, num_pedestrians=0, seed=0, max_steps=5)
+env.reset(seed=0)
+env.close()
+""",
+}
+
+
+@pytest.mark.parametrize("entry", sorted(_ENTRIES))
+def test_triton_stack_is_imported_before_the_first_render(entry, encoder_file):
+    code = _PROBE.replace("ENTRY", _ENTRIES[entry].replace("ENCODER", repr(str(encoder_file))))
+    env = dict(os.environ, MUJOCO_GL="egl")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("SEEN=")][-1]
+    seen = json.loads(line.removeprefix("SEEN="))
+    assert seen, "no GL context was made: the probe did not render"
+    assert seen["torch._dynamo"], f"{entry}: torch._dynamo imported after the first render"
+    assert seen["triton"], f"{entry}: triton (installed) imported after the first render"
+
+
+def test_a_world_process_that_dies_is_reported_with_its_signal(encoder_file):
+    import torch
+
+    from crrl_mj.train.policy import ObservationEncoder
+    from crrl_mj.train.vecenv import DrivingVecEnv
+
+    env = DrivingVecEnv(["straight", "straight"], encoder=ObservationEncoder(str(encoder_file)), seed=0, max_steps=5,
+                        rollout_steps=5, env_kwargs={"num_npcs": 1, "num_pedestrians": 0}, vectorization="async")
+    try:
+        os.kill(env.vec.processes[1].pid, signal.SIGSEGV)
+        env.vec.processes[1].join(timeout=30)
+        with pytest.raises(RuntimeError) as info:
+            for _ in range(3):
+                env.step(torch.zeros(2, 2))
+        message = str(info.value)
+        assert "\n" not in message and "SIGSEGV" in message and "worker 1" in message, message
+    finally:
+        try:
+            env.close()
+        except Exception:  # noqa: BLE001 - the vector env is broken on purpose
+            pass
+
+
+def test_describe_exit_names_the_signal():
+    from crrl_mj.train.worker import describe_exit
+
+    assert describe_exit(-11) == "killed by signal SIGSEGV (exit code -11)"
+    assert describe_exit(1) == "exit code 1"
+    assert describe_exit(None) == "still running"
