@@ -917,42 +917,91 @@ def convert_pickle(src: str | os.PathLike[str], dst: str | os.PathLike[str], *, 
     return dst
 
 
-class _DataUnpickler:
-    """Unpickles an old-format model without running code from it: only classes of pgmpy,
-    networkx and crrl_mj.causal (the network, its CPDs, the bins), numpy's array/dtype/scalar rebuilders and a few builtin
-    containers may be named; any other global (``os.system``, ``builtins.open``, ...) is refused."""
+def _latin1_encode(text: str, encoding: str = "utf-8") -> bytes:
+    """``_codecs.encode`` as protocol-2 pickles use it for bytes (``latin1`` only: a codec name
+    from a file never picks a codec module)."""
+    if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+        raise ValueError(f"refused to decode bytes with codec {encoding!r} (an old risk model uses latin1)")
+    return text.encode("latin1")
 
-    _BUILTINS = frozenset({"set", "frozenset", "slice", "complex", "object", "dict", "list", "tuple", "int",
-                           "float", "str", "bool", "bytes", "bytearray", "range"})
-    _NUMPY = frozenset({"_reconstruct", "scalar", "ndarray", "dtype"})
+
+def _convertible_globals() -> dict[tuple[str, str], Any]:
+    """The exact ``(module, name)`` globals an old-format risk model pickle may hold, mapped to
+    the objects this module takes from numpy, networkx, pgmpy and the standard library itself."""
+    import builtins
+    import collections
+    import copyreg
+
+    import networkx.classes.coreviews as coreviews
+    import networkx.classes.reportviews as reportviews
+    from pgmpy.factors.discrete import CPD
+
+    from crrl_mj.causal import preprocess
+
+    allowed: dict[tuple[str, str], Any] = {}
+    for name in ("set", "frozenset", "complex", "dict", "list", "tuple", "int", "float", "str", "bool", "bytes",
+                 "bytearray", "object"):
+        allowed[("builtins", name)] = getattr(builtins, name)
+        allowed[("__builtin__", name)] = getattr(builtins, name)
+    allowed[("__builtin__", "long")] = int
+    allowed[("__builtin__", "unicode")] = str
+    allowed[("_codecs", "encode")] = _latin1_encode
+    allowed[("collections", "OrderedDict")] = collections.OrderedDict
+    allowed[("collections", "defaultdict")] = collections.defaultdict
+    allowed[("copyreg", "_reconstructor")] = copyreg._reconstructor
+    allowed[("copy_reg", "_reconstructor")] = copyreg._reconstructor
+    core = np._core if hasattr(np, "_core") else np.core
+    for package in ("numpy.core", "numpy._core"):
+        allowed[(f"{package}.multiarray", "_reconstruct")] = core.multiarray._reconstruct
+        allowed[(f"{package}.multiarray", "scalar")] = core.multiarray.scalar
+        allowed[(f"{package}.numeric", "_frombuffer")] = core.numeric._frombuffer
+    allowed[("numpy", "ndarray")] = np.ndarray
+    allowed[("numpy", "dtype")] = np.dtype
+    for name in ("BoolDType", "Int8DType", "Int16DType", "Int32DType", "Int64DType", "UInt8DType", "UInt16DType",
+                 "UInt32DType", "UInt64DType", "Float16DType", "Float32DType", "Float64DType", "StrDType",
+                 "LongDType", "ULongDType", "LongLongDType", "ULongLongDType"):
+        if hasattr(np.dtypes, name):
+            allowed[("numpy.dtypes", name)] = getattr(np.dtypes, name)
+    allowed[("pgmpy.factors.discrete.CPD", "TabularCPD")] = CPD.TabularCPD
+    allowed[("pgmpy.models.DiscreteBayesianNetwork", "DiscreteBayesianNetwork")] = DiscreteBayesianNetwork
+    for name in ("NodeView", "NodeDataView", "OutEdgeView", "InEdgeView", "EdgeView", "OutEdgeDataView",
+                 "InEdgeDataView", "EdgeDataView", "DiDegreeView", "InDegreeView", "OutDegreeView", "DegreeView"):
+        if hasattr(reportviews, name):
+            allowed[("networkx.classes.reportviews", name)] = getattr(reportviews, name)
+    for name in ("AtlasView", "AdjacencyView"):
+        allowed[("networkx.classes.coreviews", name)] = getattr(coreviews, name)
+    allowed[("crrl_mj.causal.preprocess", "Bins")] = preprocess.Bins
+    return allowed
+
+
+class _DataUnpickler:
+    """Unpickles an old-format model without running code from it: a global is looked up in
+    :func:`_convertible_globals`, an allowlist of exact (module, name) pairs of data classes
+    (pgmpy's network and CPD, networkx's graph views, the bins), numpy's array / dtype / scalar
+    rebuilders and builtin containers, each mapped to its object by this module. Nothing is
+    imported by a name from the file and nothing is allowed by a package prefix: any other
+    global (``os.system``, ``builtins.open``, ``subprocess.Popen``, ...) is refused unread."""
 
     def __init__(self, file) -> None:
         import pickle
 
         outer = self
+        self._allowed = _convertible_globals()
 
         class _Restricted(pickle.Unpickler):
             def find_class(self, module: str, name: str):
-                return outer.find_class(module, name, super().find_class)
+                return outer.find_class(module, name)
 
         self._unpickler = _Restricted(file)
 
-    def find_class(self, module: str, name: str, load):
-        import inspect
+    def find_class(self, module: str, name: str, load=None):
         import pickle
 
-        ok = (
-            (module == "builtins" and name in self._BUILTINS)
-            or (module in ("collections",) and name in ("OrderedDict", "defaultdict"))
-            or (module == "copyreg" and name == "_reconstructor")
-            or (module.split(".")[0] == "numpy" and (name in self._NUMPY or module == "numpy.dtypes"))
-        )
-        if not ok and (module.split(".")[0] in ("pgmpy", "networkx") or module.startswith("crrl_mj.causal.")):
-            ok = inspect.isclass(load(module, name))
-        if not ok:
+        obj = self._allowed.get((module, name))
+        if obj is None:
             raise pickle.UnpicklingError(f"refused to load {module}.{name}: an old risk model holds only "
-                                         "pgmpy/networkx/numpy/crrl_mj.causal data")
-        return load(module, name)
+                                         "pgmpy/networkx/numpy/crrl_mj.causal data classes (exact names)")
+        return obj
 
     def load(self):
         return self._unpickler.load()
