@@ -42,6 +42,10 @@ class DamagedFileError(ValueError):
     """A file whose bytes do not match its digest (or do not form the file type at all)."""
 
 
+class DigestMismatchError(DamagedFileError):
+    """A file that holds a digest (or is a shipped artefact) whose bytes no longer match it."""
+
+
 def _sha256(data: bytes | memoryview) -> str:
     return hashlib.sha256(data).hexdigest()
 
@@ -63,15 +67,15 @@ def embedded_digest(data: bytes) -> str | None:
     tail = data[-(COMMENT_LEN + _EOCD_SIZE + 64):]
     if MAGIC in tail:
         if len(data) < COMMENT_LEN + _EOCD_SIZE or data[-COMMENT_LEN:-_HEX_LEN] != MAGIC:
-            raise DamagedFileError("damaged: corrupt or truncated (its SHA-256 digest record is changed)")
+            raise DigestMismatchError("damaged: corrupt or truncated (its SHA-256 digest record is changed)")
         length = int.from_bytes(data[-COMMENT_LEN - 2:-COMMENT_LEN], "little")
         eocd = data[-COMMENT_LEN - _EOCD_SIZE:-COMMENT_LEN - _EOCD_SIZE + 4]
         if length != COMMENT_LEN or eocd != _EOCD:
-            raise DamagedFileError("damaged: corrupt or truncated (its zip end record is changed)")
+            raise DigestMismatchError("damaged: corrupt or truncated (its zip end record is changed)")
         stored = data[-_HEX_LEN:].decode("ascii", "replace")
         actual = _sha256(memoryview(data)[:-COMMENT_LEN - 2])
         if stored != actual:
-            raise DamagedFileError(f"damaged: SHA-256 {actual[:12]}... does not match its digest {stored[:12]}... "
+            raise DigestMismatchError(f"damaged: SHA-256 {actual[:12]}... does not match its digest {stored[:12]}... "
                                    "(bytes changed since it was written)")
         return stored
     if len(data) < _EOCD_SIZE or data[-_EOCD_SIZE:-_EOCD_SIZE + 4] != _EOCD or data[-2:] != b"\0\0":
@@ -109,7 +113,7 @@ def checked_bytes(path: str | os.PathLike[str], *, what: str = "file") -> tuple[
     try:
         digest = embedded_digest(data)
     except DamagedFileError as exc:
-        raise DamagedFileError(f"{path}: {what} {exc}") from None
+        raise type(exc)(f"{path}: {what} {exc}") from None
     if digest is not None:
         return data, True
     if _is_shipped(path):
@@ -117,7 +121,7 @@ def checked_bytes(path: str | os.PathLike[str], *, what: str = "file") -> tuple[
         if expected is not None:
             actual = _sha256(data)
             if actual != expected:
-                raise DamagedFileError(f"{path}: shipped {what} damaged: SHA-256 {actual[:12]}... is not the "
+                raise DigestMismatchError(f"{path}: shipped {what} damaged: SHA-256 {actual[:12]}... is not the "
                                        f"shipped {expected[:12]}... (crrl_mj/artifacts/SHA256SUMS)")
             return data, True
     return data, False
@@ -170,9 +174,9 @@ def check_sidecar(path: str | os.PathLike[str], *, what: str = "file") -> bytes:
         raise DamagedFileError(f"{path}: {what} cannot be checked: its digest file {side} is missing or damaged") from None
     actual = _sha256(data)
     if stored != actual:
-        raise DamagedFileError(f"{path}: {what} damaged: SHA-256 {actual[:12]}... is not {side.name}'s {stored[:12]}...")
+        raise DigestMismatchError(f"{path}: {what} damaged: SHA-256 {actual[:12]}... is not {side.name}'s {stored[:12]}...")
     return data
 
 
-__all__ = ["ADD_DIGEST_COMMAND", "DamagedFileError", "check_sidecar", "checked_bytes", "warn_unverified", "embedded_digest", "shipped_sums",
-           "verified_bytes", "with_digest", "write_sidecar"]
+__all__ = ["ADD_DIGEST_COMMAND", "DamagedFileError", "DigestMismatchError", "check_sidecar", "checked_bytes",
+           "embedded_digest", "shipped_sums", "verified_bytes", "warn_unverified", "with_digest", "write_sidecar"]

@@ -304,7 +304,7 @@ def _refuse_unsafe_checkpoints(cfg: EvalConfig) -> None:
     is refused here, before the run folder exists; other unreadable files are reported by the
     worker that opens them. Reading with ``weights_only=True`` runs no code either way."""
     try:
-        from crrl_mj.digest import DamagedFileError
+        from crrl_mj.digest import DigestMismatchError
         from crrl_mj.train.policy import UnsafeCheckpointError, load_checkpoint
         from crrl_mj.train.schema import TrainConfigSchemaError
     except ImportError:  # pragma: no cover - torch missing: the workers will say so
@@ -318,7 +318,7 @@ def _refuse_unsafe_checkpoints(cfg: EvalConfig) -> None:
                 load_checkpoint(scenario_path(path, scenario))
             except UnsafeCheckpointError as exc:
                 raise CliError(f"{key}={exc}") from None
-            except (DamagedFileError, TrainConfigSchemaError) as exc:  # damaged, or outside the schema
+            except (DigestMismatchError, TrainConfigSchemaError) as exc:  # damaged, or outside the schema
                 raise CliError(f"{key}={exc}") from None
             except (OSError, ValueError):
                 pass

@@ -28,7 +28,7 @@ import pandas as pd
 
 from crrl_mj.cli import CliError, parse_key_values, run_cli
 
-from .rebuild import load_evaluation
+from .rebuild import load_evaluation, path_inside
 
 PROG = "python -m crrl_mj.eval.merge"
 
@@ -79,13 +79,16 @@ def merge(base: str | Path, replace: str | Path, out: str | Path, *, rebuild_rep
     src = merged.pop("_src").to_numpy()
     merged = merged.drop(columns=["_scen", "_cond"]).reset_index(drop=True)
 
-    out.mkdir(parents=True)
-    if "mcap" in merged.columns:
+    links = []
+    if "mcap" in merged.columns:  # every path checked (inside its folder and inside out) before out exists
         for path, s in zip(merged["mcap"], src, strict=True):
             if isinstance(path, str) and path:
-                origin = (replace if s else base) / path
-                if origin.is_file() and not (out / path).exists():
-                    _link_or_copy(origin, out / path)
+                origin = path_inside(replace if s else base, path, f"{'replace' if s else 'base'} episodes.csv mcap=")
+                links.append((origin, path_inside(out, path, "out mcap=")))
+    out.mkdir(parents=True)
+    for origin, target in links:
+        if origin.is_file() and not target.exists():
+            _link_or_copy(origin, target)
     merged.to_csv(out / "episodes.csv", index=False)
     config = dict(cfg_r)
     config["scenarios"] = list(cfg_b.get("scenarios", order))

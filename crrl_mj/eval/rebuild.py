@@ -42,15 +42,51 @@ def recorded_versions(report: Path) -> dict[str, str] | None:
     return out or None
 
 
+#: columns every evaluation's ``episodes.csv`` has
+REQUIRED_COLUMNS = ("condition", "scenario")
+
+
+def path_inside(folder: Path, rel: str, what: str) -> Path:
+    """``folder / rel`` for a relative path ``rel`` read from a data file that stays inside
+    ``folder`` (after resolving ``..`` and symbolic links); ``CliError`` naming ``what``
+    otherwise, so no file named in a data file is read or written outside its folder."""
+    candidate = Path(rel)
+    root = folder.resolve()
+    if candidate.is_absolute() or not (root / candidate).resolve().is_relative_to(root):
+        raise CliError(f"{what}: path {rel!r} leaves the folder {folder}; paths in an evaluation's files "
+                       "must be relative and stay inside it")
+    return folder / candidate
+
+
 def load_evaluation(folder: Path, name: str = "run") -> tuple[dict[str, Any], pd.DataFrame]:
     """An evaluation folder's ``config.yaml`` and ``episodes.csv``; a one-line error naming
-    ``name=folder`` when either is missing."""
+    ``name=folder`` when either is missing, unreadable, lacks :data:`REQUIRED_COLUMNS`, or names
+    an MCAP file outside the folder (:func:`path_inside`)."""
     import yaml
 
+    folder = Path(folder)
     for file in ("episodes.csv", "config.yaml"):
         if not (folder / file).is_file():
             raise CliError(f"{name}={folder}: no {file} there (an evaluation folder of python -m crrl_mj.eval)")
-    return yaml.safe_load((folder / "config.yaml").read_text()) or {}, pd.read_csv(folder / "episodes.csv")
+    try:
+        config = yaml.safe_load((folder / "config.yaml").read_text()) or {}
+    except (yaml.YAMLError, UnicodeDecodeError, OSError) as exc:
+        raise CliError(f"{name}={folder}: config.yaml is not readable YAML ({type(exc).__name__})") from None
+    if not isinstance(config, dict):
+        raise CliError(f"{name}={folder}: config.yaml is a {type(config).__name__}, not a mapping")
+    try:
+        episodes = pd.read_csv(folder / "episodes.csv")
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, OSError, ValueError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CliError(f"{name}={folder}: episodes.csv is not a readable table ({first})") from None
+    missing = [c for c in REQUIRED_COLUMNS if c not in episodes.columns]
+    if missing:
+        raise CliError(f"{name}={folder}: episodes.csv lacks the column(s) {', '.join(missing)}")
+    if "mcap" in episodes.columns:
+        for rel in episodes["mcap"]:
+            if isinstance(rel, str) and rel:
+                path_inside(folder, rel, f"{name}={folder} episodes.csv mcap=")
+    return config, episodes
 
 
 def rebuild(run: str | Path) -> Path:
@@ -87,4 +123,4 @@ if __name__ == "__main__":
     raise SystemExit(run_cli(main))
 
 
-__all__ = ["RebuildConfig", "load_evaluation", "rebuild", "recorded_versions"]
+__all__ = ["REQUIRED_COLUMNS", "RebuildConfig", "load_evaluation", "path_inside", "rebuild", "recorded_versions"]
