@@ -320,7 +320,16 @@ class _Scan:
                     failure = TelemetryFileError(path, f"corrupt{where}: {_why(exc)}")
             if failure is None:
                 break
-            resume_at = _next_valid_chunk(path, record_start + 1) if seen_header else None
+            # also before the header: a damaged header (its length field, say) followed by
+            # CRC-valid chunks is damage, never "cut short with 0 messages"
+            resume_at = _next_valid_chunk(path, record_start + 1)
+            if resume_at is not None and not seen_header:
+                if not self.recover:
+                    raise TelemetryFileError(
+                        path, f"damaged: the header record at byte {record_start} cannot be read "
+                        f"({failure.problem}), yet a CRC-valid chunk starts at byte {resume_at} "
+                        "(python -m crrl_mj.telemetry inspect reports what can be recovered)")
+                seen_header = True  # the chunks after the damaged header are read
             if resume_at is None:
                 salvaged = _salvage_chunk(path, record_start, size) if cut else None
                 if cut and salvaged is None:

@@ -373,3 +373,21 @@ def _recovered_steps(path: Path) -> list[dict]:
     scan = reader._open_scan(path, recover=True)
     decode = reader._Decoder(scan.state.path)
     return [decode(s, c, m) for s, c, m in scan.records()]
+
+
+@pytest.mark.parametrize("byte", [9, 14, 16])
+def test_flip_in_the_header_of_a_cut_short_file_is_damage_not_an_empty_file(tmp_path: Path, byte: int) -> None:
+    """A flip in the header record's length field of a cut-short file: the CRC-valid chunks
+    after it mean damage (one line; inspect recovers them and exits 1), never "0 messages"."""
+    path = _complete_file(tmp_path, "none")
+    data = bytearray(path.read_bytes()[: int(path.stat().st_size * 0.7)])
+    data[byte] ^= 0x40
+    path.write_bytes(bytes(data))
+    for read in (lambda p: list(iter_messages(p)), summarize):
+        with pytest.raises(TelemetryFileError, match="damaged") as info:
+            read(path)
+        assert str(path) in str(info.value) and "\n" not in str(info.value)
+    proc = subprocess.run([sys.executable, "-m", "crrl_mj.telemetry", "inspect", str(path)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "DAMAGED" in proc.stdout, proc.stdout + proc.stderr
+    assert "0 messages" not in proc.stdout
