@@ -123,3 +123,72 @@ def test_summary_json_adds_a_resumed_session_s_stage_times(tmp_path):
     data = json.loads((tmp_path / "summary.json").read_text())
     assert data["stage_seconds"] == {"train": 12.5}
     assert data["stage_seconds_total"] == {"collect": 5.0, "fit": 2.0, "train": 42.5}
+
+
+def _hold_lock(folder: str, ready, release) -> None:
+    from crrl_mj.cli import lock_run_dir
+
+    assert lock_run_dir(folder)
+    ready.set()
+    release.wait(60)
+
+
+def _holding(folder: Path):
+    """A process (forked) that holds ``folder``'s run lock until the returned event is set."""
+    ctx = mp.get_context("fork")
+    ready, release = ctx.Event(), ctx.Event()
+    proc = ctx.Process(target=_hold_lock, args=(str(folder), ready, release))
+    proc.start()
+    assert ready.wait(30)
+    return proc, release
+
+
+def test_a_second_resume_of_a_running_folder_is_refused(tmp_path, capsys):
+    from crrl_mj.train.__main__ import main
+
+    cfg = _compose(f"out={tmp_path}")
+    folder = tmp_path / "run"
+    folder.mkdir()
+    _started(folder, cfg)
+    proc, release = _holding(folder)
+    try:
+        assert main([f"resume={folder}"]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "in use by another process" in err[0] and str(proc.pid) in err[0], err
+    finally:
+        release.set()
+        proc.join(30)
+    from crrl_mj.cli import lock_run_dir, unlock_run_dir
+
+    assert lock_run_dir(folder)  # the lock went with its process
+    unlock_run_dir(folder)
+
+
+def test_two_starts_with_one_job_id_get_two_folders(tmp_path, monkeypatch):
+    """Two processes of one scheduler job (same id, same config): the folder the first one
+    runs in is locked, so the second gets its own instead of sharing it."""
+    from crrl_mj.train.__main__ import run_folder
+
+    monkeypatch.setenv("CRRL_JOB_ID", "shared-7")
+    cfg = _compose(f"out={tmp_path}")
+    first = fresh_dir(tmp_path / "straight" / "seed_0")  # claimed by this job id, as a first start does
+    proc, release = _holding(first)
+    try:
+        second = run_folder(cfg)
+    finally:
+        release.set()
+        proc.join(30)
+    assert second != first and second.parent == first.parent
+
+
+@pytest.mark.parametrize(("arg", "message"), [
+    ("lr=inf", "lr=inf must be > 0, finite"), ("lr=nan", "lr=nan must be > 0"), ("lr=-1", "lr=-1.0 must be > 0"),
+    ("worlds=100000", "worlds=100000 must be >= 1 and <= 256"), ("episodes=0", "episodes=0 must be >= 1"),
+    ("max_steps=10000000", "max_steps=10000000 must be >= 1 and <= 100000"), ("out=", "out= must not be empty"),
+    ("reward_scale=inf", "reward_scale=inf must be > 0"), ("collect_noise=nan", "collect_noise=nan must be"),
+])
+def test_numeric_bounds_and_empty_out_are_one_line_errors(arg, message, tmp_path):
+    from crrl_mj.train.__main__ import compose
+
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        compose(["task=straight", f"out={tmp_path}", arg] if not arg.startswith("out=") else ["task=straight", arg])

@@ -104,3 +104,20 @@ def test_describe_exit_names_the_signal():
     assert describe_exit(-11) == "killed by signal SIGSEGV (exit code -11)"
     assert describe_exit(1) == "exit code 1"
     assert describe_exit(None) == "still running"
+
+
+def test_worlds_in_the_main_process_keep_its_signal_handlers():
+    """vectorization=sync builds its worlds in the main process: SIGINT / SIGTERM must still
+    reach the run's handlers there (a world worker process ignores them instead)."""
+    from crrl_mj.train.vecenv import _make_world
+
+    handler = lambda signum, frame: None  # noqa: E731
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        env = _make_world(dict(scenario="straight", num_npcs=1, num_pedestrians=0, camera=False, seed=0, max_steps=5),
+                          main_process=True)
+        env.close()
+        assert signal.getsignal(signal.SIGINT) is handler and signal.getsignal(signal.SIGTERM) is handler
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
