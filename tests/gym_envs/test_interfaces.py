@@ -112,3 +112,31 @@ def test_pettingzoo_parallel_api():
         assert set(rewards) == {"v1", "v2"} and not any(term.values())
     finally:
         env.close()
+
+
+def test_spec_max_episode_steps_is_the_env_step_limit():
+    assert gym.make("crrl_mj/Straight-v0", observation="nav").spec.max_episode_steps == 500
+    env = gym.make("crrl_mj/Straight-v0", observation="nav", max_steps=77)
+    assert env.spec.max_episode_steps == 77
+    env.reset(seed=0)
+    steps, done = 0, False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(np.array([0.0, 0.0]))
+        steps, done = steps + 1, terminated or truncated
+    assert steps <= 77  # the world's own limit, no TimeLimit cutting it short or letting it run on
+    env.close()
+
+
+def test_async_vector_env_after_a_render_names_the_spawn_context():
+    """A fork-started AsyncVectorEnv after this process rendered would hang in its workers: it
+    is refused at once, in one line naming the fix."""
+    env = gym.make("crrl_mj/Straight-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.render()
+    try:
+        with pytest.raises(RuntimeError) as info:
+            gym.make_vec("crrl_mj/TJunction-v0", 2, vectorization_mode="async", vector_kwargs={"context": "fork"})
+        message = str(info.value)
+        assert "\n" not in message and 'vector_kwargs={"context": "spawn"}' in message
+    finally:
+        env.close()
