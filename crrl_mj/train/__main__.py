@@ -106,6 +106,13 @@ def finish(cfg, argv: list[str]):
         envs.check_options(obj.task.name, obj.seed, num_npcs=obj.npcs, num_pedestrians=obj.pedestrians)
     except ValueError as exc:
         raise ValueError(str(exc).replace("num_npcs=", "npcs=").replace("num_pedestrians=", "pedestrians=")) from None
+    if obj.encoder:  # opened now (digest, schema), not after the run folder exists
+        from crrl_mj.perception import FrozenEncoder
+
+        try:
+            FrozenEncoder.load(obj.encoder)
+        except (OSError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"encoder={obj.encoder}: {exc}") from None
     if obj.pretrained:  # opened now (weights_only: runs no code), not after the run folder exists
         from crrl_mj.train.policy import load_checkpoint
 

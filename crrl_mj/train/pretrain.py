@@ -150,6 +150,36 @@ class PretrainConfig:
                 raise CliError(f"resume={self.resume!r}: {exc}") from None
         if self.encoder and not Path(self.encoder).is_file():
             raise CliError(f"encoder={self.encoder!r}: no such file")
+        if self.encoder:  # opened now (digest, schema), not after the run folder exists
+            from crrl_mj.perception import FrozenEncoder
+
+            try:
+                FrozenEncoder.load(self.encoder)
+            except (OSError, ValueError, RuntimeError) as exc:
+                raise CliError(f"encoder={self.encoder!r}: {exc}") from None
+        if self.frames:
+            check_frames_file(self.frames)
+
+
+def check_frames_file(path: str | Path) -> None:
+    """``CliError`` (one line naming ``path``) unless ``path`` is an ``.npz`` of arrays (no
+    pickled objects) holding ``classes`` and ``nav`` of one length (a ``collect`` file)."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            files = set(getattr(data, "files", ()))
+            if not {"classes", "nav"} <= files:
+                raise CliError(f"frames={str(path)!r}: lacks {sorted({'classes', 'nav'} - files)} "
+                               "(not a crrl_mj.perception.collect file)")
+            if len(data["classes"]) != len(data["nav"]):
+                raise CliError(f"frames={str(path)!r}: classes and nav differ in length (damaged?)")
+    except CliError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CliError(f"frames={str(path)!r}: not a readable frames file (damaged, or not a .npz of "
+                       f"crrl_mj.perception.collect): {first[:160]}") from None
 
 
 # ---------------------------------------------------------------------- behaviour cloning
@@ -157,7 +187,7 @@ def load_bc_dataset(path: str | Path, encoder, target: str = "expert_action") ->
     """Frames .npz (``collect`` format) -> policy observations and the ``target`` actions."""
     from crrl_mj.semantics import PALETTE
 
-    with np.load(path) as data:
+    with np.load(path, allow_pickle=False) as data:
         if target == "auto":
             target = next(t for t in ("safe_action", "yield_action", "expert_action") if t in data.files)
         missing = [k for k in ("classes", "nav", target) if k not in data.files]
