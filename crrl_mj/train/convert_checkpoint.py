@@ -183,8 +183,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {out} (the same bytes as {args.old} plus its SHA-256 digest)")
         return 0
     if not args.trust:
-        print(f"error: converting {args.old} unpickles it, which runs any code it holds; "
-              "pass --trust if you made it or otherwise trust it", file=sys.stderr)
+        print(f"error: converting {args.old} takes the numpy arrays and paths it holds as they are "
+              "(nothing else is decoded); pass --trust if you made it or otherwise trust it", file=sys.stderr)
         return 1
     try:
         out = convert(args.old, args.new)
