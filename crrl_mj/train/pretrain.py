@@ -382,7 +382,7 @@ def run_dagger(cfg: PretrainConfig, actor, critic, data: dict[str, np.ndarray], 
                     from crrl_mj.train.worker import dead_workers
 
                     dead = dead_workers(list(getattr(pool, "_processes", {}).values()))
-                    raise RuntimeError(f"a DAgger worker process died in round {r + 1}"
+                    raise ChildProcessError(f"a DAgger worker process died in round {r + 1}"
                                        f"{f' ({dead})' if dead else ''}") from None
             order = [c for c in chunks if c]
         episodes = [e for p in parts for e in p["episodes"]]
@@ -526,7 +526,10 @@ def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) ->
 def main(argv: list[str]) -> int:
     cfg = parse_key_values(argv, PretrainConfig, prog="python -m crrl_mj.train.pretrain", doc=__doc__)
     out = fresh_dir(cfg.out)
-    summary = run_pretraining(cfg, out)
+    try:
+        summary = run_pretraining(cfg, out)
+    except ChildProcessError as exc:  # a world or DAgger worker died: one line saying how
+        raise CliError(f"{exc}; the run folder {out} keeps what was written") from None
     if summary["driver"]:
         print(f"pretrained driver: {summary['driver']} ({summary['iterations']} iterations, "
               f"{summary['minutes']:.1f} min); run folder: {out}")

@@ -204,15 +204,15 @@ class DrivingVecEnv(VecEnv):
     @contextlib.contextmanager
     def _worker_errors(self):
         """A world process that died (a pipe closed under the main process: "Connection reset
-        by peer", EOF) is a one-line ``RuntimeError`` saying which process and how it ended."""
+        by peer", EOF) is a one-line ``ChildProcessError`` (an ``OSError``, which the CLIs print
+        as one line) saying which process and how it ended."""
         try:
             yield
         except (EOFError, ConnectionResetError, BrokenPipeError) as exc:
             from crrl_mj.train.worker import dead_workers
 
             dead = dead_workers(getattr(self.vec, "processes", ()))
-            raise RuntimeError(f"a world process died ({dead or type(exc).__name__}); the run stops here, "
-                               f"resume it with resume=<run folder>") from None
+            raise ChildProcessError(f"a world process died ({dead or type(exc).__name__})") from None
 
     def _make_vec(self, world_kwargs: list[dict[str, Any]], vectorization: str):
         """The vector env over the worlds' ``DrivingGymEnv`` kwargs; ``"ray"``: one Ray actor per

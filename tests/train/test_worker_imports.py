@@ -86,7 +86,7 @@ def test_a_world_process_that_dies_is_reported_with_its_signal(encoder_file):
     try:
         os.kill(env.vec.processes[1].pid, signal.SIGSEGV)
         env.vec.processes[1].join(timeout=30)
-        with pytest.raises(RuntimeError) as info:
+        with pytest.raises(ChildProcessError) as info:  # an OSError: the CLIs print it as one line
             for _ in range(3):
                 env.step(torch.zeros(2, 2))
         message = str(info.value)
