@@ -67,7 +67,8 @@ _KEYS = st.sampled_from(["actor_state_dict", "critic_state_dict", "crrl_mj", "tr
                          "critic", "class_name", "distribution_cfg", "hidden_dims", "activation", "format",
                          "config", "state_dict", "version", "metadata", "obs_groups", "num_steps_per_env",
                          "learning_rate", "init_std", "latent_dim", "hidden_dim", "recon", "iter", "x"])
-_LEAF = st.one_of(st.none(), st.booleans(), st.integers(-2**40, 2**40), st.floats(allow_nan=True), _NAMES,
+_LEAF = st.one_of(st.none(), st.booleans(), st.integers(-2**40, 2**40), st.just(10**400), st.floats(allow_nan=True),
+                  _NAMES,
                   st.text(max_size=8), st.just(torch.zeros(2)), st.just(torch.ones(3, dtype=torch.int64)))
 _STRUCT = st.recursive(_LEAF, lambda inner: st.one_of(st.lists(inner, max_size=4),
                                                       st.dictionaries(_KEYS, inner, max_size=5)), max_leaves=25)
@@ -91,7 +92,7 @@ def test_random_bytes_are_refused_in_one_line(data, prefix, tmp_path_factory, ga
 
     path = tmp_path_factory.mktemp("bytes") / "file.pt"
     path.write_bytes(prefix + data)
-    for name, load in _loaders().items():
+    for _name, load in _loaders().items():
         with pytest.raises((ValueError, RuntimeError)) as info:
             load(path)
         _one_line(info.value)

@@ -139,7 +139,8 @@ def check_encoder_schema(payload: dict[str, Any], path: Path) -> None:
             raise EncoderFileError(f"{path}: unknown config key {key!r}; keys: recon, {', '.join(_CONFIG_BOUNDS)}")
         kind, lo, hi = _CONFIG_BOUNDS[key]
         ok_type = isinstance(value, int) if kind is int else isinstance(value, (int, float))
-        if isinstance(value, bool) or not ok_type or not math.isfinite(value) or not lo <= value <= hi:
+        finite = not isinstance(value, float) or math.isfinite(value)
+        if isinstance(value, bool) or not ok_type or not finite or not lo <= value <= hi:
             raise EncoderFileError(f"{path}: config.{key}={value!r} is not allowed "
                                    f"({'an integer' if kind is int else 'a number'} in [{lo}, {hi}])")
     state = payload.get("state_dict")

@@ -239,7 +239,14 @@ def run_folder(cfg) -> Path:
     resumes by itself; ``ValueError`` when its ``checkpoints/last.pt`` is unreadable); otherwise
     a fresh ``<out>/<task>/seed_<seed>`` is claimed atomically.
     """
-    from crrl_mj.cli import claimed_dirs, fresh_locked_dir, job_identity, lock_holder, lock_run_dir, unlock_run_dir
+    from crrl_mj.cli import (
+        claimed_dirs,
+        fresh_locked_dir,
+        job_identity,
+        lock_holder,
+        lock_run_dir,
+        unlock_run_dir,
+    )
 
     if cfg.resume:
         folder = Path(cfg.resume)

@@ -91,9 +91,9 @@ def validate(cfg: TrainConfig) -> None:
         raise ValueError(f"gae_lambda={cfg.gae_lambda} must be in [0, 1]")
     for name, hi in POSITIVE_BOUNDS.items():
         value = getattr(cfg, name)
-        if not (math.isfinite(value) and 0 < value <= hi):
+        if not (0 < value <= hi and math.isfinite(value)):
             raise ValueError(f"{name}={value} must be > 0, finite and <= {hi:g}")
-    if not (math.isfinite(cfg.collect_noise) and 0 <= cfg.collect_noise <= 10.0):
+    if not (0 <= cfg.collect_noise <= 10.0 and math.isfinite(cfg.collect_noise)):
         raise ValueError(f"collect_noise={cfg.collect_noise} must be a finite number in [0, 10]")
     if not cfg.out.strip():
         raise ValueError("out= must not be empty (the run folder root, e.g. out=runs/train)")
@@ -212,7 +212,6 @@ def resume_config(cfg: TrainConfig, argv: list[str]) -> TrainConfig:
     preset is chosen (a preset would silently change many keys).
     """
     import dataclasses
-    import json
     from pathlib import Path
 
     saved = load_saved_config(Path(cfg.resume) / "config.json")

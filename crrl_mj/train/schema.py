@@ -76,7 +76,7 @@ def _fail(source: str, key: str, value: Any, allowed: str) -> TrainConfigSchemaE
 def _number(source: str, key: str, value: Any, *, lo: float | None = None, hi: float | None = None,
             lo_open: bool = False, integer: bool = False) -> None:
     kind = int if integer else (int, float)
-    if isinstance(value, bool) or not isinstance(value, kind) or (not integer and not math.isfinite(value)):
+    if isinstance(value, bool) or not isinstance(value, kind) or (isinstance(value, float) and not math.isfinite(value)):
         raise _fail(source, key, value, "an integer" if integer else "a finite number")
     if lo is not None and (value <= lo if lo_open else value < lo):
         raise _fail(source, key, value, f"{'>' if lo_open else '>='} {lo}")
