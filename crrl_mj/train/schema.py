@@ -122,8 +122,8 @@ _ALGORITHM_BOOLS = ("use_clipped_value_loss", "normalize_advantage_per_mini_batc
 
 
 def _model(source: str, prefix: str, cfg: Any, *, actor: bool) -> None:
-    optional = ("distribution_cfg",) if actor else ()
-    _keys(source, prefix, cfg, ("class_name", "hidden_dims", "activation", "obs_normalization"), optional)
+    optional = ("obs_normalization", "distribution_cfg") if actor else ("obs_normalization",)
+    _keys(source, prefix, cfg, ("class_name", "hidden_dims", "activation"), optional)
     _choice(source, f"{prefix}.class_name", cfg["class_name"], MODEL_CLASSES)
     dims = cfg["hidden_dims"]
     if not isinstance(dims, (list, tuple)) or not 1 <= len(dims) <= MAX_HIDDEN_LAYERS:
@@ -131,7 +131,8 @@ def _model(source: str, prefix: str, cfg: Any, *, actor: bool) -> None:
     for i, width in enumerate(dims):
         _number(source, f"{prefix}.hidden_dims[{i}]", width, lo=1, hi=MAX_LAYER_WIDTH, integer=True)
     _choice(source, f"{prefix}.activation", cfg["activation"], ACTIVATIONS)
-    _bool(source, f"{prefix}.obs_normalization", cfg["obs_normalization"])
+    if "obs_normalization" in cfg:
+        _bool(source, f"{prefix}.obs_normalization", cfg["obs_normalization"])
     if actor:
         dist = cfg.get("distribution_cfg")
         if dist is None:
