@@ -150,6 +150,36 @@ class PretrainConfig:
                 raise CliError(f"resume={self.resume!r}: {exc}") from None
         if self.encoder and not Path(self.encoder).is_file():
             raise CliError(f"encoder={self.encoder!r}: no such file")
+        if self.encoder:  # opened now (digest, schema), not after the run folder exists
+            from crrl_mj.perception import FrozenEncoder
+
+            try:
+                FrozenEncoder.load(self.encoder)
+            except (OSError, ValueError, RuntimeError) as exc:
+                raise CliError(f"encoder={self.encoder!r}: {exc}") from None
+        if self.frames:
+            check_frames_file(self.frames)
+
+
+def check_frames_file(path: str | Path) -> None:
+    """``CliError`` (one line naming ``path``) unless ``path`` is an ``.npz`` of arrays (no
+    pickled objects) holding ``classes`` and ``nav`` of one length (a ``collect`` file)."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            files = set(getattr(data, "files", ()))
+            if not {"classes", "nav"} <= files:
+                raise CliError(f"frames={str(path)!r}: lacks {sorted({'classes', 'nav'} - files)} "
+                               "(not a crrl_mj.perception.collect file)")
+            if len(data["classes"]) != len(data["nav"]):
+                raise CliError(f"frames={str(path)!r}: classes and nav differ in length (damaged?)")
+    except CliError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CliError(f"frames={str(path)!r}: not a readable frames file (damaged, or not a .npz of "
+                       f"crrl_mj.perception.collect): {first[:160]}") from None
 
 
 # ---------------------------------------------------------------------- behaviour cloning
@@ -157,7 +187,7 @@ def load_bc_dataset(path: str | Path, encoder, target: str = "expert_action") ->
     """Frames .npz (``collect`` format) -> policy observations and the ``target`` actions."""
     from crrl_mj.semantics import PALETTE
 
-    with np.load(path) as data:
+    with np.load(path, allow_pickle=False) as data:
         if target == "auto":
             target = next(t for t in ("safe_action", "yield_action", "expert_action") if t in data.files)
         missing = [k for k in ("classes", "nav", target) if k not in data.files]
@@ -260,6 +290,9 @@ def dagger_rollouts(actor_state: dict, train_cfg: dict, encoder_path: str | None
     (M,) the index into ``jobs`` of each row, and per-episode ``episodes`` figures of the
     learner (collisions, off-road %, distance; pooled over both egos).
     """
+    from crrl_mj.train.worker import preload_compiler_stack
+
+    preload_compiler_stack()  # triton's import stack before the first render (CUDA builds of torch)
     import torch
 
     from crrl_mj.envs.drivers import LaneFollower
@@ -338,10 +371,19 @@ def run_dagger(cfg: PretrainConfig, actor, critic, data: dict[str, np.ndarray], 
             parts = [dagger_rollouts(state, train_cfg, encoder_path, jobs, **kwargs)]
             order = [jobs]
         else:
+            from concurrent.futures.process import BrokenProcessPool
+
             with ProcessPoolExecutor(cfg.dagger_workers, mp_context=multiprocessing.get_context("spawn")) as pool:
                 futures = [pool.submit(dagger_rollouts, state, train_cfg, encoder_path, c, **kwargs)
                            for c in chunks if c]
-                parts = [f.result() for f in futures]
+                try:
+                    parts = [f.result() for f in futures]
+                except BrokenProcessPool:
+                    from crrl_mj.train.worker import dead_workers
+
+                    dead = dead_workers(list(getattr(pool, "_processes", {}).values()))
+                    raise ChildProcessError(f"a DAgger worker process died in round {r + 1}"
+                                       f"{f' ({dead})' if dead else ''}") from None
             order = [c for c in chunks if c]
         episodes = [e for p in parts for e in p["episodes"]]
         for part, chunk in zip(parts, order, strict=True):
@@ -484,7 +526,10 @@ def run_pretraining(cfg: PretrainConfig, out: Path, *, progress: bool = True) ->
 def main(argv: list[str]) -> int:
     cfg = parse_key_values(argv, PretrainConfig, prog="python -m crrl_mj.train.pretrain", doc=__doc__)
     out = fresh_dir(cfg.out)
-    summary = run_pretraining(cfg, out)
+    try:
+        summary = run_pretraining(cfg, out)
+    except ChildProcessError as exc:  # a world or DAgger worker died: one line saying how
+        raise CliError(f"{exc}; the run folder {out} keeps what was written") from None
     if summary["driver"]:
         print(f"pretrained driver: {summary['driver']} ({summary['iterations']} iterations, "
               f"{summary['minutes']:.1f} min); run folder: {out}")
