@@ -101,6 +101,11 @@ OPTIONS: dict[str, Option] = {
     "fit_interventions": Option(str, None, "validate: forced-rollout tables fitted into every fold's collision CPD "
                                 "(as fit interventions=); keep them apart from the interventions= check table",
                                 ("validate",)),
+    "labels": Option(_choice("observed", "shuffled"), "observed", "fit: observed | shuffled (the outcome labels "
+                     "permuted across episodes and cars, crrl_mj.causal.baselines.shuffled_labels, and the forced "
+                     "rollouts' outcomes across rows: a control model with no skill, the evaluation's condition Ds)",
+                     ("fit",)),
+    "shuffle_seed": Option(int, 0, "fit: seed of the labels=shuffled permutation", ("fit",)),
     "image": Option(str, None, "inspect: draw the graph to this image file (.png/.svg/.pdf)", ("inspect",)),
     "trust": Option(_bool, False, "convert: the old file is trusted (required; its data is taken as it is)",
                     ("convert",)),
@@ -249,6 +254,12 @@ def cmd_fit(argv: Sequence[str]) -> int:
     if table.empty:
         raise CliError("cannot read logs: they hold no telemetry rows")
     interventions = _read_interventions(opts["interventions"])
+    if opts["labels"] == "shuffled":
+        from crrl_mj.causal import baselines
+
+        table = baselines.shuffled_labels(table, seed=opts["shuffle_seed"])
+        if interventions is not None:
+            interventions = baselines.shuffled_interventions(interventions, seed=opts["shuffle_seed"])
     extra_kw = {} if opts["intervention_weight"] is None else {"intervention_weight": opts["intervention_weight"]}
     try:
         fitted = model.fit_risk_model(
@@ -267,6 +278,9 @@ def cmd_fit(argv: Sequence[str]) -> int:
     if interventions is not None:
         fitted.metadata["interventions"] = opts["interventions"].split(",")
     fitted.metadata["logs"] = [str(p) for p in logs]
+    fitted.metadata["labels"] = opts["labels"]
+    if opts["labels"] == "shuffled":
+        fitted.metadata["shuffle_seed"] = opts["shuffle_seed"]
     try:
         fitted.save(out, overwrite=opts["force"])
     except OSError as exc:

@@ -16,7 +16,7 @@ from pathlib import Path
 from crrl_mj.cli import SEED_MAX, CliError, check_value
 from crrl_mj.envs import ALL_SCENARIOS
 
-from .conditions import CONDITION_NAMES, CONDITIONS, PAPER_CONDITIONS, POLICY_KEYS
+from .conditions import CONDITION_NAMES, CONDITIONS, PAPER_CONDITIONS, POLICY_KEYS, RISK_KEYS
 
 REWARD_MODES = ("causal", "pretrain")
 HOLM_FAMILIES = ("all", "comparison")
@@ -36,7 +36,8 @@ class EvalConfig:
             "ablation conditions to run, a list such as [A,D]: A pretrained/no recovery, "
             "B pretrained + heuristic cycling, C causal-trained + heuristic cycling, "
             "D causal-trained + causal risk-ranked (the default: these four); the control "
-            "C0 causal-trained with causal_coef=0 + heuristic cycling (needs causal_trained_c0)"
+            "C0 causal-trained with causal_coef=0 + heuristic cycling (needs causal_trained_c0), "
+            "Ds causal-trained + risk-ranked on a shuffled-label model (needs risk_model_shuffled)"
         ),
     )
     scenarios: list[str] = field(
@@ -107,6 +108,11 @@ class EvalConfig:
             "fitted crrl_mj.causal RiskModel (.npz); required by condition D. When given, every "
             "condition's env gets it, so the causal reward's shaping term is computed alike"
         ),
+    )
+    risk_model_shuffled: str | None = field(
+        default=None,
+        metadata=_help("risk model fitted on shuffled labels (python -m crrl_mj.causal fit ... "
+                       "labels=shuffled); required by condition Ds, whose env gets it instead of risk_model"),
     )
     out: str = field(
         default="runs/eval",
@@ -187,7 +193,7 @@ SEED_PLACEHOLDER = "{seed}"
 """In the model paths: replaced by each training seed of ``seeds=[...]`` (``python -m
 crrl_mj.train`` writes ``<out>/<task>/seed_<seed>``)."""
 
-MODEL_KEYS = (*POLICY_KEYS, "risk_model")
+MODEL_KEYS = (*POLICY_KEYS, *RISK_KEYS)
 
 
 def seed_path(path: str | None, seed: int | None) -> str | None:
@@ -240,7 +246,8 @@ def validate(cfg: EvalConfig) -> EvalConfig:
 
     Also resolves ``pretrained`` to the shipped driver when not given. Nothing is written.
     """
-    cfg.conditions = [str(c).upper() for c in cfg.conditions]
+    canonical = {name.upper(): name for name in CONDITION_NAMES}  # a, ds, DS ... -> A, Ds
+    cfg.conditions = [canonical.get(str(c).upper(), str(c)) for c in cfg.conditions]
     _check_choices("conditions", cfg.conditions, CONDITION_NAMES)
     cfg.scenarios = [str(s) for s in cfg.scenarios]
     _check_choices("scenarios", cfg.scenarios, ALL_SCENARIOS)
@@ -296,12 +303,12 @@ def _check_models(cfg: EvalConfig) -> None:
             _check_file(key, getattr(cfg, key), f"condition(s) {', '.join(users)}", cfg.scenarios)
         elif getattr(cfg, key):  # not used, but a typo should not go unnoticed
             _check_file(key, getattr(cfg, key), "", cfg.scenarios)
-    risk = [c for c in cfg.conditions if CONDITIONS[c].needs_risk_model]
-    if risk:
-        _check_file("risk_model", cfg.risk_model, f"condition(s) {', '.join(risk)}",
-                    cfg.scenarios)
-    elif cfg.risk_model:  # optional elsewhere (reward shaping), but then it must exist
-        _check_file("risk_model", cfg.risk_model, "", cfg.scenarios)
+    for key in RISK_KEYS:
+        risk = [c for c in cfg.conditions if CONDITIONS[c].needs_risk_model and CONDITIONS[c].risk_key == key]
+        if risk:
+            _check_file(key, getattr(cfg, key), f"condition(s) {', '.join(risk)}", cfg.scenarios)
+        elif getattr(cfg, key):  # optional elsewhere (reward shaping), but then it must exist
+            _check_file(key, getattr(cfg, key), "", cfg.scenarios)
     _refuse_unsafe_checkpoints(cfg)
 
 

@@ -33,7 +33,8 @@ from .rebuild import load_evaluation, path_inside
 PROG = "python -m crrl_mj.eval.merge"
 
 # config keys that may differ between the two evaluations
-_MAY_DIFFER = {"scenarios", "out", "causal_trained", "causal_trained_c0", "risk_model", "progress", "workers"}
+_MAY_DIFFER = {"scenarios", "out", "causal_trained", "causal_trained_c0", "risk_model",
+               "risk_model_shuffled", "progress", "workers"}
 
 
 @dataclass
@@ -94,7 +95,7 @@ def merge(base: str | Path, replace: str | Path, out: str | Path, *, rebuild_rep
     config["scenarios"] = list(cfg_b.get("scenarios", order))
     config["out"] = str(out)
     config["merged_from"] = {"base": str(base), "replace": str(replace), "replaced_scenarios": replaced,
-                             "base_models": {k: cfg_b.get(k) for k in ("causal_trained", "causal_trained_c0", "risk_model")}}
+                             "base_models": {k: cfg_b.get(k) for k in ("causal_trained", "causal_trained_c0", "risk_model", "risk_model_shuffled")}}
     (out / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
     timing = {}
     for name, folder in (("base", base), ("replace", replace)):

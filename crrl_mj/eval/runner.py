@@ -135,9 +135,10 @@ def _plan(cfg: EvalConfig, mcap_dir: Path, tasks: list[EpisodeTask], train_seed:
     for scenario in cfg.scenarios:
         seeds = episode_seeds(cfg.seed, scenario, cfg.episodes)
         pretrained = scenario_path(cfg.pretrained, scenario)
-        risk_model = scenario_path(cfg.risk_model, scenario) if cfg.risk_model else None
         for condition_name in cfg.conditions:
             condition = CONDITIONS[condition_name]
+            risk_path = getattr(cfg, condition.risk_key) or cfg.risk_model
+            risk_model = scenario_path(risk_path, scenario) if risk_path else None
             v2_policy = (pretrained if condition.policy == "pretrained"
                          else scenario_path(getattr(cfg, condition.policy), scenario))
             parts = range(0, cfg.episodes, chunk)
@@ -157,7 +158,8 @@ def _plan(cfg: EvalConfig, mcap_dir: Path, tasks: list[EpisodeTask], train_seed:
                     policies=(str(pretrained), str(v2_policy)),
                     recovery=(V1_RECOVERY, condition.recovery),
                     # Given to every condition when configured, so that the causal reward's
-                    # shaping term is computed the same way wherever a recovery runs.
+                    # shaping term is computed the same way wherever a recovery runs (Ds gets
+                    # its shuffled-label model instead).
                     risk_model=risk_model,
                     recovery_timeout=int(cfg.recovery_timeout),
                     recovery_rules=str(cfg.recovery_rules),

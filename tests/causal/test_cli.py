@@ -147,3 +147,26 @@ def test_validate_fails_on_an_interventions_table_the_model_does_not_rank(log_cs
     table.drop(columns=["p_model"]).to_csv(path, index=False)
     assert cli.main(["validate", str(log_csv), "folds=2", f"interventions={path}", "baselines=false"]) == 1
     assert "p_model" in capsys.readouterr().err
+
+
+def test_fit_with_shuffled_labels_makes_the_control_model(tmp_path, log_csv, capsys):
+    import numpy as np
+
+    paths = {}
+    for name, extra in (("observed", []), ("shuffled", ["labels=shuffled"]), ("again", ["labels=shuffled"]),
+                        ("other", ["labels=shuffled", "shuffle_seed=1"])):
+        paths[name] = tmp_path / f"{name}.npz"
+        assert cli.main(["fit", str(log_csv), f"out={paths[name]}", "refine=false", *extra]) == 0
+    models = {name: RiskModel.load(p) for name, p in paths.items()}
+    assert models["observed"].metadata["labels"] == "observed"
+    assert models["shuffled"].metadata["labels"] == "shuffled" and models["shuffled"].metadata["shuffle_seed"] == 0
+
+    def collision_table(m):
+        return m._tables[m.vehicle][0]
+
+    # the labels moved, so the collision CPD learnt something else; the same seed, the same model
+    assert not np.allclose(collision_table(models["observed"]), collision_table(models["shuffled"]))
+    assert np.array_equal(collision_table(models["shuffled"]), collision_table(models["again"]))
+    assert not np.array_equal(collision_table(models["shuffled"]), collision_table(models["other"]))
+    assert cli.main(["fit", str(log_csv), f"out={tmp_path / 'x.npz'}", "labels=random"]) == 1
+    assert "labels" in capsys.readouterr().err

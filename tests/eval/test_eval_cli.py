@@ -77,6 +77,8 @@ def test_missing_models_name_the_option(tmp_path: Path) -> None:
         ([f"pretrained={files['pretrained']}", "conditions=[C,C0]",
           f"causal_trained={files['causal_trained']}"],
          "causal_trained_c0=PATH is required by condition(s) C0"),
+        ([f"pretrained={files['pretrained']}", "conditions=[D,Ds]", f"causal_trained={files['causal_trained']}",
+          f"risk_model={files['risk_model']}"], "risk_model_shuffled=PATH is required by condition(s) Ds"),
         ([f"pretrained={tmp_path / 'nope.pt'}", "conditions=[A]"], "no such file"),
     ]
     for args, message in cases:
@@ -154,3 +156,30 @@ def test_the_evaluation_env_reports_the_papers_literal_reward(monkeypatch) -> No
                               recovery_timeout=30, reward="causal", log_images=False)
     runner.make_env(task)
     assert made["reward_config"] == CausalRewardConfig(recovery_at_most_cruise=False)
+
+
+def test_the_ds_control_gets_its_shuffled_model_and_is_compared_with_d(tmp_path: Path, monkeypatch,
+                                                                        capsys) -> None:
+    import json
+
+    from crrl_mj.telemetry import read_metadata
+
+    files = write_fake_checkpoints(tmp_path / "models")
+    monkeypatch.setattr(runner, "make_env", make_fake_env)
+    monkeypatch.setattr(runner, "load_policy", load_fake_policy)
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
+    shuffled = tmp_path / "models" / "shuffled.npz"
+    shuffled.write_bytes(Path(files["risk_model"]).read_bytes())
+    rc = cli.main(["conditions=[D,Ds]", "scenarios=[straight]", "episodes=2", "max_steps=20",
+                   "workers=0", "progress=false", f"pretrained={files['pretrained']}",
+                   f"causal_trained={files['causal_trained']}", f"risk_model={files['risk_model']}",
+                   f"risk_model_shuffled={shuffled}", f"out={tmp_path / 'run'}"])
+    assert rc == 0, capsys.readouterr().err
+    risk = {}
+    for mcap in (tmp_path / "run" / "mcap").glob("*.mcap"):
+        meta = json.loads(read_metadata(mcap)["eval"])
+        risk[meta["condition"]] = Path(meta["risk_model"]).name
+    assert risk == {"D": Path(files["risk_model"]).name, "Ds": "shuffled.npz"}
+    stats = pd.read_csv(tmp_path / "run" / "tables" / "statistics.csv")
+    assert {("D", "Ds")} == set(zip(stats["first"], stats["second"], strict=True))
+    assert "shuffled.npz" in (tmp_path / "run" / "report.md").read_text()  # the Models table
