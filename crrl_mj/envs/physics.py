@@ -1,4 +1,5 @@
-"""``DrivingPhysics``: dm_control Physics with named read-outs and per-substep collision sensing."""
+"""``DrivingPhysics``: dm_control Physics with named read-outs, per-substep tyre forces
+(:mod:`crrl_mj.envs.tyres`) and per-substep collision sensing."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from dm_control.mujoco import engine
 from dm_control.rl import control
 
 from crrl_mj.assets.roads.lanes import LaneGraph, LaneQuery
+from crrl_mj.envs import tyres
 from crrl_mj.envs.sensors import CollisionSensor
 from crrl_mj.envs.vehicle import CarFleet
 
@@ -23,12 +25,19 @@ class DrivingPhysics(engine.Physics):
         self.fleet, self.lanes, self.collisions = fleet, lanes, collisions
 
     def step(self, nstep: int = 1) -> None:
-        """Advance ``nstep`` substeps, accumulating collision impulses after each one."""
+        """Advance ``nstep`` substeps (``mj_step1``, tyre forces, ``mj_step2``: the same as
+        :func:`crrl_mj.envs.tyres.step`), accumulating collision impulses after each one."""
         m, d = self.model.ptr, self.data.ptr
-        mj_step, accumulate = mujoco.mj_step, self.collisions.accumulate
+        accumulate = self.collisions.accumulate
+        s = tyres.system(m)
+        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
+        apply = s.apply if s is not None else None
         with self.check_invalid_state():
             for _ in range(nstep):
-                mj_step(m, d)
+                step1(m, d)
+                if apply is not None:
+                    apply(m, d)
+                step2(m, d)
                 accumulate(m, d)
             if not np.isfinite(d.qpos).all():
                 raise control.PhysicsError("non-finite physics state")

@@ -8,10 +8,12 @@ command (applied = 0.9 previous + 0.1 new) before they reach the car.
 Powertrain: a speed-controlled electric drive. The throttle sets a speed target (forward:
 a x 0.4 x 60 km/h, so the policy's full action cruises at 24 km/h; reverse: |a| x 15 km/h, so
 the recovery module's -0.3 reverses at 4.5 km/h) and the motor torque is proportional to the
-speed error, saturating at +-650 N*m per rear wheel (~2.5 m/s^2). When coasting (a = 0) or
-over-speeding the motor may only regenerate gently (15 % torque, ~0.4 m/s^2). Brakes are
-dampers on all four wheels; brake is not part of the RL action (as in the paper) but the
-scripted drivers and tests use it.
+speed error, saturating at +-650 N*m per rear wheel (~2.5 m/s^2) and limited to the car's
+power (``tyres.VehicleParams.max_power_w``, 100 kW by default) above ~80 km/h. When coasting
+(a = 0) or over-speeding the motor may only regenerate gently (15 % torque, ~0.4 m/s^2).
+The torque and the brake command (in [0, 1]; brake torque per wheel in ``VehicleParams``) go
+into ``data.ctrl``; :mod:`crrl_mj.envs.tyres` turns them into tyre forces every substep.
+Brake is not part of the RL action (as in the paper) but the scripted drivers and tests use it.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import mujoco
 import numpy as np
 
 from crrl_mj.assets import vehicle as car
+from crrl_mj.envs import tyres
 
 
 @dataclass(frozen=True)
@@ -94,8 +97,10 @@ def ackermann(steer: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.minimum(np.maximum(left, -lim), lim), np.minimum(np.maximum(right, -lim), lim)
 
 
-def powertrain_torque(throttle: np.ndarray, forward_speed_kmh: np.ndarray) -> np.ndarray:
-    """Drive torque per driven wheel (N*m) for applied throttle(s) and signed speed(s)."""
+def powertrain_torque(throttle: np.ndarray, forward_speed_kmh: np.ndarray,
+                      max_power_w: float | None = None) -> np.ndarray:
+    """Drive torque per driven wheel (N*m) for applied throttle(s) and signed speed(s),
+    limited to ``max_power_w`` (default: the default car's) at the wheels."""
     a = np.asarray(throttle, dtype=float)
     v = np.asarray(forward_speed_kmh, dtype=float)
     reverse = a < 0.0
@@ -109,7 +114,16 @@ def powertrain_torque(throttle: np.ndarray, forward_speed_kmh: np.ndarray) -> np
     # Forward gear: full torque forward only while the pedal is pressed; reverse mirrored.
     upper = np.where(reverse, regen, np.where(a > 0.0, 1.0, regen))
     lower = np.where(reverse, -1.0, -regen)
-    return car.MAX_WHEEL_TORQUE_NM * np.minimum(np.maximum(demand, lower), upper)
+    tau = car.MAX_WHEEL_TORQUE_NM * np.minimum(np.maximum(demand, lower), upper)
+    return power_limited(tau, v / 3.6, max_power_w)
+
+
+def power_limited(torque: np.ndarray, speed_mps: np.ndarray, max_power_w: float | None = None) -> np.ndarray:
+    """Torque per driven wheel limited so that the driven wheels together deliver at most
+    ``max_power_w`` (default: the default car's ``tyres.VehicleParams.max_power_w``)."""
+    p = tyres.PRESETS["default"].max_power_w if max_power_w is None else max_power_w
+    cap = p / len(car.DRIVE_ACTUATORS) * car.WHEEL_RADIUS_M / np.maximum(np.abs(speed_mps), 0.1)
+    return np.minimum(np.maximum(torque, -cap), cap)
 
 
 class CarFleet:
@@ -132,6 +146,10 @@ class CarFleet:
                                          self._drive_act.ravel(), self._brake_act.ravel()])
         self._n_drive = self._drive_act.shape[1]
         self._n_brake = self._brake_act.shape[1]
+        ts = tyres.system(model)
+        power = [(ts.params[c.prefix] if ts is not None else tyres.PRESETS["default"]).max_power_w for c in self.cars]
+        # torque limit x speed (N*m * m/s) per driven wheel: the power limit P / wheels / speed
+        self._power_nm_mps = [p / self._n_drive * car.WHEEL_RADIUS_M for p in power]
         self.applied = np.zeros((n, 2))  # blended (steer, throttle)
         self.brake = np.zeros(n)
 
@@ -158,15 +176,18 @@ class CarFleet:
         yaw = self.yaw(data).tolist()
         vel = data.qvel[self._vel_idx].tolist()
         taus = []
-        for (_, a), (vx, vy, _), h in zip(self.applied.tolist(), vel, yaw, strict=True):
-            v = (vx * math.cos(h) + vy * math.sin(h)) * 3.6
+        for (_, a), (vx, vy, _), h, pw in zip(self.applied.tolist(), vel, yaw, self._power_nm_mps, strict=True):
+            vms = vx * math.cos(h) + vy * math.sin(h)
+            v = vms * 3.6
             if a < 0.0:
                 target, upper, lower = a * car.REVERSE_TOP_SPEED_KMH, car.REGEN_FRACTION, -1.0
             else:
                 target = a * car.MAX_THROTTLE * car.FORWARD_TOP_SPEED_KMH
                 upper, lower = (1.0 if a > 0.0 else car.REGEN_FRACTION), -car.REGEN_FRACTION
             demand = (target - v) / car.SPEED_BAND_KMH
-            taus.append(car.MAX_WHEEL_TORQUE_NM * min(max(demand, lower), upper))
+            tau = car.MAX_WHEEL_TORQUE_NM * min(max(demand, lower), upper)
+            cap = pw / max(abs(vms), 0.1)  # power limit
+            taus.append(min(max(tau, -cap), cap))
         # one scatter into ctrl: (left, right, drive per wheel, brake per wheel)
         nd, nb = self._n_drive, self._n_brake
         data.ctrl[self._ctrl_idx] = (left.tolist() + right.tolist() + [t for t in taus for _ in range(nd)]

@@ -8,6 +8,7 @@ import crrl_mj  # noqa: F401  (selects EGL before mujoco renders)
 from crrl_mj.assets import vehicle as car
 from crrl_mj.assets.roads import build_road
 from crrl_mj.assets.scene import compose
+from crrl_mj.envs import tyres
 from crrl_mj.envs.vehicle import CarFleet, ackermann, powertrain_torque
 
 SUBSTEPS = 5
@@ -26,7 +27,7 @@ def drive(model, data, fleet, action, steps, brake=0.0):
     for _ in range(steps):
         fleet.command(np.array([action], dtype=float), np.array([brake]))
         fleet.actuate(data)
-        mujoco.mj_step(model, data, SUBSTEPS)
+        tyres.step(model, data, SUBSTEPS)
         track.append((fleet.position(data)[0].copy(), fleet.speed_kmh(data)[0],
                        fleet.forward_speed_kmh(data)[0]))
     return track
@@ -39,7 +40,7 @@ def test_every_element_is_named_and_home_keyframe_rests():
         names = [mujoco.mj_id2name(model, kind, i) for i in range(1 if kind == mujoco.mjtObj.mjOBJ_BODY else 0, n)]
         assert all(names), f"unnamed {kind.name}"
     assert model.body_subtreemass[model.body("chassis").id] == pytest.approx(car.MASS_KG)
-    mujoco.mj_step(model, data, 200)
+    tyres.step(model, data, 200)
     assert data.qpos[2] == pytest.approx(car.REST_HEIGHT_M, abs=0.01)
 
 

@@ -25,7 +25,7 @@
         <geom group="3" rgba="0.8 0.3 0.3 0.4"/>
       </default>
       <default class="suspension">
-        <joint type="slide" axis="0 0 1" stiffness="60000" damping="3500" range="-0.12 0.12"
+        <joint type="slide" axis="0 0 1" stiffness="60000" damping="4000" range="-0.12 0.12"
                limited="true" armature="1"/>
       </default>
       <default class="steer">
@@ -34,16 +34,24 @@
       </default>
       <default class="wheel">
         <joint type="hinge" axis="0 1 0" damping="0.5" armature="0.1"/>
-        <geom type="sphere" size="0.34" mass="25" group="3" friction="1.2 0.01 0.001"
-              condim="3" priority="1" rgba="0.1 0.1 0.1 0.5"/>
-        <motor ctrlrange="-650 650" gear="1"/>
+        <!-- frictionless: the contact carries the normal load only, crrl_mj.envs.tyres adds
+             the tyre forces at the contact patch -->
+        <geom type="sphere" size="0.34" mass="25" group="3" friction="0 0 0"
+              condim="1" priority="1" rgba="0.1 0.1 0.1 0.5"/>
+        <!-- torque command read by crrl_mj.envs.tyres (gear 0: wheel spin is not simulated) -->
+        <motor ctrlrange="-650 650" gear="0"/>
       </default>
       <default class="wheel_visual">
         <geom type="cylinder" size="0.34 0.11" euler="1.5707963 0 0" group="2" contype="0"
               conaffinity="0" density="0" rgba="0.05 0.05 0.05 1"/>
       </default>
       <default class="brake">
-        <damper kv="120" ctrlrange="0 1"/>
+        <!-- brake command in [0, 1] read by crrl_mj.envs.tyres (gear 0) -->
+        <damper kv="1" gear="0" ctrlrange="0 1"/>
+      </default>
+      <default class="hold">
+        <!-- brake pre-sliding displacement (m), the tyre model's only state: act = integral of ctrl -->
+        <general dyntype="integrator" gainprm="0" gear="0"/>
       </default>
     </default>
   </default>
@@ -68,6 +76,7 @@
         <joint name="fl_suspension" class="suspension"/>
         <joint name="fl_steer" class="steer"/>
         <inertial pos="0 0 0" mass="5" diaginertia="0.05 0.05 0.05"/>
+        <site name="fl_hub" pos="0 0 0" size="0.02" group="4"/>
         <body name="fl_wheel">
           <joint name="fl_roll" class="wheel"/>
           <geom name="vehicle-fl_tyre" class="wheel"/>
@@ -78,6 +87,7 @@
         <joint name="fr_suspension" class="suspension"/>
         <joint name="fr_steer" class="steer"/>
         <inertial pos="0 0 0" mass="5" diaginertia="0.05 0.05 0.05"/>
+        <site name="fr_hub" pos="0 0 0" size="0.02" group="4"/>
         <body name="fr_wheel">
           <joint name="fr_roll" class="wheel"/>
           <geom name="vehicle-fr_tyre" class="wheel"/>
@@ -87,6 +97,7 @@
       <body name="rl_carrier" pos="-1.35 0.8 -0.26">
         <joint name="rl_suspension" class="suspension"/>
         <inertial pos="0 0 0" mass="5" diaginertia="0.05 0.05 0.05"/>
+        <site name="rl_hub" pos="0 0 0" size="0.02" group="4"/>
         <body name="rl_wheel">
           <joint name="rl_roll" class="wheel"/>
           <geom name="vehicle-rl_tyre" class="wheel"/>
@@ -96,6 +107,7 @@
       <body name="rr_carrier" pos="-1.35 -0.8 -0.26">
         <joint name="rr_suspension" class="suspension"/>
         <inertial pos="0 0 0" mass="5" diaginertia="0.05 0.05 0.05"/>
+        <site name="rr_hub" pos="0 0 0" size="0.02" group="4"/>
         <body name="rr_wheel">
           <joint name="rr_roll" class="wheel"/>
           <geom name="vehicle-rr_tyre" class="wheel"/>
@@ -122,10 +134,28 @@
     <damper name="fr_brake" class="brake" joint="fr_roll"/>
     <damper name="rl_brake" class="brake" joint="rl_roll"/>
     <damper name="rr_brake" class="brake" joint="rr_roll"/>
+    <general name="fl_hold" class="hold" joint="fl_roll"/>
+    <general name="fr_hold" class="hold" joint="fr_roll"/>
+    <general name="rl_hold" class="hold" joint="rl_roll"/>
+    <general name="rr_hold" class="hold" joint="rr_roll"/>
   </actuator>
 
   <sensor>
     <velocimeter name="velocity" site="imu"/>
     <framequat name="orientation" objtype="site" objname="imu"/>
+    <!-- read by crrl_mj.envs.tyres every substep (one gather): hub velocity in the steered
+         knuckle frame (forward, left, up), suspension deflection and rate -->
+    <velocimeter name="fl_hub_velocity" site="fl_hub"/>
+    <velocimeter name="fr_hub_velocity" site="fr_hub"/>
+    <velocimeter name="rl_hub_velocity" site="rl_hub"/>
+    <velocimeter name="rr_hub_velocity" site="rr_hub"/>
+    <jointpos name="fl_suspension_pos" joint="fl_suspension"/>
+    <jointpos name="fr_suspension_pos" joint="fr_suspension"/>
+    <jointpos name="rl_suspension_pos" joint="rl_suspension"/>
+    <jointpos name="rr_suspension_pos" joint="rr_suspension"/>
+    <jointvel name="fl_suspension_vel" joint="fl_suspension"/>
+    <jointvel name="fr_suspension_vel" joint="fr_suspension"/>
+    <jointvel name="rl_suspension_vel" joint="rl_suspension"/>
+    <jointvel name="rr_suspension_vel" joint="rr_suspension"/>
   </sensor>
 </mujoco>

@@ -1,0 +1,453 @@
+"""Tyre, brake and powertrain forces of the MJCF cars, applied every physics substep.
+
+Design (why it is built this way):
+
+- **Where the forces come from.** MuJoCo's wheel contacts carry only the normal load (the
+  tyre geoms are frictionless, ``condim="1"``). Everything in the road plane comes from this
+  module: a Magic-Formula tyre (slip angle and normal load -> lateral force, saturating, peak
+  at 7 deg), longitudinal force from the drive torque (power-limited), brakes (Coulomb
+  friction with a stiff pre-sliding spring, so a braked car holds on a slope) and rolling
+  resistance, combined in a friction ellipse, plus aerodynamic drag (shared by the four hubs).
+  The drive torque's power limit is the powertrain's (``crrl_mj.envs.vehicle``, per control
+  step). The forces are written into ``mjData.xfrc_applied`` of each wheel's knuckle at its contact
+  patch, so they load the chassis through the suspension (load transfer and pitch / roll
+  come from the rigid-body dynamics).
+- **When.** Every physics substep, between ``mj_step1`` (kinematics, contacts, velocities)
+  and ``mj_step2`` (actuation, constraint solve, integration): :func:`step` is the
+  drop-in ``mj_step`` that ``DrivingPhysics.step`` and the tests use. (A process-global
+  ``mujoco.set_mjcb_control`` callback was rejected: MuJoCo 3.x's Python bindings raise
+  inside every model compile while one is installed.) Plain ``mujoco.mj_step`` on a model
+  with cars steps it without tyre forces (frictionless wheels). The cars of a model are found
+  once by their names (``<prefix>chassis`` with ``<prefix>fl_hold``) and cached per model
+  (``MjModel._address`` plus a weak reference, so a freed model's reused address is detected).
+- **State.** The only state is the brake's pre-sliding displacement, kept in ``mjData.act``
+  (one ``integrator`` actuator per wheel, ``<corner>_hold``, with zero gear); everything else
+  is recomputed from ``qpos`` / ``qvel`` / ``ctrl`` / contacts. Snapshots, replay and
+  determinism stay exact.
+- **Normal load** is the suspension force (spring + damper of the corner's slide joint) plus
+  the unsprung weight, zero when the tyre geom has no contact. It is exactly the force the
+  wheel transmits to the chassis in the quasi-static limit, and smooth (no contact-solver
+  noise).
+- **Wheel spin is not simulated** (like CommonRoad's single-track models): the longitudinal
+  force is the drive/brake demand limited by the friction ellipse (ideal ABS by default:
+  ``abs=False`` locks a wheel whose brake demand exceeds its grip, which then slides at
+  ``mu_slide``). The wheel roll joints stay in the model for the names and visuals.
+- **Cost.** About a dozen numpy operations on (wheels,) arrays per substep, no Python loop
+  over wheels or cars (benchmarks/bench_physics.py measures it).
+- **Low speed.** The slip angle is ``atan(v_lat / max(|v_long|, v_low))``: below ``v_low``
+  the tyre acts as a lateral damper whose rate keeps the explicit force stable at the model's
+  timestep (``v_low`` = ``LOW_SPEED_FACTOR * C_alpha * dt / m_corner``, at least 1 m/s).
+
+Every parameter lives in :class:`VehicleParams` (one place; presets in
+:data:`crrl_mj.envs.tyres.PRESETS`).
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass, fields
+
+import mujoco
+import numpy as np
+
+from crrl_mj.assets import vehicle as car
+
+G = 9.81
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Every dynamics parameter of one car. Geometry and mass are in vehicle.xml (the
+    presets rescale them when the scene is composed, see :func:`apply_preset`)."""
+
+    name: str = "default"
+    # Magic Formula (lateral, E = 0): F_y = -mu F_z sin(C atan(B tan(alpha)))
+    mu: float = 1.0  # peak friction coefficient (dry asphalt)
+    mu_slide: float = 0.8  # locked-wheel sliding friction
+    mf_b: float = 14.0  # stiffness factor: C_alpha / F_z = B C = 21 /rad (79 kN/rad at 3.7 kN)
+    mf_c: float = 1.5  # shape factor: peak at B tan(alpha) = tan(pi / (2 C)), i.e. 7.0 deg
+    load_sensitivity: float = 0.1  # mu falls by this fraction per static load of extra F_z
+    # brakes: torque per wheel at brake = 1, front / rear, N*m (rolling resistance adds to it)
+    brake_torque_front_nm: float = 2400.0
+    brake_torque_rear_nm: float = 1300.0
+    brake_hold_stiffness: float = 2.0e5  # pre-sliding spring, N/m per wheel
+    brake_hold_damping: float = 4.0e3  # N*s/m per wheel
+    abs: bool = True  # ideal ABS (brake force limited to the friction ellipse)
+    # powertrain and resistances
+    max_power_w: float = 100_000.0  # drive power limit at the wheels
+    rolling_resistance: float = 0.013
+    drag_cda_m2: float = 0.68  # C_d * frontal area (0.31 x 2.2 m^2)
+    air_density: float = 1.2
+    # suspension (the corner slide joints; stiffness/damping written into the model)
+    spring_n_per_m: float = 60_000.0
+    damper_ns_per_m: float = 4_000.0
+    # geometry / mass (presets; the default is vehicle.xml as shipped)
+    mass_kg: float = car.MASS_KG
+    wheelbase_m: float = car.WHEELBASE_M
+    track_m: float = car.TRACK_M
+    cg_to_front_m: float = car.WHEELBASE_M / 2
+    yaw_inertia: float = 2700.0
+    cg_height_m: float = 0.5
+
+    def check(self) -> VehicleParams:
+        """Raise a one-line ``ValueError`` naming the first non-physical value."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("name", "abs"):
+                continue
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise ValueError(f"vehicle parameter {f.name}={v!r}: expected a finite number")
+            allowed_zero = {"rolling_resistance", "drag_cda_m2", "load_sensitivity",
+                            "brake_hold_damping", "damper_ns_per_m"}
+            if v < 0 or (v == 0 and f.name not in allowed_zero):
+                raise ValueError(f"vehicle parameter {f.name}={v!r}: must be > 0"
+                                 + (" (or 0)" if f.name in allowed_zero else ""))
+        if not 0 < self.cg_to_front_m < self.wheelbase_m:
+            raise ValueError(f"vehicle parameter cg_to_front_m={self.cg_to_front_m!r}: "
+                             f"must lie inside the wheelbase (0..{self.wheelbase_m})")
+        if self.mu_slide > self.mu:
+            raise ValueError(f"vehicle parameter mu_slide={self.mu_slide!r}: must be <= mu ({self.mu})")
+        return self
+
+
+#: Name -> parameters. "default" is the shipped car; the others take the mass, yaw inertia,
+#: axle positions, track and CG height of CommonRoad's parameter sets 1-3 (vehicle 1 Ford
+#: Escort, 2 BMW 320i, 3 VW Vanagon; ``vehiclemodels.parameters_vehicle{1,2,3}``).
+PRESETS: dict[str, VehicleParams] = {
+    "default": VehicleParams(),
+    "ford_escort": VehicleParams(name="ford_escort", mass_kg=1225.9, yaw_inertia=1538.9,
+                                 wheelbase_m=0.883 + 1.508, cg_to_front_m=0.883, track_m=1.435,
+                                 cg_height_m=0.557, max_power_w=60_000.0,
+                                 brake_torque_front_nm=1800.0, brake_torque_rear_nm=1000.0),
+    "bmw_320i": VehicleParams(name="bmw_320i", mass_kg=1093.3, yaw_inertia=1791.6,
+                              wheelbase_m=1.156 + 1.422, cg_to_front_m=1.156, track_m=1.493,
+                              cg_height_m=0.574, max_power_w=110_000.0,
+                              brake_torque_front_nm=1800.0, brake_torque_rear_nm=1000.0),
+    "vw_vanagon": VehicleParams(name="vw_vanagon", mass_kg=1917.1, yaw_inertia=4141.0,
+                                wheelbase_m=1.3 + 1.52, cg_to_front_m=1.3, track_m=1.56,
+                                cg_height_m=0.6, max_power_w=70_000.0, drag_cda_m2=1.2,
+                                brake_torque_front_nm=2800.0, brake_torque_rear_nm=1600.0),
+}
+
+
+def preset(name) -> VehicleParams:
+    """The preset ``name`` (one-line ``ValueError`` for an unknown one)."""
+    if isinstance(name, VehicleParams):
+        return name.check()
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ValueError(f"unknown vehicle {name!r}; valid: {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+#: Multiplies the stability bound of the low-speed lateral damper (see the module docstring).
+LOW_SPEED_FACTOR = 1.0
+
+
+class TyreSystem:
+    """Index arrays and per-wheel constants of the cars in one model; :meth:`apply` is the
+    force law (vectorised over every wheel of every car: (W,) arrays, W = 4 x cars)."""
+
+    def __init__(self, model: mujoco.MjModel, prefixes: tuple[str, ...], params: dict[str, VehicleParams]):
+        self.prefixes = prefixes
+        self.params = params
+
+        def oid(kind, name):
+            i = mujoco.mj_name2id(model, kind, name)
+            if i < 0:
+                raise KeyError(f"car element {name!r} ({kind.name}) not in model")
+            return i
+
+        B, J, A, Gm, S, Si = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_ACTUATOR,
+                              mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_SENSOR, mujoco.mjtObj.mjOBJ_SITE)
+        knuckle, susp, geom, brake, hold, drive, site, vel_s, pos_s, rate_s = ([] for _ in range(10))
+        per = {k: [] for k in ("mu", "mu_slide", "b", "c", "ls", "tb", "kh", "ch", "crr", "fz0", "abs")}
+        chassis = []
+        for p in prefixes:
+            vp = params[p]
+            ch = oid(B, p + car.CHASSIS)
+            chassis.append(ch)
+            total = float(model.body_subtreemass[ch])
+            for c in car.CORNERS:
+                w = oid(B, f"{p}{c}_wheel")
+                knuckle.append(int(model.body_parentid[w]))
+                susp.append(oid(J, f"{p}{c}_suspension"))
+                geom.append(oid(Gm, f"{p}vehicle-{c}_tyre"))
+                brake.append(oid(A, f"{p}{c}_brake"))
+                hold.append(oid(A, f"{p}{c}_hold"))
+                drive.append(oid(A, f"{p}{c}_drive") if f"{c}_drive" in car.DRIVE_ACTUATORS else -1)
+                site.append(oid(Si, f"{p}{c}_hub"))
+                vel_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_hub_velocity")]))
+                pos_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_suspension_pos")]))
+                rate_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_suspension_vel")]))
+                front = c in ("fl", "fr")
+                share = (vp.wheelbase_m - vp.cg_to_front_m) / vp.wheelbase_m if front else vp.cg_to_front_m / vp.wheelbase_m
+                per["fz0"].append(total * G * share / 2)
+                per["mu"].append(vp.mu)
+                per["mu_slide"].append(vp.mu_slide)
+                per["b"].append(vp.mf_b)
+                per["c"].append(vp.mf_c)
+                per["ls"].append(vp.load_sensitivity)
+                per["tb"].append(vp.brake_torque_front_nm if front else vp.brake_torque_rear_nm)
+                per["kh"].append(vp.brake_hold_stiffness)
+                per["ch"].append(vp.brake_hold_damping)
+                per["crr"].append(vp.rolling_resistance)
+                per["abs"].append(vp.abs)
+        P = {k: np.array(v, dtype=float) for k, v in per.items()}
+        W = self.nw = len(knuckle)
+        self.p = P
+        self.knuckle = np.array(knuckle)
+        self.site = np.array(site)
+        self.chassis = np.array(chassis)
+        vs = np.array(vel_s)
+        # one sensordata gather: rows v_long, v_lat, suspension q, suspension qdot
+        self.sens_idx = np.concatenate([vs, vs + 1, np.array(pos_s), np.array(rate_s)])
+        dr = np.array(drive)
+        driven = dr >= 0
+        # one ctrl gather: drive torque (driven wheels; brake column again elsewhere: x0), brake, hold
+        self.ctrl_idx = np.concatenate([np.where(driven, dr, np.array(brake)), np.array(brake)])
+        self.drive_gain = np.where(driven, 1.0, 0.0) / model.geom_size[np.array(geom), 0]
+        self.hold_ctrl = np.array(hold)
+        self.hold_act = model.actuator_actadr[self.hold_ctrl].copy()
+        self.radius = model.geom_size[np.array(geom), 0].copy()
+        sj = np.array(susp)
+        k_susp = model.jnt_stiffness[sj]
+        self.k_susp = k_susp
+        self.c_susp = model.dof_damping[model.jnt_dofadr[sj]].copy()
+        self.q_spring = model.qpos_spring[model.jnt_qposadr[sj]].copy()
+        self.m_unsprung = model.body_subtreemass[self.knuckle].copy()
+        self.abs_all = bool(P["abs"].all())
+        self.locking = P["abs"] == 0
+        # folded constants
+        self.mu_a = P["mu"] * (1.0 + P["ls"])  # mu = mu_a - mu_b F_z (linear load sensitivity)
+        self.mu_b = P["mu"] * P["ls"] / P["fz0"]
+        self.mu_floor = 0.3 * P["mu"]
+        self.brake_gain = P["tb"] / self.radius
+        self.inv_kh = 1.0 / P["kh"]
+        self.kh, self.ch = P["kh"], P["ch"]
+        self.b, self.c = P["b"], P["c"]
+        self.crr = P["crr"]
+        self.wheel_of_geom = np.full(model.ngeom, W, dtype=np.int64)
+        self.wheel_of_geom[np.array(geom)] = np.arange(W)
+        self.drag_q = np.repeat([0.5 * params[p].air_density * params[p].drag_cda_m2 / 4 for p in prefixes], 4)
+        st = np.array(site)[:, None, None] * 9
+        self.xmat_idx = st + np.array([[0, 3], [1, 4]])[None]  # (W, 2, 2) into site_xmat.ravel()
+        self.arm = np.column_stack([self.radius, -self.radius])
+        self.dt = float(model.opt.timestep)
+        m_corner = np.repeat([float(model.body_subtreemass[c]) / 8.0 for c in chassis], 4)
+        c_alpha = P["b"] * P["c"] * P["mu"] * P["fz0"]
+        self.v_low = np.maximum(1.0, LOW_SPEED_FACTOR * c_alpha * self.dt / m_corner)
+        self.inv_dt = 1.0 / self.dt
+        self._out = np.zeros((W, 6))
+        self._touch = np.zeros(W + 1)  # contact flags (+ a sink for non-tyre geoms)
+        self._g = None
+
+    def normal_load(self, m: mujoco.MjModel, d: mujoco.MjData, q=None, qd=None) -> np.ndarray:
+        """F_z per wheel: suspension force + unsprung weight, 0 without a tyre contact."""
+        if q is None:
+            _, _, q, qd = d.sensordata[self.sens_idx].reshape(4, self.nw)
+        g = m.opt.gravity[2]
+        if g != self._g:  # gravity may be tilted / changed at run time
+            self._g = g
+            self._fz_const = -self.k_susp * self.q_spring - self.m_unsprung * g
+        fz = self.k_susp * q + self.c_susp * qd + self._fz_const
+        touch = self._touch
+        touch[:] = 0.0
+        if d.ncon:
+            touch[self.wheel_of_geom[d.contact.geom]] = 1.0
+        return np.maximum(fz, 0.0) * touch[: self.nw]
+
+    def forces(self, m: mujoco.MjModel, d: mujoco.MjData):
+        """(F_long, F_lat, F_z) per wheel in the steered wheel frame; also writes the rate of
+        the brake's pre-sliding deflection into ``d.ctrl`` (the ``_hold`` integrators)."""
+        vl, vt, q, qd = d.sensordata[self.sens_idx].reshape(4, self.nw)
+        fz = self.normal_load(m, d, q, qd)
+        drv, brk = d.ctrl[self.ctrl_idx].reshape(2, self.nw)
+        x = d.act[self.hold_act]
+        f_long, f_lat, rate = self.law(vl, vt, fz, drv, brk, x)
+        d.ctrl[self.hold_ctrl] = rate
+        return f_long, f_lat, fz
+
+    def law(self, vl, vt, fz, drv, brk, x):
+        """The force law on (W,) arrays: hub velocity (forward, left), normal load, drive torque,
+        brake command, brake pre-sliding deflection -> (F_long, F_lat, d x / dt)."""
+        fmax = np.maximum(self.mu_a - self.mu_b * fz, self.mu_floor) * fz
+        # lateral: Magic Formula (E = 0) on tan(slip angle) = v_lat / |v_long|
+        avl = np.abs(vl)
+        ba = vt * self.b / np.maximum(avl, self.v_low)
+        f_lat = np.sin(self.c * np.arctan(ba))
+        # drive: torque / radius (the powertrain limits its power)
+        # brake + rolling resistance: Coulomb friction with a pre-sliding spring, whose
+        # deflection x lives in act (holds a stopped car on a slope up to the brake's capacity)
+        cap = brk * self.brake_gain + self.crr * fz
+        xlim = cap * self.inv_kh
+        xc = np.minimum(np.maximum(x, -xlim), xlim)
+        rate = (xc - x) * self.inv_dt + vl  # next x = xc + v dt
+        f_brake = np.minimum(np.maximum(self.kh * xc + self.ch * vl, -cap), cap)
+        # friction ellipse; ideal ABS: the longitudinal demand is capped by the grip
+        f_long = np.minimum(np.maximum(drv * self.drive_gain - f_brake, -fmax), fmax)
+        f_lat *= -np.sqrt(np.maximum(fmax * fmax - f_long * f_long, 0.0))
+        if not self.abs_all:  # a locked wheel slides at mu_slide against its patch velocity
+            locked = self.locking & (brk * self.brake_gain > fmax) & (np.abs(vl) > 0.5)
+            if locked.any():
+                fs = self.p["mu_slide"] * fz / np.maximum(np.hypot(vl, vt), 1e-6)
+                f_long = np.where(locked, -fs * vl, f_long)
+                f_lat = np.where(locked, -fs * vt, f_lat)
+        # aerodynamic drag, shared by the four hubs (outside the friction ellipse)
+        return f_long - self.drag_q * vl * avl, f_lat, rate
+
+    def apply(self, m: mujoco.MjModel, d: mujoco.MjData) -> None:
+        """Write the tyre forces (at the contact patches) into ``d.xfrc_applied``."""
+        f_long, f_lat, _ = self.forces(m, d)
+        # steered knuckle frames, one flat gather: (forward x, forward y), (left x, left y)
+        fw, lt = d.site_xmat.ravel()[self.xmat_idx].transpose(1, 0, 2)
+        f = f_long[:, None] * fw + f_lat[:, None] * lt  # (W, 2) world force
+        out = self._out  # at the hub; the patch lies a radius below: torque (R F_y, -R F_x, 0)
+        out[:, :2] = f
+        out[:, 3:5] = f[:, ::-1] * self.arm
+        d.xfrc_applied[self.knuckle] = out
+
+
+def tyre_forces(s: TyreSystem, wheel: int, v_long: float, v_lat: float, fz: float,
+                torque: float = 0.0, brake: float = 0.0) -> tuple[float, float]:
+    """(F_long, F_lat) of one wheel of ``s`` for a given hub velocity and load (no state:
+    the brake's pre-sliding spring is taken as slipping). For plots and tests."""
+    n = s.nw
+    vl, vt, f, tq, br = (np.full(n, float(v)) for v in (v_long, v_lat, fz, torque, brake))
+    x = np.sign(vl) * (br * s.brake_gain + s.crr * f) * s.inv_kh
+    fl, ft, _ = s.law(vl, vt, f, tq * (s.drive_gain > 0), br, x)
+    return float(fl[wheel]), float(ft[wheel])
+
+
+# ---- presets in the model --------------------------------------------------------------------
+#: Name of the model text element that names a car's preset (prefixed like the car's elements).
+PRESET_TEXT = "vehicle_preset"
+_UNSPRUNG_KG = 30.0  # per corner in vehicle.xml: 25 kg wheel + 5 kg knuckle
+_REST_Z = car.REST_HEIGHT_M
+
+
+def car_spec(vehicle="default") -> mujoco.MjSpec:
+    """vehicle.xml as an ``MjSpec`` with the preset's mass, yaw inertia, axle positions, track,
+    CG height and suspension rate (same static sag) applied; the preset's name goes into a
+    text element ``vehicle_preset`` that :func:`system` reads."""
+    vp = preset(vehicle)
+    spec = mujoco.MjSpec.from_file(str(car.VEHICLE_XML))
+    _edit(spec, vp)
+    return spec
+
+
+def _edit(spec: mujoco.MjSpec, vp: VehicleParams, prefix: str = "") -> None:
+    spec.add_text(name=prefix + PRESET_TEXT, data=vp.name)
+    if vp == PRESETS["default"]:
+        return
+    ch = spec.body(prefix + car.CHASSIS)
+    sprung = vp.mass_kg - 4 * _UNSPRUNG_KG
+    a, b, t = vp.cg_to_front_m, vp.wheelbase_m - vp.cg_to_front_m, vp.track_m / 2
+    corners = {"fl": (a, t), "fr": (a, -t), "rl": (-b, t), "rr": (-b, -t)}
+    for c, (x, y) in corners.items():
+        body = spec.body(f"{prefix}{c}_knuckle" if c[0] == "f" else f"{prefix}{c}_carrier")
+        body.pos = [x, y, body.pos[2]]
+    # yaw inertia about the CG: sprung part + the corners' point masses
+    izz = vp.yaw_inertia - 4 * _UNSPRUNG_KG * (((a + b) / 2) ** 2 + t * t)
+    if izz <= 0:
+        raise ValueError(f"vehicle parameter yaw_inertia={vp.yaw_inertia!r}: smaller than the "
+                         "wheels' own contribution; raise it")
+    scale = sprung / (car.MASS_KG - 4 * _UNSPRUNG_KG)
+    i0 = np.array(ch.inertia)
+    ch.mass = sprung
+    ch.inertia = [i0[0] * scale, i0[1] * scale, izz]
+    # CG height at rest: sprung CG so that the whole car's CG sits at cg_height_m
+    h_s = (vp.mass_kg * vp.cg_height_m - 4 * _UNSPRUNG_KG * car.WHEEL_RADIUS_M) / sprung
+    ch.ipos = [0.0, 0.0, h_s - _REST_Z]
+    for c in car.CORNERS:
+        j = spec.joint(f"{prefix}{c}_suspension")
+        j.stiffness = [vp.spring_n_per_m * scale, 0.0, 0.0]
+        j.damping = [vp.damper_ns_per_m * math.sqrt(scale), 0.0, 0.0]
+
+
+def car_model(vehicle="default", scene: bool = True) -> mujoco.MjModel:
+    """The stand-alone car (``scene.xml``: flat floor and the ``home`` keyframe) with a preset."""
+    vp = preset(vehicle)
+    spec = mujoco.MjSpec.from_file(str(car.SCENE_XML if scene else car.VEHICLE_XML))
+    _edit(spec, vp)
+    return spec.compile()
+
+
+def _model_params(model: mujoco.MjModel, prefixes) -> dict[str, VehicleParams]:
+    out = {}
+    for p in prefixes:
+        i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXT, p + PRESET_TEXT)
+        if i < 0:
+            out[p] = PRESETS["default"]
+            continue
+        adr, n = model.text_adr[i], model.text_size[i]
+        name = bytes(model.text_data[adr: adr + n - 1]).decode()
+        out[p] = preset(name)
+    return out
+
+
+# ---- the process-global dispatcher ---------------------------------------------------------
+_SYSTEMS: dict[int, tuple[weakref.ref, TyreSystem | None]] = {}
+_CONFIG: dict[int, tuple[weakref.ref, dict[str, VehicleParams]]] = {}
+
+
+def find_prefixes(model: mujoco.MjModel) -> tuple[str, ...]:
+    """Attachment prefixes of every car in ``model`` ("" for a stand-alone car)."""
+    out = []
+    for b in range(model.nbody):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or ""
+        if name.endswith(car.CHASSIS):
+            p = name[: -len(car.CHASSIS)]
+            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, p + "fl_wheel") >= 0 and \
+                    mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, p + "fl_hold") >= 0:
+                out.append(p)
+    return tuple(out)
+
+
+def configure(model: mujoco.MjModel, params: dict[str, VehicleParams] | VehicleParams) -> None:
+    """Use ``params`` (one set, or prefix -> set) for the cars of ``model``."""
+    key = model._address
+    if isinstance(params, VehicleParams):
+        params = {p: params for p in find_prefixes(model)}
+    _CONFIG[key] = (weakref.ref(model), dict(params))
+    _SYSTEMS.pop(key, None)
+
+
+def system(model: mujoco.MjModel) -> TyreSystem | None:
+    """The tyre system of ``model`` (built on first use; None for a model without cars)."""
+    key = model._address
+    hit = _SYSTEMS.get(key)
+    if hit is not None and hit[0]() is model:
+        return hit[1]
+    prefixes = find_prefixes(model)
+    sys_ = None
+    if prefixes:
+        conf = _CONFIG.get(key)
+        given = conf[1] if conf is not None and conf[0]() is model else {}
+        from_model = _model_params(model, prefixes)
+        params = {p: given.get(p, from_model[p]) for p in prefixes}
+        sys_ = TyreSystem(model, prefixes, params)
+    if len(_SYSTEMS) > 64:  # drop entries of freed models
+        for k in [k for k, (ref, _) in _SYSTEMS.items() if ref() is None]:
+            del _SYSTEMS[k]
+    _SYSTEMS[key] = (weakref.ref(model), sys_)
+    return sys_
+
+
+def step(model: mujoco.MjModel, data: mujoco.MjData, nstep: int = 1) -> None:
+    """``mujoco.mj_step`` with the tyre forces: ``mj_step1`` (kinematics, contacts,
+    velocities), the forces of :meth:`TyreSystem.apply`, ``mj_step2`` (actuation, constraints,
+    integration). A model without cars steps as with ``mj_step``."""
+    s = system(model)
+    if s is None:
+        mujoco.mj_step(model, data, nstep)
+        return
+    step1, step2, apply = mujoco.mj_step1, mujoco.mj_step2, s.apply
+    for _ in range(nstep):
+        step1(model, data)
+        apply(model, data)
+        step2(model, data)
+
+
+__all__ = ["PRESETS", "TyreSystem", "VehicleParams", "car_model", "car_spec", "configure", "find_prefixes",
+           "preset", "step", "system", "tyre_forces"]
