@@ -61,7 +61,7 @@ class Rig:
         if self.yaw:
             self.data.qpos[3:7] = [math.cos(self.yaw / 2), 0, 0, math.sin(self.yaw / 2)]
         self.settle()
-        self.log: dict[str, list] = {k: [] for k in ("t", "pos", "vel", "yawrate", "fz", "contact", "ay")}
+        self.log: dict[str, list] = {k: [] for k in ("t", "pos", "vel", "yawrate", "contact", "ay", "beta")}
         self.static_fz = self.contact_loads()
 
     def settle(self, seconds: float = 1.0):
@@ -129,6 +129,12 @@ class Rig:
         lg["contact"].append(self.contact_loads())
         h = self.heading()
         lg["ay"].append(float(-d.qacc[0] * math.sin(h) + d.qacc[1] * math.cos(h)))
+        lg["beta"].append(self.sideslip())
+
+    def sideslip(self) -> float:
+        v = self.data.qvel
+        h = self.heading()
+        return math.atan2(-v[0] * math.sin(h) + v[1] * math.cos(h), max(abs(self.speed()), 0.1))
 
     def arrays(self):
         return {k: np.array(v) for k, v in self.log.items()}
@@ -156,17 +162,20 @@ class Line:
 
 
 # ---- manoeuvres ------------------------------------------------------------------------------
-def steady_state_circle(vehicle="default", delta=0.06):
+def steady_state_circle(vehicle="default", delta=0.1):
     """Constant steer, speed ramped slowly: understeer gradient (below 0.4 g) and max a_y."""
     rig = Rig(vehicle)
     rig.set_speed(5.0)
     ramp = 0.3  # m/s^2
     t0 = rig.data.time
     rig.run(120.0, delta=delta, torque=lambda r: speed_hold(5.0 + ramp * (r.data.time - t0))(r),
-            stop=lambda r: r.speed() > 40.0 or abs(r.yaw_rate()) > 2.0)
+            stop=lambda r: r.speed() > 40.0 or abs(r.sideslip()) > 0.1)
     a = rig.arrays()
     v, r = a["vel"], a["yawrate"]
     ay = v * r  # steady state: a_y = v * yaw rate
+    # the limit: the measured lateral acceleration, 0.5 s average, until the car leaves the
+    # circle (sideslip > 0.1 rad or 40 m/s)
+    ay_meas = np.convolve(a["ay"], np.ones(50) / 50, mode="valid")
     lw = rig.params.wheelbase_m
     ok = (np.abs(r) > 1e-3) & (v > 3.0)
     radius = v[ok] / r[ok]
@@ -174,7 +183,7 @@ def steady_state_circle(vehicle="default", delta=0.06):
     steer_excess = np.degrees(delta - lw / radius)  # delta - L/R, deg
     sel = (ayg > 0.05) & (ayg < 0.4)
     k = float(np.polyfit(ayg[sel], steer_excess[sel], 1)[0]) if sel.sum() > 10 else float("nan")
-    return {"understeer_deg_per_g": k, "max_ay_g": float(np.max(ayg)), "ay_g": ayg, "v": v[ok],
+    return {"understeer_deg_per_g": k, "max_ay_g": float(np.max(np.abs(ay_meas)) / G), "ay_g": ayg, "v": v[ok],
             "on_ground": on_ground(a["contact"][ok][ayg < 0.8]), "rig": rig}
 
 

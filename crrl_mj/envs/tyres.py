@@ -20,9 +20,10 @@ Design (why it is built this way):
   with cars steps it without tyre forces (frictionless wheels). The cars of a model are found
   once by their names (``<prefix>chassis`` with ``<prefix>fl_hold``) and cached per model
   (``MjModel._address`` plus a weak reference, so a freed model's reused address is detected).
-- **State.** The only state is the brake's pre-sliding displacement, kept in ``mjData.act``
-  (one ``integrator`` actuator per wheel, ``<corner>_hold``, with zero gear); everything else
-  is recomputed from ``qpos`` / ``qvel`` / ``ctrl`` / contacts. Snapshots, replay and
+- **State.** The brake's pre-sliding displacement (one ``integrator`` actuator per wheel,
+  ``<corner>_hold``, zero gear) and the brake command through a 50 ms hydraulic lag (the
+  ``<corner>_brake`` actuators are ``filterexact``, zero gear) live in ``mjData.act``;
+  everything else is recomputed from ``qpos`` / ``qvel`` / ``ctrl`` / contacts. Snapshots, replay and
   determinism stay exact.
 - **Normal load** is the suspension force (spring + damper of the corner's slide joint) plus
   the unsprung weight, zero when the tyre geom has no contact. It is exactly the force the
@@ -62,18 +63,24 @@ class VehicleParams:
     presets rescale them when the scene is composed, see :func:`apply_preset`)."""
 
     name: str = "default"
-    # Magic Formula (lateral, E = 0): F_y = -mu F_z sin(C atan(B tan(alpha)))
-    mu: float = 1.0  # peak friction coefficient (dry asphalt)
+    # Magic Formula (lateral): F_y = -mu F_z sin(C atan(B s - E (B s - atan(B s)))), s = tan(alpha)
+    mu: float = 1.05  # peak friction coefficient (dry asphalt; CommonRoad's p_dy1 = 1.049)
     mu_slide: float = 0.8  # locked-wheel sliding friction
-    mf_b: float = 14.0  # stiffness factor: C_alpha / F_z = B C = 21 /rad (79 kN/rad at 3.7 kN)
-    mf_c: float = 1.5  # shape factor: peak at B tan(alpha) = tan(pi / (2 C)), i.e. 7.0 deg
+    mf_b: float = 17.4  # stiffness factor: C_alpha / F_z = B C mu = 21.9 /rad (82 kN/rad at 3.7 kN;
+    #                     CommonRoad's p_ky1 = 21.92)
+    mf_c: float = 1.2  # shape factor: sliding grip sin(C pi / 2) = 0.95 of the peak
+    mf_e: float = -1.0  # curvature factor: peak at 8 deg with B, C above
+    trail_m: float = 0.04  # pneumatic + mechanical trail: aligning moment -trail F_y about the
+    #                         steering axis, which the steering servo's stiffness turns into
+    #                         steering compliance (understeer)
     load_sensitivity: float = 0.1  # mu falls by this fraction per static load of extra F_z
     # brakes: torque per wheel at brake = 1, front / rear, N*m (rolling resistance adds to it)
     brake_torque_front_nm: float = 2400.0
     brake_torque_rear_nm: float = 1300.0
     brake_hold_stiffness: float = 2.0e5  # pre-sliding spring, N/m per wheel
     brake_hold_damping: float = 4.0e3  # N*s/m per wheel
-    abs: bool = True  # ideal ABS (brake force limited to the friction ellipse)
+    abs: bool = True  # ABS (brake force limited to the friction ellipse)
+    abs_efficiency: float = 0.93  # share of the peak grip an ABS / traction control uses
     # powertrain and resistances
     max_power_w: float = 100_000.0  # drive power limit at the wheels
     rolling_resistance: float = 0.013
@@ -98,8 +105,14 @@ class VehicleParams:
                 continue
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
                 raise ValueError(f"vehicle parameter {f.name}={v!r}: expected a finite number")
-            allowed_zero = {"rolling_resistance", "drag_cda_m2", "load_sensitivity",
+            if f.name == "mf_e":
+                if not -10.0 <= v <= 1.0:
+                    raise ValueError(f"vehicle parameter mf_e={v!r}: allowed -10..1")
+                continue
+            allowed_zero = {"rolling_resistance", "drag_cda_m2", "load_sensitivity", "trail_m",
                             "brake_hold_damping", "damper_ns_per_m"}
+            if f.name == "abs_efficiency" and not 0 < v <= 1:
+                raise ValueError(f"vehicle parameter abs_efficiency={v!r}: allowed (0, 1]")
             if v < 0 or (v == 0 and f.name not in allowed_zero):
                 raise ValueError(f"vehicle parameter {f.name}={v!r}: must be > 0"
                                  + (" (or 0)" if f.name in allowed_zero else ""))
@@ -113,21 +126,29 @@ class VehicleParams:
 
 #: Name -> parameters. "default" is the shipped car; the others take the mass, yaw inertia,
 #: axle positions, track and CG height of CommonRoad's parameter sets 1-3 (vehicle 1 Ford
-#: Escort, 2 BMW 320i, 3 VW Vanagon; ``vehiclemodels.parameters_vehicle{1,2,3}``).
+#: Escort, 2 BMW 320i, 3 VW Vanagon; ``vehiclemodels.parameters_vehicle{1,2,3}``) and
+#: CommonRoad's tyre. Power, brakes and drag are not in CommonRoad's sets: typical values.
+#: CommonRoad's tyre (``vehiclemodels.parameters_tire``, shared by vehicles 1-3) in this
+#: module's Magic Formula: p_dy1 -> mu, p_cy1 -> C, p_ey1 -> E, p_ky1 / (C mu) -> B; no load
+#: sensitivity and no trail (CommonRoad's models have neither steering compliance nor p_dy2).
+_CR_TYRE = dict(mu=1.0489, mf_c=1.3507, mf_e=-0.0074722, mf_b=21.92 / (1.3507 * 1.0489),
+                load_sensitivity=0.0, trail_m=0.0, mu_slide=0.8)
+
 PRESETS: dict[str, VehicleParams] = {
     "default": VehicleParams(),
-    "ford_escort": VehicleParams(name="ford_escort", mass_kg=1225.9, yaw_inertia=1538.9,
-                                 wheelbase_m=0.883 + 1.508, cg_to_front_m=0.883, track_m=1.435,
-                                 cg_height_m=0.557, max_power_w=60_000.0,
-                                 brake_torque_front_nm=1800.0, brake_torque_rear_nm=1000.0),
-    "bmw_320i": VehicleParams(name="bmw_320i", mass_kg=1093.3, yaw_inertia=1791.6,
-                              wheelbase_m=1.156 + 1.422, cg_to_front_m=1.156, track_m=1.493,
-                              cg_height_m=0.574, max_power_w=110_000.0,
-                              brake_torque_front_nm=1800.0, brake_torque_rear_nm=1000.0),
-    "vw_vanagon": VehicleParams(name="vw_vanagon", mass_kg=1917.1, yaw_inertia=4141.0,
-                                wheelbase_m=1.3 + 1.52, cg_to_front_m=1.3, track_m=1.56,
-                                cg_height_m=0.6, max_power_w=70_000.0, drag_cda_m2=1.2,
-                                brake_torque_front_nm=2800.0, brake_torque_rear_nm=1600.0),
+    # mass, yaw inertia, a, a + b, (T_f + T_r) / 2 and h_cg of vehiclemodels.parameters_vehicle{1,2,3}
+    "ford_escort": VehicleParams(name="ford_escort", mass_kg=1225.8878, yaw_inertia=1538.8534,
+                                 wheelbase_m=0.8839 + 1.5088, cg_to_front_m=0.8839, track_m=1.4067,
+                                 cg_height_m=0.5578, max_power_w=60_000.0,
+                                 brake_torque_front_nm=1800.0, brake_torque_rear_nm=1000.0, **_CR_TYRE),
+    "bmw_320i": VehicleParams(name="bmw_320i", mass_kg=1093.2952, yaw_inertia=1791.5995,
+                              wheelbase_m=1.1562 + 1.4227, cg_to_front_m=1.1562, track_m=1.3754,
+                              cg_height_m=0.5749, max_power_w=110_000.0,
+                              brake_torque_front_nm=1800.0, brake_torque_rear_nm=1000.0, **_CR_TYRE),
+    "vw_vanagon": VehicleParams(name="vw_vanagon", mass_kg=1478.898, yaw_inertia=2473.1177,
+                                wheelbase_m=1.1508 + 1.3211, cg_to_front_m=1.1508, track_m=1.5591,
+                                cg_height_m=0.7478, max_power_w=70_000.0, drag_cda_m2=1.2,
+                                brake_torque_front_nm=2400.0, brake_torque_rear_nm=1300.0, **_CR_TYRE),
 }
 
 
@@ -161,7 +182,7 @@ class TyreSystem:
         B, J, A, Gm, S, Si = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_ACTUATOR,
                               mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_SENSOR, mujoco.mjtObj.mjOBJ_SITE)
         knuckle, susp, geom, brake, hold, drive, site, vel_s, pos_s, rate_s = ([] for _ in range(10))
-        per = {k: [] for k in ("mu", "mu_slide", "b", "c", "ls", "tb", "kh", "ch", "crr", "fz0", "abs")}
+        per = {k: [] for k in ("mu", "mu_slide", "b", "c", "e", "trail", "ls", "tb", "kh", "ch", "crr", "fz0", "abs", "abs_eff")}
         chassis = []
         for p in prefixes:
             vp = params[p]
@@ -187,12 +208,15 @@ class TyreSystem:
                 per["mu_slide"].append(vp.mu_slide)
                 per["b"].append(vp.mf_b)
                 per["c"].append(vp.mf_c)
+                per["e"].append(vp.mf_e)
+                per["trail"].append(vp.trail_m)
                 per["ls"].append(vp.load_sensitivity)
                 per["tb"].append(vp.brake_torque_front_nm if front else vp.brake_torque_rear_nm)
                 per["kh"].append(vp.brake_hold_stiffness)
                 per["ch"].append(vp.brake_hold_damping)
                 per["crr"].append(vp.rolling_resistance)
                 per["abs"].append(vp.abs)
+                per["abs_eff"].append(vp.abs_efficiency)
         P = {k: np.array(v, dtype=float) for k, v in per.items()}
         W = self.nw = len(knuckle)
         self.p = P
@@ -204,11 +228,14 @@ class TyreSystem:
         self.sens_idx = np.concatenate([vs, vs + 1, np.array(pos_s), np.array(rate_s)])
         dr = np.array(drive)
         driven = dr >= 0
-        # one ctrl gather: drive torque (driven wheels; brake column again elsewhere: x0), brake, hold
-        self.ctrl_idx = np.concatenate([np.where(driven, dr, np.array(brake)), np.array(brake)])
+        # drive torque command per wheel (a non-driven wheel reads its brake's ctrl, with gain 0)
+        self.ctrl_idx = np.where(driven, dr, np.array(brake))
         self.drive_gain = np.where(driven, 1.0, 0.0) / model.geom_size[np.array(geom), 0]
         self.hold_ctrl = np.array(hold)
-        self.hold_act = model.actuator_actadr[self.hold_ctrl].copy()
+        # one act gather: brake pre-sliding deflection, brake (lagged command)
+        self.act_idx = np.concatenate([model.actuator_actadr[self.hold_ctrl], model.actuator_actadr[np.array(brake)]])
+        if (self.act_idx < 0).any():
+            raise ValueError("car model without brake / hold actuator states (vehicle.xml predates the tyre model)")
         self.radius = model.geom_size[np.array(geom), 0].copy()
         sj = np.array(susp)
         k_susp = model.jnt_stiffness[sj]
@@ -222,10 +249,11 @@ class TyreSystem:
         self.mu_a = P["mu"] * (1.0 + P["ls"])  # mu = mu_a - mu_b F_z (linear load sensitivity)
         self.mu_b = P["mu"] * P["ls"] / P["fz0"]
         self.mu_floor = 0.3 * P["mu"]
+        self.long_share = P["abs_eff"]
         self.brake_gain = P["tb"] / self.radius
         self.inv_kh = 1.0 / P["kh"]
         self.kh, self.ch = P["kh"], P["ch"]
-        self.b, self.c = P["b"], P["c"]
+        self.b, self.c, self.e, self.neg_trail = P["b"], P["c"], P["e"], -P["trail"]
         self.crr = P["crr"]
         self.wheel_of_geom = np.full(model.ngeom, W, dtype=np.int64)
         self.wheel_of_geom[np.array(geom)] = np.arange(W)
@@ -262,8 +290,8 @@ class TyreSystem:
         the brake's pre-sliding deflection into ``d.ctrl`` (the ``_hold`` integrators)."""
         vl, vt, q, qd = d.sensordata[self.sens_idx].reshape(4, self.nw)
         fz = self.normal_load(m, d, q, qd)
-        drv, brk = d.ctrl[self.ctrl_idx].reshape(2, self.nw)
-        x = d.act[self.hold_act]
+        drv = d.ctrl[self.ctrl_idx]
+        x, brk = d.act[self.act_idx].reshape(2, self.nw)
         f_long, f_lat, rate = self.law(vl, vt, fz, drv, brk, x)
         d.ctrl[self.hold_ctrl] = rate
         return f_long, f_lat, fz
@@ -272,10 +300,10 @@ class TyreSystem:
         """The force law on (W,) arrays: hub velocity (forward, left), normal load, drive torque,
         brake command, brake pre-sliding deflection -> (F_long, F_lat, d x / dt)."""
         fmax = np.maximum(self.mu_a - self.mu_b * fz, self.mu_floor) * fz
-        # lateral: Magic Formula (E = 0) on tan(slip angle) = v_lat / |v_long|
+        # lateral: Magic Formula on tan(slip angle) = v_lat / |v_long|
         avl = np.abs(vl)
         ba = vt * self.b / np.maximum(avl, self.v_low)
-        f_lat = np.sin(self.c * np.arctan(ba))
+        f_lat = np.sin(self.c * np.arctan(ba - self.e * (ba - np.arctan(ba))))
         # drive: torque / radius (the powertrain limits its power)
         # brake + rolling resistance: Coulomb friction with a pre-sliding spring, whose
         # deflection x lives in act (holds a stopped car on a slope up to the brake's capacity)
@@ -284,8 +312,10 @@ class TyreSystem:
         xc = np.minimum(np.maximum(x, -xlim), xlim)
         rate = (xc - x) * self.inv_dt + vl  # next x = xc + v dt
         f_brake = np.minimum(np.maximum(self.kh * xc + self.ch * vl, -cap), cap)
-        # friction ellipse; ideal ABS: the longitudinal demand is capped by the grip
-        f_long = np.minimum(np.maximum(drv * self.drive_gain - f_brake, -fmax), fmax)
+        # friction ellipse; ABS / traction control: the longitudinal demand is capped at
+        # abs_efficiency of the grip
+        flmax = fmax * self.long_share
+        f_long = np.minimum(np.maximum(drv * self.drive_gain - f_brake, -flmax), flmax)
         f_lat *= -np.sqrt(np.maximum(fmax * fmax - f_long * f_long, 0.0))
         if not self.abs_all:  # a locked wheel slides at mu_slide against its patch velocity
             locked = self.locking & (brk * self.brake_gain > fmax) & (np.abs(vl) > 0.5)
@@ -305,6 +335,7 @@ class TyreSystem:
         out = self._out  # at the hub; the patch lies a radius below: torque (R F_y, -R F_x, 0)
         out[:, :2] = f
         out[:, 3:5] = f[:, ::-1] * self.arm
+        out[:, 5] = f_lat * self.neg_trail  # patch a trail behind the hub: aligning moment
         d.xfrc_applied[self.knuckle] = out
 
 

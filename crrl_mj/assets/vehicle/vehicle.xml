@@ -46,8 +46,9 @@
               conaffinity="0" density="0" rgba="0.05 0.05 0.05 1"/>
       </default>
       <default class="brake">
-        <!-- brake command in [0, 1] read by crrl_mj.envs.tyres (gear 0) -->
-        <damper kv="1" gear="0" ctrlrange="0 1"/>
+        <!-- brake command in [0, 1]; act = the command through the brake's 50 ms hydraulic lag,
+             read by crrl_mj.envs.tyres (gear 0: no joint force of its own) -->
+        <general dyntype="filterexact" dynprm="0.05" gainprm="0" gear="0" ctrlrange="0 1"/>
       </default>
       <default class="hold">
         <!-- brake pre-sliding displacement (m), the tyre model's only state: act = integral of ctrl -->
@@ -130,10 +131,10 @@
     <position name="fr_steer" class="steer" joint="fr_steer"/>
     <motor name="rl_drive" class="wheel" joint="rl_roll"/>
     <motor name="rr_drive" class="wheel" joint="rr_roll"/>
-    <damper name="fl_brake" class="brake" joint="fl_roll"/>
-    <damper name="fr_brake" class="brake" joint="fr_roll"/>
-    <damper name="rl_brake" class="brake" joint="rl_roll"/>
-    <damper name="rr_brake" class="brake" joint="rr_roll"/>
+    <general name="fl_brake" class="brake" joint="fl_roll"/>
+    <general name="fr_brake" class="brake" joint="fr_roll"/>
+    <general name="rl_brake" class="brake" joint="rl_roll"/>
+    <general name="rr_brake" class="brake" joint="rr_roll"/>
     <general name="fl_hold" class="hold" joint="fl_roll"/>
     <general name="fr_hold" class="hold" joint="fr_roll"/>
     <general name="rl_hold" class="hold" joint="rl_roll"/>
