@@ -78,7 +78,7 @@ class VehicleParams:
     brake_torque_front_nm: float = 2400.0
     brake_torque_rear_nm: float = 1300.0
     brake_hold_stiffness: float = 2.0e5  # pre-sliding spring, N/m per wheel
-    brake_hold_damping: float = 4.0e3  # N*s/m per wheel
+    brake_hold_damping: float = 1.0e4  # N*s/m per wheel (about critical: no rebound at the stop)
     abs: bool = True  # ABS (brake force limited to the friction ellipse)
     abs_efficiency: float = 0.93  # share of the peak grip an ABS / traction control uses
     # powertrain and resistances

@@ -35,9 +35,11 @@
       <default class="wheel">
         <joint type="hinge" axis="0 1 0" damping="0.5" armature="0.1"/>
         <!-- frictionless: the contact carries the normal load only, crrl_mj.envs.tyres adds
-             the tyre forces at the contact patch -->
+             the tyre forces at the contact patch. solref / solimp: a softer contact than the
+             default (3-4 mm deflection at the static load, 1 cm impedance ramp), so that the
+             load changes of hard braking never lift a tyre off the road -->
         <geom type="sphere" size="0.34" mass="25" group="3" friction="0 0 0"
-              condim="1" priority="1" rgba="0.1 0.1 0.1 0.5"/>
+              condim="1" priority="1" solref="0.04 1" solimp="0.9 0.95 0.01" rgba="0.1 0.1 0.1 0.5"/>
         <!-- torque command read by crrl_mj.envs.tyres (gear 0: wheel spin is not simulated) -->
         <motor ctrlrange="-650 650" gear="0"/>
       </default>
