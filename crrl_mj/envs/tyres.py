@@ -45,8 +45,14 @@ Every parameter lives in :class:`VehicleParams` (one place; presets in
 
 from __future__ import annotations
 
+import ctypes
+import hashlib
 import math
+import os
+import platform
+import subprocess
 import weakref
+from pathlib import Path
 from dataclasses import dataclass, fields
 
 import mujoco
@@ -269,6 +275,16 @@ class TyreSystem:
         self._out = np.zeros((W, 6))
         self._touch = np.zeros(W + 1)  # contact flags (+ a sink for non-tyre geoms)
         self._g = None
+        self.locking_f = self.locking.astype(float)
+        self.mu_slide = P["mu_slide"]
+        self._ngeom = int(model.ngeom)
+        self._kernel = kernel() if W <= 63 else None
+        if self._kernel is not None:
+            self._kp = np.ascontiguousarray(np.stack([np.broadcast_to(getattr(self, k), (W,)) for k in _KERNEL_PARAMS]))
+            rows = [self.sens_idx[:W], self.sens_idx[W:2 * W], self.sens_idx[2 * W:3 * W], self.sens_idx[3 * W:],
+                    self.ctrl_idx, self.act_idx[:W], self.act_idx[W:], self.hold_ctrl, self.knuckle, self.site]
+            self._ki = np.ascontiguousarray(np.concatenate(rows + [np.minimum(self.wheel_of_geom, W)]).astype(np.int32))
+            self._kdata: tuple | None = None  # (weakref to MjData, pointer array)
 
     def normal_load(self, m: mujoco.MjModel, d: mujoco.MjData, q=None, qd=None) -> np.ndarray:
         """F_z per wheel: suspension force + unsprung weight, 0 without a tyre contact."""
@@ -327,7 +343,27 @@ class TyreSystem:
         return f_long - self.drag_q * vl * avl, f_lat, rate
 
     def apply(self, m: mujoco.MjModel, d: mujoco.MjData) -> None:
-        """Write the tyre forces (at the contact patches) into ``d.xfrc_applied``."""
+        """Write the tyre forces (at the contact patches) into ``d.xfrc_applied`` and the brake
+        hold rates into ``d.ctrl`` (the compiled kernel where available, else numpy)."""
+        if self._kernel is not None:
+            kd = self._kdata
+            if kd is None or kd[0]() is not d:
+                ptrs = np.array([a.ctypes.data for a in (d.sensordata, d.ctrl, d.act, d.xfrc_applied, d.site_xmat,
+                                                         m.opt.gravity)], dtype=np.uintp)
+                kd = self._kdata = (weakref.ref(d), ptrs, ptrs.ctypes.data, self._kp.ctypes.data, self._ki.ctypes.data)
+            n = d.ncon
+            if n:
+                g = d.contact.geom
+                gp, stride = g.ctypes.data, g.strides[0] // 4
+            else:
+                gp, stride = 0, 2
+            if self._kernel(self.nw, self._ngeom, kd[3], kd[4], kd[2], gp, n, stride, self.inv_dt):
+                raise RuntimeError("tyre kernel refused its input")
+            return
+        self.apply_numpy(m, d)
+
+    def apply_numpy(self, m: mujoco.MjModel, d: mujoco.MjData) -> None:
+        """:meth:`apply` on the numpy reference path."""
         f_long, f_lat, _ = self.forces(m, d)
         # steered knuckle frames, one flat gather: (forward x, forward y), (left x, left y)
         fw, lt = d.site_xmat.ravel()[self.xmat_idx].transpose(1, 0, 2)
@@ -415,6 +451,51 @@ def _model_params(model: mujoco.MjModel, prefixes) -> dict[str, VehicleParams]:
         name = bytes(model.text_data[adr: adr + n - 1]).decode()
         out[p] = preset(name)
     return out
+
+
+# ---- the compiled kernel ------------------------------------------------------------------
+#: Rows of the kernel's parameter block (TyreSystem attribute names), in tyres_kernel.c's order.
+_KERNEL_PARAMS = ("k_susp", "c_susp", "q_spring", "m_unsprung", "mu_a", "mu_b", "mu_floor", "b", "c", "e",
+                  "v_low", "drive_gain", "brake_gain", "crr", "inv_kh", "kh", "ch", "long_share", "drag_q",
+                  "radius", "neg_trail", "locking_f", "mu_slide")
+_KERNEL_SRC = Path(__file__).with_name("tyres_kernel.c")
+_KERNEL = None  # ctypes function, False when unavailable
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "crrl_mj"
+
+
+def kernel():
+    """The compiled force law (``tyres_kernel.c``), built on first use with the system C
+    compiler into ``~/.cache/crrl_mj`` (keyed by the source's hash); ``None`` where no compiler
+    works or ``CRRL_TYRES_C=0`` (then the numpy reference runs: same formulas)."""
+    global _KERNEL
+    if os.environ.get("CRRL_TYRES_C", "1") == "0":
+        return None
+    if _KERNEL is None:
+        _KERNEL = False
+        try:
+            src = _KERNEL_SRC.read_bytes()
+            tag = hashlib.sha256(src + platform.machine().encode()).hexdigest()[:16]
+            out = _cache_dir() / f"tyres_kernel-{tag}.so"
+            if not out.exists():
+                out.parent.mkdir(parents=True, exist_ok=True)
+                cc = os.environ.get("CC", "cc")
+                tmp = out.with_suffix(f".{os.getpid()}.tmp")
+                subprocess.run([cc, "-O2", "-shared", "-fPIC", "-o", str(tmp), str(_KERNEL_SRC), "-lm"],
+                               check=True, capture_output=True, timeout=120)
+                os.replace(tmp, out)
+            lib = ctypes.CDLL(str(out))
+            f = lib.crrl_tyres
+            f.restype = ctypes.c_int
+            f.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                          ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_double]
+            _KERNEL = f
+        except (OSError, subprocess.SubprocessError):
+            _KERNEL = False
+    return _KERNEL or None
 
 
 # ---- the process-global dispatcher ---------------------------------------------------------
