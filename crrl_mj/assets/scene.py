@@ -59,8 +59,12 @@ class SceneLayout:
 def compose(world: RoadWorld, *, num_npcs: int = 30, num_pedestrians: int = 10,
             ego_prefixes: tuple[str, ...] = EGO_PREFIXES,
             render_size: tuple[int, int] = (640, 480),
-            merge_static: bool = True) -> tuple[mujoco.MjModel, SceneLayout]:
+            merge_static: bool = True, vehicle: str = "default") -> tuple[mujoco.MjModel, SceneLayout]:
     """Compile the scene for ``world``. Egos start at the world's nominal spawn poses.
+
+    ``vehicle`` names the egos' dynamics preset (``crrl_mj.envs.tyres.PRESETS``): its mass,
+    inertia and axle positions are written into each attached car, its name into a text
+    element ``<prefix>vehicle_preset`` that the tyre model reads.
 
     ``merge_static`` (default) also adds, per semantic class, one render-only mesh of all static
     primitives of that class (``crrl_mj.assets.merge``: geom group 4 on a fixed body, no
@@ -113,15 +117,16 @@ def compose(world: RoadWorld, *, num_npcs: int = 30, num_pedestrians: int = 10,
             body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name, contype=0,
                           conaffinity=0, group=MERGED_GROUP, rgba=_rgba(cls), mass=0.0)
 
-    vehicle_xml = car.VEHICLE_XML.read_text()
+    from crrl_mj.envs.tyres import car_spec  # deferred: the tyre model imports the assets
+
     spawns = list(world.ego_spawns.values())
     for k, prefix in enumerate(ego_prefixes):
         pose = spawns[k % len(spawns)]
         frame = wb.add_frame(pos=[pose.x, pose.y, car.REST_HEIGHT_M],
                              quat=yaw_quat(pose.yaw).tolist())
         # attaching consumes the child spec's body, so each ego gets a fresh parse
-        child = mujoco.MjSpec.from_string(vehicle_xml)
-        frame.attach_body(child.body(car.CHASSIS), prefix, "")
+        child = car_spec(vehicle)
+        frame.attach_body(child.body(car.CHASSIS), prefix, "")  # carries <prefix>vehicle_preset
 
     npc_names = []
     hx, hy, hz = NPC_HALF_SIZE

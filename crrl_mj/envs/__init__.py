@@ -8,7 +8,9 @@ Options (keyword arguments of :func:`load`): ``camera`` (render the two segmenta
 cameras, default True), ``num_npcs`` (30), ``num_pedestrians`` (10), ``max_steps`` (500 control
 steps of 50 ms), ``terminate_on`` (subset of ``("collision", "lane", "stall", "overspeed")``,
 default all: the pretraining terminations), ``respawn`` (False: a failed ego ends the episode;
-True: it is put back at its spawn pose and the episode goes on), ``spawn_jitter`` (True).
+True: it is put back at its spawn pose and the episode goes on), ``spawn_jitter`` (True),
+``vehicle`` (the egos' dynamics preset, ``"default"``; also ``"ford_escort"``, ``"bmw_320i"``,
+``"vw_vanagon"``: CommonRoad's parameter sets 1-3, see :mod:`crrl_mj.envs.tyres`).
 The world (props) is fixed by ``seed``; every reset re-draws spawn jitter and traffic from
 the environment's random state, so the same seed replays the same sequence of episodes.
 
@@ -75,6 +77,15 @@ def check_options(name: str, seed: int = 0, **options) -> dict:
                 for t in value:
                     check_value("terminate_on", t, str, choices=TERMINATIONS)
                 out[key] = tuple(value)
+            elif key == "vehicle":
+                from crrl_mj.envs.tyres import preset
+
+                check_value(key, value, str)
+                try:
+                    preset(value)
+                except ValueError as exc:
+                    raise CliError(f"vehicle: {exc}") from None
+                out[key] = value
             elif typ in (bool, int, float):
                 out[key] = check_value(key, value, typ)
             else:

@@ -92,7 +92,8 @@ def make(name: str, *, seed: int = 0, max_steps: int = DEFAULT_MAX_STEPS, **opti
         raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
     opts = TaskOptions(**options)
     world = build_road(name, seed)
-    model, layout = compose(world, num_npcs=opts.num_npcs, num_pedestrians=opts.num_pedestrians)
+    model, layout = compose(world, num_npcs=opts.num_npcs, num_pedestrians=opts.num_pedestrians,
+                            vehicle=opts.vehicle)
     physics = DrivingPhysics.from_model(wrapper.MjModel(model))
     fleet = CarFleet(model, EGO_PREFIXES)
     wheels = [np.array([model.geom(f"{p}vehicle-{c}_tyre").id for c in ("fl", "fr", "rl", "rr")])

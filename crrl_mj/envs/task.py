@@ -75,9 +75,13 @@ class TaskOptions:
     terminate_on: tuple[str, ...] = TERMINATIONS
     respawn: bool = False  # failed egos respawn and the episode goes on (log collection)
     spawn_jitter: bool = True
+    vehicle: str = "default"  # the egos' dynamics preset: crrl_mj.envs.tyres.PRESETS
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        from crrl_mj.envs.tyres import preset
+
+        preset(self.vehicle)  # one-line ValueError for an unknown name
         bad = [t for t in self.terminate_on if t not in TERMINATIONS]
         if bad:
             raise ValueError(f"unknown termination(s) {bad}; allowed: {', '.join(TERMINATIONS)}")

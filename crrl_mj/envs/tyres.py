@@ -159,12 +159,45 @@ PRESETS: dict[str, VehicleParams] = {
 
 
 def preset(name) -> VehicleParams:
-    """The preset ``name`` (one-line ``ValueError`` for an unknown one)."""
+    """The preset ``name``, or the parameter file ``name`` (a ``.json`` path: every field of
+    :class:`VehicleParams` except ``name``); one-line ``ValueError`` for an unknown name, a
+    missing / unknown / non-physical value."""
     if isinstance(name, VehicleParams):
         return name.check()
+    if isinstance(name, str) and name.endswith(".json"):
+        return from_file(name)
     if not isinstance(name, str) or name not in PRESETS:
-        raise ValueError(f"unknown vehicle {name!r}; valid: {', '.join(PRESETS)}")
+        raise ValueError(f"unknown vehicle {name!r}; valid: {', '.join(PRESETS)} or a .json parameter file")
     return PRESETS[name]
+
+
+def from_file(path: str) -> VehicleParams:
+    """Vehicle parameters from a JSON object with every field of :class:`VehicleParams`
+    (``name`` optional: the file's path); a one-line ``ValueError`` names what is wrong."""
+    import json
+
+    try:
+        raw = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ValueError(f"vehicle parameter file {path!r}: {exc.strerror or exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"vehicle parameter file {path!r}: not JSON ({exc.msg}, line {exc.lineno})") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"vehicle parameter file {path!r}: expected a JSON object")
+    names = [f.name for f in fields(VehicleParams)]
+    unknown = sorted(set(raw) - set(names))
+    if unknown:
+        raise ValueError(f"vehicle parameter file {path!r}: unknown parameter {unknown[0]!r}")
+    missing = [n for n in names if n not in raw and n != "name"]
+    if missing:
+        raise ValueError(f"vehicle parameter file {path!r}: missing parameter {missing[0]!r}")
+    if not isinstance(raw.get("abs", True), bool):
+        raise ValueError(f"vehicle parameter file {path!r}: abs={raw['abs']!r}: expected true or false")
+    raw["name"] = path
+    try:
+        return VehicleParams(**raw).check()
+    except ValueError as exc:
+        raise ValueError(f"vehicle parameter file {path!r}: {exc}") from None
 
 
 #: Multiplies the stability bound of the low-speed lateral damper (see the module docstring).
