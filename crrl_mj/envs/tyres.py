@@ -100,7 +100,9 @@ class VehicleParams:
     wheelbase_m: float = car.WHEELBASE_M
     track_m: float = car.TRACK_M
     cg_to_front_m: float = car.WHEELBASE_M / 2
-    yaw_inertia: float = 2700.0
+    yaw_inertia: float = 3000.0  # whole car about its CG (sprung 2,700 + the four corners)
+    roll_inertia: float = 520.0  # sprung mass, about its CG
+    pitch_inertia: float = 2450.0  # sprung mass, about its CG
     cg_height_m: float = 0.5
 
     def check(self) -> VehicleParams:
@@ -142,16 +144,19 @@ _CR_TYRE = dict(mu=1.0489, mf_c=1.3507, mf_e=-0.0074722, mf_b=21.92 / (1.3507 * 
 
 PRESETS: dict[str, VehicleParams] = {
     "default": VehicleParams(),
-    # mass, yaw inertia, a, a + b, (T_f + T_r) / 2 and h_cg of vehiclemodels.parameters_vehicle{1,2,3}
+    # m, I_z, I_Phi_s, I_y_s, a, a + b, (T_f + T_r) / 2 and h_cg of vehiclemodels.parameters_vehicle{1,2,3}
     "ford_escort": VehicleParams(name="ford_escort", mass_kg=1225.8878, yaw_inertia=1538.8534,
+                                 roll_inertia=244.0472, pitch_inertia=1342.2598,
                                  wheelbase_m=0.8839 + 1.5088, cg_to_front_m=0.8839, track_m=1.4067,
                                  cg_height_m=0.5578, max_power_w=60_000.0,
                                  brake_torque_front_nm=1800.0, brake_torque_rear_nm=1000.0, **_CR_TYRE),
     "bmw_320i": VehicleParams(name="bmw_320i", mass_kg=1093.2952, yaw_inertia=1791.5995,
+                              roll_inertia=207.2652, pitch_inertia=1565.8179,
                               wheelbase_m=1.1562 + 1.4227, cg_to_front_m=1.1562, track_m=1.3754,
                               cg_height_m=0.5749, max_power_w=110_000.0,
                               brake_torque_front_nm=1800.0, brake_torque_rear_nm=1000.0, **_CR_TYRE),
     "vw_vanagon": VehicleParams(name="vw_vanagon", mass_kg=1478.898, yaw_inertia=2473.1177,
+                                roll_inertia=479.8843, pitch_inertia=2204.3227,
                                 wheelbase_m=1.1508 + 1.3211, cg_to_front_m=1.1508, track_m=1.5591,
                                 cg_height_m=0.7478, max_power_w=70_000.0, drag_cda_m2=1.2,
                                 brake_torque_front_nm=2400.0, brake_torque_rear_nm=1300.0, **_CR_TYRE),
@@ -453,9 +458,8 @@ def _edit(spec: mujoco.MjSpec, vp: VehicleParams, prefix: str = "") -> None:
         raise ValueError(f"vehicle parameter yaw_inertia={vp.yaw_inertia!r}: smaller than the "
                          "wheels' own contribution; raise it")
     scale = sprung / (car.MASS_KG - 4 * _UNSPRUNG_KG)
-    i0 = np.array(ch.inertia)
     ch.mass = sprung
-    ch.inertia = [i0[0] * scale, i0[1] * scale, izz]
+    ch.inertia = [vp.roll_inertia, vp.pitch_inertia, izz]
     # CG height at rest: sprung CG so that the whole car's CG sits at cg_height_m
     h_s = (vp.mass_kg * vp.cg_height_m - 4 * _UNSPRUNG_KG * car.WHEEL_RADIUS_M) / sprung
     ch.ipos = [0.0, 0.0, h_s - _REST_Z]
