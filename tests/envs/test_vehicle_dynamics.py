@@ -195,8 +195,9 @@ def test_env_loads_a_preset_and_keeps_the_action_calibration():
         assert model.body_subtreemass[model.body("v1/chassis").id] == pytest.approx(1093.2952)
         env.reset()
         for _ in range(300):
-            ts = env.step(np.array([[0.0, 1.0], [0.0, 1.0]]))
-        assert np.all((ts.observation["speed_kmh"] >= 20.0) & (ts.observation["speed_kmh"] <= 28.0))
+            env.step(np.array([[0.0, 1.0], [0.0, 1.0]]))
+        speed = env.physics.speed_kmh()
+        assert np.all((speed >= 20.0) & (speed <= 28.0)), speed
     finally:
         env.close()
 
