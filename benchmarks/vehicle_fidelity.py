@@ -155,10 +155,11 @@ class Line:
     name: str
     figure: str
     reference: str
-    ok: bool
+    ok: bool | None  # None: information only (no target for this car)
 
     def show(self):
-        print(f"{'PASS' if self.ok else 'FAIL'}  {self.name:<46} {self.figure:<34} ref {self.reference}")
+        status = "INFO" if self.ok is None else ("PASS" if self.ok else "FAIL")
+        print(f"{status}  {self.name:<52} {self.figure:<36} ref {self.reference}")
 
 
 # ---- manoeuvres ------------------------------------------------------------------------------
@@ -257,14 +258,15 @@ def parked_on_grade(vehicle="default", grade=0.10, seconds=10.0):
     return {"moved_m": float(np.linalg.norm(rig.data.qpos[0:2] - p0)), "on_ground": on_ground(a["contact"])}
 
 
-def full_lock(vehicle="default", steer=1.0, seconds=20.0):
-    """The env's own path: CarFleet command (blended) at the policy's full action (throttle 1,
-    full lock) for ``seconds``; circle fitted to the chassis centre over the last half."""
+def full_lock(vehicle="default", steer=1.0, seconds=20.0, throttle=1.0):
+    """The env's own path: CarFleet command (blended) at full lock and ``throttle`` (1: the
+    policy's full action, cruising at ~24 km/h; 0.8: ~19 km/h) for ``seconds``; circle fitted to
+    the chassis centre over the last half."""
     rig = Rig(vehicle)
     fl = rig.fleet
     n = int(seconds / (SUBSTEPS * rig.timestep))
     for _ in range(n):
-        fl.command(np.array([[steer, 1.0]]))
+        fl.command(np.array([[steer, throttle]]))
         fl.actuate(rig.data)
         for _ in range(SUBSTEPS):
             tyres.step(rig.model, rig.data, 1)
@@ -322,19 +324,11 @@ def lateral_curve(vehicle="default", loads=(0.5, 1.0, 1.5)):
 
 
 def commonroad_mb_compare(vehicle="bmw_320i"):
-    """BMW 320i preset vs CommonRoad's MB model (same parameter set): constant steer at 50 km/h
-    (below 0.5 g), yaw rate, lateral acceleration and radius after 5 s."""
-    try:
-        from scipy.integrate import solve_ivp
-        from vehiclemodels.init_mb import init_mb
-        from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
-        from vehiclemodels.vehicle_dynamics_mb import vehicle_dynamics_mb
-    except ImportError:
+    """BMW 320i preset vs CommonRoad's MB model (same parameter set): constant steer 0.03 rad
+    at 50 km/h (0.23 g), yaw rate, lateral acceleration and radius after 5-6 s."""
+    if _mb() is None:
         return None
-    p = parameters_vehicle2()
-    v0 = 50 / 3.6
-    delta = 0.03
-    # MuJoCo
+    v0, delta = 50 / 3.6, 0.03
     rig = Rig(vehicle)
     rig.set_speed(v0)
     rig.run(1.0, torque=speed_hold(v0))
@@ -345,21 +339,106 @@ def commonroad_mb_compare(vehicle="bmw_320i"):
     sel = (a["t"] - t0) > 5.0
     r_mj = float(np.mean(a["yawrate"][sel]))
     v_mj = float(np.mean(a["vel"][sel]))
-    # CommonRoad MB: steering-angle rate and longitudinal acceleration inputs
+    r_mb, v_mb = mb_steady(v0, delta)
+    return {"yaw_mj": r_mj, "yaw_mb": r_mb, "ay_mj": r_mj * v_mj, "ay_mb": r_mb * v_mb,
+            "radius_mj": v_mj / r_mj, "radius_mb": v_mb / r_mb}
+
+
+def _mb():
+    try:
+        from scipy.integrate import solve_ivp
+        from vehiclemodels.init_mb import init_mb
+        from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
+        from vehiclemodels.vehicle_dynamics_mb import vehicle_dynamics_mb
+    except ImportError:
+        return None
+    return solve_ivp, init_mb, parameters_vehicle2(), vehicle_dynamics_mb
+
+
+def mb_steady(v0: float, delta: float, seconds: float = 6.0):
+    """CommonRoad MB (BMW 320i) at constant speed and steer: (yaw rate, speed) at the end."""
+    mb = _mb()
+    if mb is None:
+        return None
+    solve_ivp, init_mb, p, dyn = mb
     x0 = init_mb([0.0, 0.0, 0.0, v0, 0.0, 0.0, 0.0], p)
 
     def f(t, x):
-        steer = x[2]
         target = delta * min(1.0, t / 0.2)
-        dsteer = np.clip((target - steer) / 0.01, -p.steering.v_max, p.steering.v_max)
-        acc = np.clip(2.0 * (v0 - x[3]), -3.0, 3.0)
-        return vehicle_dynamics_mb(x, [dsteer, acc], p)
+        dsteer = np.clip((target - x[2]) / 0.01, -p.steering.v_max, p.steering.v_max)
+        return dyn(x, [dsteer, np.clip(2.0 * (v0 - x[3]), -3.0, 3.0)], p)
 
-    sol = solve_ivp(f, (0.0, 6.0), x0, method="RK45", max_step=0.005, t_eval=np.linspace(5.0, 6.0, 21))
-    r_mb = float(np.mean(sol.y[5]))
-    v_mb = float(np.mean(sol.y[3]))
-    return {"yaw_mj": r_mj, "yaw_mb": r_mb, "ay_mj": r_mj * v_mj, "ay_mb": r_mb * v_mb,
-            "radius_mj": v_mj / r_mj, "radius_mb": v_mb / r_mb}
+    sol = solve_ivp(f, (0.0, seconds), x0, method="RK45", max_step=0.005,
+                    t_eval=np.linspace(seconds - 1.0, seconds, 11))
+    return float(np.mean(sol.y[5])), float(np.mean(sol.y[3]))
+
+
+def commonroad_mb_understeer(delta: float = 0.1):
+    """Understeer gradient (deg/g) of CommonRoad's MB model (BMW 320i) from steady states at
+    constant steer, 0.1-0.4 g (the same definition as :func:`steady_state_circle`)."""
+    if _mb() is None:
+        return None
+    lw = 1.1562 + 1.4227
+    ay, excess = [], []
+    for v in np.linspace(5.0, 10.5, 4):
+        r, vv = mb_steady(float(v), delta)
+        ay.append(r * vv / G)
+        excess.append(math.degrees(delta - lw * r / vv))
+    return float(np.polyfit(ay, excess, 1)[0])
+
+
+def plots(results: dict, folder: str) -> None:
+    """PNG plots: lateral acceleration vs speed on the circle, yaw-rate step response, tyre load
+    during braking from 100 km/h, lateral force vs slip angle."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    os.makedirs(folder, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for v, r in results.items():
+        c = r["circle"]
+        ax.plot(c["v"] * 3.6, c["ay_g"], label=v)
+    ax.set(xlabel="speed, km/h", ylabel="lateral acceleration v * yaw rate, g",
+           title="steady-state circle (constant steer 0.1 rad, speed ramp 0.3 m/s^2)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(folder, "circle_lateral_acceleration.png"), dpi=110)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for v, r in results.items():
+        st = r["step"]
+        ax.plot(st["t"], st["yawrate"] / st["ss"], label=f"{v} ({st['ay_g']:.2f} g)")
+    ax.axhline(0.9, color="grey", lw=0.5)
+    ax.set(xlabel="time from steer onset, s", ylabel="yaw rate / steady state", xlim=(0, 2),
+           title="step steer at 80 km/h (0.1 s steer ramp)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(folder, "step_steer_yaw_rate.png"), dpi=110)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for v, r in results.items():
+        b = r["braking"]
+        ax.plot(b["t"], b["contact"][:, 0] / b["static"][0], label=f"{v} front left")
+        ax.plot(b["t"], b["contact"][:, 2] / b["static"][2], "--", label=f"{v} rear left")
+    ax.set(xlabel="time from brake onset, s", ylabel="tyre normal load / static",
+           title="full braking from 100 km/h (MuJoCo contact force)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(folder, "braking_tyre_load.png"), dpi=110)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for v, r in results.items():
+        tc = r["tyre"]
+        for k, f in tc["fy"].items():
+            ax.plot(tc["angles_deg"], f / 1e3, label=f"{v}, F_z = {k:g} x static")
+    ax.set(xlabel="slip angle, deg", ylabel="lateral force, kN", title="tyre lateral force (front tyre)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(folder, "tyre_lateral_force.png"), dpi=110)
+    plt.close("all")
 
 
 def main() -> int:
@@ -369,9 +448,10 @@ def main() -> int:
     t_all = time.perf_counter()
     lines: list[Line] = []
     hop: list[tuple[str, float]] = []
+    results: dict[str, dict] = {}
 
     def add(name, figure, reference, ok):
-        ln = Line(name, figure, reference, bool(ok))
+        ln = Line(name, figure, reference, None if ok is None else bool(ok))
         ln.show()
         lines.append(ln)
 
@@ -380,6 +460,7 @@ def main() -> int:
     for vehicle in ("default", "bmw_320i"):
         print(f"-- vehicle {vehicle!r}")
         tc = lateral_curve(vehicle)
+        results.setdefault(vehicle, {})["tyre"] = tc
         pk = tc["peak_deg"][1.0]
         add(f"[{vehicle}] tyre: F_y peak slip angle", f"{pk:.1f} deg", "4-10 deg", 4.0 <= pk <= 10.0)
         f = tc["fy"]
@@ -391,19 +472,31 @@ def main() -> int:
         hi = heading_independence(vehicle)
         add(f"[{vehicle}] grip at heading 45 vs 0 deg (braking dist.)", f"{100 * (hi['ratio'] - 1):+.3f} %",
             "|.| <= 2 %", abs(hi["ratio"] - 1) <= 0.02)
+        own = vehicle == "default"  # the issue's targets are the default car's; the preset's is MB
+
+        def target(ok):
+            return ok if own else None
+
         ss = steady_state_circle(vehicle)
+        results[vehicle]["circle"] = ss
+        ref_k = "1-4 deg/g"
+        if not own:
+            k_mb = commonroad_mb_understeer()
+            ref_k = f"CommonRoad MB {k_mb:.2f} deg/g" if k_mb is not None else "(default car: 1-4 deg/g)"
         add(f"[{vehicle}] steady-state circle: understeer gradient", f"{ss['understeer_deg_per_g']:.2f} deg/g",
-            "1-4 deg/g", 1.0 <= ss["understeer_deg_per_g"] <= 4.0)
+            ref_k, target(1.0 <= ss["understeer_deg_per_g"] <= 4.0))
         add(f"[{vehicle}] steady-state circle: max lateral acc.", f"{ss['max_ay_g']:.2f} g", "0.8-1.0 g",
             0.8 <= ss["max_ay_g"] <= 1.0)
         hop.append((f"circle below 0.8 g", ss["on_ground"]))
         st = step_steer(vehicle)
+        results[vehicle]["step"] = st
         add(f"[{vehicle}] step steer 80 km/h: yaw-rate response", f"{st['response_s']:.3f} s ({st['ay_g']:.2f} g)",
             "0.15-0.3 s", 0.15 <= st["response_s"] <= 0.3)
         add(f"[{vehicle}] step steer 80 km/h: yaw-rate overshoot", f"{100 * st['overshoot']:.1f} %", "<= 15 %",
             st["overshoot"] <= 0.15)
         hop.append(("step steer", st["on_ground"]))
         b = braking(vehicle)
+        results[vehicle]["braking"] = b
         add(f"[{vehicle}] braking 100 -> 0 km/h", f"{b['decel']:.2f} m/s^2, {b['distance_m']:.1f} m",
             "8-10 m/s^2 (36-45 m)", 8.0 <= b["decel"] <= 10.0)
         add(f"[{vehicle}] braking 100 -> 0: front tyre load peak", f"{b['front_peak']:.2f} x static", "<= 2x static",
@@ -419,13 +512,13 @@ def main() -> int:
         add(f"[{vehicle}] full torque: top speed", f"{ac['top_kmh']:.0f} km/h (0-100 {ac['t100_s']:.1f} s)",
             "160-230 km/h", 160 <= ac["top_kmh"] <= 230)
         if vehicle == "default":
-            for steer in (1.0, -1.0):
-                fl = full_lock(vehicle, steer)
+            for steer, throttle in ((1.0, 1.0), (-1.0, 1.0), (1.0, 0.8)):
+                fl = full_lock(vehicle, steer, throttle=throttle)
                 err = fl["radius"] / fl["geometric"] - 1
-                add(f"[{vehicle}] full lock {'right' if steer > 0 else 'left'} at the policy's top speed",
+                add(f"[{vehicle}] full lock {'right' if steer > 0 else 'left'}, action (steer, {throttle:g})",
                     f"R {fl['radius']:.2f} m ({100 * err:+.1f} %) at {fl['speed_kmh']:.1f} km/h",
                     f"within 15 % of {fl['geometric']:.2f} m", abs(err) <= 0.15)
-                hop.append((f"full lock {steer:+.0f}", fl["on_ground"]))
+                hop.append((f"full lock {steer:+.0f}, throttle {throttle:g}", fl["on_ground"]))
             tc2 = timestep_convergence(vehicle)
             add(f"[{vehicle}] 10 ms vs 5 ms after 100 m (sine steer 0.3 g)", f"{tc2['gap_m']:.3f} m", "<= 0.5 m",
                 tc2["gap_m"] <= 0.5)
@@ -444,8 +537,12 @@ def main() -> int:
                     add(f"[{vehicle}] vs CommonRoad MB, 50 km/h: {label}",
                         f"{cr[f'{key}_mj']:.3f} vs {cr[f'{key}_mb']:.3f} ({100 * e:+.1f} %)",
                         f"within {100 * tol:.0f} %", abs(e) <= tol)
-    fails = [ln for ln in lines if not ln.ok]
-    print(f"{len(lines) - len(fails)} PASS, {len(fails)} FAIL ({time.perf_counter() - t_all:.0f} s)")
+    if args.plots:
+        plots(results, args.plots)
+    fails = [ln for ln in lines if ln.ok is False]
+    passes = [ln for ln in lines if ln.ok]
+    print(f"{len(passes)} PASS, {len(fails)} FAIL, {len(lines) - len(passes) - len(fails)} INFO "
+          f"({time.perf_counter() - t_all:.0f} s)")
     return 1 if fails else 0
 
 

@@ -5,13 +5,14 @@ Design (why it is built this way):
 - **Where the forces come from.** MuJoCo's wheel contacts carry only the normal load (the
   tyre geoms are frictionless, ``condim="1"``). Everything in the road plane comes from this
   module: a Magic-Formula tyre (slip angle and normal load -> lateral force, saturating, peak
-  at 7 deg), longitudinal force from the drive torque (power-limited), brakes (Coulomb
+  at 8 deg), longitudinal force from the drive torque (power-limited), brakes (Coulomb
   friction with a stiff pre-sliding spring, so a braked car holds on a slope) and rolling
   resistance, combined in a friction ellipse, plus aerodynamic drag (shared by the four hubs).
   The drive torque's power limit is the powertrain's (``crrl_mj.envs.vehicle``, per control
-  step). The forces are written into ``mjData.xfrc_applied`` of each wheel's knuckle at its contact
-  patch, so they load the chassis through the suspension (load transfer and pitch / roll
-  come from the rigid-body dynamics).
+  step). Each tyre's force acts on its knuckle at the contact patch (a radius below the hub,
+  a trail behind it): through the knuckle's Jacobian into ``mjData.qfrc_applied`` (compiled
+  kernel) or as ``xfrc_applied`` (numpy reference), so it loads the chassis through the
+  suspension (load transfer and pitch / roll come from the rigid-body dynamics).
 - **When.** Every physics substep, between ``mj_step1`` (kinematics, contacts, velocities)
   and ``mj_step2`` (actuation, constraint solve, integration): :func:`step` is the
   drop-in ``mj_step`` that ``DrivingPhysics.step`` and the tests use. (A process-global
@@ -225,7 +226,7 @@ class TyreSystem:
 
         B, J, A, Gm, S, Si = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_ACTUATOR,
                               mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_SENSOR, mujoco.mjtObj.mjOBJ_SITE)
-        knuckle, susp, geom, brake, hold, drive, site, vel_s, pos_s, rate_s = ([] for _ in range(10))
+        knuckle, susp, geom, brake, hold, drive, site, vel_s, pos_s, rate_s, steer, touch_s = ([] for _ in range(12))
         per = {k: [] for k in ("mu", "mu_slide", "b", "c", "e", "trail", "ls", "tb", "kh", "ch", "crr", "fz0", "abs", "abs_eff")}
         chassis = []
         for p in prefixes:
@@ -237,6 +238,7 @@ class TyreSystem:
                 w = oid(B, f"{p}{c}_wheel")
                 knuckle.append(int(model.body_parentid[w]))
                 susp.append(oid(J, f"{p}{c}_suspension"))
+                steer.append(mujoco.mj_name2id(model, J, f"{p}{c}_steer"))
                 geom.append(oid(Gm, f"{p}vehicle-{c}_tyre"))
                 brake.append(oid(A, f"{p}{c}_brake"))
                 hold.append(oid(A, f"{p}{c}_hold"))
@@ -245,6 +247,7 @@ class TyreSystem:
                 vel_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_hub_velocity")]))
                 pos_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_suspension_pos")]))
                 rate_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_suspension_vel")]))
+                touch_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_tyre_contact")]))
                 front = c in ("fl", "fr")
                 share = (vp.wheelbase_m - vp.cg_to_front_m) / vp.wheelbase_m if front else vp.cg_to_front_m / vp.wheelbase_m
                 per["fz0"].append(total * G * share / 2)
@@ -268,8 +271,8 @@ class TyreSystem:
         self.site = np.array(site)
         self.chassis = np.array(chassis)
         vs = np.array(vel_s)
-        # one sensordata gather: rows v_long, v_lat, suspension q, suspension qdot
-        self.sens_idx = np.concatenate([vs, vs + 1, np.array(pos_s), np.array(rate_s)])
+        # one sensordata gather: rows v_long, v_lat, suspension q, suspension qdot, contacts found
+        self.sens_idx = np.concatenate([vs, vs + 1, np.array(pos_s), np.array(rate_s), np.array(touch_s)])
         dr = np.array(drive)
         driven = dr >= 0
         # drive torque command per wheel (a non-driven wheel reads its brake's ctrl, with gain 0)
@@ -302,48 +305,44 @@ class TyreSystem:
         self.wheel_of_geom = np.full(model.ngeom, W, dtype=np.int64)
         self.wheel_of_geom[np.array(geom)] = np.arange(W)
         self.drag_q = np.repeat([0.5 * params[p].air_density * params[p].drag_cda_m2 / 4 for p in prefixes], 4)
-        st = np.array(site)[:, None, None] * 9
-        self.xmat_idx = st + np.array([[0, 3], [1, 4]])[None]  # (W, 2, 2) into site_xmat.ravel()
-        self.arm = np.column_stack([self.radius, -self.radius])
         self.dt = float(model.opt.timestep)
         m_corner = np.repeat([float(model.body_subtreemass[c]) / 8.0 for c in chassis], 4)
         c_alpha = P["b"] * P["c"] * P["mu"] * P["fz0"]
         self.v_low = np.maximum(1.0, LOW_SPEED_FACTOR * c_alpha * self.dt / m_corner)
         self.inv_dt = 1.0 / self.dt
         self._out = np.zeros((W, 6))
-        self._touch = np.zeros(W + 1)  # contact flags (+ a sink for non-tyre geoms)
         self._g = None
         self.locking_f = self.locking.astype(float)
         self.mu_slide = P["mu_slide"]
-        self._ngeom = int(model.ngeom)
-        self._kernel = kernel() if W <= 63 else None
+        self._kernel = kernel()
         if self._kernel is not None:
             self._kp = np.ascontiguousarray(np.stack([np.broadcast_to(getattr(self, k), (W,)) for k in _KERNEL_PARAMS]))
-            rows = [self.sens_idx[:W], self.sens_idx[W:2 * W], self.sens_idx[2 * W:3 * W], self.sens_idx[3 * W:],
-                    self.ctrl_idx, self.act_idx[:W], self.act_idx[W:], self.hold_ctrl, self.knuckle, self.site]
-            self._ki = np.ascontiguousarray(np.concatenate(rows + [np.minimum(self.wheel_of_geom, W)]).astype(np.int32))
+            ch4 = np.repeat(self.chassis, 4)
+            st = np.array(steer)
+            rows = [self.sens_idx[:W], self.sens_idx[W:2 * W], self.sens_idx[2 * W:3 * W], self.sens_idx[3 * W:4 * W],
+                    self.sens_idx[4 * W:],
+                    self.ctrl_idx, self.act_idx[:W], self.act_idx[W:], self.hold_ctrl, self.knuckle, self.site,
+                    ch4, model.jnt_dofadr[model.body_jntadr[ch4]], model.jnt_dofadr[sj], sj,
+                    np.where(st >= 0, model.jnt_dofadr[np.maximum(st, 0)], -1), st]
+            self._ki = np.ascontiguousarray(np.concatenate(rows).astype(np.int32))
             self._kdata: tuple | None = None  # (weakref to MjData, pointer array)
 
-    def normal_load(self, m: mujoco.MjModel, d: mujoco.MjData, q=None, qd=None) -> np.ndarray:
+    def normal_load(self, m: mujoco.MjModel, d: mujoco.MjData, q=None, qd=None, found=None) -> np.ndarray:
         """F_z per wheel: suspension force + unsprung weight, 0 without a tyre contact."""
         if q is None:
-            _, _, q, qd = d.sensordata[self.sens_idx].reshape(4, self.nw)
+            _, _, q, qd, found = d.sensordata[self.sens_idx].reshape(5, self.nw)
         g = m.opt.gravity[2]
         if g != self._g:  # gravity may be tilted / changed at run time
             self._g = g
             self._fz_const = -self.k_susp * self.q_spring - self.m_unsprung * g
         fz = self.k_susp * q + self.c_susp * qd + self._fz_const
-        touch = self._touch
-        touch[:] = 0.0
-        if d.ncon:
-            touch[self.wheel_of_geom[d.contact.geom]] = 1.0
-        return np.maximum(fz, 0.0) * touch[: self.nw]
+        return np.maximum(fz, 0.0) * (found > 0.0)
 
     def forces(self, m: mujoco.MjModel, d: mujoco.MjData):
         """(F_long, F_lat, F_z) per wheel in the steered wheel frame; also writes the rate of
         the brake's pre-sliding deflection into ``d.ctrl`` (the ``_hold`` integrators)."""
-        vl, vt, q, qd = d.sensordata[self.sens_idx].reshape(4, self.nw)
-        fz = self.normal_load(m, d, q, qd)
+        vl, vt, q, qd, found = d.sensordata[self.sens_idx].reshape(5, self.nw)
+        fz = self.normal_load(m, d, q, qd, found)
         drv = d.ctrl[self.ctrl_idx]
         x, brk = d.act[self.act_idx].reshape(2, self.nw)
         f_long, f_lat, rate = self.law(vl, vt, fz, drv, brk, x)
@@ -381,21 +380,20 @@ class TyreSystem:
         return f_long - self.drag_q * vl * avl, f_lat, rate
 
     def apply(self, m: mujoco.MjModel, d: mujoco.MjData) -> None:
-        """Write the tyre forces (at the contact patches) into ``d.xfrc_applied`` and the brake
-        hold rates into ``d.ctrl`` (the compiled kernel where available, else numpy)."""
+        """Apply the tyre forces (at the contact patches) and write the brake hold rates into
+        ``d.ctrl``. The compiled kernel writes the forces into the cars' entries of
+        ``d.qfrc_applied`` through each knuckle's Jacobian (what ``mj_applyFT`` does, cheaper
+        than MuJoCo's per-body ``xfrc_applied`` path); the numpy reference writes the same
+        forces as ``d.xfrc_applied`` of the knuckles."""
         if self._kernel is not None:
             kd = self._kdata
             if kd is None or kd[0]() is not d:
-                ptrs = np.array([a.ctypes.data for a in (d.sensordata, d.ctrl, d.act, d.xfrc_applied, d.site_xmat,
-                                                         m.opt.gravity)], dtype=np.uintp)
-                kd = self._kdata = (weakref.ref(d), ptrs, ptrs.ctypes.data, self._kp.ctypes.data, self._ki.ctypes.data)
-            n = d.ncon
-            if n:
-                g = d.contact.geom
-                gp, stride = g.ctypes.data, g.strides[0] // 4
-            else:
-                gp, stride = 0, 2
-            if self._kernel(self.nw, self._ngeom, kd[3], kd[4], kd[2], gp, n, stride, self.inv_dt):
+                ptrs = np.array([a.ctypes.data for a in (d.sensordata, d.ctrl, d.act, d.qfrc_applied, d.site_xmat,
+                                                         m.opt.gravity, d.site_xpos, d.xpos, d.xmat, d.xaxis,
+                                                         d.xanchor)], dtype=np.uintp)
+                kd = self._kdata = (weakref.ref(d), ptrs, (self.nw, self._kp.ctypes.data, self._ki.ctypes.data,
+                                                           ptrs.ctypes.data, self.inv_dt))
+            if self._kernel(*kd[2]):
                 raise RuntimeError("tyre kernel refused its input")
             return
         self.apply_numpy(m, d)
@@ -403,13 +401,19 @@ class TyreSystem:
     def apply_numpy(self, m: mujoco.MjModel, d: mujoco.MjData) -> None:
         """:meth:`apply` on the numpy reference path."""
         f_long, f_lat, _ = self.forces(m, d)
-        # steered knuckle frames, one flat gather: (forward x, forward y), (left x, left y)
-        fw, lt = d.site_xmat.ravel()[self.xmat_idx].transpose(1, 0, 2)
-        f = f_long[:, None] * fw + f_lat[:, None] * lt  # (W, 2) world force
-        out = self._out  # at the hub; the patch lies a radius below: torque (R F_y, -R F_x, 0)
-        out[:, :2] = f
-        out[:, 3:5] = f[:, ::-1] * self.arm
-        out[:, 5] = f_lat * self.neg_trail  # patch a trail behind the hub: aligning moment
+        xm = d.site_xmat[self.site]  # steered knuckle frames: columns forward, left, up
+        fx = f_long * xm[:, 0] + f_lat * xm[:, 1]
+        fy = f_long * xm[:, 3] + f_lat * xm[:, 4]
+        # contact patch relative to the hub (= the knuckle's centre of mass): a radius below,
+        # a trail behind; torque = offset x force
+        t = -self.neg_trail
+        ox, oy, oz = -t * xm[:, 0], -t * xm[:, 3], -self.radius - t * xm[:, 6]
+        out = self._out
+        out[:, 0] = fx
+        out[:, 1] = fy
+        out[:, 3] = -oz * fy
+        out[:, 4] = oz * fx
+        out[:, 5] = ox * fy - oy * fx
         d.xfrc_applied[self.knuckle] = out
 
 
@@ -527,8 +531,7 @@ def kernel():
             lib = ctypes.CDLL(str(out))
             f = lib.crrl_tyres
             f.restype = ctypes.c_int
-            f.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                          ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_double]
+            f.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
             _KERNEL = f
         except (OSError, subprocess.SubprocessError):
             _KERNEL = False

@@ -163,11 +163,20 @@ def test_compiled_kernel_matches_the_numpy_reference():
     ref = mujoco.MjData(model)
     mujoco.mj_copyData(ref, model, data)
     s = tyres.system(model)
-    s.apply(model, data)
-    s.apply_numpy(model, ref)
-    assert np.abs(data.xfrc_applied).max() > 100.0
-    np.testing.assert_allclose(data.xfrc_applied, ref.xfrc_applied, rtol=1e-12, atol=1e-9)
+    data.xfrc_applied[:] = 0.0
+    s.apply(model, data)  # kernel: qfrc_applied through the knuckle Jacobians
+    s.apply_numpy(model, ref)  # reference: xfrc_applied of the knuckles
+    qfrc_ref = np.zeros(model.nv)
+    for b in np.flatnonzero(np.abs(ref.xfrc_applied).sum(1)):
+        mujoco.mj_applyFT(model, ref, ref.xfrc_applied[b, :3], ref.xfrc_applied[b, 3:], ref.xipos[b], b, qfrc_ref)
+    assert np.abs(data.qfrc_applied).max() > 100.0
+    np.testing.assert_allclose(data.qfrc_applied, qfrc_ref, rtol=1e-9, atol=1e-7)
     np.testing.assert_allclose(data.ctrl, ref.ctrl, rtol=1e-12, atol=1e-12)
+    # and the two paths step the same (the reference's forces are its xfrc_applied only)
+    ref.qfrc_applied[:] = 0.0
+    for d in (data, ref):
+        mujoco.mj_step2(model, d)
+    np.testing.assert_allclose(data.qvel, ref.qvel, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("name", ["default", "ford_escort", "bmw_320i", "vw_vanagon"])

@@ -10,8 +10,10 @@
 
   Geom naming: "<semantic class>-<part>", e.g. "vehicle-chassis"; see crrl_mj/semantics.py.
   Classes: visual geoms are group 2 and never collide; collision geoms are group 3.
-  Drive torque is set per control step by the powertrain model in crrl_mj.envs.vehicle;
-  the drive actuators are plain torque motors.
+  Drive torque and brake commands are set per control step by crrl_mj.envs.vehicle; the
+  drive / brake actuators have zero gear: crrl_mj.envs.tyres reads them and applies the tyre
+  forces (Magic Formula, friction ellipse, brake hold, drag) at the contact patches every
+  substep. The wheel contacts are frictionless and carry the normal load only.
 -->
 <mujoco model="crrl_car">
   <compiler angle="radian" autolimits="true"/>
@@ -147,7 +149,8 @@
     <velocimeter name="velocity" site="imu"/>
     <framequat name="orientation" objtype="site" objname="imu"/>
     <!-- read by crrl_mj.envs.tyres every substep (one gather): hub velocity in the steered
-         knuckle frame (forward, left, up), suspension deflection and rate -->
+         knuckle frame (forward, left, up), suspension deflection and rate, tyre contacts
+         found (position stage: known after mj_step1) -->
     <velocimeter name="fl_hub_velocity" site="fl_hub"/>
     <velocimeter name="fr_hub_velocity" site="fr_hub"/>
     <velocimeter name="rl_hub_velocity" site="rl_hub"/>
@@ -160,5 +163,9 @@
     <jointvel name="fr_suspension_vel" joint="fr_suspension"/>
     <jointvel name="rl_suspension_vel" joint="rl_suspension"/>
     <jointvel name="rr_suspension_vel" joint="rr_suspension"/>
+    <contact name="fl_tyre_contact" geom1="vehicle-fl_tyre" data="found"/>
+    <contact name="fr_tyre_contact" geom1="vehicle-fr_tyre" data="found"/>
+    <contact name="rl_tyre_contact" geom1="vehicle-rl_tyre" data="found"/>
+    <contact name="rr_tyre_contact" geom1="vehicle-rr_tyre" data="found"/>
   </sensor>
 </mujoco>
