@@ -131,8 +131,8 @@ def main() -> None:
     reset_err = np.abs(physics.ego_positions() - logged[0]).max()
     print(f"reset pose vs log: max |dx| = {reset_err:.3g} m")
 
-    if args.substeps:  # wrap mj_step to trace substeps
-        real_step = mujoco.mj_step
+    if args.substeps:  # wrap mj_step2 (the end of each substep: mj_step1, tyre forces, mj_step2)
+        real_step = mujoco.mj_step2
         count = {"n": 0}
 
         def traced(model, data):
@@ -149,12 +149,12 @@ def main() -> None:
                   f"warn={[int(w.number) for w in data.warning]} "
                   + (f"deepest {deep[0]}|{deep[1]} pen={deep[2]:.3f} f={deep[3]:.3g}" if deep else ""))
 
-        mujoco.mj_step = traced
+        mujoco.mj_step2 = traced
     start = time.perf_counter()
     worst, first_diff, top = 0.0, None, np.zeros(2)
     for t, a in enumerate(actions):
         if args.substeps and t >= args.substeps:
-            mujoco.mj_step = real_step
+            mujoco.mj_step2 = real_step
         _, _, term, trunc, info = env.step(a)
         pos = physics.ego_positions()
         err = np.abs(pos - logged[t + 1]).max()

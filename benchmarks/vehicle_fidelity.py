@@ -1,7 +1,7 @@
 """Vehicle-dynamics fidelity of the MJCF car: standard manoeuvres on flat ground.
 
     python benchmarks/vehicle_fidelity.py                     # table, exits 1 on any FAIL
-    python benchmarks/vehicle_fidelity.py --plots docs/results/vehicle_fidelity   # + PNG plots
+    python benchmarks/vehicle_fidelity.py --report docs/results/vehicle_fidelity.md   # + page and plots
 
 Each manoeuvre prints one line: the figure, the reference range and PASS/FAIL. The car is the
 stand-alone ``crrl_mj/assets/vehicle/scene.xml`` (flat plane, 10 ms timestep, the env's
@@ -441,10 +441,72 @@ def plots(results: dict, folder: str) -> None:
     plt.close("all")
 
 
+def report(path: str, folder: str, lines: list, summary: str) -> None:
+    """The Markdown page: command, date, the table, the plots, the notes."""
+    rel = os.path.relpath(folder, os.path.dirname(os.path.abspath(path)) or ".")
+    out = [
+        "# Vehicle fidelity",
+        "",
+        f"Produced by `python benchmarks/vehicle_fidelity.py --report {path}` on "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} (mujoco {mujoco.__version__}, tyre force law: "
+        f"{'compiled kernel' if tyres.kernel() is not None else 'numpy reference'}). Every figure below is "
+        "recomputed by that command; it exits non-zero on any FAIL.",
+        "",
+        "The car alone on a flat plane (`crrl_mj/assets/vehicle/scene.xml`, 10 ms timestep, the env's "
+        "physics: `crrl_mj.envs.tyres.step`), controls written every 50 ms; \"tyres on the ground\" is "
+        "MuJoCo's contact normal force of each tyre in every substep. The issue's targets are the default "
+        "car's; the BMW 320i preset is checked against CommonRoad's multi-body model (MB, "
+        "`commonroad-vehicle-models` 3.0.2, same parameter set) and lists the default car's targets as INFO "
+        "where they do not apply to it.",
+        "",
+        "| status | manoeuvre | figure | reference |",
+        "|---|---|---|---|",
+    ]
+    for ln in lines:
+        status = "INFO" if ln.ok is None else ("PASS" if ln.ok else "**FAIL**")
+        out.append(f"| {status} | {ln.name} | {ln.figure} | {ln.reference} |")
+    out += ["", summary, "", "## Plots", ""]
+    for name, title in (("circle_lateral_acceleration", "Lateral acceleration vs speed on the circle"),
+                        ("step_steer_yaw_rate", "Yaw-rate step response"),
+                        ("braking_tyre_load", "Tyre load during braking from 100 km/h"),
+                        ("tyre_lateral_force", "Lateral force vs slip angle")):
+        out += [f"### {title}", "", f"![{title}]({rel}/{name}.png)", ""]
+    out += ["## Notes", "", NOTES.strip(), ""]
+    with open(path, "w") as f:
+        f.write("\n".join(out))
+
+
+NOTES = """
+- **Model** (`crrl_mj/envs/tyres.py`, parameters in `VehicleParams`, presets in `PRESETS`): frictionless
+  wheel contacts carry the normal load; a Magic-Formula tyre (slip angle, normal load = suspension force
+  + unsprung weight) gives the lateral force, the drive torque (power-limited by the powertrain) and a
+  Coulomb brake with a pre-sliding spring (its state in `mjData.act`) the longitudinal force, combined
+  in a friction ellipse, applied at the contact patch every substep. The default car's understeer
+  comes from a 4 cm tyre trail: the aligning moment turns the steering servo (kp 4,000 N*m/rad), i.e.
+  steering compliance. The CommonRoad presets use CommonRoad's tyre and no trail (MB has neither
+  compliance nor load sensitivity), which is why they are near neutral, as MB is.
+- **Full lock at the policy's full action** is the one target not met: at the full action the car
+  holds ~22.6 km/h at full lock, where the geometric 4.17 m circle needs 0.96 g of lateral
+  acceleration. With a 1.05 peak friction coefficient, the front tyres far beyond their peak slip angle
+  (full lock is 0.6 rad) and the driven rear tyres sharing their grip with the drive force, the car
+  settles on a wider circle (0.77 g). Reaching 4.8 m (+15 %) at that speed would need ~0.85 g at full
+  lock, i.e. a grip level no street tyre has. At throttle 0.8 (~18.5 km/h, the lower end of the
+  policy's top speeds) the radius is within 10 % of the geometric one; the tyres stay on the road in
+  both.
+- **Wheel spin is not simulated** (as in CommonRoad's single-track models): the longitudinal force is
+  the drive / brake demand capped by the friction ellipse (ABS / traction control at 93 % of the peak);
+  `VehicleParams(abs=False)` locks a wheel whose brake demand exceeds its grip.
+"""
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--plots", default="", help="folder for the PNG plots (none by default)")
+    ap.add_argument("--report", default="", help="write this Markdown page (table, notes) and its plots into "
+                    "the folder of the same name without .md")
     args = ap.parse_args()
+    if args.report and not args.plots:
+        args.plots = os.path.splitext(args.report)[0]
     t_all = time.perf_counter()
     lines: list[Line] = []
     hop: list[tuple[str, float]] = []
@@ -541,8 +603,11 @@ def main() -> int:
         plots(results, args.plots)
     fails = [ln for ln in lines if ln.ok is False]
     passes = [ln for ln in lines if ln.ok]
-    print(f"{len(passes)} PASS, {len(fails)} FAIL, {len(lines) - len(passes) - len(fails)} INFO "
-          f"({time.perf_counter() - t_all:.0f} s)")
+    summary = (f"{len(passes)} PASS, {len(fails)} FAIL, {len(lines) - len(passes) - len(fails)} INFO "
+               f"({time.perf_counter() - t_all:.0f} s)")
+    print(summary)
+    if args.report:
+        report(args.report, args.plots, lines, summary)
     return 1 if fails else 0
 
 
