@@ -61,7 +61,8 @@ class Rig:
         if self.yaw:
             self.data.qpos[3:7] = [math.cos(self.yaw / 2), 0, 0, math.sin(self.yaw / 2)]
         self.settle()
-        self.log: dict[str, list] = {k: [] for k in ("t", "pos", "vel", "yawrate", "contact", "ay", "beta")}
+        self.log: dict[str, list] = {k: [] for k in ("t", "pos", "vel", "yawrate", "contact", "ay", "beta", "steer")}
+        self.steer_q = [int(self.model.jnt_qposadr[self.model.joint(n).id]) for n in car.STEER_JOINTS]
         self.static_fz = self.contact_loads()
 
     def settle(self, seconds: float = 1.0):
@@ -130,6 +131,7 @@ class Rig:
         h = self.heading()
         lg["ay"].append(float(-d.qacc[0] * math.sin(h) + d.qacc[1] * math.cos(h)))
         lg["beta"].append(self.sideslip())
+        lg["steer"].append(float(np.mean(d.qpos[self.steer_q])))
 
     def sideslip(self) -> float:
         v = self.data.qvel
@@ -189,8 +191,8 @@ def steady_state_circle(vehicle="default", delta=0.1):
 
 
 def step_steer(vehicle="default", v0=80 / 3.6, target_ay_g=0.4):
-    """ISO 7401-style step steer at 80 km/h: yaw-rate response time (50 % steer -> 90 % of the
-    steady yaw rate) and overshoot."""
+    """ISO 7401-style step steer at 80 km/h: yaw-rate response time (the front wheels' mean angle
+    at 50 % of its final value -> the yaw rate at 90 % of its steady value) and overshoot."""
     lw = tyres.preset(vehicle).wheelbase_m
     # steer for the target a_y on the kinematic circle, +20 % for understeer
     delta = 1.2 * lw * target_ay_g * G / v0**2
@@ -205,10 +207,12 @@ def step_steer(vehicle="default", v0=80 / 3.6, target_ay_g=0.4):
     t = a["t"] - t_start
     r = a["yawrate"]
     ss = float(np.mean(r[t > 3.0]))
-    t50 = ramp / 2
+    steer = a["steer"]
+    t50 = float(t[np.argmax(steer > 0.5 * np.mean(steer[t > 3.0]))])
     t90 = float(t[np.argmax(r > 0.9 * ss)])
     over = float((r.max() - ss) / ss)
     return {"response_s": t90 - t50, "overshoot": over, "t": t, "yawrate": r, "ss": ss, "delta": delta,
+            "steer": steer,
             "ay_g": float(ss * v0 / G), "on_ground": on_ground(a["contact"])}
 
 
@@ -409,9 +413,10 @@ def plots(results: dict, folder: str) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for v, r in results.items():
         st = r["step"]
-        ax.plot(st["t"], st["yawrate"] / st["ss"], label=f"{v} ({st['ay_g']:.2f} g)")
+        ax.plot(st["t"], st["yawrate"] / st["ss"], label=f"{v} yaw rate ({st['ay_g']:.2f} g)")
+        ax.plot(st["t"], st["steer"] / np.mean(st["steer"][st["t"] > 3.0]), ":", label=f"{v} steer angle")
     ax.axhline(0.9, color="grey", lw=0.5)
-    ax.set(xlabel="time from steer onset, s", ylabel="yaw rate / steady state", xlim=(0, 2),
+    ax.set(xlabel="time from steer onset, s", ylabel="yaw rate (steer angle) / steady state", xlim=(0, 2),
            title="step steer at 80 km/h (0.1 s steer ramp)")
     ax.legend()
     ax.grid(alpha=0.3)
@@ -533,7 +538,7 @@ def main() -> int:
             50 <= c_alpha <= 100)
         hi = heading_independence(vehicle)
         add(f"[{vehicle}] grip at heading 45 vs 0 deg (braking dist.)", f"{100 * (hi['ratio'] - 1):+.3f} %",
-            "|.| <= 2 %", abs(hi["ratio"] - 1) <= 0.02)
+            "within 2 %", abs(hi["ratio"] - 1) <= 0.02)
         own = vehicle == "default"  # the issue's targets are the default car's; the preset's is MB
 
         def target(ok):

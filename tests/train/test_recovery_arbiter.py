@@ -728,6 +728,7 @@ def test_a_recovery_that_times_out_in_contact_respawns_the_ego(tmp_path) -> None
     summary, _ = run_pinned(env, 120)
     events = recovery_events(tmp_path / "pinned.mcap")
     ends = events[events["event"] == "end"]
+    ends = ends[ends["outcome"].notna()]  # not the one the episode's close may cut short
     assert (ends["outcome"] == "timeout").all() and ends["respawn"].astype(bool).all()
     respawns = events[events["event"] == "respawn"]
     assert len(respawns) == len(ends) == summary["respawns_failed_recovery_v2"] >= 2
