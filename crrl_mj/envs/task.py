@@ -203,6 +203,7 @@ class DrivingTask(base.Task):
         # wheels, steering and suspension of this car back to rest (all 1-dof joints)
         d.qpos[physics.model.jnt_qposadr[c.joint_ids]] = 0.0
         d.qvel[physics.model.jnt_dofadr[c.joint_ids]] = 0.0
+        d.act[c.act_adr] = 0.0  # brake lag and brake hold deflection
         physics.fleet.applied[k] = 0.0
 
     def _write_traffic(self, physics: DrivingPhysics) -> None:

@@ -43,6 +43,7 @@ class CarIndex:
     camera_id: int
     geom_ids: np.ndarray  # every geom of the car (chassis + wheels)
     joint_ids: np.ndarray  # every joint below the free joint (suspension, steer, roll)
+    act_adr: np.ndarray  # actuator states (brake lag, brake hold deflection) in data.act
 
     @classmethod
     def find(cls, model: mujoco.MjModel, prefix: str) -> CarIndex:
@@ -59,6 +60,8 @@ class CarIndex:
         subtree = [b for b in range(model.nbody) if _is_descendant(model, b, body)]
         geoms = np.flatnonzero(np.isin(model.geom_bodyid, subtree))
         joints = np.setdiff1d(np.flatnonzero(np.isin(model.jnt_bodyid, subtree)), [root])
+        own = np.isin(model.actuator_trnid[:, 0], joints) & (model.actuator_trntype == mujoco.mjtTrn.mjTRN_JOINT)
+        acts = model.actuator_actadr[own]
         return cls(
             prefix=prefix,
             body_id=body,
@@ -71,6 +74,7 @@ class CarIndex:
             camera_id=obj(mujoco.mjtObj.mjOBJ_CAMERA, car.SEGMENTATION_CAMERA),
             geom_ids=geoms,
             joint_ids=joints,
+            act_adr=acts[acts >= 0],
         )
 
 
