@@ -541,7 +541,7 @@ def main() -> int:
             "within 2 %", abs(hi["ratio"] - 1) <= 0.02)
         own = vehicle == "default"  # the targets are the default car's; the preset's is MB
 
-        def target(ok):
+        def target(ok, own=own):
             return ok if own else None
 
         ss = steady_state_circle(vehicle)
@@ -554,7 +554,7 @@ def main() -> int:
             ref_k, target(1.0 <= ss["understeer_deg_per_g"] <= 4.0))
         add(f"[{vehicle}] steady-state circle: max lateral acc.", f"{ss['max_ay_g']:.2f} g", "0.8-1.0 g",
             0.8 <= ss["max_ay_g"] <= 1.0)
-        hop.append((f"circle below 0.8 g", ss["on_ground"]))
+        hop.append(("circle below 0.8 g", ss["on_ground"]))
         st = step_steer(vehicle)
         results[vehicle]["step"] = st
         add(f"[{vehicle}] step steer 80 km/h: yaw-rate response", f"{st['response_s']:.3f} s ({st['ay_g']:.2f} g)",

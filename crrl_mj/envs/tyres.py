@@ -24,18 +24,23 @@ Design (why it is built this way):
 - **State.** The brake's pre-sliding displacement (one ``integrator`` actuator per wheel,
   ``<corner>_hold``, zero gear) and the brake command through a 50 ms hydraulic lag (the
   ``<corner>_brake`` actuators are ``filterexact``, zero gear) live in ``mjData.act``;
-  everything else is recomputed from ``qpos`` / ``qvel`` / ``ctrl`` / contacts. Snapshots, replay and
-  determinism stay exact.
+  everything else is recomputed from ``qpos`` / ``qvel`` / ``ctrl`` / sensors. Snapshots,
+  replay and determinism stay exact (the car's ``qfrc_applied`` entries are rewritten before
+  every use).
 - **Normal load** is the suspension force (spring + damper of the corner's slide joint) plus
-  the unsprung weight, zero when the tyre geom has no contact. It is exactly the force the
+  the unsprung weight, zero when the tyre geom has no contact (a ``contact`` sensor per tyre,
+  position stage, so known after ``mj_step1``). It is exactly the force the
   wheel transmits to the chassis in the quasi-static limit, and smooth (no contact-solver
   noise).
 - **Wheel spin is not simulated** (like CommonRoad's single-track models): the longitudinal
-  force is the drive/brake demand limited by the friction ellipse (ideal ABS by default:
-  ``abs=False`` locks a wheel whose brake demand exceeds its grip, which then slides at
-  ``mu_slide``). The wheel roll joints stay in the model for the names and visuals.
-- **Cost.** About a dozen numpy operations on (wheels,) arrays per substep, no Python loop
-  over wheels or cars (benchmarks/bench_physics.py measures it).
+  force is the drive/brake demand limited by the friction ellipse (ABS / traction control
+  at ``abs_efficiency`` of the grip by default; ``abs=False`` locks a wheel whose brake demand
+  exceeds its grip, which then slides at ``mu_slide``). The wheel roll joints stay in the
+  model for the names and visuals.
+- **Cost.** The force law runs in ``tyres_kernel.c``, compiled on first use with the system
+  C compiler (:func:`kernel`; ~3 us per substep for two cars, one ctypes call, no Python loop
+  over wheels or cars). Without a compiler (or with ``CRRL_TYRES_C=0``) the numpy reference
+  (:meth:`TyreSystem.forces`, vectorised over wheels) computes the same forces, ~10x slower.
 - **Low speed.** The slip angle is ``atan(v_lat / max(|v_long|, v_low))``: below ``v_low``
   the tyre acts as a lateral damper whose rate keeps the explicit force stable at the model's
   timestep (``v_low`` = ``LOW_SPEED_FACTOR * C_alpha * dt / m_corner``, at least 1 m/s).
@@ -53,8 +58,8 @@ import os
 import platform
 import subprocess
 import weakref
-from pathlib import Path
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 import mujoco
 import numpy as np

@@ -153,7 +153,7 @@ def test_compiled_kernel_matches_the_numpy_reference():
         pytest.skip("no C compiler: the numpy reference is the only path")
     model, data, fleet = flat_car()
     data.ctrl[list(fleet.cars[0].brake_act)] = 0.0
-    for step in range(60):  # a turning, accelerating car: every term non-zero
+    for _ in range(60):  # a turning, accelerating car: every term non-zero
         fleet.command(np.array([[0.7, 1.0]]))
         fleet.actuate(data)
         tyres.step(model, data, SUBSTEPS)
