@@ -103,7 +103,8 @@ def finish(cfg, argv: list[str]):
     import crrl_mj.envs as envs
 
     try:  # the scene's NPC / pedestrian capacity, before any folder exists
-        envs.check_options(obj.task.name, obj.seed, num_npcs=obj.npcs, num_pedestrians=obj.pedestrians)
+        envs.check_options(obj.task.name, obj.seed, num_npcs=obj.npcs, num_pedestrians=obj.pedestrians,
+                           vehicle=obj.vehicle)
     except ValueError as exc:
         raise ValueError(str(exc).replace("num_npcs=", "npcs=").replace("num_pedestrians=", "pedestrians=")) from None
     if obj.pretrained:  # opened now (weights_only: runs no code), not after the run folder exists

@@ -56,6 +56,7 @@ class TrainConfig:
     regen_ppo_iterations: int = field(default=30, metadata={"help": "PPO pretraining iterations when regenerating"})
     npcs: int = field(default=30, metadata={"help": "NPC cars per world"})
     pedestrians: int = field(default=10, metadata={"help": "pedestrians per world"})
+    vehicle: str = field(default="default", metadata={"help": "the egos' dynamics preset: default | ford_escort | bmw_320i | vw_vanagon | a .json parameter file (crrl_mj.envs.tyres)"})
     log_images: bool = field(default=False, metadata={"help": "log segmentation frames (every 5th step) to MCAP"})
     vectorization: str = field(default="async", metadata={"help": "async (processes) | sync (in-process) | ray (Ray actors, one per world; RAY_ADDRESS)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})

@@ -169,7 +169,7 @@ class DrivingGymEnv(gym.Env):
         telemetry: path of an MCAP file to write (never overwritten), or None.
         telemetry_metadata: extra run metadata (``scenario``/``seed``/``step_limit`` are filled in).
         log_images: also log segmentation frames to MCAP (every ``image_every`` steps).
-        num_npcs, num_pedestrians, camera, spawn_jitter: passed to ``crrl_mj.envs.load``.
+        num_npcs, num_pedestrians, camera, spawn_jitter, vehicle: passed to ``crrl_mj.envs.load``.
         target_speed_kmh, perturb_prob: scripted drivers' settings.
         latent_encoder: path of a frozen encoder file: the observation then carries
             ``"latent"`` (2, 95) float32 (the policy's latent of each ego's frame, computed
@@ -204,6 +204,7 @@ class DrivingGymEnv(gym.Env):
         num_pedestrians: int = 10,
         camera: bool = True,
         spawn_jitter: bool = True,
+        vehicle: str = "default",
         target_speed_kmh: float = 20.0,
         perturb_prob: float = 0.0,
         latent_encoder: str | Path | None = None,
@@ -230,7 +231,7 @@ class DrivingGymEnv(gym.Env):
 
         env = load(scenario, seed=int(seed), max_steps=self.max_steps, camera=self.camera,
                    num_npcs=num_npcs, num_pedestrians=num_pedestrians,
-                   terminate_on=tuple(terminate_on), spawn_jitter=spawn_jitter)
+                   terminate_on=tuple(terminate_on), spawn_jitter=spawn_jitter, vehicle=vehicle)
         self._base = env
         gap = self.recovery_config.contact_gap_steps
         self._override = (_RewardOverride(env, reward_config or CausalRewardConfig(), gap)

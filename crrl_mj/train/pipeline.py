@@ -196,7 +196,8 @@ class Pipeline:
     # ------------------------------------------------------------------ stage 4
     def _env_kwargs(self, *, recovery: tuple[str, str], risk: bool) -> dict[str, Any]:
         cfg = self.cfg
-        kw: dict[str, Any] = {"num_npcs": cfg.npcs, "num_pedestrians": cfg.pedestrians, "terminate_on": (),
+        kw: dict[str, Any] = {"num_npcs": cfg.npcs, "num_pedestrians": cfg.pedestrians, "vehicle": cfg.vehicle,
+                              "terminate_on": (),
                               "reward": "causal", "recovery": recovery, "log_images": cfg.log_images}
         if risk:
             kw["risk_model"] = str(self.model_path)

@@ -232,3 +232,13 @@ def test_bad_vehicle_is_a_one_line_error(tmp_path):
         assert "\n" not in str(err.value)
     path.write_text(json.dumps(good))
     assert tyres.preset(str(path)).mass_kg == pytest.approx(1093.2952)
+
+
+def test_training_config_key_vehicle_is_checked_before_anything_is_written(tmp_path, capsys):
+    from crrl_mj.train.__main__ import main
+
+    out = tmp_path / "runs"
+    assert main(["vehicle=tesla", f"out={out}"]) == 1
+    err = capsys.readouterr().err
+    assert "unknown vehicle 'tesla'" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
