@@ -175,7 +175,8 @@ class CarFleet:
 
         Same values as ``ackermann`` + ``powertrain_torque`` (bit-identical: the transcendental
         functions run on the same numpy arrays, the rest is the same IEEE arithmetic on Python
-        floats, cheaper than numpy at two cars)."""
+        floats, cheaper than numpy at two cars; above ~80 km/h, where the power limit acts and
+        no RL speed target lies, the two may differ in the last bit of the speed)."""
         left, right = ackermann(self.applied[:, 0])
         yaw = self.yaw(data).tolist()
         vel = data.qvel[self._vel_idx].tolist()
