@@ -13,6 +13,7 @@ from dm_env import specs
 from crrl_mj.assets import vehicle as car
 from crrl_mj.assets.roads.common import RoadWorld
 from crrl_mj.assets.scene import SceneLayout, yaw_quat
+from crrl_mj.envs import tyres
 from crrl_mj.envs.physics import DrivingPhysics
 from crrl_mj.envs.sensors import SegmentationCamera, step_fast
 from crrl_mj.envs.traffic import Traffic
@@ -204,6 +205,9 @@ class DrivingTask(base.Task):
         d.qpos[physics.model.jnt_qposadr[c.joint_ids]] = 0.0
         d.qvel[physics.model.jnt_dofadr[c.joint_ids]] = 0.0
         d.act[c.act_adr] = 0.0  # brake lag and brake hold deflection
+        tyre_model = tyres.system(physics.model.ptr)
+        if tyre_model is not None:  # on its springs: no drop (and heave) after a spawn
+            tyre_model.place_at_rest(physics.model.ptr, d, k)
         physics.fleet.applied[k] = 0.0
 
     def _write_traffic(self, physics: DrivingPhysics) -> None:

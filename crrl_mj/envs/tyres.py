@@ -239,20 +239,21 @@ class TyreSystem:
             ch = oid(B, p + car.CHASSIS)
             chassis.append(ch)
             total = float(model.body_subtreemass[ch])
-            for c in car.CORNERS:
-                w = oid(B, f"{p}{c}_wheel")
+            for k, c in enumerate(car.CORNERS):
+                w = oid(B, p + car.WHEEL_BODIES[k])
                 knuckle.append(int(model.body_parentid[w]))
-                susp.append(oid(J, f"{p}{c}_suspension"))
-                steer.append(mujoco.mj_name2id(model, J, f"{p}{c}_steer"))
-                geom.append(oid(Gm, f"{p}vehicle-{c}_tyre"))
-                brake.append(oid(A, f"{p}{c}_brake"))
-                hold.append(oid(A, f"{p}{c}_hold"))
-                drive.append(oid(A, f"{p}{c}_drive") if f"{c}_drive" in car.DRIVE_ACTUATORS else -1)
-                site.append(oid(Si, f"{p}{c}_hub"))
-                vel_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_hub_velocity")]))
-                pos_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_suspension_pos")]))
-                rate_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_suspension_vel")]))
-                touch_s.append(int(model.sensor_adr[oid(S, f"{p}{c}_tyre_contact")]))
+                susp.append(oid(J, p + car.SUSPENSION_JOINTS[k]))
+                sj_name = car.CORNER_STEER_JOINTS[k]
+                steer.append(oid(J, p + sj_name) if sj_name else -1)
+                geom.append(oid(Gm, p + car.TYRE_GEOMS[k]))
+                brake.append(oid(A, p + car.BRAKE_ACTUATORS[k]))
+                hold.append(oid(A, p + car.HOLD_ACTUATORS[k]))
+                drive.append(oid(A, p + car.DRIVE_BY_CORNER[k]) if car.DRIVE_BY_CORNER[k] else -1)
+                site.append(oid(Si, p + car.HUB_SITES[k]))
+                vel_s.append(int(model.sensor_adr[oid(S, p + car.HUB_VELOCITY_SENSORS[k])]))
+                pos_s.append(int(model.sensor_adr[oid(S, p + car.SUSPENSION_POS_SENSORS[k])]))
+                rate_s.append(int(model.sensor_adr[oid(S, p + car.SUSPENSION_VEL_SENSORS[k])]))
+                touch_s.append(int(model.sensor_adr[oid(S, p + car.TYRE_CONTACT_SENSORS[k])]))
                 front = c in ("fl", "fr")
                 share = (vp.wheelbase_m - vp.cg_to_front_m) / vp.wheelbase_m if front else vp.cg_to_front_m / vp.wheelbase_m
                 per["fz0"].append(total * G * share / 2)
@@ -295,6 +296,7 @@ class TyreSystem:
         self.c_susp = model.dof_damping[model.jnt_dofadr[sj]].copy()
         self.q_spring = model.qpos_spring[model.jnt_qposadr[sj]].copy()
         self.m_unsprung = model.body_subtreemass[self.knuckle].copy()
+        self._susp_qadr = model.jnt_qposadr[sj].copy()
         self.abs_all = bool(P["abs"].all())
         self.locking = P["abs"] == 0
         # folded constants
@@ -331,6 +333,17 @@ class TyreSystem:
                     np.where(st >= 0, model.jnt_dofadr[np.maximum(st, 0)], -1), st]
             self._ki = np.ascontiguousarray(np.concatenate(rows).astype(np.int32))
             self._kdata: tuple | None = None  # (weakref to MjData, pointer array)
+
+    def rest_deflection(self, m: mujoco.MjModel) -> np.ndarray:
+        """Suspension deflection per wheel at rest on flat ground (spring carries the static
+        corner load less the unsprung weight)."""
+        return self.q_spring + (self.p["fz0"] - self.m_unsprung * G) / self.k_susp
+
+    def place_at_rest(self, m: mujoco.MjModel, d: mujoco.MjData, car_index: int) -> None:
+        """Set car ``car_index``'s suspension joints to their rest deflection (a spawned car
+        then starts on its springs instead of dropping onto them)."""
+        w = slice(4 * car_index, 4 * car_index + 4)
+        d.qpos[self._susp_qadr[w]] = self.rest_deflection(m)[w]
 
     def normal_load(self, m: mujoco.MjModel, d: mujoco.MjData, q=None, qd=None, found=None) -> np.ndarray:
         """F_z per wheel: suspension force + unsprung weight, 0 without a tyre contact."""
@@ -435,7 +448,7 @@ def tyre_forces(s: TyreSystem, wheel: int, v_long: float, v_lat: float, fz: floa
 
 # ---- presets in the model --------------------------------------------------------------------
 #: Name of the model text element that names a car's preset (prefixed like the car's elements).
-PRESET_TEXT = "vehicle_preset"
+PRESET_TEXT = car.PRESET_TEXT
 _UNSPRUNG_KG = 30.0  # per corner in vehicle.xml: 25 kg wheel + 5 kg knuckle
 _REST_Z = car.REST_HEIGHT_M
 
@@ -458,8 +471,9 @@ def _edit(spec: mujoco.MjSpec, vp: VehicleParams, prefix: str = "") -> None:
     sprung = vp.mass_kg - 4 * _UNSPRUNG_KG
     a, b, t = vp.cg_to_front_m, vp.wheelbase_m - vp.cg_to_front_m, vp.track_m / 2
     corners = {"fl": (a, t), "fr": (a, -t), "rl": (-b, t), "rr": (-b, -t)}
-    for c, (x, y) in corners.items():
-        body = spec.body(f"{prefix}{c}_knuckle" if c[0] == "f" else f"{prefix}{c}_carrier")
+    for k, c in enumerate(car.CORNERS):
+        x, y = corners[c]
+        body = spec.body(prefix + car.CORNER_BODIES[k])
         body.pos = [x, y, body.pos[2]]
     # yaw inertia about the CG: sprung part + the corners' point masses
     izz = vp.yaw_inertia - 4 * _UNSPRUNG_KG * (((a + b) / 2) ** 2 + t * t)
@@ -472,8 +486,8 @@ def _edit(spec: mujoco.MjSpec, vp: VehicleParams, prefix: str = "") -> None:
     # CG height at rest: sprung CG so that the whole car's CG sits at cg_height_m
     h_s = (vp.mass_kg * vp.cg_height_m - 4 * _UNSPRUNG_KG * car.WHEEL_RADIUS_M) / sprung
     ch.ipos = [0.0, 0.0, h_s - _REST_Z]
-    for c in car.CORNERS:
-        j = spec.joint(f"{prefix}{c}_suspension")
+    for name in car.SUSPENSION_JOINTS:
+        j = spec.joint(prefix + name)
         j.stiffness = [vp.spring_n_per_m * scale, 0.0, 0.0]
         j.damping = [vp.damper_ns_per_m * math.sqrt(scale), 0.0, 0.0]
 
@@ -555,8 +569,8 @@ def find_prefixes(model: mujoco.MjModel) -> tuple[str, ...]:
         name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or ""
         if name.endswith(car.CHASSIS):
             p = name[: -len(car.CHASSIS)]
-            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, p + "fl_wheel") >= 0 and \
-                    mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, p + "fl_hold") >= 0:
+            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, p + car.WHEEL_BODIES[0]) >= 0 and \
+                    mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, p + car.HOLD_ACTUATORS[0]) >= 0:
                 out.append(p)
     return tuple(out)
 

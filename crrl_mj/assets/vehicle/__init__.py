@@ -22,6 +22,20 @@ DRIVEN_ROLL_JOINTS = ("rl_roll", "rr_roll")
 STEER_ACTUATORS = ("fl_steer", "fr_steer")
 DRIVE_ACTUATORS = ("rl_drive", "rr_drive")
 BRAKE_ACTUATORS = tuple(f"{c}_brake" for c in CORNERS)
+# Per corner (CORNERS order), read by the tyre model (crrl_mj.envs.tyres):
+WHEEL_BODIES = tuple(f"{c}_wheel" for c in CORNERS)
+CORNER_BODIES = ("fl_knuckle", "fr_knuckle", "rl_carrier", "rr_carrier")  # parents of the wheels
+SUSPENSION_JOINTS = tuple(f"{c}_suspension" for c in CORNERS)
+CORNER_STEER_JOINTS = ("fl_steer", "fr_steer", None, None)
+TYRE_GEOMS = tuple(f"vehicle-{c}_tyre" for c in CORNERS)
+DRIVE_BY_CORNER = (None, None, "rl_drive", "rr_drive")
+HOLD_ACTUATORS = tuple(f"{c}_hold" for c in CORNERS)  # brake pre-sliding deflection (act)
+HUB_SITES = tuple(f"{c}_hub" for c in CORNERS)
+HUB_VELOCITY_SENSORS = tuple(f"{c}_hub_velocity" for c in CORNERS)
+SUSPENSION_POS_SENSORS = tuple(f"{c}_suspension_pos" for c in CORNERS)
+SUSPENSION_VEL_SENSORS = tuple(f"{c}_suspension_vel" for c in CORNERS)
+TYRE_CONTACT_SENSORS = tuple(f"{c}_tyre_contact" for c in CORNERS)
+PRESET_TEXT = "vehicle_preset"  # text element naming the car's dynamics preset
 SEGMENTATION_CAMERA = "segmentation"
 TRACK_CAMERA = "track"
 
