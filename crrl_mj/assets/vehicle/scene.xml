@@ -12,6 +12,6 @@
   </worldbody>
   <keyframe>
     <!-- chassis resting on its springs (5.7 cm sag), wheels straight -->
-    <key name="home" qpos="0 0 0.538 1 0 0 0  0 0 0 0 0 0 0 0 0 0"/>
+    <key name="home" qpos="0 0 0.538 1 0 0 0  0.0572 0 0  0.0572 0 0  0.0572 0  0.0572 0"/>
   </keyframe>
 </mujoco>
