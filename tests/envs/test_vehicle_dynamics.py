@@ -242,3 +242,19 @@ def test_training_config_key_vehicle_is_checked_before_anything_is_written(tmp_p
     err = capsys.readouterr().err
     assert "unknown vehicle 'tesla'" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_without_abs_a_wheel_braked_beyond_its_grip_locks_and_slides():
+    model = tyres.car_model()
+    tyres.configure(model, tyres.VehicleParams(abs=False))
+    s = tyres.system(model)
+    assert not s.abs_all
+    fz = s.p["fz0"][0]
+    slip = -5.0 * math.tan(math.radians(4))
+    long_abs, lat_abs = tyres.tyre_forces(tyres.system(tyres.car_model()), 0, 5.0, slip, fz, brake=1.0)
+    long_lock, lat_lock = tyres.tyre_forces(s, 0, 5.0, slip, fz, brake=1.0)
+    # locked: the whole sliding force opposes the patch velocity, mostly backwards (plus a few N
+    # of drag); with ABS the wheel keeps steering (a larger lateral share) at a larger total force
+    assert math.hypot(long_lock, lat_lock) == pytest.approx(s.p["mu_slide"][0] * fz, rel=2e-3)
+    assert abs(lat_lock) < abs(lat_abs)
+    assert math.hypot(long_abs, lat_abs) > math.hypot(long_lock, lat_lock)
