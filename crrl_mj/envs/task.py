@@ -13,6 +13,7 @@ from dm_env import specs
 from crrl_mj.assets import vehicle as car
 from crrl_mj.assets.roads.common import RoadWorld
 from crrl_mj.assets.scene import SceneLayout, yaw_quat
+from crrl_mj.envs import tyres
 from crrl_mj.envs.physics import DrivingPhysics
 from crrl_mj.envs.sensors import SegmentationCamera, step_fast
 from crrl_mj.envs.traffic import Traffic
@@ -75,9 +76,13 @@ class TaskOptions:
     terminate_on: tuple[str, ...] = TERMINATIONS
     respawn: bool = False  # failed egos respawn and the episode goes on (log collection)
     spawn_jitter: bool = True
+    vehicle: str = "default"  # the egos' dynamics preset: crrl_mj.envs.tyres.PRESETS
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        from crrl_mj.envs.tyres import preset
+
+        preset(self.vehicle)  # one-line ValueError for an unknown name
         bad = [t for t in self.terminate_on if t not in TERMINATIONS]
         if bad:
             raise ValueError(f"unknown termination(s) {bad}; allowed: {', '.join(TERMINATIONS)}")
@@ -199,6 +204,10 @@ class DrivingTask(base.Task):
         # wheels, steering and suspension of this car back to rest (all 1-dof joints)
         d.qpos[physics.model.jnt_qposadr[c.joint_ids]] = 0.0
         d.qvel[physics.model.jnt_dofadr[c.joint_ids]] = 0.0
+        d.act[c.act_adr] = 0.0  # brake lag and brake hold deflection
+        tyre_model = tyres.system(physics.model.ptr)
+        if tyre_model is not None:  # on its springs: no drop (and heave) after a spawn
+            tyre_model.place_at_rest(physics.model.ptr, d, k)
         physics.fleet.applied[k] = 0.0
 
     def _write_traffic(self, physics: DrivingPhysics) -> None:
