@@ -32,7 +32,13 @@ def episode(task: str, seed: int, steps: int, selector: str, model, oracle_rollo
     from crrl_mj.causal.features import in_contact
     from crrl_mj.envs.drivers import joint_action
     from crrl_mj.envs.intervention import RestoredStateSimulator, _risk_state, oracle_selector
-    from crrl_mj.train.recovery import RecoveryArbiter, RecoveryConfig, StretchTracker, VehicleState, make_selector
+    from crrl_mj.train.recovery import (
+        RecoveryArbiter,
+        RecoveryConfig,
+        StretchTracker,
+        VehicleState,
+        make_selector,
+    )
 
     sim = RestoredStateSimulator(task, seed=seed, horizon=20)
     try:

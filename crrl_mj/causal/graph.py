@@ -606,7 +606,7 @@ def gbm_cpd(
         return g if g in data.columns and f"{v}_{g}" not in data.columns else f"{v}_{g}"
 
     codes = {} if codes is None else codes
-    xs, ys, ws = [], [], []
+    xs, ys = [], []
     for v in dict.fromkeys([vehicle, *pooled]):
         cols = [actual(g, v) for g in generic]
         target = f"{v}_{gnode}"

@@ -128,13 +128,8 @@ class Pipeline:
 
     # ------------------------------------------------------------------ stage 2
     def stage_collect(self) -> None:
-        import torch
-        from tqdm import tqdm
 
-        from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder
-        from crrl_mj.train.vecenv import DrivingVecEnv
 
-        cfg = self.cfg
         logs = self.run_dir / "logs"
         if (logs / "COMPLETE").exists():
             self._log(f"collect: {logs} already complete, skipped")

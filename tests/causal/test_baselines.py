@@ -41,7 +41,7 @@ def test_shuffled_labels_move_whole_sequences_between_episodes_and_cars(table):
     # every episode's new sequence is the start of some (episode, car)'s sequence
     sequences = {(e, v): g[f"{v}_collision"].to_numpy(float) for e, g in table.groupby("episode")
                  for v in ("v1", "v2")}
-    for e, g in shuffled.groupby("episode"):
+    for _e, g in shuffled.groupby("episode"):
         got = g[col].to_numpy(float)
         assert any(np.array_equal(s[:len(got)], got[:len(s)], equal_nan=True) for s in sequences.values())
 
