@@ -128,8 +128,7 @@ class Pipeline:
 
     # ------------------------------------------------------------------ stage 2
     def stage_collect(self) -> None:
-
-
+        """Driving logs (``logs/COMPLETE`` once done), then the interventional collection."""
         logs = self.run_dir / "logs"
         if (logs / "COMPLETE").exists():
             self._log(f"collect: {logs} already complete, skipped")
