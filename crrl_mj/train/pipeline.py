@@ -6,7 +6,7 @@ Called by ``python -m crrl_mj.train`` (Hydra front end in ``__main__.py``) with 
 | stage | output | skipped / resumed when |
 |---|---|---|
 | ``artifacts`` | uses the shipped ``crrl_mj/artifacts/{encoder,driver}.pt`` (or ``encoder=``/``pretrained=``); regenerates them into ``artifacts/`` when missing or ``regenerate=true`` | the files exist |
-| ``collect`` | ``logs/world_*.mcap``: both egos drive the pretrained policy (V2 with exploration noise and heuristic recovery) | ``logs/COMPLETE`` exists |
+| ``collect`` | ``logs/world_*.mcap``: both egos drive the pretrained policy (V2 with exploration noise and heuristic recovery); ``logs/interventions.csv``: forced rollouts from restored recovery states (``collect_interventions``) | ``logs/COMPLETE`` / the CSV exists |
 | ``fit`` | ``causal_model.npz`` (+ ``causal_model.json`` summary) | the file exists |
 | ``train`` | ``checkpoints/`` (atomic, ``last.pt``), ``train_logs/session_*/world_*.mcap`` (with recovery events), ``train_logs/metrics_session_*.mcap`` (``/train/metrics``), ``tensorboard/``, ``episodes.json``, ``training_curve.png``, ``summary.md`` | resumes from ``checkpoints/last.pt`` |
 
