@@ -33,4 +33,14 @@ for m in obs full; do
   [ -e "$OUT/validate_$m.txt" ] || { run python -m crrl_mj.causal validate $LOGS folds=5 $fi \
     interventions="$OUT/check_s11_$m.csv" > "$OUT/validate_$m.txt" 2>&1 || echo "  validate exit $?" >> "$OUT/validate_$m.txt"; }
 done
+# more interventional data (seed 12, twice the states): m_full2 on seeds 10 + 12
+[ -e "$OUT/collect_s12.csv" ] || run python -m crrl_mj.envs.intervention mode=collect tasks=$TASKS \
+  states=$((STATES * 2)) draws=8 rollouts=5 seed=12 out="$OUT/collect_s12.csv" > "$OUT/collect_s12.txt" 2>&1
+[ -e "$OUT/m_full2.npz" ] || run python -m crrl_mj.causal fit $LOGS out="$OUT/m_full2.npz" refine=false \
+  interventions="$OUT/collect_s10.csv,$OUT/collect_s12.csv" | tee "$OUT/fit_full2.txt"
+[ -e "$OUT/check_s11_full2.csv" ] || run python -m crrl_mj.envs.intervention model="$OUT/m_full2.npz" \
+  rescore="$OUT/check_s11_obs.csv" out="$OUT/check_s11_full2.csv" > "$OUT/check_s11_full2.txt" 2>&1
+[ -e "$OUT/validate_full2.txt" ] || { run python -m crrl_mj.causal validate $LOGS folds=5 \
+  fit_interventions="$OUT/collect_s10.csv,$OUT/collect_s12.csv" interventions="$OUT/check_s11_full2.csv" \
+  > "$OUT/validate_full2.txt" 2>&1 || echo "  validate exit $?" >> "$OUT/validate_full2.txt"; }
 tail -n 3 "$OUT"/validate_*.txt
