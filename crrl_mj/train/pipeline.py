@@ -6,7 +6,7 @@ Called by ``python -m crrl_mj.train`` (Hydra front end in ``__main__.py``) with 
 | stage | output | skipped / resumed when |
 |---|---|---|
 | ``artifacts`` | uses the shipped ``crrl_mj/artifacts/{encoder,driver}.pt`` (or ``encoder=``/``pretrained=``); regenerates them into ``artifacts/`` when missing or ``regenerate=true`` | the files exist |
-| ``collect`` | ``logs/world_*.mcap``: both egos drive the pretrained policy (V2 with exploration noise and heuristic recovery) | ``logs/COMPLETE`` exists |
+| ``collect`` | ``logs/world_*.mcap``: both egos drive the pretrained policy (V2 with exploration noise and heuristic recovery); ``logs/interventions.csv``: forced rollouts from restored recovery states (``collect_interventions``) | ``logs/COMPLETE`` / the CSV exists |
 | ``fit`` | ``causal_model.npz`` (+ ``causal_model.json`` summary) | the file exists |
 | ``train`` | ``checkpoints/`` (atomic, ``last.pt``), ``train_logs/session_*/world_*.mcap`` (with recovery events), ``train_logs/metrics_session_*.mcap`` (``/train/metrics``), ``tensorboard/``, ``episodes.json``, ``training_curve.png``, ``summary.md`` | resumes from ``checkpoints/last.pt`` |
 
@@ -128,13 +128,7 @@ class Pipeline:
 
     # ------------------------------------------------------------------ stage 2
     def stage_collect(self) -> None:
-        import torch
-        from tqdm import tqdm
-
-        from crrl_mj.train.policy import DrivingPolicy, ObservationEncoder
-        from crrl_mj.train.vecenv import DrivingVecEnv
-
-        cfg = self.cfg
+        """Driving logs (``logs/COMPLETE`` once done), then the interventional collection."""
         logs = self.run_dir / "logs"
         if (logs / "COMPLETE").exists():
             self._log(f"collect: {logs} already complete, skipped")
