@@ -1,4 +1,4 @@
-"""Causal analysis (SPEC 5): driving logs -> Bayesian network -> fast exact risk queries.
+"""Causal analysis (docs/causal.md): driving logs -> Bayesian network -> fast exact risk queries.
 
 Reads logged tables only; never imports mujoco or torch itself (pgmpy 1.1.2 may import
 torch on its own when it is installed). Public API, loaded lazily so that

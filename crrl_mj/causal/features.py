@@ -1,4 +1,4 @@
-"""Inter-vehicle features from the two telemetry streams (SPEC 5, "Logs").
+"""Inter-vehicle features from the two telemetry streams (docs/causal.md, "Logs").
 
 Everything here is plain numpy + filterpy: distance, closing speed (relative velocity along
 the line of sight), heading difference, where V2 is in V1's heading frame, an approaching
@@ -18,7 +18,7 @@ import numpy as np
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-#: Control period of the environment (20 Hz, SPEC 3).
+#: Control period of the environment (20 Hz, docs/environments.md).
 DT_S = 0.05
 #: Closing speeds with magnitude below this count as "steady" (m/s); above it the cars are
 #: approaching. Shared with the relative-velocity bins in ``preprocess``.

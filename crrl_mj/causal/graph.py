@@ -1,4 +1,4 @@
-"""The causal graph: expert DAG, constrained refinement, CPD fitting (SPEC 5, "Edges").
+"""The causal graph: expert DAG, constrained refinement, CPD fitting (docs/causal.md, "Edges").
 
 ``EDGE_FAMILIES`` is the paper's section "Edge Structure" as data, one template list per
 family with ``{v}`` = the vehicle and ``{o}`` = the other vehicle; ``expert_edges()``
@@ -128,7 +128,7 @@ EDGE_FAMILIES: dict[str, list[tuple[str, str]]] = {
         ("{v}_steer_cat", "{v}_off_road"),
         ("{v}_direction", "{v}_off_road"),
     ],
-    # (ours) failure = collision OR off_road, a deterministic definition (SPEC 5).
+    # (ours) failure = collision OR off_road, a deterministic definition (docs/causal.md).
     "failure_definition": [
         ("{v}_collision", "{v}_failure"),
         ("{v}_off_road", "{v}_failure"),

@@ -1,4 +1,4 @@
-"""Telemetry table -> one discretised row per (episode, step) (SPEC 5, "Preprocessing").
+"""Telemetry table -> one discretised row per (episode, step) (docs/causal.md, "Preprocessing").
 
 Input: the long format of ``crrl_mj.telemetry.reader.episode_table`` (one row per telemetry
 message, column ``vehicle`` in {"v1", "v2"}). Output: a wide table with one row per
@@ -142,7 +142,7 @@ OBSTACLE_DEFAULTS: dict[str, object] = {
 TURN_STEER_ABS = 0.05
 BRAKE_ON = 0.1
 FORWARD_THROTTLE = 0.05
-#: Discount for the state-value proxy (PPO gamma, SPEC 6).
+#: Discount for the state-value proxy (PPO gamma, docs/training.md).
 VALUE_GAMMA = 0.99
 
 #: Bins of every per-vehicle ``_cat``-like node, by node suffix.

@@ -22,7 +22,7 @@ EGO_NAMES = ("v1", "v2")
 CONTROL_TIMESTEP_S = 0.05  # 20 Hz
 TERMINATIONS = ("collision", "lane", "stall", "overspeed")
 
-# Pretraining reward (SPEC 3, following razak2023's code base).
+# Pretraining reward (docs/environments.md, following razak2023's code base).
 MAX_LANE_DISTANCE_M = 3.0
 MAX_HEADING_DEG = 20.0
 MIN_SPEED_KMH, TARGET_SPEED_KMH, MAX_SPEED_KMH = 15.0, 22.0, 25.0
@@ -60,7 +60,7 @@ def speed_factor(v_kmh: np.ndarray) -> np.ndarray:
 
 
 def pretraining_reward(speed_kmh, lane_distance_m, heading_error_rad) -> np.ndarray:
-    """speed factor x centring x alignment (SPEC 3), without the terminal penalty."""
+    """speed factor x centring x alignment (docs/environments.md), without the terminal penalty."""
     centring = np.maximum(1.0 - np.abs(lane_distance_m) / MAX_LANE_DISTANCE_M, 0.0)
     alignment = np.maximum(1.0 - np.abs(np.rad2deg(heading_error_rad)) / MAX_HEADING_DEG, 0.0)
     return speed_factor(speed_kmh) * centring * alignment

@@ -121,8 +121,8 @@ class EvalConfig:
     reward: str = field(
         default="causal",
         metadata=_help(
-            "reward summed into the 'reward' metric: causal (SPEC 6, the paper's evaluation "
-            "reward) or pretrain (SPEC 3)"
+            "reward summed into the 'reward' metric: causal (docs/training.md, the paper's evaluation "
+            "reward) or pretrain (docs/environments.md)"
         ),
     )
     episodes_per_task: int = field(

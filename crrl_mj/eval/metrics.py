@@ -18,7 +18,7 @@ of the executed actions; step 0 is the reset and only gives the start position):
                            into a row flagged ``respawned`` (an ego put back at its spawn) is not
                            driven distance and is left out
 ``reward``                 sum of the telemetry ``reward`` over the steps (the env's reward mode:
-                           the causal reward of SPEC 6 in evaluation, the paper's literal sum)
+                           the causal reward of docs/training.md in evaluation, the paper's literal sum)
 ``driving_reward``         the same sum without the recovery-only terms: the ``velocity`` and
                            ``collision`` terms of the ``/{v}/reward`` channel (what any car
                            earns, recovering or not); NaN when the file logs no reward terms

@@ -7,7 +7,7 @@ built and returns, for every paper table it can match, a comparison table: our v
 value and, for every quantity that compares two conditions (a difference of means, a percentage
 change, a Cohen's d, a verdict), whether our sign agrees with the paper's.
 
-Why the signs and not the values: our simulator is not CARLA, our reward is the SPEC's reward
+Why the signs and not the values: our simulator is not CARLA, our reward is the paper's reward
 on our own tracks and episode length, and our pretrained driver is far better than the paper's
 (the paper's condition A is stalled 26.9-67.5 % of the time), so absolute values differ by design.
 What should carry over, if the paper's conclusions hold, is *which condition is better* on each

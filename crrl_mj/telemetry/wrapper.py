@@ -44,7 +44,7 @@ from .foxglove import SceneBuilder, camera_calibration, camera_transform, recove
 from .writer import McapRunWriter
 
 DEFAULT_CONTROL_TIMESTEP_S = 0.05
-"""20 Hz control, as in SPEC; used when the environment reports no physics time."""
+"""20 Hz control, as in the paper; used when the environment reports no physics time."""
 
 _OBSERVED_KEYS = (
     "speed_kmh", "position", "velocity", "yaw", "controls", "lane_offset_m",

@@ -9,7 +9,7 @@ evaluation need around it, per ego vehicle (row 0 = V1, row 1 = V2):
 - **recovery**: ``"none"``, ``"heuristic"`` (cycling) or ``"causal"`` (risk-ranked), one
   :class:`~crrl_mj.train.recovery.RecoveryArbiter` per ego that sits between the action and
   the simulator; every decision is a ``/{v}/recovery`` MCAP event;
-- **reward**: ``"pretrain"`` (SPEC 3, the environment's own) or ``"causal"`` (SPEC 6, speed
+- **reward**: ``"pretrain"`` (docs/environments.md, the environment's own) or ``"causal"`` (docs/training.md, speed
   tiers, collision, recovery progress and causal shaping with P(failure | s, a));
 - **telemetry**: an optional MCAP file with every step of every episode.
 
@@ -164,7 +164,7 @@ class DrivingGymEnv(gym.Env):
         recovery_config: numbers of the recovery module (default: the paper's).
         reward: ``"pretrain"`` | ``"causal"``.
         reward_config: constants of the causal reward.
-        terminate_on: failures that end an episode (default: SPEC 3's pretraining set; use
+        terminate_on: failures that end an episode (default: docs/environments.md's pretraining set; use
             ``()`` for causal training and evaluation, where recovery handles failures).
         telemetry: path of an MCAP file to write (never overwritten), or None.
         telemetry_metadata: extra run metadata (``scenario``/``seed``/``step_limit`` are filled in).
@@ -428,7 +428,7 @@ class DrivingGymEnv(gym.Env):
         return self._observation(o), float(rewards[1]), terminated, truncated, info
 
     def _respawn(self, k: int, reason: str) -> None:
-        """Respawn ego ``k`` at the start of the next step (README "Recovery rules")."""
+        """Respawn ego ``k`` at the start of the next step (docs/recovery.md)."""
         if self._respawn_reason[k] is None:
             self._respawn_reason[k] = reason
 

@@ -1,4 +1,4 @@
-"""Pretraining of the PPO driver without recovery (SPEC 3 reward, SPEC 6 PPO, std 0.2 -> 0.05).
+"""Pretraining of the PPO driver without recovery (docs/environments.md reward, docs/training.md PPO, std 0.2 -> 0.05).
 
     python -m crrl_mj.train.pretrain frames=data/frames.npz iterations=60 out=runs/pretrain
 
@@ -32,7 +32,7 @@ Two phases, both recorded in the run folder:
    states the expert never visited, where it errs more (compounding errors). DAgger
    labels exactly those states. Per-round rollout figures (collisions, off-road, distance)
    go into ``bc.json``.
-2. **PPO** on the driving task without recovery: SPEC 3 reward and terminations, both egos
+2. **PPO** on the driving task without recovery: docs/environments.md reward and terminations, both egos
    learn with the shared policy (two samples per rendered world step), action std decaying
    linearly 0.2 -> 0.05, the critic warmed up for ``critic_warmup`` iterations with the actor
    held, checkpoints atomic and resumable (``resume=<run>/checkpoints/last.pt``).

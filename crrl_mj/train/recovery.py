@@ -1,4 +1,4 @@
-"""Rule-based recovery arbiter (paper: "Rule-Based Recovery Module", SPEC section 6).
+"""Rule-based recovery arbiter (paper: "Rule-Based Recovery Module", docs/training.md).
 
 The arbiter sits between the PPO policy and the environment, one instance per ego vehicle.
 Each control step it receives the vehicle's state and the PPO action, decides whether a
@@ -55,7 +55,7 @@ Action = tuple[float, float]
 #: The lane seekers before the fifth session, ``(approach_deg, throttle)``: as good on the
 #: off-road scene as the default two, but with both steers saturated their first commands share
 #: one (steer, throttle) cell of the risk model, so risk-ranked selection tied between them
-#: (README "Recovery rules"). ``RecoveryConfig(lane_seek_pool=LANE_SEEK_POOL_THREE)``.
+#: (docs/recovery.md). ``RecoveryConfig(lane_seek_pool=LANE_SEEK_POOL_THREE)``.
 LANE_SEEK_POOL_THREE: tuple[Action, ...] = ((45.0, 0.45), (30.0, 0.45), (60.0, 0.4))
 
 _EMPTY_MAPPING: Mapping[str, object] = MappingProxyType({})
@@ -92,7 +92,7 @@ class RiskModelLike(Protocol):
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RecoveryConfig:
-    """Every number and rule of the recovery module (SPEC section 6, README "Recovery rules").
+    """Every number and rule of the recovery module (docs/recovery.md).
 
     Speeds are km/h, durations are control steps (20 Hz). The defaults are the *working*
     variant; :meth:`paper_literal` gives the paper's rules read word for word, which degenerate
@@ -212,7 +212,7 @@ class RecoveryConfig:
     )
     """Lane seekers as ``(approach_deg, throttle)``: the heading, relative to the lane, at which
     the car is steered back towards it, and its throttle (our choice, measured on the off-road
-    scene, README "Recovery rules"). The two throttles lie in different bins of the risk
+    scene, docs/recovery.md). The two throttles lie in different bins of the risk
     model's ``throttle_cat`` (medium < 0.5 <= high, ``crrl_mj.causal.preprocess.THROTTLE_BINS``)
     so that risk-ranked selection can tell them apart when both steers saturate, which they do
     for most off-road states: the earlier three seekers (:data:`LANE_SEEK_POOL_THREE`) shared
@@ -759,7 +759,7 @@ def make_selector(name: str, config: RecoveryConfig | None = None) -> RecoverySe
 # --------------------------------------------------------------------------------------------
 @dataclass
 class EpisodeRecoveryStats:
-    """Per-episode recovery counters (SPEC 7 metrics)."""
+    """Per-episode recovery counters (docs/evaluation.md metrics)."""
 
     recoveries: int = 0
     """Recoveries started."""
@@ -837,7 +837,7 @@ def _as_list(action: np.ndarray | Sequence[float]) -> list[float]:
 
 
 class RecoveryArbiter:
-    """Per-vehicle recovery state machine (rules: :class:`RecoveryConfig`, README "Recovery rules").
+    """Per-vehicle recovery state machine (rules: :class:`RecoveryConfig`, docs/recovery.md).
 
     Per step (``step``): update the stall counter and the contact / off-road stretch trackers;
     if a recovery is running, end it on success (speed > 5 km/h and, by default, its trigger

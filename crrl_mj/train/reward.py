@@ -1,4 +1,4 @@
-"""Causal training reward (paper: "Multi-Modal Reward Architecture", SPEC section 6).
+"""Causal training reward (paper: "Multi-Modal Reward Architecture", docs/training.md).
 
 ``R = R_velocity + R_collision + R_recovery (+ R_causal while recovering)``:
 
@@ -52,7 +52,7 @@ __all__ = ["CausalRewardConfig", "RewardBreakdown", "causal_reward", "velocity_r
 
 @dataclass(frozen=True)
 class CausalRewardConfig:
-    """Every number of the causal training reward, defaults from the paper / SPEC 6."""
+    """Every number of the causal training reward, defaults from the paper / docs/training.md."""
 
     speed_tiers: tuple[tuple[float, float], ...] = (
         (15.0, 1.5),

@@ -45,7 +45,7 @@ CHECKPOINT_FORMAT = "crrl_mj.checkpoint"
 def default_train_cfg(*, stage: str = "causal", num_steps_per_env: int = 500, num_mini_batches: int = 4,
                       learning_rate: float = 1e-4, init_std: float = 0.6, lam: float = 0.95,
                       clipped_value_loss: bool | None = None) -> dict[str, Any]:
-    """rsl-rl 5.x config with the paper's PPO table (SPEC 6).
+    """rsl-rl 5.x config with the paper's PPO table (docs/training.md).
 
     Actor/critic MLP 500-300-100 tanh, lr 1e-4 fixed schedule, gamma 0.99, clip 0.2, entropy
     0.01, value coefficient 0.5, 7 epochs. ``stage`` picks the algorithm class (pretraining is
