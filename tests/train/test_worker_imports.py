@@ -15,21 +15,20 @@ import textwrap
 
 import pytest
 
-#: run in a fresh interpreter: wraps mujoco.GLContext to record, at the first GL context, which
-#: of the modules that pull in triton are imported; then runs ENTRY
+#: run in a fresh interpreter: ENTRY, then the order in which modules were first imported
+#: (``sys.modules`` keeps it): the EGL display is initialised when dm_control's EGL renderer or
+#: MuJoCo's EGL module is imported (dm_control's at import time), which is what must come after
+#: triton's stack
 _PROBE = textwrap.dedent("""
-    import json, sys
-    import mujoco
-    seen = {}
-    _GL = mujoco.GLContext
-    def spy(*a, **k):
-        if not seen:
-            import importlib.util
-            seen.update({m: m in sys.modules for m in ("torch._dynamo", "tensordict")})
-            seen["triton"] = "triton" in sys.modules or importlib.util.find_spec("triton") is None
-        return _GL(*a, **k)
-    mujoco.GLContext = spy
+    import json, sys, importlib.util
     ENTRY
+    order = list(sys.modules)
+    gl = [order.index(m) for m in ("dm_control._render.pyopengl.egl_renderer", "mujoco.egl") if m in order]
+    first_gl = min(gl) if gl else None
+    def before(m):
+        return m in order and first_gl is not None and order.index(m) < first_gl
+    seen = {"gl": first_gl is not None, "torch._dynamo": before("torch._dynamo"), "tensordict": before("tensordict"),
+            "triton": before("triton") or importlib.util.find_spec("triton") is None}
     print("SEEN=" + json.dumps(seen))
 """)
 
@@ -70,7 +69,7 @@ def test_triton_stack_is_imported_before_the_first_render(entry, encoder_file):
     assert proc.returncode == 0, proc.stderr[-2000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("SEEN=")][-1]
     seen = json.loads(line.removeprefix("SEEN="))
-    assert seen, "no GL context was made: the probe did not render"
+    assert seen["gl"], "no EGL module was imported: the probe did not render"
     assert seen["torch._dynamo"], f"{entry}: torch._dynamo imported after the first render"
     assert seen["triton"], f"{entry}: triton (installed) imported after the first render"
 
