@@ -171,6 +171,10 @@ class VideoWriter:
 
 def main(argv: list[str]) -> int:
     cfg = parse_key_values(argv, RolloutConfig, prog="python -m crrl_mj.envs.rollout", doc=__doc__)
+    if cfg.policy != "scripted":  # torch is needed: triton's stack before the EGL renderer (CUDA builds)
+        from crrl_mj.train.worker import preload_compiler_stack
+
+        preload_compiler_stack()
     from tqdm import tqdm
 
     import crrl_mj.envs as envs

@@ -370,7 +370,10 @@ def execute_tasks(
     results: list[dict[str, Any] | None] = [None] * len(tasks)
     with tqdm(total=total, unit="episode", desc="evaluation", disable=not progress,
               dynamic_ncols=True) as bar:
-        if workers == 0:
+        if workers == 0:  # in this process: triton's stack before the first render (CUDA builds of torch)
+            from crrl_mj.train.worker import preload_compiler_stack
+
+            preload_compiler_stack()
             for task in tasks:
                 results[task.index] = _worker_run_inline(task, env_factory, policy_loader, bar)
                 _raise_if_failed(task, results[task.index], error_log)

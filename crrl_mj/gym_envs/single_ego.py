@@ -39,14 +39,23 @@ world's props are fixed by ``world_seed``. Stepping after the episode ended is a
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from crrl_mj.assets import vehicle as car
-from crrl_mj.envs.render import ChaseCamera
+if importlib.util.find_spec("triton") is not None:
+    # a CUDA build of torch: triton's stack before dm_control's EGL renderer is imported just
+    # below, else a later torch import (observation="policy", v1_driver="pretrained") crashes
+    # (crrl_mj.train.worker); without triton there is nothing to order, and no torch import
+    from crrl_mj.train.worker import preload_compiler_stack
+
+    preload_compiler_stack()
+
+from crrl_mj.assets import vehicle as car  # noqa: E402
+from crrl_mj.envs.render import ChaseCamera  # noqa: E402
 
 OBSERVATIONS = ("segmentation", "policy", "nav")
 V1_DRIVERS = ("scripted", "pretrained")

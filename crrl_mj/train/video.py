@@ -32,9 +32,10 @@ def policy_clip(checkpoint: str | Path, scenario: str, *, seed: int = 0, steps: 
     """(T, H, W, 3) uint8 chase-camera frames of V2 driving ``checkpoint`` for ``steps`` steps
     (T = steps + 1: the reset frame, then one per control step). The episode ends early only if
     the env ends it (no terminations: recovery handles failures, as in causal training)."""
-    from crrl_mj.envs.render import ChaseCamera
+    # the policy (torch, tensordict) first: triton's stack before the EGL renderer (crrl_mj.train.worker)
+    from crrl_mj.train.policy import DrivingPolicy  # isort: skip
+    from crrl_mj.envs.render import ChaseCamera  # isort: skip
     from crrl_mj.train.gym_env import DrivingGymEnv
-    from crrl_mj.train.policy import DrivingPolicy
 
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
