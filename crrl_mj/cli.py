@@ -281,7 +281,10 @@ def lock_run_dir(folder: str | Path) -> bool:
     key = str(Path(folder).resolve())
     if key in _held_locks:
         return True
-    fd = os.open(Path(folder) / LOCK_FILE, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        fd = os.open(Path(folder) / LOCK_FILE, os.O_CREAT | os.O_RDWR, 0o644)
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot lock the run folder {folder}: {exc.strerror}") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:

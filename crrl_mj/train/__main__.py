@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         run_dir = run_folder(cfg)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:  # OSError: the folder cannot be made or locked (read-only, ...)
         print(f"error: {exc}", file=sys.stderr)
         return 1
     return run_in(cfg, run_dir)
