@@ -194,17 +194,42 @@ def multirun(argv: list[str]) -> int:
         return 1
 
 
+class _Terminated(BaseException):
+    """SIGTERM outside the training stage's own handlers (which finish the iteration first)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise _Terminated
+
+
 def run_in(cfg, run_dir: Path) -> int:
-    """Run the pipeline of a composed config in ``run_dir``; the exit code."""
+    """Run the pipeline of a composed config in ``run_dir``; the exit code.
+
+    SIGINT / SIGTERM in a stage other than training (which finishes its iteration and saves,
+    ``crrl_mj.train.signals``) stop the run with one line naming how to resume it, exit 130 /
+    143; a stage's output counts only once it is complete, so a resume redoes the stopped stage."""
+    import signal
+
     from crrl_mj.train.pipeline import Pipeline
 
     print(f"[crrl_mj.train] run folder: {run_dir}", flush=True)
+    previous, installed = signal.getsignal(signal.SIGTERM), True
+    try:
+        signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:  # not the main thread (an in-process launcher): leave the handler alone
+        installed = False
     try:
         code = Pipeline(cfg, run_dir, progress=cfg.progress).run()
     except OSError as exc:  # a full disk or a read-only folder: the message names the file
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except (KeyboardInterrupt, _Terminated) as exc:
+        name, code = ("SIGTERM", 143) if isinstance(exc, _Terminated) else ("SIGINT", 130)
+        print(f"error: stopped by {name}; continue with: python -m crrl_mj.train resume={run_dir}", file=sys.stderr)
+        return code
     finally:
+        if installed:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
         from crrl_mj.cli import unlock_run_dir
 
         unlock_run_dir(run_dir)

@@ -192,3 +192,33 @@ def test_numeric_bounds_and_empty_out_are_one_line_errors(arg, message, tmp_path
 
     with pytest.raises(ValueError, match=message.replace("(", r"\(")):
         compose(["task=straight", f"out={tmp_path}", arg] if not arg.startswith("out=") else ["task=straight", arg])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [2, 15], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_before_training_with_in_process_worlds_stops_in_one_line_and_resumes(signum, tmp_path):
+    """vectorization=sync, one world: SIGINT / SIGTERM during the collect stage (worlds in the
+    main process) stop the run with exit 130 / 143 and one line naming the resume; the resume
+    finishes the run."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    args = [sys.executable, "-m", "crrl_mj.train", "task=straight", "preset=smoke", "vectorization=sync", "worlds=1",
+            f"out={tmp_path}", "progress=false"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    folder = tmp_path / "straight" / "seed_0"
+    deadline = time.time() + 240
+    while not (folder / "logs").is_dir() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.5)  # the collect stage has started
+    time.sleep(2.0)
+    proc.send_signal(signum)
+    out, err = proc.communicate(timeout=300)
+    lines = err.strip().splitlines()
+    assert proc.returncode == {signal.SIGINT: 130, signal.SIGTERM: 143}[signum], err[-2000:]
+    assert len(lines) == 1 and f"resume={folder}" in lines[0], err[-2000:]
+    again = subprocess.run([sys.executable, "-m", "crrl_mj.train", f"resume={folder}"], capture_output=True,
+                           text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (folder / "summary.md").is_file()
