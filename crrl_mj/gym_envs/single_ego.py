@@ -96,12 +96,25 @@ def agent_observation(world_obs: dict[str, np.ndarray], row: int, kind: str) -> 
 
 
 
-def rendered_in_this_process() -> bool:
-    """Whether this process has rendered with Mesa's software rasteriser (its ``llvmpipe-N``
-    worker threads exist from the first frame on): a ``fork`` child of such a process hangs in
-    its first render, as the threads are not copied."""
+#: processes in which one of these envs has rendered (a reset or step with cameras, render())
+_RENDERED_PIDS: set[int] = set()
+
+
+def _mark_rendered() -> None:
     import os
 
+    _RENDERED_PIDS.add(os.getpid())
+
+
+def rendered_in_this_process() -> bool:
+    """Whether this process has rendered: one of these envs did (any GL driver), or Mesa's
+    software rasteriser's ``llvmpipe-N`` worker threads exist (they start with the first
+    frame). A ``fork`` child of such a process hangs in its first render: the GL state it
+    inherits is not usable there (the rasteriser's threads are not copied)."""
+    import os
+
+    if os.getpid() in _RENDERED_PIDS:
+        return True
     try:
         tasks = os.listdir("/proc/self/task")
     except OSError:  # not Linux: no procfs
@@ -262,6 +275,8 @@ class SingleEgoDrivingEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         obs, info = self._world.reset(seed=seed)
+        if self.observation_kind != "nav":
+            _mark_rendered()
         self._last = obs
         self._done = False
         return agent_observation(obs, 1, self.observation_kind), dict(info)
@@ -305,6 +320,7 @@ class SingleEgoDrivingEnv(gym.Env):
             return None
         if self._renderer is None:
             self._renderer = ChaseCamera(self._world._base.physics, self.render_size)
+        _mark_rendered()
         return self._renderer.render()
 
     def close(self) -> None:
