@@ -84,8 +84,10 @@ def check_launcher(argv: Sequence[str]) -> None:
         if sep and key == "hydra/launcher" and value in LAUNCHERS:
             module, dist, version = LAUNCHERS[value]
             if not _installed(module):
+                # the Ray launcher has its own extra: it pins an old cloudpickle (pyproject.toml)
+                extra = "ray-launcher" if dist == "hydra-ray-launcher" else EXTRA
                 raise CliError(f"hydra/launcher={value} needs the optional {dist} plugin: "
-                               f"pip install 'crrl_mj[{EXTRA}]' (or pip install {dist}=={version})")
+                               f"pip install 'crrl_mj[{extra}]' (or pip install {dist}=={version})")
 
 
 def is_hydra_override(arg: str) -> bool:

@@ -40,13 +40,13 @@ def test_a_missing_launcher_plugin_is_one_line_naming_the_extra(monkeypatch, cap
     from crrl_mj.train.__main__ import main as train_main
 
     monkeypatch.setattr(sweep, "_installed", lambda module: False)
-    for main, name, dist in ((train_main, "joblib", "hydra-joblib-launcher"),
-                             (train_main, "submitit_slurm", "hydra-submitit-launcher"),
-                             (eval_main, "ray", "hydra-ray-launcher")):
+    for main, name, dist, extra in ((train_main, "joblib", "hydra-joblib-launcher", "cluster"),
+                                    (train_main, "submitit_slurm", "hydra-submitit-launcher", "cluster"),
+                                    (eval_main, "ray", "hydra-ray-launcher", "ray-launcher")):
         assert main(["-m", "seed=0,1", f"hydra/launcher={name}", f"out={tmp_path}"]) == 1
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1
-        assert f"hydra/launcher={name}" in err and "crrl_mj[cluster]" in err and dist in err
+        assert f"hydra/launcher={name}" in err and f"crrl_mj[{extra}]" in err and dist in err
     assert list(tmp_path.iterdir()) == []
 
 
