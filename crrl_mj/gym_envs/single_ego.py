@@ -39,14 +39,23 @@ world's props are fixed by ``world_seed``. Stepping after the episode ended is a
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from crrl_mj.assets import vehicle as car
-from crrl_mj.envs.render import ChaseCamera
+if importlib.util.find_spec("triton") is not None:
+    # a CUDA build of torch: triton's stack before dm_control's EGL renderer is imported just
+    # below, else a later torch import (observation="policy", v1_driver="pretrained") crashes
+    # (crrl_mj.train.worker); without triton there is nothing to order, and no torch import
+    from crrl_mj.train.worker import preload_compiler_stack
+
+    preload_compiler_stack()
+
+from crrl_mj.assets import vehicle as car  # noqa: E402
+from crrl_mj.envs.render import ChaseCamera  # noqa: E402
 
 OBSERVATIONS = ("segmentation", "policy", "nav")
 V1_DRIVERS = ("scripted", "pretrained")
@@ -87,12 +96,25 @@ def agent_observation(world_obs: dict[str, np.ndarray], row: int, kind: str) -> 
 
 
 
-def rendered_in_this_process() -> bool:
-    """Whether this process has rendered with Mesa's software rasteriser (its ``llvmpipe-N``
-    worker threads exist from the first frame on): a ``fork`` child of such a process hangs in
-    its first render, as the threads are not copied."""
+#: processes in which one of these envs has rendered (a reset or step with cameras, render())
+_RENDERED_PIDS: set[int] = set()
+
+
+def _mark_rendered() -> None:
     import os
 
+    _RENDERED_PIDS.add(os.getpid())
+
+
+def rendered_in_this_process() -> bool:
+    """Whether this process has rendered: one of these envs did (any GL driver), or Mesa's
+    software rasteriser's ``llvmpipe-N`` worker threads exist (they start with the first
+    frame). A ``fork`` child of such a process hangs in its first render: the GL state it
+    inherits is not usable there (the rasteriser's threads are not copied)."""
+    import os
+
+    if os.getpid() in _RENDERED_PIDS:
+        return True
     try:
         tasks = os.listdir("/proc/self/task")
     except OSError:  # not Linux: no procfs
@@ -253,6 +275,8 @@ class SingleEgoDrivingEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         obs, info = self._world.reset(seed=seed)
+        if self.observation_kind != "nav":
+            _mark_rendered()
         self._last = obs
         self._done = False
         return agent_observation(obs, 1, self.observation_kind), dict(info)
@@ -296,6 +320,7 @@ class SingleEgoDrivingEnv(gym.Env):
             return None
         if self._renderer is None:
             self._renderer = ChaseCamera(self._world._base.physics, self.render_size)
+        _mark_rendered()
         return self._renderer.render()
 
     def close(self) -> None:
