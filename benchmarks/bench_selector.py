@@ -29,6 +29,9 @@ STATE = {"speed_kmh": 0.3, "distance_m": 7.0, "ttc_s": 2.5, "closing_speed_mps":
 
 
 def main(argv: list[str]) -> int:
+    if any(a in ("-h", "--help", "help") for a in argv):
+        print(__doc__)
+        return 0
     opts = dict(a.split("=", 1) for a in argv if "=" in a)
     bad = set(opts) - {"model", "decisions"}
     if bad:

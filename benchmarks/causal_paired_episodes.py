@@ -81,6 +81,9 @@ def holm(pvalues: list[float]) -> list[float]:
 
 
 def main(argv: list[str]) -> int:
+    if any(a in ("-h", "--help", "help") for a in argv):
+        print(__doc__)
+        return 0
     opts = dict(a.split("=", 1) for a in argv if "=" in a)
     allowed = {"model", "tasks", "episodes", "steps", "seed", "oracle_rollouts", "out"}
     if set(opts) - allowed or "model" not in opts:

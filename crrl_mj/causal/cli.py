@@ -126,7 +126,7 @@ class CliError(Exception):
 
 def _usage() -> str:
     lines = [
-        f"  {name}=<{o.default if o.default is not None else '...'}>".ljust(26) + o.help
+        f"  {name}=<{o.default if o.default is not None else '...'}>".ljust(25) + " " + o.help
         for name, o in OPTIONS.items()
     ]
     return USAGE.format(options="\n".join(lines))

@@ -492,6 +492,12 @@ def interventional_check(rows: pd.DataFrame) -> dict[str, object]:
     missing = need - set(rows.columns)
     if missing:
         raise KeyError(f"columns {sorted(missing)} missing")
+    for col in ("p_model", "p_shuffled"):
+        if len(rows) and not np.isfinite(pd.to_numeric(rows[col], errors="coerce")).any():
+            # a mode=collect table made without model=: nothing to check, not a vacuous pass
+            raise ValueError(f"the interventions table has no {col} values (a mode=collect table made "
+                             "without model=?); score it first: python -m crrl_mj.envs.intervention "
+                             "rescore=TABLE.csv model=MODEL.npz")
     cells = len(rows)
     r_model = _spearman(rows["p_model"], rows["measured_rate"])
     r_shuffled = _spearman(rows["p_shuffled"], rows["measured_rate"])

@@ -181,16 +181,19 @@ def main(argv: list[str]) -> int:
     from crrl_mj.envs.drivers import joint_action, pair_drivers
     from crrl_mj.telemetry.wrapper import TelemetryWrapper
 
+    policy = None
+    if cfg.policy != "scripted":  # loaded (and checked) before the run folder exists
+        from crrl_mj.train.policy import DrivingPolicy
+
+        try:
+            policy = DrivingPolicy.load(cfg.policy)
+        except (OSError, ValueError, RuntimeError) as exc:  # RuntimeError: EncoderFileError
+            raise CliError(f"policy={cfg.policy}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
     out = fresh_dir(cfg.out)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     env = envs.load(cfg.task, seed=cfg.seed, camera=cfg.camera, max_steps=cfg.steps,
                     num_npcs=cfg.npcs, num_pedestrians=cfg.pedestrians, respawn=cfg.respawn)
     drivers = pair_drivers(env, target_speed_kmh=cfg.speed, perturb_prob=cfg.perturb, seed=cfg.seed)
-    policy = None
-    if cfg.policy != "scripted":
-        from crrl_mj.train.policy import DrivingPolicy
-
-        policy = DrivingPolicy.load(cfg.policy)
     video = VideoFrames(env, cfg.view) if cfg.video else None
     meta = {"scenario": cfg.task, "seed": cfg.seed, "step_limit": cfg.steps, "config": asdict(cfg)}
     logged = TelemetryWrapper(env, out / "rollout.mcap", meta, log_images=cfg.camera)

@@ -40,10 +40,10 @@ Design (why it is built this way):
 - **Cost.** The force law runs in ``tyres_kernel.c``, compiled on first use with the system
   C compiler (:func:`kernel`; ~3 us per substep for two cars, one ctypes call, no Python loop
   over wheels or cars). Without a compiler (or with ``CRRL_TYRES_C=0``) the numpy reference
-  (:meth:`TyreSystem.forces`, vectorised over wheels) computes the same forces, ~10x slower.
+  (:meth:`TyreSystem.forces`, vectorised over wheels) computes the same forces, ~35x slower.
 - **Low speed.** The slip angle is ``atan(v_lat / max(|v_long|, v_low))``: below ``v_low``
   the tyre acts as a lateral damper whose rate keeps the explicit force stable at the model's
-  timestep (``v_low`` = ``LOW_SPEED_FACTOR * C_alpha * dt / m_corner``, at least 1 m/s).
+  timestep (``v_low`` = ``LOW_SPEED_FACTOR * C_alpha * dt / m``, ``m`` half a corner's share of the car's mass, at least 1 m/s).
 
 Every parameter lives in :class:`VehicleParams` (one place; presets in
 :data:`crrl_mj.envs.tyres.PRESETS`).
@@ -69,6 +69,10 @@ from crrl_mj.assets import vehicle as car
 G = 9.81
 
 
+#: Unsprung mass per corner in vehicle.xml: 25 kg wheel + 5 kg knuckle.
+UNSPRUNG_KG = 30.0
+
+
 @dataclass(frozen=True)
 class VehicleParams:
     """Every dynamics parameter of one car. Geometry and mass are in vehicle.xml (the
@@ -90,7 +94,7 @@ class VehicleParams:
     brake_torque_front_nm: float = 2400.0
     brake_torque_rear_nm: float = 1300.0
     brake_hold_stiffness: float = 2.0e5  # pre-sliding spring, N/m per wheel
-    brake_hold_damping: float = 1.0e4  # N*s/m per wheel (about critical: no rebound at the stop)
+    brake_hold_damping: float = 1.0e4  # N*s/m per wheel (about 0.6 of critical: no rebound at the stop)
     abs: bool = True  # ABS (brake force limited to the friction ellipse)
     abs_efficiency: float = 0.93  # share of the peak grip an ABS / traction control uses
     # powertrain and resistances
@@ -135,6 +139,18 @@ class VehicleParams:
                              f"must lie inside the wheelbase (0..{self.wheelbase_m})")
         if self.mu_slide > self.mu:
             raise ValueError(f"vehicle parameter mu_slide={self.mu_slide!r}: must be <= mu ({self.mu})")
+        # what the model edit needs (``_edit``): a sprung body left over, a yaw inertia above the
+        # wheels' own share, a centre of mass above the hubs' half height
+        if self.mass_kg <= 4 * UNSPRUNG_KG + 50.0:
+            raise ValueError(f"vehicle parameter mass_kg={self.mass_kg!r}: must exceed {4 * UNSPRUNG_KG + 50:g} "
+                             f"(four {UNSPRUNG_KG:g} kg wheel corners and a body)")
+        a, b, t = self.cg_to_front_m, self.wheelbase_m - self.cg_to_front_m, self.track_m / 2
+        wheels_izz = 4 * UNSPRUNG_KG * (((a + b) / 2) ** 2 + t * t)
+        if self.yaw_inertia <= wheels_izz:
+            raise ValueError(f"vehicle parameter yaw_inertia={self.yaw_inertia!r}: must exceed the wheels' own "
+                             f"contribution ({wheels_izz:.0f} kg m^2)")
+        if self.cg_height_m <= 0.2:
+            raise ValueError(f"vehicle parameter cg_height_m={self.cg_height_m!r}: must be above 0.2 m")
         return self
 
 
@@ -449,7 +465,7 @@ def tyre_forces(s: TyreSystem, wheel: int, v_long: float, v_lat: float, fz: floa
 # ---- presets in the model --------------------------------------------------------------------
 #: Name of the model text element that names a car's preset (prefixed like the car's elements).
 PRESET_TEXT = car.PRESET_TEXT
-_UNSPRUNG_KG = 30.0  # per corner in vehicle.xml: 25 kg wheel + 5 kg knuckle
+_UNSPRUNG_KG = UNSPRUNG_KG
 _REST_Z = car.REST_HEIGHT_M
 
 
@@ -463,8 +479,18 @@ def car_spec(vehicle="default") -> mujoco.MjSpec:
     return spec
 
 
+def _preset_record(vp: VehicleParams) -> str:
+    """What the model's text element holds: a preset's name when ``vp`` is that preset, else
+    every parameter as JSON, so the tyre law reads the same values the model was built with (a
+    parameter file edited or removed later changes nothing)."""
+    import json
+    from dataclasses import asdict
+
+    return vp.name if PRESETS.get(vp.name) == vp else json.dumps(asdict(vp), sort_keys=True)
+
+
 def _edit(spec: mujoco.MjSpec, vp: VehicleParams, prefix: str = "") -> None:
-    spec.add_text(name=prefix + PRESET_TEXT, data=vp.name)
+    spec.add_text(name=prefix + PRESET_TEXT, data=_preset_record(vp))
     if vp == PRESETS["default"]:
         return
     ch = spec.body(prefix + car.CHASSIS)
@@ -508,8 +534,13 @@ def _model_params(model: mujoco.MjModel, prefixes) -> dict[str, VehicleParams]:
             out[p] = PRESETS["default"]
             continue
         adr, n = model.text_adr[i], model.text_size[i]
-        name = bytes(model.text_data[adr: adr + n - 1]).decode()
-        out[p] = preset(name)
+        record = bytes(model.text_data[adr: adr + n - 1]).decode()
+        if record.startswith("{"):
+            import json
+
+            out[p] = VehicleParams(**json.loads(record)).check()
+        else:
+            out[p] = preset(record)
     return out
 
 
@@ -552,8 +583,14 @@ def kernel():
             f.restype = ctypes.c_int
             f.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
             _KERNEL = f
-        except (OSError, subprocess.SubprocessError):
+        except (OSError, subprocess.SubprocessError) as exc:
             _KERNEL = False
+            import warnings
+
+            warnings.warn(f"crrl_mj: the tyre force law could not be compiled ({type(exc).__name__}: "
+                          f"{str(exc)[:120]}); the numpy reference runs instead (same forces, ~35x slower "
+                          "per substep). Install a C compiler (cc) or set CRRL_TYRES_C=0 to silence this.",
+                          RuntimeWarning, stacklevel=2)
     return _KERNEL or None
 
 
@@ -588,7 +625,8 @@ def system(model: mujoco.MjModel) -> TyreSystem | None:
     """The tyre system of ``model`` (built on first use; None for a model without cars)."""
     key = model._address
     hit = _SYSTEMS.get(key)
-    if hit is not None and hit[0]() is model:
+    # a changed timestep (dt, v_low and the hold spring's rate are folded in) builds it anew
+    if hit is not None and hit[0]() is model and (hit[1] is None or hit[1].dt == float(model.opt.timestep)):
         return hit[1]
     prefixes = find_prefixes(model)
     sys_ = None

@@ -9,7 +9,8 @@ Powertrain: a speed-controlled electric drive. The throttle sets a speed target 
 a x 0.4 x 60 km/h, so the policy's full action cruises at 24 km/h; reverse: |a| x 15 km/h, so
 the recovery module's -0.3 reverses at 4.5 km/h) and the motor torque is proportional to the
 speed error, saturating at +-650 N*m per rear wheel (~2.5 m/s^2) and limited to the car's
-power (``tyres.VehicleParams.max_power_w``, 100 kW by default) above ~80 km/h. When coasting
+power (``tyres.VehicleParams.max_power_w``, 100 kW by default) above ~94 km/h for the
+default car (where full drive torque x wheel speed reaches the limit). When coasting
 (a = 0) or over-speeding the motor may only regenerate gently (15 % torque, ~0.4 m/s^2).
 The torque and the brake command (in [0, 1]; brake torque per wheel in ``VehicleParams``) go
 into ``data.ctrl``; :mod:`crrl_mj.envs.tyres` turns them into tyre forces every substep.
@@ -175,7 +176,7 @@ class CarFleet:
 
         Same values as ``ackermann`` + ``powertrain_torque`` (bit-identical: the transcendental
         functions run on the same numpy arrays, the rest is the same IEEE arithmetic on Python
-        floats, cheaper than numpy at two cars; above ~80 km/h, where the power limit acts and
+        floats, cheaper than numpy at two cars; above ~94 km/h (default car), where the power limit acts and
         no RL speed target lies, the two may differ in the last bit of the speed)."""
         left, right = ackermann(self.applied[:, 0])
         yaw = self.yaw(data).tolist()

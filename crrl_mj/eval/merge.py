@@ -85,6 +85,11 @@ def merge(base: str | Path, replace: str | Path, out: str | Path, *, rebuild_rep
         for path, s in zip(merged["mcap"], src, strict=True):
             if isinstance(path, str) and path:
                 origin = path_inside(replace if s else base, path, f"{'replace' if s else 'base'} episodes.csv mcap=")
+                # only MCAP files under mcap/ are linked: a link to any other file (config.yaml,
+                # episodes.csv, report.md) would let the files written below write through it
+                if Path(path).suffix != ".mcap" or Path(path).parts[:1] != ("mcap",):
+                    raise CliError(f"{'replace' if s else 'base'} episodes.csv mcap={path!r}: not an MCAP file "
+                                   "under mcap/ (an evaluation's logs are mcap/<name>.mcap)")
                 links.append((origin, path_inside(out, path, "out mcap=")))
     out.mkdir(parents=True)
     for origin, target in links:

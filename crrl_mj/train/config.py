@@ -213,6 +213,8 @@ def load_saved_config(path) -> dict:
                          "start a fresh run instead of resume=") from None
     if not isinstance(saved, dict):
         raise ValueError(f"{path}: config is a {type(saved).__name__}, not a mapping")
+    if "task" not in saved:
+        raise ValueError(f"{path}: the saved config has no task; start a fresh run instead of resume=")
     kinds = {f.name: f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
              for f in fields(TrainConfig)}
     for key, value in saved.items():

@@ -119,8 +119,8 @@ def main(argv: list[str]) -> int:
     cfg = parse_key_values(argv, ExportConfig, prog="python -m crrl_mj.train.export", doc=__doc__ or "")
     try:
         path = export_driver(cfg.checkpoint, cfg.out, cfg.format)
-    except (FileNotFoundError, ValueError) as exc:
-        raise CliError(str(exc)) from None
+    except (OSError, ValueError, RuntimeError) as exc:  # RuntimeError: EncoderFileError
+        raise CliError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
     print(f"wrote {path} ({cfg.format}; inputs: segmentation (B,80,160,3) uint8, nav (B,5) float32)")
     return 0
 

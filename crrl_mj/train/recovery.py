@@ -684,11 +684,16 @@ class OracleSelector:
         self, pool: np.ndarray, state: VehicleState, risk_model: RiskModelLike | None
     ) -> Selection:
         """Simulate every candidate; argmin of the measured collision rates."""
-        rates = np.asarray(self.rollout_rates(np.asarray(pool)), dtype=float).reshape(-1)
         scored = tuple(range(len(pool)))
+        try:
+            rates = np.asarray(self.rollout_rates(np.asarray(pool)), dtype=float).reshape(-1)
+        except Exception:  # a failed simulation is a failed query, as for the risk model
+            return Selection(index=0, scored=scored, risks=(None,) * len(pool), fallback=True)
+        if len(rates) != len(pool):
+            return Selection(index=0, scored=scored, risks=(None,) * len(pool), fallback=True)
         risks = tuple(float(r) if math.isfinite(r) else None for r in rates)
         ok = [i for i in scored if risks[i] is not None]
-        if len(rates) != len(pool) or not ok:
+        if not ok:
             return Selection(index=0, scored=scored, risks=risks, fallback=True)
         return Selection(index=min(ok, key=lambda i: (risks[i], i)), scored=scored, risks=risks)
 

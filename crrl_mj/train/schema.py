@@ -25,6 +25,10 @@ ACTIVATIONS = ("elu", "selu", "relu", "crelu", "lrelu", "tanh", "sigmoid", "soft
 OBS_GROUP_NAMES = ("policy",)
 MAX_HIDDEN_LAYERS = 16
 MAX_LAYER_WIDTH = 65_536
+MAX_HIDDEN_WEIGHTS = 50_000_000
+"""Bound on the weights between hidden layers (sum of width_i x width_i+1): ~200 MB of float32,
+100x the paper's 500-300-100 MLP; a file asking for more would exhaust memory while the model is
+built, before its weights could be compared with the file's."""
 MAX_STEPS_PER_ENV = 1_000_000
 
 
@@ -130,6 +134,10 @@ def _model(source: str, prefix: str, cfg: Any, *, actor: bool) -> None:
         raise _fail(source, f"{prefix}.hidden_dims", dims, f"a list of 1 to {MAX_HIDDEN_LAYERS} layer widths")
     for i, width in enumerate(dims):
         _number(source, f"{prefix}.hidden_dims[{i}]", width, lo=1, hi=MAX_LAYER_WIDTH, integer=True)
+    weights = sum(int(a) * int(b) for a, b in zip(dims[:-1], dims[1:], strict=False))
+    if weights > MAX_HIDDEN_WEIGHTS:
+        raise _fail(source, f"{prefix}.hidden_dims", dims,
+                    f"layers with at most {MAX_HIDDEN_WEIGHTS:,} weights between them (asks for {weights:,})")
     _choice(source, f"{prefix}.activation", cfg["activation"], ACTIVATIONS)
     if "obs_normalization" in cfg:
         _bool(source, f"{prefix}.obs_normalization", cfg["obs_normalization"])

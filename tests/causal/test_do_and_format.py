@@ -198,3 +198,16 @@ def test_cross_validation_reports_calibration_and_action_sensitivity(table, tmp_
     assert "Brier skill" in text and "median risk spread" in text and "exact ties" in text
     validation.reliability_plot(rep, tmp_path / "rel.png")
     assert (tmp_path / "rel.png").stat().st_size > 5000
+
+
+def test_an_unscored_interventions_table_is_refused_not_passed():
+    import numpy as np
+    import pandas as pd
+
+    from crrl_mj.causal import validation
+
+    rows = pd.DataFrame({"state_id": [0, 0, 1, 1], "steer": [0.0, 0.3, 0.0, 0.3], "throttle": [-0.3] * 4,
+                         "p_model": [np.nan] * 4, "p_shuffled": [np.nan] * 4,
+                         "measured_rate": [0.1, 0.4, 0.2, 0.0], "rollouts": [20] * 4})
+    with pytest.raises(ValueError, match="no p_model values.*rescore="):
+        validation.interventional_check(rows)

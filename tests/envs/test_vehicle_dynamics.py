@@ -221,7 +221,10 @@ def test_bad_vehicle_is_a_one_line_error(tmp_path):
     for change, message in (({"mass_kg": -1200.0}, "mass_kg=-1200.0: must be > 0"),
                             ({"wheelbase_m": 0.0}, "wheelbase_m=0.0: must be > 0"),
                             ({"mu": None}, "missing parameter 'mu'"),
-                            ({"wings": 2}, "unknown parameter 'wings'")):
+                            ({"wings": 2}, "unknown parameter 'wings'"),
+                            ({"mass_kg": 100.0}, "mass_kg=100.0: must exceed"),
+                            ({"yaw_inertia": 10.0}, "yaw_inertia=10.0: must exceed the wheels"),
+                            ({"cg_height_m": 0.01}, "cg_height_m=0.01: must be above 0.2 m")):
         params = {**good, **change}
         if change.get("mu", 0) is None:
             params.pop("mu")
@@ -258,3 +261,26 @@ def test_without_abs_a_wheel_braked_beyond_its_grip_locks_and_slides():
     assert math.hypot(long_lock, lat_lock) == pytest.approx(s.p["mu_slide"][0] * fz, rel=2e-3)
     assert abs(lat_lock) < abs(lat_abs)
     assert math.hypot(long_abs, lat_abs) > math.hypot(long_lock, lat_lock)
+
+
+def test_the_tyre_law_uses_the_parameters_the_model_was_built_with(tmp_path):
+    custom = tyres.VehicleParams(name="custom", mu=0.5, mu_slide=0.4, mass_kg=2000.0)
+    model = tyres.car_model(custom)
+    assert tyres.system(model).mu_a[0] == pytest.approx(0.5 * (1.0 + custom.load_sensitivity))
+    # a parameter file edited or removed after the model was built changes nothing
+    params = asdict(tyres.PRESETS["bmw_320i"])
+    params.pop("name")
+    path = tmp_path / "car.json"
+    path.write_text(json.dumps(params))
+    model = tyres.car_model(str(path))
+    path.unlink()
+    data = mujoco.MjData(model)
+    tyres.step(model, data, 5)
+    assert np.isfinite(data.qpos).all()
+
+
+def test_a_changed_timestep_rebuilds_the_tyre_system():
+    model = tyres.car_model("default")
+    first = tyres.system(model)
+    model.opt.timestep = first.dt * 2
+    assert tyres.system(model).dt == pytest.approx(first.dt * 2)

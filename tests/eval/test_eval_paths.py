@@ -51,3 +51,16 @@ def test_broken_evaluation_files_are_one_line_errors(tmp_path, episodes, config,
     assert run_cli(rebuild.main, [f"run={run}"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
+
+
+@pytest.mark.parametrize("mcap", ["config.yaml", "episodes.csv", "report.md", "mcap/notes.txt"])
+def test_merge_links_only_mcap_logs_so_it_never_writes_into_its_inputs(tmp_path, mcap):
+    from crrl_mj.eval import merge
+
+    base = _evaluation(tmp_path / "base", "mcap/a.mcap")
+    replace = _evaluation(tmp_path / "replace", mcap)
+    before = {f: (replace / f).read_bytes() for f in ("config.yaml", "episodes.csv")}
+    with pytest.raises(CliError, match="not an MCAP file under mcap/"):
+        merge.merge(base, replace, tmp_path / "merged", rebuild_report=False)
+    assert not (tmp_path / "merged").exists()
+    assert {f: (replace / f).read_bytes() for f in before} == before

@@ -64,6 +64,7 @@ PAYLOADS = [
     ("algorithm.rnd_cfg", {"class_name": GADGET}),
     ("obs_groups.actor", [GADGET]),
     ("actor.hidden_dims", [10**9]),  # a multi-gigabyte layer
+    ("actor.hidden_dims", [65_536] * 16),  # every layer allowed, 256 GB of weights together
     ("actor.distribution_cfg.init_std", float("nan")),
     ("algorithm.learning_rate", float("inf")),
     ("num_steps_per_env", True),

@@ -819,3 +819,19 @@ def test_a_blocked_respawn_waits_and_is_logged_when_it_happens(tmp_path, monkeyp
     respawns = recovery_events(tmp_path / "pinned.mcap").query("event == 'respawn'")
     assert len(respawns) == 1 and respawns["contact_steps"].iloc[0] > CONFIG.respawn_contact_steps
     assert infos  # the episode went on while blocked
+
+
+def test_an_oracle_whose_simulation_fails_or_answers_short_falls_back_to_the_first_candidate():
+    from crrl_mj.train.recovery import OracleSelector, VehicleState
+
+    pool = np.array([[0.0, -0.3], [0.3, -0.3], [0.0, 0.4], [0.4, 0.35]])
+    state = VehicleState(speed_kmh=0.2)
+
+    def broken(candidates):
+        raise RuntimeError("simulator gone")
+
+    for callback in (lambda c: [0.5, 0.1], broken):  # 2 rates for 4 candidates; an exception
+        selection = OracleSelector(callback).select(pool, state, None)
+        assert selection.fallback and selection.index == 0 and selection.risks == (None,) * 4
+    best = OracleSelector(lambda c: [0.5, 0.2, 0.1, 0.3]).select(pool, state, None)
+    assert best.index == 2 and not best.fallback

@@ -71,6 +71,7 @@ def test_triton_stack_is_imported_before_the_first_render(entry, encoder_file):
     seen = json.loads(line.removeprefix("SEEN="))
     assert seen["gl"], "no EGL module was imported: the probe did not render"
     assert seen["torch._dynamo"], f"{entry}: torch._dynamo imported after the first render"
+    assert seen["tensordict"], f"{entry}: tensordict imported after the first render"
     assert seen["triton"], f"{entry}: triton (installed) imported after the first render"
 
 
