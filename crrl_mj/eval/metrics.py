@@ -402,7 +402,7 @@ def recovery_diagnostics(paths: Iterable[str | os.PathLike[str]],
     killed run was in) are left out of the per-episode figures (``episodes``, R^2, totals);
     the longest contact still covers them.
     """
-    from crrl_mj.telemetry import episode_table, iter_messages, read_metadata, recovery_events, schemas
+    from crrl_mj.telemetry import episode_table, recovery_events
 
     wanted = {str(v) for v in vehicles}
     recovering = wanted if recovery_vehicles is None else {str(v) for v in recovery_vehicles}
