@@ -273,7 +273,7 @@ def help_text() -> str:
     """Every option with its default and meaning (the body of ``--help``)."""
     lines = ["options (key=value, Hydra syntax):",
              f"  {'task':<22} {'tjunction':<12} scenario: {' | '.join(ALL_SCENARIOS)}",
-             f"  {'preset':<22} {'default':<12} scale: default (about 16 min on 2 cores) | paper (2,000 episodes) | smoke (seconds)"]
+             f"  {'preset':<22} {'default':<12} scale: default (about 14 min on 2 cores) | paper (2,000 episodes) | smoke (seconds)"]
     for f in fields(TrainConfig):
         if f.name == "task":
             continue
