@@ -391,6 +391,14 @@ def commonroad_mb_understeer(delta: float = 0.1):
     return float(np.polyfit(ay, excess, 1)[0])
 
 
+def _save(fig, ax, path: str, legend_size=None) -> None:
+    """Legend, grid, tight layout, and the figure written to ``path``."""
+    ax.legend(fontsize=legend_size)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def plots(results: dict, folder: str) -> None:
     """PNG plots: lateral acceleration vs speed on the circle, yaw-rate step response, tyre load
     during braking from 100 km/h, lateral force vs slip angle."""
@@ -406,10 +414,7 @@ def plots(results: dict, folder: str) -> None:
         ax.plot(c["v"] * 3.6, c["ay_g"], label=v)
     ax.set(xlabel="speed, km/h", ylabel="lateral acceleration v * yaw rate, g",
            title="steady-state circle (constant steer 0.1 rad, speed ramp 0.3 m/s^2)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(folder, "circle_lateral_acceleration.png"), dpi=110)
+    _save(fig, ax, os.path.join(folder, "circle_lateral_acceleration.png"))
     fig, ax = plt.subplots(figsize=(6, 4))
     for v, r in results.items():
         st = r["step"]
@@ -418,10 +423,7 @@ def plots(results: dict, folder: str) -> None:
     ax.axhline(0.9, color="grey", lw=0.5)
     ax.set(xlabel="time from steer onset, s", ylabel="yaw rate (steer angle) / steady state", xlim=(0, 2),
            title="step steer at 80 km/h (0.1 s steer ramp)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(folder, "step_steer_yaw_rate.png"), dpi=110)
+    _save(fig, ax, os.path.join(folder, "step_steer_yaw_rate.png"))
     fig, ax = plt.subplots(figsize=(6, 4))
     for v, r in results.items():
         b = r["braking"]
@@ -429,20 +431,14 @@ def plots(results: dict, folder: str) -> None:
         ax.plot(b["t"], b["contact"][:, 2] / b["static"][2], "--", label=f"{v} rear left")
     ax.set(xlabel="time from brake onset, s", ylabel="tyre normal load / static",
            title="full braking from 100 km/h (MuJoCo contact force)")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(folder, "braking_tyre_load.png"), dpi=110)
+    _save(fig, ax, os.path.join(folder, "braking_tyre_load.png"))
     fig, ax = plt.subplots(figsize=(6, 4))
     for v, r in results.items():
         tc = r["tyre"]
         for k, f in tc["fy"].items():
             ax.plot(tc["angles_deg"], f / 1e3, label=f"{v}, F_z = {k:g} x static")
     ax.set(xlabel="slip angle, deg", ylabel="lateral force, kN", title="tyre lateral force (front tyre)")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(os.path.join(folder, "tyre_lateral_force.png"), dpi=110)
+    _save(fig, ax, os.path.join(folder, "tyre_lateral_force.png"), legend_size=7)
     plt.close("all")
 
 
