@@ -481,26 +481,24 @@ def check_checkpoint_schema(payload: dict[str, Any], source: str) -> None:
     (:func:`crrl_mj.train.schema.validate_train_cfg`)."""
     from crrl_mj.train.schema import TrainConfigSchemaError, validate_train_cfg
 
-    for key, value in payload.items():
-        allowed = _CHECKPOINT_KEYS.get(key) if isinstance(key, str) else None
-        if allowed is None:
-            raise TrainConfigSchemaError(f"{source}: unknown checkpoint entry {key!r}; entries: {', '.join(_CHECKPOINT_KEYS)}")
-        if isinstance(value, bool) or not isinstance(value, allowed):
-            raise TrainConfigSchemaError(f"{source}: checkpoint entry {key!r} is a {type(value).__name__}, "
-                                         f"not {' or '.join(t.__name__ for t in allowed)}")
+    def check_entries(mapping, kinds, unknown, named) -> None:
+        for key, value in mapping.items():
+            allowed = kinds.get(key) if isinstance(key, str) else None
+            if allowed is None:
+                raise TrainConfigSchemaError(f"{source}: {unknown(key)}; entries: {', '.join(kinds)}")
+            if isinstance(value, bool) or not isinstance(value, allowed):
+                raise TrainConfigSchemaError(f"{source}: {named(key)} is a {type(value).__name__}, "
+                                             f"not {' or '.join(t.__name__ for t in allowed)}")
+
+    check_entries(payload, _CHECKPOINT_KEYS, lambda k: f"unknown checkpoint entry {k!r}",
+                  lambda k: f"checkpoint entry {k!r}")
     for key in _STATE_DICT_KEYS:
         for name, tensor in payload.get(key, {}).items():
             if not isinstance(name, str) or not isinstance(tensor, torch.Tensor):
                 raise TrainConfigSchemaError(f"{source}: {key} maps {name!r} to a {type(tensor).__name__}, "
                                              f"not a tensor")
     meta = payload["crrl_mj"]
-    for key, value in meta.items():
-        allowed = _META_KEYS.get(key) if isinstance(key, str) else None
-        if allowed is None:
-            raise TrainConfigSchemaError(f"{source}: unknown entry crrl_mj.{key}; entries: {', '.join(_META_KEYS)}")
-        if isinstance(value, bool) or not isinstance(value, allowed):
-            raise TrainConfigSchemaError(f"{source}: crrl_mj.{key} is a {type(value).__name__}, "
-                                         f"not {' or '.join(t.__name__ for t in allowed)}")
+    check_entries(meta, _META_KEYS, lambda k: f"unknown entry crrl_mj.{k}", lambda k: f"crrl_mj.{k}")
     validate_train_cfg(meta["train_cfg"], source)
 
 

@@ -109,39 +109,46 @@ def test_good_run_through_hydra_leaves_cwd_alone(tmp_path: Path, monkeypatch, ca
     assert "encoder_precision: fp32" in config  # the encoder path used is on record
 
 
-def test_the_c0_control_plays_its_own_checkpoint_and_is_compared_with_c(tmp_path: Path, monkeypatch,
-                                                                         capsys) -> None:
-    files = write_fake_checkpoints(tmp_path / "models")
-    played: list[str] = []
-
-    def load(path: str):
-        played.append(Path(path).name)
-        return load_fake_policy(path)
-
-    monkeypatch.setattr(runner, "make_env", make_fake_env)
-    monkeypatch.setattr(runner, "load_policy", load)
-    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
-    c0 = tmp_path / "models" / "c0.pt"
-    c0.write_bytes(Path(files["causal_trained"]).read_bytes())
-    rc = cli.main(["conditions=[C,C0]", "scenarios=[straight]", "episodes=2", "max_steps=20",
-                   "workers=0", "progress=false", f"pretrained={files['pretrained']}",
-                   f"causal_trained={files['causal_trained']}", f"causal_trained_c0={c0}",
-                   f"out={tmp_path / 'run'}"])
-    assert rc == 0, capsys.readouterr().err
-    assert "c0.pt" in played
+def _play_controls(tmp_path: Path, monkeypatch, capsys, conditions: str, extra) -> tuple[dict, dict]:
+    """A fake-env evaluation of ``conditions`` with the fake models plus ``extra(files)``; each
+    condition's ``eval`` metadata (from its MCAP file) and the model files."""
     import json
 
     from crrl_mj.telemetry import read_metadata
 
-    v2_policy = {}
+    files = write_fake_checkpoints(tmp_path / "models")
+    monkeypatch.setattr(runner, "make_env", make_fake_env)
+    monkeypatch.setattr(runner, "load_policy", load_fake_policy)
+    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
+    rc = cli.main([f"conditions=[{conditions}]", "scenarios=[straight]", "episodes=2", "max_steps=20",
+                   "workers=0", "progress=false", f"pretrained={files['pretrained']}",
+                   f"causal_trained={files['causal_trained']}", *extra(files), f"out={tmp_path / 'run'}"])
+    assert rc == 0, capsys.readouterr().err
+    meta = {}
     for mcap in (tmp_path / "run" / "mcap").glob("*.mcap"):
-        meta = json.loads(read_metadata(mcap)["eval"])
-        v2_policy[meta["condition"]] = Path(meta["policies"][1]).name
+        record = json.loads(read_metadata(mcap)["eval"])
+        meta[record["condition"]] = record
+    return meta, files
+
+
+def _compared(tmp_path: Path) -> set:
+    stats = pd.read_csv(tmp_path / "run" / "tables" / "statistics.csv")
+    return set(zip(stats["first"], stats["second"], strict=True))
+
+
+def test_the_c0_control_plays_its_own_checkpoint_and_is_compared_with_c(tmp_path: Path, monkeypatch,
+                                                                         capsys) -> None:
+    def c0(files):
+        path = tmp_path / "models" / "c0.pt"
+        path.write_bytes(Path(files["causal_trained"]).read_bytes())
+        return [f"causal_trained_c0={path}"]
+
+    meta, files = _play_controls(tmp_path, monkeypatch, capsys, "C,C0", c0)
+    v2_policy = {c: Path(m["policies"][1]).name for c, m in meta.items()}
     assert v2_policy == {"C": Path(files["causal_trained"]).name, "C0": "c0.pt"}
     episodes = pd.read_csv(tmp_path / "run" / "episodes.csv")
     assert set(episodes["condition"]) == {"C", "C0"}
-    stats = pd.read_csv(tmp_path / "run" / "tables" / "statistics.csv")
-    assert {("C", "C0")} == set(zip(stats["first"], stats["second"], strict=True))
+    assert _compared(tmp_path) == {("C", "C0")}
 
 
 def test_the_evaluation_env_reports_the_papers_literal_reward(monkeypatch) -> None:
@@ -160,26 +167,13 @@ def test_the_evaluation_env_reports_the_papers_literal_reward(monkeypatch) -> No
 
 def test_the_ds_control_gets_its_shuffled_model_and_is_compared_with_d(tmp_path: Path, monkeypatch,
                                                                         capsys) -> None:
-    import json
+    def shuffled(files):
+        path = tmp_path / "models" / "shuffled.npz"
+        path.write_bytes(Path(files["risk_model"]).read_bytes())
+        return [f"risk_model={files['risk_model']}", f"risk_model_shuffled={path}"]
 
-    from crrl_mj.telemetry import read_metadata
-
-    files = write_fake_checkpoints(tmp_path / "models")
-    monkeypatch.setattr(runner, "make_env", make_fake_env)
-    monkeypatch.setattr(runner, "load_policy", load_fake_policy)
-    monkeypatch.setenv("CRRL_ENCODER_PRECISION", "fp32")
-    shuffled = tmp_path / "models" / "shuffled.npz"
-    shuffled.write_bytes(Path(files["risk_model"]).read_bytes())
-    rc = cli.main(["conditions=[D,Ds]", "scenarios=[straight]", "episodes=2", "max_steps=20",
-                   "workers=0", "progress=false", f"pretrained={files['pretrained']}",
-                   f"causal_trained={files['causal_trained']}", f"risk_model={files['risk_model']}",
-                   f"risk_model_shuffled={shuffled}", f"out={tmp_path / 'run'}"])
-    assert rc == 0, capsys.readouterr().err
-    risk = {}
-    for mcap in (tmp_path / "run" / "mcap").glob("*.mcap"):
-        meta = json.loads(read_metadata(mcap)["eval"])
-        risk[meta["condition"]] = Path(meta["risk_model"]).name
+    meta, files = _play_controls(tmp_path, monkeypatch, capsys, "D,Ds", shuffled)
+    risk = {c: Path(m["risk_model"]).name for c, m in meta.items()}
     assert risk == {"D": Path(files["risk_model"]).name, "Ds": "shuffled.npz"}
-    stats = pd.read_csv(tmp_path / "run" / "tables" / "statistics.csv")
-    assert {("D", "Ds")} == set(zip(stats["first"], stats["second"], strict=True))
+    assert _compared(tmp_path) == {("D", "Ds")}
     assert "shuffled.npz" in (tmp_path / "run" / "report.md").read_text()  # the Models table
