@@ -53,7 +53,7 @@ class Pipeline:
 
         cfg_path = self.run_dir / "config.json"
         record = {"config": asdict(self.cfg), "git_rev": git_revision(), "argv": sys.argv[1:]}
-        if cfg_path.exists():  # resume: keep the original, record this session next to it
+        if cfg_path.exists():  # resume: keep the original, record this invocation next to it
             k = 1
             while (self.run_dir / f"config.resume_{k}.json").exists():
                 k += 1
@@ -169,14 +169,14 @@ class Pipeline:
 
         cfg = self.cfg
         self._ensure_artifacts()
-        session = _fresh_session(logs)
+        log_dir = _fresh_log_folder(logs)
         encoder = ObservationEncoder(self.encoder_path)
         policy = DrivingPolicy.load(self.driver_path, encoder)
         worlds = min(cfg.worlds, cfg.collect_episodes)
         env = DrivingVecEnv([cfg.task.name] * worlds, learners=("v2",), encoder=encoder, other_policy=policy,
                             seed=cfg.seed + 10_000, max_steps=cfg.max_steps, rollout_steps=cfg.max_steps,
                             env_kwargs=self._env_kwargs(recovery=("heuristic", "heuristic"), risk=False),
-                            telemetry_dir=session, vectorization=cfg.vectorization,
+                            telemetry_dir=log_dir, vectorization=cfg.vectorization,
                             worlds_per_process=math.gcd(worlds, cfg.worlds_per_process))
         rounds = math.ceil(cfg.collect_episodes / worlds)
         gen = torch.Generator().manual_seed(cfg.seed)
@@ -193,7 +193,7 @@ class Pipeline:
         finally:
             env.close()
         (logs / "COMPLETE").write_text(json.dumps({"episodes": rounds * worlds, "files": [str(p) for p in env.telemetry_paths]}))
-        self._log(f"collect: {rounds * worlds} episodes -> {session}")
+        self._log(f"collect: {rounds * worlds} episodes -> {log_dir}")
 
     # ------------------------------------------------------------------ stage 3
     def stage_fit(self) -> None:
@@ -204,7 +204,7 @@ class Pipeline:
             self._log(f"fit: {self.model_path} exists, skipped")
             return
         complete = self.run_dir / "logs" / "COMPLETE"
-        if complete.is_file():  # only the session that finished (not an interrupted one)
+        if complete.is_file():  # only the log folder that finished (not an interrupted one)
             files = [Path(p) for p in json.loads(complete.read_text())["files"]]
             files = [p if p.is_absolute() else Path.cwd() / p for p in files]
         else:
@@ -264,15 +264,15 @@ class Pipeline:
         train_cfg = default_train_cfg(stage="causal", num_steps_per_env=cfg.max_steps, num_mini_batches=cfg.mini_batches,
                                       learning_rate=cfg.lr, init_std=cfg.action_std, lam=cfg.gae_lambda,
                                       clipped_value_loss=cfg.value_clip)
-        session = _fresh_session(self.run_dir / "train_logs")
+        log_dir = _fresh_log_folder(self.run_dir / "train_logs")
         env = DrivingVecEnv([cfg.task.name] * cfg.worlds, learners=("v2",), encoder=encoder, other_policy=v1,
                             seed=cfg.seed, max_steps=cfg.max_steps, rollout_steps=cfg.max_steps,
                             env_kwargs=self._env_kwargs(recovery=("none", cfg.selector), risk=True),
-                            telemetry_dir=session, vectorization=cfg.vectorization,
+                            telemetry_dir=log_dir, vectorization=cfg.vectorization,
                             worlds_per_process=cfg.worlds_per_process)
         try:
             trainer = Trainer(env, train_cfg, self.run_dir, seed=cfg.seed, reward_scale=cfg.reward_scale,
-                              metrics_log=session.parent / f"metrics_{session.name}.mcap",
+                              metrics_log=log_dir.parent / f"metrics_{log_dir.name}.mcap",
                               metadata={"stage": "causal", "task": cfg.task.name, "config": asdict(cfg),
                                         "pretrained": str(self.driver_path), "causal_model": str(self.model_path)})
             last = self.run_dir / "checkpoints" / "last.pt"
@@ -317,7 +317,7 @@ class Pipeline:
         self.summary["recovery"] = self._recovery_diagnostics()
         self.summary["train"]["iterations"] = trainer.iteration
         self.summary["train"]["checkpoint"] = str(last)
-        self.summary["train"]["telemetry"] = str(session)
+        self.summary["train"]["telemetry"] = str(log_dir)
 
     def _tensorboard_clip(self, trainer: Any, checkpoint: Path) -> None:
         """A 5 s clip of V2 driving ``checkpoint`` (written just before) to TensorBoard
@@ -336,7 +336,7 @@ class Pipeline:
             self._log(f"tensorboard clip at iteration {trainer.iteration} skipped: {exc}")
 
     def _recovery_diagnostics(self) -> dict[str, Any] | None:
-        """Recovery diagnostics of every training session's MCAP logs (V2, the learner):
+        """Recovery diagnostics of every training log folder's MCAP logs (V2, the learner):
         ``recovery_diagnostics.json`` + ``.png``. A log that cannot be read is reported, not
         fatal: the run's checkpoint and summary matter more."""
         from crrl_mj.eval.metrics import recovery_diagnostics
@@ -394,8 +394,8 @@ class Pipeline:
         print("\n" + text)
 
     def _write_summary_json(self) -> None:
-        """``summary.json``: this session's stage times, their totals over every session of the
-        run (a resumed run adds to the earlier sessions'), the training and recovery figures.
+        """``summary.json``: this invocation's stage times, their totals over every invocation of
+        the run (a resumed run adds to the earlier ones'), the training and recovery figures.
         Written atomically; read by ``crrl_mj.eval.paper_report``."""
         path = self.run_dir / "summary.json"
         total: dict[str, float] = {}
@@ -414,7 +414,9 @@ class Pipeline:
         tmp.replace(path)
 
 
-def _fresh_session(root: Path) -> Path:
+def _fresh_log_folder(root: Path) -> Path:
+    """A new ``<root>/session_<k>``: one log folder per invocation of the run (``session_*`` is
+    the on-disk layout that readers glob)."""
     root.mkdir(parents=True, exist_ok=True)
     k = 0
     while (root / f"session_{k}").exists():

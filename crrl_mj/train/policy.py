@@ -115,8 +115,8 @@ class ObservationEncoder:
 
     - ``precision="auto"`` (default): ``mixed`` on a CPU with native bfloat16 (AVX-512 BF16 or
       AMX flags in ``/proc/cpuinfo``), else ``int8fc`` (x86 with fbgemm), else ``fp32``
-      (:func:`auto_precision`). Until the seventh session ``mixed`` was the default on every
-      CPU; that session's machine, a 2-core AMD EPYC with AVX2 and no AVX-512, emulates its
+      (:func:`auto_precision`). ``mixed`` is not the default everywhere because a CPU without
+      native bfloat16, e.g. a 2-core AMD EPYC with AVX2 and no AVX-512, emulates its
       bfloat16 convolutions: 17.6 ms per 2 frames against 4.7 for ``fp32``, and end-to-end
       training at 65 env steps/s against 105 (``python benchmarks/bench_train.py --paths
       mixed,fast32``). Runs save the concrete value, so a repeat takes the same path.

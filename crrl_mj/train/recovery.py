@@ -52,7 +52,7 @@ __all__ = [
 
 Action = tuple[float, float]
 
-#: The lane seekers before the fifth session, ``(approach_deg, throttle)``: as good on the
+#: Three lane seekers, ``(approach_deg, throttle)`` (the earlier default): as good on the
 #: off-road scene as the default two, but with both steers saturated their first commands share
 #: one (steer, throttle) cell of the risk model, so risk-ranked selection tied between them
 #: (docs/recovery.md). ``RecoveryConfig(lane_seek_pool=LANE_SEEK_POOL_THREE)``.
