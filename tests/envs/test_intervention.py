@@ -80,3 +80,16 @@ def test_the_oracle_selector_simulates_every_candidate_and_leaves_the_state_alon
         np.testing.assert_array_equal(sim.env.physics.data.qpos, before)
     finally:
         sim.close()
+
+
+def test_the_forced_pool_is_every_recovery_candidate():
+    # envs cannot import the recovery rules (train sits above it), so the pool is written out
+    # there; this keeps it equal to the rules' three speed bands
+    from crrl_mj.envs.intervention import ACTIONS, RECOVERY_POOL
+    from crrl_mj.train.recovery import RecoveryConfig
+
+    config = RecoveryConfig()
+    bands = (*config.very_slow_pool, *config.slow_pool, *config.moving_pool)
+    assert set(RECOVERY_POOL) == {tuple(map(float, a)) for a in bands}
+    assert len(RECOVERY_POOL) == len(set(RECOVERY_POOL))
+    assert tuple(ACTIONS) == tuple(tuple(map(float, a)) for a in config.very_slow_pool)
